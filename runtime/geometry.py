@@ -1,0 +1,247 @@
+"""Shared geometry: the field, planar poses, the pinhole camera, the fiducial layout.
+
+Both the simulator (which renders) and the vision server (which measures) use
+these definitions, so the two agree on what a metre, a marker id and a camera
+pose mean. Units: metres, radians, seconds. Field frame: origin at the centre
+of the field, +x toward the goal the team attacks, +y to the left when looking
+along +x, +z up; theta counter-clockwise from +x.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+# ---------------------------------------------------------------- field
+
+
+@dataclass(frozen=True)
+class FieldSpec:
+    """RoboCup E-League field: 2.7 m x 1.5 m playing area, walls, a goal at each end."""
+
+    length: float = 2.7  # along x
+    width: float = 1.5  # along y
+    goal_width: float = 0.5  # opening in the end wall, centred on y = 0
+    goal_depth: float = 0.12  # how far the net reaches behind the end line
+    wall_height: float = 0.10
+    line_width: float = 0.02
+    centre_circle_radius: float = 0.25
+    ball_radius: float = 0.021  # a golf-ball-sized orange ball
+
+    @property
+    def half_length(self) -> float:
+        return self.length / 2.0
+
+    @property
+    def half_width(self) -> float:
+        return self.width / 2.0
+
+    def in_goal(self, x: float, y: float, attacking: bool = True) -> bool:
+        """True when (x, y) is inside the net at +x (attacking) or -x (own goal)."""
+        if abs(y) > self.goal_width / 2.0:
+            return False
+        if attacking:
+            return self.half_length < x <= self.half_length + self.goal_depth
+        return -self.half_length - self.goal_depth <= x < -self.half_length
+
+    def inside(self, x: float, y: float, margin: float = 0.0) -> bool:
+        return abs(x) <= self.half_length - margin and abs(y) <= self.half_width - margin
+
+
+DEFAULT_FIELD = FieldSpec()
+
+# ---------------------------------------------------------------- poses
+
+
+def wrap_angle(theta: float) -> float:
+    """Wrap an angle to [-pi, pi)."""
+    return (theta + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@dataclass(frozen=True)
+class Pose2D:
+    x: float
+    y: float
+    theta: float
+
+    def to_local(self, other: "Pose2D") -> "Pose2D":
+        """`other` expressed in this pose's frame (the change from self to other, body frame)."""
+        dx, dy = other.x - self.x, other.y - self.y
+        c, s = math.cos(self.theta), math.sin(self.theta)
+        return Pose2D(c * dx + s * dy, -s * dx + c * dy, wrap_angle(other.theta - self.theta))
+
+    def compose(self, delta: "Pose2D") -> "Pose2D":
+        """Apply a body-frame change `delta` to this pose."""
+        c, s = math.cos(self.theta), math.sin(self.theta)
+        return Pose2D(
+            self.x + c * delta.x - s * delta.y,
+            self.y + s * delta.x + c * delta.y,
+            wrap_angle(self.theta + delta.theta),
+        )
+
+
+def body_frame_delta(x0: float, y0: float, th0: float, x1: float, y1: float, th1: float) -> tuple[float, float, float]:
+    """Change from pose 0 to pose 1 in pose 0's own frame: (forward, left, turn)."""
+    d = Pose2D(x0, y0, th0).to_local(Pose2D(x1, y1, th1))
+    return d.x, d.y, d.theta
+
+
+# ---------------------------------------------------------------- fiducials
+
+#: Dictionary for hats and field markers (cv2.aruco predefined dictionary name).
+ARUCO_DICTIONARY = "DICT_4X4_50"
+#: Hat markers use ids below this; field (calibration) markers use ids from it.
+FIELD_MARKER_ID_BASE = 40
+#: Side of a printed field marker, metres (black square, without the white margin).
+FIELD_MARKER_SIZE = 0.12
+
+
+@dataclass(frozen=True)
+class FieldMarker:
+    """A flat ArUco marker lying on the floor at a known place, used for calibration."""
+
+    marker_id: int
+    x: float
+    y: float
+    size: float = FIELD_MARKER_SIZE
+
+    def corners(self) -> np.ndarray:
+        """The 4 corners in field coordinates (z = 0), in ArUco order:
+        top-left, top-right, bottom-right, bottom-left when the marker is seen
+        with +y up and +x to the right (the marker's 'up' points to +y)."""
+        h = self.size / 2.0
+        return np.array(
+            [
+                [self.x - h, self.y + h, 0.0],
+                [self.x + h, self.y + h, 0.0],
+                [self.x + h, self.y - h, 0.0],
+                [self.x - h, self.y - h, 0.0],
+            ]
+        )
+
+
+def default_field_markers(spec: FieldSpec = DEFAULT_FIELD) -> tuple[FieldMarker, ...]:
+    """Six markers just outside the playing area: the four corners and the two halfway points."""
+    off = 0.10 + FIELD_MARKER_SIZE / 2.0
+    hx, hy = spec.half_length + off, spec.half_width + off
+    places = [(-hx, hy), (0.0, hy), (hx, hy), (hx, -hy), (0.0, -hy), (-hx, -hy)]
+    return tuple(FieldMarker(FIELD_MARKER_ID_BASE + i, x, y) for i, (x, y) in enumerate(places))
+
+
+def hat_corners(x: float, y: float, theta: float, size: float, height: float) -> np.ndarray:
+    """The 4 corners of a hat marker (ArUco order) in field coordinates.
+
+    The marker's 'up' direction points along the robot's heading, so the
+    detector reads the heading as the direction from the bottom edge to the
+    top edge of the marker.
+    """
+    h = size / 2.0
+    local = np.array([[h, h], [h, -h], [-h, -h], [-h, h]])  # (forward, left): TL, TR, BR, BL
+    c, s = math.cos(theta), math.sin(theta)
+    world = np.empty((4, 3))
+    world[:, 0] = x + c * local[:, 0] - s * local[:, 1]
+    world[:, 1] = y + s * local[:, 0] + c * local[:, 1]
+    world[:, 2] = height
+    return world
+
+
+# ---------------------------------------------------------------- camera
+
+
+def look_at_rotation(position: Sequence[float], target: Sequence[float], up: Sequence[float] = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """World-to-camera rotation (OpenCV convention: x right, y down, z forward)."""
+    p, t, u = (np.asarray(v, dtype=float) for v in (position, target, up))
+    z = t - p
+    z /= np.linalg.norm(z)
+    x = np.cross(z, u)
+    if np.linalg.norm(x) < 1e-9:  # looking straight down: pick +y as image up
+        x = np.cross(z, np.array([0.0, 1.0, 0.0]))
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.stack([x, y, z])
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """A pinhole camera without distortion, placed by position and look-at target."""
+
+    name: str = "main"
+    width: int = 1280
+    height: int = 720
+    hfov_deg: float = 70.0
+    position: tuple[float, float, float] = (0.0, -2.0, 1.9)
+    target: tuple[float, float, float] = (0.0, 0.05, 0.0)
+    fps: float = 30.0
+
+    @property
+    def fx(self) -> float:
+        return (self.width / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
+
+    def intrinsics(self) -> np.ndarray:
+        f = self.fx
+        return np.array([[f, 0.0, (self.width - 1) / 2.0], [0.0, f, (self.height - 1) / 2.0], [0.0, 0.0, 1.0]])
+
+    def rotation(self) -> np.ndarray:
+        return look_at_rotation(self.position, self.target)
+
+    def extrinsics(self) -> tuple[np.ndarray, np.ndarray]:
+        """(R, t) such that x_cam = R @ x_world + t."""
+        r = self.rotation()
+        return r, -r @ np.asarray(self.position, dtype=float)
+
+
+@dataclass
+class PinholeModel:
+    """Intrinsics K and pose (R, t) of a camera; projects and back-projects points."""
+
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    width: int
+    height: int
+    _K_inv: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.K = np.asarray(self.K, dtype=float)
+        self.R = np.asarray(self.R, dtype=float)
+        self.t = np.asarray(self.t, dtype=float).reshape(3)
+        self._K_inv = np.linalg.inv(self.K)
+
+    @classmethod
+    def from_spec(cls, spec: CameraSpec) -> "PinholeModel":
+        r, t = spec.extrinsics()
+        return cls(spec.intrinsics(), r, t, spec.width, spec.height)
+
+    @property
+    def centre(self) -> np.ndarray:
+        """Camera centre in world coordinates."""
+        return -self.R.T @ self.t
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """World points (N, 3) to pixel coordinates (N, 2). Points behind the camera give NaN."""
+        pts = np.atleast_2d(np.asarray(points, dtype=float))
+        cam = pts @ self.R.T + self.t
+        z = cam[:, 2:3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (cam @ self.K.T)[:, :2] / z
+        uv[z[:, 0] <= 1e-9] = np.nan
+        return uv
+
+    def pixel_to_plane(self, pixels: np.ndarray, height: float = 0.0) -> np.ndarray:
+        """Back-project pixels (N, 2) onto the horizontal plane z = height: (N, 2) field x, y.
+
+        This is the hat-height correction: a hat raised above the floor is
+        intersected with its own plane, not the floor's.
+        """
+        px = np.atleast_2d(np.asarray(pixels, dtype=float))
+        rays_cam = np.hstack([px, np.ones((len(px), 1))]) @ self._K_inv.T
+        rays = rays_cam @ self.R  # rotate to world: R.T @ ray for each row
+        c = self.centre
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (height - c[2]) / rays[:, 2]
+        out = c[None, :2] + s[:, None] * rays[:, :2]
+        out[~np.isfinite(s) | (s <= 0)] = np.nan
+        return out

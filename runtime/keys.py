@@ -1,0 +1,125 @@
+"""The key space, in one place.
+
+Every key lives under ``<root>/<team>`` (default root ``protege``). Node and
+robot ids are single key chunks: lowercase letters, digits, ``_`` and ``-``.
+docs/protocol.md documents each key and its message; keep the two in step.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+DEFAULT_ROOT = "protege"
+_CHUNK = re.compile(r"^[a-z0-9][a-z0-9_\-]*$")
+
+
+class KeyNameError(ValueError):
+    """A name that cannot be used as a key chunk."""
+
+
+def check_chunk(kind: str, name: str) -> str:
+    """Validate one key chunk (a team, node, robot or camera name)."""
+    if not isinstance(name, str) or not _CHUNK.match(name):
+        raise KeyNameError(
+            f"{kind} name {name!r} cannot be used in a zenoh key: use lowercase letters, digits, '_' or '-', "
+            "starting with a letter or digit"
+        )
+    return name
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Builds every key of one team."""
+
+    team: str = "default"
+    root: str = DEFAULT_ROOT
+
+    def __post_init__(self) -> None:
+        check_chunk("team", self.team)
+        check_chunk("root", self.root)
+
+    @property
+    def prefix(self) -> str:
+        return f"{self.root}/{self.team}"
+
+    def all(self) -> str:
+        return f"{self.prefix}/**"
+
+    # time and lockstep
+    def clock(self) -> str:
+        return f"{self.prefix}/clock"
+
+    def ack(self, node: str) -> str:
+        return f"{self.prefix}/ack/{check_chunk('node', node)}"
+
+    def acks(self) -> str:
+        return f"{self.prefix}/ack/*"
+
+    # camera and vision
+    def camera_frame(self, camera: str) -> str:
+        return f"{self.prefix}/camera/{check_chunk('camera', camera)}/frame"
+
+    def camera_frames(self) -> str:
+        return f"{self.prefix}/camera/*/frame"
+
+    def detections(self, camera: str) -> str:
+        return f"{self.prefix}/vision/{check_chunk('camera', camera)}/detections"
+
+    def all_detections(self) -> str:
+        return f"{self.prefix}/vision/*/detections"
+
+    def pose(self, robot: str) -> str:
+        return f"{self.prefix}/robot/{check_chunk('robot', robot)}/pose"
+
+    def poses(self) -> str:
+        return f"{self.prefix}/robot/*/pose"
+
+    # robot links (simulated hardware wire traffic)
+    def can(self, robot: str) -> str:
+        return f"{self.prefix}/robot/{check_chunk('robot', robot)}/can"
+
+    def ir(self, robot: str) -> str:
+        return f"{self.prefix}/robot/{check_chunk('robot', robot)}/ir"
+
+    def robot_status(self, robot: str) -> str:
+        return f"{self.prefix}/robot/{check_chunk('robot', robot)}/status"
+
+    # imitator outputs
+    def prediction(self, imitator: str) -> str:
+        return f"{self.prefix}/imitator/{check_chunk('imitator', imitator)}/prediction"
+
+    def recognized(self, imitator: str) -> str:
+        return f"{self.prefix}/imitator/{check_chunk('imitator', imitator)}/recognized"
+
+    def lp(self, imitator: str) -> str:
+        return f"{self.prefix}/imitator/{check_chunk('imitator', imitator)}/lp"
+
+    def model(self, imitator: str) -> str:
+        return f"{self.prefix}/imitator/{check_chunk('imitator', imitator)}/model"
+
+    # episodes, ground truth, presence
+    def episode(self) -> str:
+        return f"{self.prefix}/episode"
+
+    def truth(self, what: str = "world") -> str:
+        return f"{self.prefix}/truth/{check_chunk('truth', what)}"
+
+    def all_truth(self) -> str:
+        return f"{self.prefix}/truth/**"
+
+    def alive(self, node: str) -> str:
+        return f"{self.prefix}/alive/{check_chunk('node', node)}"
+
+    def all_alive(self) -> str:
+        return f"{self.prefix}/alive/*"
+
+    def status(self, node: str) -> str:
+        return f"{self.prefix}/status/{check_chunk('node', node)}"
+
+    def all_status(self) -> str:
+        return f"{self.prefix}/status/*"
+
+    def node_of(self, key: str) -> str:
+        """The last chunk of a per-node key such as alive/<node> or ack/<node>."""
+        return key.rsplit("/", 1)[-1]

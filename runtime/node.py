@@ -1,0 +1,292 @@
+"""Node lifecycle: the thin process shell around a pure core.
+
+A :class:`Node` opens one zenoh session, declares its liveliness token, publishes
+a heartbeat (:class:`~protege.runtime.messages.NodeStatus`) and dispatches
+subscriptions on its own thread, never on zenoh's: the zenoh callback only
+decodes and enqueues, so a slow handler cannot stall the network. Malformed
+payloads are dropped and counted per key (logged once per key). SIGINT/SIGTERM
+stop :meth:`Node.spin`, and leaving the ``with`` block undeclares everything
+and closes the session.
+
+Usage::
+
+    with Node("sim", keys=Keys("demo"), zenoh=ZenohSettings.from_env()) as node:
+        pub = node.publisher(node.keys.clock(), Clock)
+        node.subscribe(node.keys.acks(), Ack, on_ack)
+        node.every(1 / 30, step)
+        node.spin()
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Generic, TypeVar
+
+import zenoh
+
+from .keys import Keys
+from .messages import DecodeError, Message, NodeStatus
+from .zconfig import ZenohSettings, open_session
+
+M = TypeVar("M", bound=Message)
+log = logging.getLogger("protege.node")
+
+#: Default seconds between heartbeats (NodeStatus).
+HEARTBEAT_PERIOD = 1.0
+#: Default depth of a subscription's queue; the oldest sample is dropped (and counted) past it.
+QUEUE_DEPTH = 256
+
+
+class Counters:
+    """Thread-safe named counters a node reports in its heartbeat."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._values: collections.Counter[str] = collections.Counter()
+
+    def add(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._values[name] += n
+
+    def get(self, name: str) -> int:
+        with self._lock:
+            return self._values.get(name, 0)
+
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._values)
+
+
+class TypedPublisher(Generic[M]):
+    """A zenoh publisher that only takes one message type and sets its encoding."""
+
+    def __init__(self, publisher: zenoh.Publisher, message_type: type[M], counters: Counters, key: str) -> None:
+        self._pub = publisher
+        self._type = message_type
+        self._counters = counters
+        self.key = key
+
+    def put(self, message: M) -> None:
+        if not isinstance(message, self._type):
+            raise TypeError(f"{self.key} carries {self._type.__name__}, not {type(message).__name__}")
+        self._pub.put(message.encode())
+        self._counters.add(f"sent/{self.key}")
+
+    def put_raw(self, payload: bytes) -> None:
+        """Publish pre-encoded bytes (the caller vouches they are a valid message)."""
+        self._pub.put(payload)
+        self._counters.add(f"sent/{self.key}")
+
+
+@dataclass
+class _Subscription:
+    key: str
+    decode: Callable[[bytes], Any]
+    handler: Callable[[Any, str], None]
+    queue: collections.deque = field(default_factory=collections.deque)
+    warned: bool = False
+    zsub: Any = None
+
+
+class Node:
+    """Base of every protege process. Use as a context manager."""
+
+    role = "node"
+
+    def __init__(
+        self,
+        name: str,
+        *,
+        keys: Keys,
+        zenoh_settings: ZenohSettings | None = None,
+        heartbeat_period: float = HEARTBEAT_PERIOD,
+        session: zenoh.Session | None = None,
+    ) -> None:
+        self.name = name
+        self.keys = keys
+        self.log = logging.getLogger(f"protege.{name}")
+        self.counters = Counters()
+        self.state = "starting"
+        self._settings = zenoh_settings or ZenohSettings.from_env()
+        self._session: zenoh.Session | None = session
+        self._owns_session = session is None
+        self._heartbeat_period = heartbeat_period
+        self._subs: list[_Subscription] = []
+        self._declared: list[Any] = []
+        self._timers: list[list[Any]] = []  # [next_due, period, fn]
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._started = time.monotonic()
+        self._status_pub: TypedPublisher[NodeStatus] | None = None
+
+    # ------------------------------------------------------------ lifecycle
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError("node is not open: use it as a context manager")
+        return self._session
+
+    def __enter__(self) -> "Node":
+        if self._session is None:
+            self._session = open_session(self._settings)
+        self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.name)))
+        self._status_pub = self.publisher(self.keys.status(self.name), NodeStatus)
+        self.every(self._heartbeat_period, self.publish_status)
+        self.state = "running"
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.state = "stopping"
+        try:
+            self.publish_status()
+        except Exception:
+            pass
+        for sub in self._subs:
+            if sub.zsub is not None:
+                _undeclare(sub.zsub)
+        for obj in reversed(self._declared):
+            _undeclare(obj)
+        self._subs.clear()
+        self._declared.clear()
+        if self._owns_session and self._session is not None:
+            self._session.close()
+            self._session = None
+
+    def install_signal_handlers(self) -> None:
+        """Make SIGINT and SIGTERM end :meth:`spin` (main thread only)."""
+
+        def _handler(signum: int, _frame: object) -> None:
+            self.log.info("received %s, stopping", signal.Signals(signum).name)
+            self.stop()
+
+        signal.signal(signal.SIGINT, _handler)
+        signal.signal(signal.SIGTERM, _handler)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._wake.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    # ------------------------------------------------------------ pub/sub
+    def publisher(self, key: str, message_type: type[M], *, express: bool = False,
+                  priority: zenoh.Priority | None = None) -> TypedPublisher[M]:
+        kwargs: dict[str, Any] = {"encoding": zenoh.Encoding(message_type.zenoh_encoding()), "express": express}
+        if priority is not None:
+            kwargs["priority"] = priority
+        pub = self.session.declare_publisher(key, **kwargs)
+        self._declared.append(pub)
+        return TypedPublisher(pub, message_type, self.counters, key)
+
+    def subscribe(self, key: str, message_type: type[M], handler: Callable[[M, str], None], *,
+                  depth: int = QUEUE_DEPTH) -> None:
+        """Call ``handler(message, key)`` on the node's thread for each valid sample on `key`."""
+        self._subscribe(key, message_type.decode, handler, depth)
+
+    def subscribe_raw(self, key: str, handler: Callable[[bytes, str], None], *, depth: int = QUEUE_DEPTH) -> None:
+        """Like :meth:`subscribe`, but hands over the payload bytes undecoded."""
+        self._subscribe(key, bytes, handler, depth)
+
+    def _subscribe(self, key: str, decode: Callable[[bytes], Any], handler: Callable[[Any, str], None],
+                   depth: int) -> None:
+        sub = _Subscription(key, decode, handler, collections.deque(maxlen=depth))
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            # runs on a zenoh thread: decode, enqueue, wake; never block, never raise
+            sample_key = str(sample.key_expr)
+            try:
+                message = sub.decode(sample.payload.to_bytes())
+            except (DecodeError, ValueError, TypeError) as exc:
+                self.counters.add(f"dropped/{sample_key}")
+                if not sub.warned:
+                    sub.warned = True
+                    self.log.warning("dropping malformed sample on %s (logged once per subscription): %s",
+                                     sample_key, exc)
+                return
+            if len(sub.queue) == sub.queue.maxlen:
+                self.counters.add(f"overflow/{sample_key}")
+            sub.queue.append((message, sample_key))
+            self._wake.set()
+
+        sub.zsub = self.session.declare_subscriber(key, on_sample)
+        self._subs.append(sub)
+
+    def every(self, period: float, fn: Callable[[], None]) -> None:
+        """Run ``fn()`` on the node's thread every `period` seconds of wall time."""
+        self._timers.append([time.monotonic() + period, period, fn])
+        self._wake.set()
+
+    # ------------------------------------------------------------ loop
+    def spin_once(self, timeout: float = 0.05) -> int:
+        """Dispatch what is queued and the timers that are due; wait up to `timeout` if idle."""
+        handled = 0
+        for sub in self._subs:
+            while sub.queue:
+                message, key = sub.queue.popleft()
+                self._call(sub.handler, message, key)
+                handled += 1
+        now = time.monotonic()
+        next_due = now + timeout
+        for timer in self._timers:
+            if timer[0] <= now:
+                timer[0] = max(timer[0] + timer[1], now)  # no burst of catch-up calls after a stall
+                self._call(timer[2])
+                handled += 1
+            next_due = min(next_due, timer[0])
+        if handled == 0 and not self._stop.is_set():
+            self._wake.wait(max(0.0, next_due - time.monotonic()))
+            self._wake.clear()
+        return handled
+
+    def spin(self, duration: float | None = None) -> None:
+        """Dispatch until :meth:`stop` (or a signal), or for `duration` seconds."""
+        deadline = None if duration is None else time.monotonic() + duration
+        while not self._stop.is_set():
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            self.spin_once()
+
+    def _call(self, fn: Callable[..., None], *args: Any) -> None:
+        try:
+            fn(*args)
+        except Exception:
+            name = getattr(fn, "__qualname__", repr(fn))
+            self.counters.add(f"handler_errors/{name}")
+            self.log.exception("handler %s failed; the node keeps running", name)
+
+    # ------------------------------------------------------------ status
+    def status(self) -> NodeStatus:
+        return NodeStatus(
+            node=self.name,
+            role=self.role,
+            state=self.state,
+            pid=os.getpid(),
+            t_wall=time.time(),
+            uptime=time.monotonic() - self._started,
+            counters=self.counters.snapshot(),
+        )
+
+    def publish_status(self) -> None:
+        if self._status_pub is not None:
+            self._status_pub.put(self.status())
+
+
+def _undeclare(obj: Any) -> None:
+    try:
+        obj.undeclare()
+    except Exception:
+        pass
+
+
+def configure_logging(name: str, level: str | int | None = None) -> None:
+    """Plain one-line logs on stderr; the launcher adds the node prefix and files them."""
+    level = level or os.environ.get("PROTEGE_LOG_LEVEL", "INFO")
+    logging.basicConfig(level=level, format=f"%(asctime)s %(levelname)s {name}: %(message)s")
