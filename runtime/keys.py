@@ -56,6 +56,13 @@ class Keys:
     def acks(self) -> str:
         return f"{self.prefix}/ack/*"
 
+    def lockstep(self, node: str) -> str:
+        """Liveliness token of a lockstep member: the clock master waits for every such node."""
+        return f"{self.prefix}/lockstep/{check_chunk('node', node)}"
+
+    def all_lockstep(self) -> str:
+        return f"{self.prefix}/lockstep/*"
+
     # camera and vision
     def camera_frame(self, camera: str) -> str:
         return f"{self.prefix}/camera/{check_chunk('camera', camera)}/frame"

@@ -279,6 +279,19 @@ class Truth(Message):
 
 
 @dataclass
+class CommandRecord(Message):
+    """A primitive a robot process executed (its own command log). Published under truth/: evaluator only."""
+
+    KIND: ClassVar[str] = "command_record"
+    robot: str
+    primitive: str
+    t_start: float  # s, when the command was sent
+    duration: float  # s, nominal duration of the primitive
+    skill: str = ""
+    delivered: bool = True  # False when the adapter knows it was not delivered
+
+
+@dataclass
 class Prediction(Message):
     """What the imitator predicts a demonstrator does next."""
 
@@ -340,6 +353,7 @@ CATALOGUE: tuple[type[Message], ...] = (
     RobotPose,
     EpisodeEvent,
     Truth,
+    CommandRecord,
     Prediction,
     Recognized,
     LearningPreference,
