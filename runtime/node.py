@@ -39,6 +39,8 @@ log = logging.getLogger("protege.node")
 
 #: Default seconds between heartbeats (NodeStatus).
 HEARTBEAT_PERIOD = 1.0
+#: Environment variable with the launcher's pid: a node whose launcher died stops itself (no orphans).
+PARENT_ENV = "PROTEGE_PARENT_PID"
 #: Default depth of a subscription's queue; the oldest sample is dropped (and counted) past it.
 QUEUE_DEPTH = 256
 
@@ -138,6 +140,9 @@ class Node:
         self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.name)))
         self._status_pub = self.publisher(self.keys.status(self.name), NodeStatus)
         self.every(self._heartbeat_period, self.publish_status)
+        parent = os.environ.get(PARENT_ENV)
+        if parent and parent.isdigit():
+            self.every(0.5, lambda: self._check_parent(int(parent)))
         self.state = "running"
         return self
 
@@ -167,6 +172,11 @@ class Node:
 
         signal.signal(signal.SIGINT, _handler)
         signal.signal(signal.SIGTERM, _handler)
+
+    def _check_parent(self, pid: int) -> None:
+        if os.getppid() != pid:
+            self.log.warning("launcher (pid %d) is gone; stopping", pid)
+            self.stop()
 
     def stop(self) -> None:
         self._stop.set()

@@ -1,0 +1,188 @@
+"""The ``protege`` command line.
+
+Subcommands: launch, check, router, spy, hz, nodes, learn-self, calibrate.
+Tools that talk to a running team find its router from ``--router``, else the
+``PROTEGE_ROUTER`` environment variable, else ``runs/latest/endpoint`` written
+by the launcher, else ``tcp/127.0.0.1:7447``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from .config import ConfigError
+from .team import DEFAULT_PORT
+from .zconfig import CONFIG_ENV, ROUTER_ENV, ZenohConfigError, ZenohSettings, tcp_endpoint
+
+
+def _router_endpoint(arg: str | None) -> str:
+    if arg:
+        return arg
+    if os.environ.get(ROUTER_ENV):
+        return os.environ[ROUTER_ENV]
+    latest = Path("runs") / "latest" / "endpoint"
+    if latest.is_file():
+        return latest.read_text().strip()
+    return tcp_endpoint(DEFAULT_PORT)
+
+
+def _settings(args: argparse.Namespace) -> ZenohSettings:
+    config = getattr(args, "zenoh_config", None) or os.environ.get(CONFIG_ENV) or None
+    return ZenohSettings(mode="client", connect=[_router_endpoint(args.router)], config_file=config)
+
+
+def _add_zenoh_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--router", help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--zenoh-config", help=f"a zenoh config file (replaces the defaults; also ${CONFIG_ENV})")
+
+
+def _team_prefix(args: argparse.Namespace) -> str:
+    return f"protege/{args.team}"
+
+
+def cmd_launch(args: argparse.Namespace) -> int:
+    from .launcher import LaunchError, Launcher
+    from .team import load_team
+
+    team = load_team(args.team_file, args.set or [])
+    launcher = Launcher(team, Path(args.run_dir) if args.run_dir else None)
+    try:
+        result = launcher.run(duration=args.duration)
+    except LaunchError as exc:
+        print(f"protege launch: {exc}", file=sys.stderr)
+        return 1
+    return result.exit_code
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    from .team import load_team
+
+    team = load_team(args.team_file, args.set or [])
+    for spec in team.node_specs():
+        flags = " ".join(f for f, on in (("lockstep", spec.lockstep), ("main", spec.main)) if on)
+        print(f"{spec.name:16s} python -m {spec.module:34s} restart={spec.policy.restart} "
+              f"max={spec.policy.max_restarts} required={spec.policy.required} {flags}")
+    print(f"team {team.name}: {len(team.robots)} robots, clock {team.clock.mode}, OK")
+    return 0
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from .router import cli
+
+    argv = [] if args.listen is None else sum((["--listen", e] for e in args.listen), [])
+    if args.zenoh_config:
+        argv += ["--zenoh-config", args.zenoh_config]
+    return cli(argv)
+
+
+def cmd_spy(args: argparse.Namespace) -> int:
+    from .tools import spy
+
+    keyexpr = args.keyexpr or f"{_team_prefix(args)}/**"
+    try:
+        spy(_settings(args), keyexpr, count=args.count, duration=args.duration)
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
+def cmd_hz(args: argparse.Namespace) -> int:
+    from .tools import hz
+
+    try:
+        hz(_settings(args), args.keyexpr, window=args.window, duration=args.duration)
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
+def cmd_nodes(args: argparse.Namespace) -> int:
+    from .tools import nodes
+
+    table = nodes(_settings(args), _team_prefix(args))
+    return 0 if table else 1
+
+
+def cmd_learn_self(args: argparse.Namespace) -> int:
+    from protege.agents.self_observation import learn_self_command  # type: ignore[attr-defined]
+
+    return learn_self_command(args)
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from protege.vision_server.calibration import calibrate_cli  # type: ignore[attr-defined]
+
+    return calibrate_cli(args.rest)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="protege", description="A robot team that learns soccer by watching.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("launch", help="run a team: router, sim, vision, robots, each its own process")
+    p.add_argument("team_file")
+    p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override a team-file field")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--run-dir", help="where logs and node configs go (default runs/<team>-<time>)")
+    p.set_defaults(fn=cmd_launch)
+
+    p = sub.add_parser("check", help="validate a team file and list the nodes it would start")
+    p.add_argument("team_file")
+    p.add_argument("--set", action="append", metavar="PATH=VALUE")
+    p.set_defaults(fn=cmd_check)
+
+    p = sub.add_parser("router", help="run a zenoh router (for a multi-host team)")
+    p.add_argument("--listen", action="append")
+    p.add_argument("--zenoh-config")
+    p.set_defaults(fn=cmd_router)
+
+    p = sub.add_parser("spy", help="print decoded samples, like `ros2 topic echo`")
+    p.add_argument("keyexpr", nargs="?", help="key expression (default protege/<team>/**)")
+    p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
+    p.add_argument("--count", type=int)
+    p.add_argument("--duration", type=float)
+    _add_zenoh_args(p)
+    p.set_defaults(fn=cmd_spy)
+
+    p = sub.add_parser("hz", help="print the rate of each key")
+    p.add_argument("keyexpr")
+    p.add_argument("--window", type=float, default=1.0)
+    p.add_argument("--duration", type=float)
+    _add_zenoh_args(p)
+    p.set_defaults(fn=cmd_hz)
+
+    p = sub.add_parser("nodes", help="list live nodes of a team")
+    p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
+    _add_zenoh_args(p)
+    p.set_defaults(fn=cmd_nodes)
+
+    p = sub.add_parser("learn-self", help="self-observation: execute random primitives, train the HMMs")
+    p.add_argument("--out", default="runs/self-model.npz")
+    p.add_argument("--executions", type=int, default=40, help="executions per primitive")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--in-process", action="store_true", help="use the in-process harness instead of a team")
+    p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
+    p.add_argument("--robot", default="imitator")
+    _add_zenoh_args(p)
+    p.set_defaults(fn=cmd_learn_self)
+
+    p = sub.add_parser("calibrate", help="calibrate a camera from the field markers; writes a calibration file")
+    p.add_argument("rest", nargs=argparse.REMAINDER)
+    p.set_defaults(fn=cmd_calibrate)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except (ConfigError, ZenohConfigError) as exc:
+        print(f"protege {args.command}: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,47 @@
+"""The embedded zenoh router, as its own process.
+
+The launcher starts this first, so the launcher itself never holds a zenoh
+runtime and every node it spawns (or respawns) is a fresh process. Run by hand
+for a multi-host team: ``protege router --listen tcp/0.0.0.0:7447``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+
+from .zconfig import ZenohSettings, open_session, tcp_endpoint
+
+log = logging.getLogger("protege.router")
+
+
+def main(settings: ZenohSettings, stop: threading.Event | None = None) -> None:
+    """Open a router with `settings` and keep it open until `stop` is set."""
+    stop = stop or threading.Event()
+    with open_session(settings) as session:
+        log.info("router %s listening on %s", session.zid(), ", ".join(settings.listen) or "(config file)")
+        print(f"ready {' '.join(settings.listen)}", flush=True)
+        stop.wait()
+    log.info("router closed")
+
+
+def cli(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="protege router", description=__doc__)
+    parser.add_argument("--listen", action="append", help="endpoint to listen on (default tcp/127.0.0.1:7447)")
+    parser.add_argument("--port", type=int, help="shorthand for --listen tcp/127.0.0.1:PORT")
+    parser.add_argument("--zenoh-config", help="a zenoh config file; replaces the defaults")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level="INFO", format="%(asctime)s %(levelname)s router: %(message)s")
+    listen = args.listen or [tcp_endpoint(args.port if args.port is not None else 7447)]
+    settings = ZenohSettings(mode="router", listen=listen, config_file=args.zenoh_config)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    main(settings, stop)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(cli())

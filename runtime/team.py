@@ -1,0 +1,290 @@
+"""Team files: one TOML file describes a whole team run.
+
+A team file names the robots (body, adapter, skill, hat), the clock, the
+camera(s), the episodes and the per-component parameters. :func:`load_team`
+reads and validates it and turns it into the list of nodes the launcher runs;
+every error names the field, the bad value and what is allowed, e.g.::
+
+    robots.tank.adapter: 'sim-irr' is not a known adapter (allowed: serial-ir, sim-can, sim-ir, socketcan)
+
+Swapping a robot from the simulated IR link to CAN is one line:
+``adapter = "sim-can"``.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from .clock import ClockParams
+from .config import ConfigError, apply_override, build_params, parse_override, params_to_dict
+from .geometry import FIELD_MARKER_ID_BASE, CameraSpec
+from .keys import check_chunk
+
+DEFAULT_PORT = 7447  # zenoh's customary router port; `zenoh.port = 0` picks a free one
+
+
+@dataclass(frozen=True)
+class RestartPolicy:
+    restart: Literal["never", "on-failure"] = "on-failure"
+    max_restarts: int = 3  # restarts allowed before the node counts as failed
+    required: bool = True  # a required node that fails for good stops the team with a non-zero exit
+
+
+@dataclass(frozen=True)
+class NodeEntry:
+    """A [nodes.<name>] table: a restart policy for a built-in node, or an extra node of the user's."""
+
+    restart: Literal["never", "on-failure"] = "on-failure"
+    max_restarts: int = 3
+    required: bool = True
+    module: str | None = None  # extra node: run as `python -m <module> --config <file>`
+    config: dict[str, Any] = field(default_factory=dict)  # extra node: its config (team and node are added)
+    lockstep: bool = False  # extra node: the clock master waits for its acks
+
+    def policy(self) -> RestartPolicy:
+        return RestartPolicy(self.restart, self.max_restarts, self.required)
+
+
+@dataclass(frozen=True)
+class ZenohSection:
+    router: str = "embedded"  # "embedded" (the launcher starts one on loopback) or an endpoint "tcp/host:port"
+    port: int = DEFAULT_PORT  # port of the embedded router on 127.0.0.1; 0 = any free port
+    config: str | None = None  # a zenoh config file for every node (multi-host); replaces the defaults
+
+
+@dataclass(frozen=True)
+class EpisodeParams:
+    count: int = 3  # episodes to run before the sim ends the team run (0 = run until stopped)
+    time_limit: float = 60.0  # s of sim time before an episode times out
+    seed: int = 1  # seed of the first episode's start poses; episode i uses seed + i
+
+
+@dataclass(frozen=True)
+class RobotEntry:
+    body: str  # a body kind from hardware/profiles.py
+    hat: int  # ArUco id of the robot's hat (unique in the team, below the field-marker ids)
+    role: Literal["demonstrator", "imitator"] = "demonstrator"
+    adapter: str = "sim-ir"  # hardware backend name (see hardware.adapter.BACKENDS)
+    skill: str = "expert"  # a named skill or "module:Class" (demonstrators)
+    adapter_options: dict[str, Any] = field(default_factory=dict)
+    skill_params: dict[str, Any] = field(default_factory=dict)
+    start: tuple[float, float, float] | None = None  # fixed start pose (x, y, theta); None = seeded random
+    restart: RestartPolicy = RestartPolicy()
+
+
+@dataclass
+class NodeSpec:
+    """One process the launcher runs."""
+
+    name: str
+    module: str  # run as `python -m <module> --config <file>`
+    config: dict[str, Any]
+    policy: RestartPolicy = RestartPolicy()
+    lockstep: bool = False  # the clock master waits for this node's acks
+    main: bool = False  # when this node exits cleanly, the run is over
+
+
+@dataclass
+class Team:
+    name: str
+    source: Path | None
+    zenoh: ZenohSection
+    clock: ClockParams
+    episodes: EpisodeParams
+    cameras: dict[str, CameraSpec]
+    robots: dict[str, RobotEntry]
+    sections: dict[str, dict[str, Any]]  # raw [sim], [vision], [imitator] tables for their components
+    nodes: dict[str, NodeEntry]  # per-node restart policy overrides and extra nodes
+    raw: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    def node_specs(self) -> list[NodeSpec]:
+        return _node_specs(self)
+
+
+_TOP_LEVEL = ("team", "zenoh", "clock", "episodes", "camera", "robots", "sim", "vision", "imitator", "nodes")
+
+
+def _known_adapters() -> list[str]:
+    try:
+        from protege.hardware.adapter import known_backends  # type: ignore[attr-defined]
+
+        return sorted(known_backends())
+    except ImportError:
+        return ["serial-ir", "sim-can", "sim-ir", "socketcan"]
+
+
+def _known_skills() -> list[str] | None:
+    try:
+        from protege.agents.skills import known_skills  # type: ignore[attr-defined]
+
+        return sorted(known_skills())
+    except ImportError:
+        return None
+
+
+def _known_bodies() -> list[str]:
+    from protege.hardware.profiles import PROFILES
+
+    return sorted(PROFILES)
+
+
+def parse_team(data: dict[str, Any], source: Path | None = None) -> Team:
+    """Validate a team-file mapping (already parsed from TOML) and build a :class:`Team`."""
+    unknown = sorted(set(data) - set(_TOP_LEVEL))
+    if unknown:
+        raise ConfigError(unknown[0], "unknown table or field", ", ".join(_TOP_LEVEL))
+    name = data.get("team", "default")
+    try:
+        check_chunk("team", name)
+    except ValueError as exc:
+        raise ConfigError("team", str(exc)) from None
+    zenoh_section = build_params(ZenohSection, data.get("zenoh"), "zenoh")
+    if zenoh_section.router != "embedded" and not zenoh_section.router.startswith(("tcp/", "udp/", "tls/", "quic/")):
+        raise ConfigError("zenoh.router", f"{zenoh_section.router!r} is neither 'embedded' nor an endpoint",
+                          "'embedded' or 'tcp/<host>:<port>'")
+    if not 0 <= zenoh_section.port <= 65535:
+        raise ConfigError("zenoh.port", f"{zenoh_section.port} is not a TCP port", "0..65535 (0 = any free port)")
+    clock = build_params(ClockParams, data.get("clock"), "clock")
+    if clock.mode not in ("lockstep", "sim", "real"):
+        raise ConfigError("clock.mode", f"{clock.mode!r} is not a clock mode", "'lockstep', 'sim', 'real'")
+    if clock.dt <= 0:
+        raise ConfigError("clock.dt", f"{clock.dt} must be positive")
+    episodes = build_params(EpisodeParams, data.get("episodes"), "episodes")
+
+    cameras_table = data.get("camera", {"main": {}})
+    if not isinstance(cameras_table, dict) or not cameras_table:
+        raise ConfigError("camera", "expected one or more [camera.<name>] tables")
+    cameras = {}
+    for cam, table in cameras_table.items():
+        try:
+            check_chunk("camera", cam)
+        except ValueError as exc:
+            raise ConfigError(f"camera.{cam}", str(exc)) from None
+        spec = build_params(CameraSpec, {**(table or {}), "name": cam}, f"camera.{cam}")
+        cameras[cam] = spec
+
+    robots_table = data.get("robots")
+    if not isinstance(robots_table, dict) or not robots_table:
+        raise ConfigError("robots", "a team needs at least one [robots.<id>] table")
+    bodies, adapters, skills = _known_bodies(), _known_adapters(), _known_skills()
+    robots: dict[str, RobotEntry] = {}
+    hats: dict[int, str] = {}
+    for rid, table in robots_table.items():
+        where = f"robots.{rid}"
+        try:
+            check_chunk("robot", rid)
+        except ValueError as exc:
+            raise ConfigError(where, str(exc)) from None
+        if not isinstance(table, dict):
+            raise ConfigError(where, "expected a table")
+        for required in ("body", "hat"):
+            if required not in table:
+                raise ConfigError(f"{where}.{required}", "missing")
+        entry = build_params(RobotEntry, table, where)
+        if entry.body not in bodies:
+            raise ConfigError(f"{where}.body", f"{entry.body!r} is not a known body", ", ".join(bodies))
+        if entry.adapter not in adapters:
+            raise ConfigError(f"{where}.adapter", f"{entry.adapter!r} is not a known adapter", ", ".join(adapters))
+        if entry.role == "demonstrator" and skills is not None and ":" not in entry.skill and entry.skill not in skills:
+            raise ConfigError(f"{where}.skill", f"{entry.skill!r} is not a known skill",
+                              ", ".join(skills) + ", or 'package.module:Class'")
+        if not 0 <= entry.hat < FIELD_MARKER_ID_BASE:
+            raise ConfigError(f"{where}.hat", f"{entry.hat} is outside the hat ids", f"0..{FIELD_MARKER_ID_BASE - 1}")
+        if entry.hat in hats:
+            raise ConfigError(f"{where}.hat", f"{entry.hat} is already the hat of {hats[entry.hat]}",
+                              "a hat id no other robot uses")
+        hats[entry.hat] = rid
+        robots[rid] = entry
+
+    nodes = {}
+    for node, table in (data.get("nodes") or {}).items():
+        try:
+            check_chunk("node", node)
+        except ValueError as exc:
+            raise ConfigError(f"nodes.{node}", str(exc)) from None
+        nodes[node] = build_params(NodeEntry, table, f"nodes.{node}")
+    sections = {}
+    for section in ("sim", "vision", "imitator"):
+        table = data.get(section) or {}
+        if not isinstance(table, dict):
+            raise ConfigError(section, "expected a table")
+        sections[section] = table
+    return Team(name, source, zenoh_section, clock, episodes, cameras, robots, sections, nodes, raw=data)
+
+
+def load_team(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Team:
+    """Read, override (``a.b=value``) and validate a team file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(str(path), "team file not found")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(path), f"not valid TOML: {exc}") from None
+    data = copy.deepcopy(data)
+    for text in overrides:
+        parts, value = parse_override(text)
+        apply_override(data, parts, value)
+    return parse_team(data, path)
+
+
+# ------------------------------------------------------------------ nodes
+
+
+def _robot_public(entry: RobotEntry) -> dict[str, Any]:
+    return {k: v for k, v in params_to_dict(entry).items() if k != "restart"}
+
+
+def _node_specs(team: Team) -> list[NodeSpec]:
+    """The processes of a team run, in start order: sim, vision (one per camera), robots."""
+    common = {"team": team.name, "clock": params_to_dict(team.clock)}
+    robots = {rid: _robot_public(e) for rid, e in team.robots.items()}
+    lockstep = team.clock.mode == "lockstep"
+    specs: list[NodeSpec] = []
+    for cam in team.cameras:
+        specs.append(NodeSpec(
+            name=f"vision-{cam}",
+            module="protege.vision_server.node",
+            config={**common, "node": f"vision-{cam}", "camera": params_to_dict(team.cameras[cam]),
+                    "robots": robots, "vision": team.sections["vision"]},
+            lockstep=lockstep,
+        ))
+    for rid, entry in team.robots.items():
+        module = "protege.agents.imitator_node" if entry.role == "imitator" else "protege.agents.robot_node"
+        specs.append(NodeSpec(
+            name=rid,
+            module=module,
+            config={**common, "node": rid, "robot": rid, **_robot_public(entry), "robots": robots,
+                    "imitator": team.sections["imitator"] if entry.role == "imitator" else {}},
+            policy=entry.restart,
+            lockstep=lockstep,
+        ))
+    sim = NodeSpec(
+        name="sim",
+        module="protege.sim.node",
+        config={**common, "node": "sim", "robots": robots,
+                "cameras": {c: params_to_dict(s) for c, s in team.cameras.items()},
+                "episodes": params_to_dict(team.episodes), "sim": team.sections["sim"],
+                "expect_lockstep": [s.name for s in specs if s.lockstep]},
+        main=True,
+    )
+    specs.insert(0, sim)
+    builtin = {s.name: s for s in specs}
+    for name, entry in team.nodes.items():
+        if name in builtin:
+            if entry.module is not None:
+                raise ConfigError(f"nodes.{name}.module", f"{name} is a built-in node; its module cannot change")
+            builtin[name].policy = entry.policy()
+        elif entry.module is None:
+            raise ConfigError(f"nodes.{name}", "no such node in this team; an extra node needs a module",
+                              ", ".join(builtin) + ", or a new name with module = 'package.module'")
+        else:
+            specs.append(NodeSpec(name, entry.module, {**common, "node": name, **entry.config},
+                                  entry.policy(), lockstep=entry.lockstep and lockstep))
+    sim.config["expect_lockstep"] = [s.name for s in specs if s.lockstep]
+    return specs

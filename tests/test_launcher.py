@@ -1,0 +1,122 @@
+"""The launcher with real processes over zenoh: liveliness, kill -9 and restart, Ctrl-C, failure exit."""
+
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+from protege.runtime.launcher import Launcher
+from protege.runtime.team import NodeSpec, RestartPolicy, parse_team
+from protege.runtime.tools import nodes
+from protege.runtime.zconfig import client_settings
+
+from conftest import ROOT, node_env, wait_until
+
+pytestmark = pytest.mark.integration
+
+TEAM = {"team": "launchtest", "zenoh": {"port": 0}, "robots": {"tank": {"body": "tank", "hat": 2}}}
+
+
+def ticker(name, **config):
+    policy = config.pop("policy", RestartPolicy("on-failure", 2, True))
+    return NodeSpec(name, "support.ticker_node", {"node": name, "team": "launchtest", **config}, policy,
+                    main=config.pop("main", False))
+
+
+def make_launcher(tmp_path, specs):
+    team = parse_team(TEAM)
+    out = io.StringIO()
+    env = {"PYTHONPATH": os.pathsep.join([str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")])}
+    return Launcher(team, tmp_path / "run", echo=out, extra_env=env, specs=specs, grace_period=3.0), out
+
+
+def pids_alive(pids):
+    alive = []
+    for pid in pids:
+        try:
+            os.kill(pid, 0)
+            alive.append(pid)
+        except ProcessLookupError:
+            pass
+    return alive
+
+
+def test_team_is_live_and_a_killed_node_is_restarted(tmp_path):
+    launcher, out = make_launcher(tmp_path, [ticker("alpha"), ticker("beta")])
+    launcher.start()
+    try:
+        settings = client_settings(launcher.endpoint)
+        assert wait_until(lambda: set(nodes(settings, "protege/launchtest", listen=0.3, out=io.StringIO()))
+                          >= {"alpha", "beta"}, 15)
+        victim = launcher.children["beta"].process
+        os.kill(victim.pid, signal.SIGKILL)
+        assert wait_until(lambda: launcher.poll() is None and launcher.children["beta"].process.pid != victim.pid
+                          and launcher.children["beta"].process.poll() is None, 10)
+        assert launcher.children["beta"].restarts == 1
+        assert wait_until(lambda: "beta" in nodes(settings, "protege/launchtest", listen=0.3, out=io.StringIO()), 10)
+        text = out.getvalue()
+        assert "beta failed: killed by SIGKILL" in text and "restarted beta" in text
+        assert (tmp_path / "run" / "logs" / "beta.log").read_text().count("ticking") >= 2
+    finally:
+        launcher.stop()
+    all_pids = [c.process.pid for c in launcher.children.values()]
+    assert pids_alive(all_pids) == []
+
+
+def test_required_node_failing_past_its_policy_fails_the_run(tmp_path):
+    crash = ticker("crashy", exit_after=0.2, exit_code=3, policy=RestartPolicy("on-failure", 1, True))
+    launcher, out = make_launcher(tmp_path, [ticker("alpha"), crash])
+    result = launcher.run(duration=30, install_signals=False)
+    assert result.exit_code == 1
+    assert "required node crashy failed (exit code 3)" in result.reason
+    assert result.restarts["crashy"] == 1
+
+
+def test_optional_node_may_fail_and_main_node_ends_the_run(tmp_path):
+    optional = ticker("optional", exit_after=0.1, exit_code=2, policy=RestartPolicy("never", 0, False))
+    main = ticker("main", exit_after=2.0, exit_code=0)
+    main.main = True
+    launcher, out = make_launcher(tmp_path, [optional, main])
+    result = launcher.run(duration=30, install_signals=False)
+    assert result.exit_code == 0, out.getvalue()
+    assert "main finished the run" in result.reason
+    assert "optional is not required" in out.getvalue()
+
+
+def test_ctrl_c_stops_every_process(tmp_path):
+    script = tmp_path / "launch.py"
+    script.write_text(textwrap.dedent(f"""
+        import json, sys
+        sys.path.insert(0, {str(ROOT / 'tests')!r})
+        from test_launcher import make_launcher, ticker
+        from pathlib import Path
+        launcher, out = make_launcher(Path({str(tmp_path)!r}), [ticker("alpha"), ticker("beta")])
+        launcher.echo = sys.stdout
+        launcher.run()
+        pids = [c.process.pid for c in launcher.children.values()] + [launcher._router.process.pid]
+        print("PIDS", json.dumps(pids), flush=True)
+    """))
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            env=node_env("unused"), text=True)
+    lines = []
+    started = time.monotonic()
+    for line in proc.stdout:
+        lines.append(line)
+        if "started beta" in line:
+            break
+        assert time.monotonic() - started < 20, "".join(lines)
+    time.sleep(1.0)
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    rest, _ = proc.communicate(timeout=15)
+    assert time.monotonic() - t0 < 6, "stopping took too long"
+    pids = json.loads(next(l for l in rest.splitlines() if l.startswith("PIDS"))[5:])
+    assert len(pids) == 3
+    assert pids_alive(pids) == [], "orphan processes left behind"
+    assert "stopping: interrupted" in rest

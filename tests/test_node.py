@@ -1,0 +1,89 @@
+import signal
+import subprocess
+import sys
+import time
+
+import msgpack
+import pytest
+import zenoh
+
+from protege.runtime.keys import Keys
+from protege.runtime.messages import Clock, NodeStatus
+from protege.runtime.node import Node
+from protege.runtime.zconfig import open_session
+
+from conftest import node_env, wait_until
+
+pytestmark = pytest.mark.integration
+
+
+def test_malformed_samples_are_dropped_and_counted(zenoh_client):
+    keys = Keys("nodetest")
+    got = []
+    with Node("reader", keys=keys, zenoh_settings=zenoh_client) as reader, \
+            Node("writer", keys=keys, zenoh_settings=zenoh_client) as writer:
+        reader.subscribe(keys.clock(), Clock, lambda msg, key: got.append(msg))
+        pub = writer.publisher(keys.clock(), Clock)
+        time.sleep(0.3)
+        pub.put(Clock(1, 0.1, 0.1))
+        for junk in (b"", b"\xc1", msgpack.packb({"v": 9, "kind": "clock"}), msgpack.packb([1])):
+            writer.session.put(keys.clock(), junk)
+        pub.put(Clock(2, 0.2, 0.1))
+        deadline = time.monotonic() + 5
+        while len(got) < 2 and time.monotonic() < deadline:
+            reader.spin_once(0.05)
+        assert [m.tick for m in got] == [1, 2]  # the good ones around the junk all arrived
+        assert reader.counters.get(f"dropped/{keys.clock()}") == 4
+        assert reader.state == "running"
+
+
+def test_handler_errors_do_not_stop_the_node(zenoh_client):
+    keys = Keys("nodetest2")
+    calls = []
+
+    def flaky(msg, key):
+        calls.append(msg.tick)
+        if msg.tick == 1:
+            raise RuntimeError("boom")
+
+    with Node("reader", keys=keys, zenoh_settings=zenoh_client) as reader:
+        reader.subscribe(keys.clock(), Clock, flaky)
+        pub = reader.publisher(keys.clock(), Clock)
+        time.sleep(0.2)
+        for tick in (1, 2):
+            pub.put(Clock(tick, 0.0, 0.1))
+        deadline = time.monotonic() + 5
+        while len(calls) < 2 and time.monotonic() < deadline:
+            reader.spin_once(0.05)
+    assert calls == [1, 2]
+    assert any(k.startswith("handler_errors/") for k in reader.counters.snapshot())
+
+
+def test_publisher_checks_type_and_sets_encoding(zenoh_client):
+    keys = Keys("nodetest3")
+    encodings = []
+    with open_session(zenoh_client) as s:
+        s.declare_subscriber(keys.clock(), lambda sample: encodings.append(str(sample.encoding)))
+        with Node("w", keys=keys, zenoh_settings=zenoh_client) as w:
+            pub = w.publisher(keys.clock(), Clock)
+            with pytest.raises(TypeError):
+                pub.put(NodeStatus("w", "x", "running", 1, 0.0, 0.0))
+            time.sleep(0.2)
+            pub.put(Clock(1, 0.0, 0.1))
+            assert wait_until(lambda: encodings, 5)
+    assert encodings[0] == "application/msgpack;protege.clock/1"
+
+
+def test_node_process_shows_liveliness_and_stops_on_sigterm(router_endpoint, tmp_path, zenoh_client):
+    config = tmp_path / "ticker.json"
+    config.write_text('{"node": "ticker", "team": "nodetest4"}')
+    proc = subprocess.Popen([sys.executable, "-m", "support.ticker_node", "--config", str(config)],
+                            env=node_env(router_endpoint), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    events = []
+    with open_session(zenoh_client) as s:
+        s.liveliness().declare_subscriber("protege/nodetest4/alive/*",
+                                          lambda sample: events.append(sample.kind), history=True)
+        assert wait_until(lambda: zenoh.SampleKind.PUT in events, 10)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=5) == 0
+        assert wait_until(lambda: zenoh.SampleKind.DELETE in events, 5)  # token undeclared on the way out

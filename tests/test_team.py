@@ -1,0 +1,95 @@
+from pathlib import Path
+
+import pytest
+
+from protege.runtime.config import ConfigError, parse_override
+from protege.runtime.team import load_team, parse_team
+
+ROOT = Path(__file__).resolve().parents[1]
+SOCCER = ROOT / "deploy" / "teams" / "soccer.toml"
+
+
+def minimal(**robot):
+    return {"team": "t", "robots": {"tank": {"body": "tank", "hat": 2, **robot}}}
+
+
+def test_default_team_loads_and_lists_nodes():
+    team = load_team(SOCCER)
+    names = [s.name for s in team.node_specs()]
+    assert names[0] == "sim" and "vision-main" in names and "imitator" in names
+    sim = team.node_specs()[0]
+    assert sim.main and set(sim.config["expect_lockstep"]) == set(names[1:])
+
+
+def test_every_shipped_team_file_is_valid():
+    files = sorted((ROOT / "deploy" / "teams").glob("*.toml"))
+    assert files
+    for path in files:
+        assert load_team(path).robots, path.name
+
+
+def test_adapter_swap_is_one_override():
+    team = load_team(SOCCER, ["robots.tank.adapter=sim-can"])
+    assert team.robots["tank"].adapter == "sim-can"
+    spec = next(s for s in team.node_specs() if s.name == "tank")
+    assert spec.config["adapter"] == "sim-can"
+
+
+@pytest.mark.parametrize(
+    "data, field, words",
+    [
+        (minimal(adapter="sim-irr"), "robots.tank.adapter", "not a known adapter"),
+        (minimal(body="car"), "robots.tank.body", "not a known body"),
+        (minimal(hat=45), "robots.tank.hat", "outside the hat ids"),
+        (minimal(hat="two"), "robots.tank.hat", "expected an integer"),
+        (minimal(role="coach"), "robots.tank.role", "not allowed"),
+        (minimal(colour="red"), "robots.tank.colour", "unknown field"),
+        ({"team": "t", "robots": {"tank": {"hat": 1}}}, "robots.tank.body", "missing"),
+        ({"team": "t"}, "robots", "at least one"),
+        ({"team": "Bad Name", "robots": {}}, "team", "cannot be used"),
+        ({**minimal(), "clock": {"mode": "fast"}}, "clock.mode", "not a clock mode"),
+        ({**minimal(), "clock": {"dt": -1}}, "clock.dt", "positive"),
+        ({**minimal(), "zenoh": {"router": "somewhere"}}, "zenoh.router", "neither"),
+        ({**minimal(), "episodes": {"count": "3"}}, "episodes.count", "expected an integer"),
+        ({**minimal(), "camera": {"main": {"width": 0.5}}}, "camera.main.width", "expected an integer"),
+        ({**minimal(), "extras": {}}, "extras", "unknown table"),
+    ],
+)
+def test_bad_team_files_name_the_field(data, field, words):
+    with pytest.raises(ConfigError) as info:
+        parse_team(data)
+    assert info.value.path == field
+    assert words in str(info.value)
+
+
+def test_duplicate_hats_are_refused():
+    data = {"team": "t", "robots": {"a": {"body": "tank", "hat": 2}, "b": {"body": "wheeled", "hat": 2}}}
+    with pytest.raises(ConfigError, match="already the hat of a"):
+        parse_team(data)
+
+
+def test_extra_nodes_and_policies():
+    data = {**minimal(), "nodes": {"tank": {"restart": "never"}, "recorder": {"module": "x.y", "config": {"a": 1}}}}
+    specs = {s.name: s for s in parse_team(data).node_specs()}
+    assert specs["tank"].policy.restart == "never"
+    assert specs["recorder"].module == "x.y" and specs["recorder"].config["a"] == 1
+    with pytest.raises(ConfigError, match="an extra node needs a module"):
+        parse_team({**minimal(), "nodes": {"ghost": {}}}).node_specs()
+
+
+def test_overrides_parse_toml_values():
+    assert parse_override("a.b=3") == (["a", "b"], 3)
+    assert parse_override("a=true") == (["a"], True)
+    assert parse_override("a=sim-can") == (["a"], "sim-can")
+    assert parse_override("a=[1, 2]") == (["a"], [1, 2])
+    with pytest.raises(ConfigError):
+        parse_override("novalue")
+
+
+def test_missing_and_broken_files(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_team(tmp_path / "nope.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("team = [")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_team(bad)
