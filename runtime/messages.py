@@ -38,13 +38,13 @@ class Message:
     VERSION: ClassVar[int] = 1
 
     def to_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"v": self.VERSION, "kind": self.KIND}
-        for f in dataclasses.fields(self):
-            out[f.name] = _plain(getattr(self, f.name))
-        return out
+        """The message as plain msgpack-ready data (nested records become maps)."""
+        return msgpack.unpackb(self.encode(), raw=False)
 
     def encode(self) -> bytes:
-        return msgpack.packb(self.to_dict(), use_bin_type=True)
+        fields = {"v": self.VERSION, "kind": self.KIND}
+        fields.update({name: getattr(self, name) for name in _field_names(type(self))})
+        return msgpack.packb(fields, use_bin_type=True, default=_record_to_map)
 
     @classmethod
     def zenoh_encoding(cls) -> str:
@@ -54,14 +54,14 @@ class Message:
     @classmethod
     def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
         try:
-            obj = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
+            obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
         except Exception as exc:  # msgpack raises several unrelated types
             raise DecodeError(f"not msgpack: {exc}") from None
         return cls.from_dict(obj)
 
     @classmethod
     def from_dict(cls: type[M], obj: Any) -> M:
-        if not isinstance(obj, dict):
+        if type(obj) is not dict:
             raise DecodeError(f"{cls.KIND}: payload is a {type(obj).__name__}, not a map")
         kind = obj.get("kind")
         if kind != cls.KIND:
@@ -69,94 +69,162 @@ class Message:
         version = obj.get("v")
         if version != cls.VERSION:
             raise DecodeError(f"{cls.KIND}: unknown schema version {version!r} (this reader knows {cls.VERSION})")
-        return _build(cls, obj, cls.KIND)
+        try:
+            return _record_decoder(cls)(obj)
+        except _Bad as bad:
+            raise DecodeError(f"{cls.KIND}{bad.path}: {bad.problem}") from None
 
 
-def _plain(value: Any) -> Any:
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, memoryview):
-        return bytes(value)
-    return value
+# ------------------------------------------------------------------ codec internals
+# Decoders are compiled once per record type from its type hints, so the per-sample
+# cost is a dict lookup and a type check per field; the error path builds the message.
+
+
+class _Bad(Exception):
+    def __init__(self, problem: str, path: str = "") -> None:
+        self.problem, self.path = problem, path
 
 
 @lru_cache(maxsize=None)
-def _hints(cls: type) -> tuple[tuple[str, Any, bool], ...]:
-    hints = typing.get_type_hints(cls)
-    out = []
-    for f in dataclasses.fields(cls):
-        has_default = f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
-        out.append((f.name, hints[f.name], has_default))
-    return tuple(out)
+def _field_names(cls: type) -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(cls))
 
 
-def _build(cls: type, obj: dict, where: str) -> Any:
-    kwargs = {}
-    for name, hint, has_default in _hints(cls):
-        if name not in obj:
-            if has_default:
-                continue
-            raise DecodeError(f"{where}: missing field {name!r}")
-        kwargs[name] = _convert(obj[name], hint, f"{where}.{name}")
-    return cls(**kwargs)
+def _record_to_map(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj):
+        return {name: getattr(obj, name) for name in _field_names(type(obj))}
+    if isinstance(obj, memoryview):
+        return bytes(obj)
+    raise TypeError(f"cannot encode {type(obj).__name__}")
 
 
-def _convert(value: Any, hint: Any, where: str) -> Any:
+def _expect(kind: str, value: Any) -> _Bad:
+    return _Bad(f"expected {kind}, got {type(value).__name__}")
+
+
+def _to_float(v: Any) -> float:
+    t = type(v)
+    if t is float:
+        return v
+    if t is int:
+        return float(v)
+    raise _expect("a number", v)
+
+
+def _to_int(v: Any) -> int:
+    if type(v) is int:
+        return v
+    raise _expect("an integer", v)
+
+
+def _to_bool(v: Any) -> bool:
+    if type(v) is bool:
+        return v
+    raise _expect("a boolean", v)
+
+
+def _to_str(v: Any) -> str:
+    if type(v) is str:
+        return v
+    raise _expect("a string", v)
+
+
+def _to_bytes(v: Any) -> bytes:
+    if type(v) is bytes:
+        return v
+    if type(v) is bytearray:
+        return bytes(v)
+    raise _expect("bytes", v)
+
+
+def _any(v: Any) -> Any:
+    return v
+
+
+_SCALARS: dict[Any, Any] = {float: _to_float, int: _to_int, bool: _to_bool, str: _to_str, bytes: _to_bytes, Any: _any}
+
+
+@lru_cache(maxsize=None)
+def _converter(hint: Any):
+    if hint in _SCALARS:
+        return _SCALARS[hint]
     origin = typing.get_origin(hint)
     if origin in (Union, types.UnionType):
-        args = typing.get_args(hint)
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return _convert(value, arg, where)
-            except DecodeError as exc:
-                errors.append(str(exc))
-        raise DecodeError(errors[0] if errors else f"{where}: bad value")
+        options = [_converter(a) for a in typing.get_args(hint) if a is not type(None)]
+        optional = type(None) in typing.get_args(hint)
+
+        def union(v: Any) -> Any:
+            if v is None and optional:
+                return None
+            first: _Bad | None = None
+            for conv in options:
+                try:
+                    return conv(v)
+                except _Bad as bad:
+                    first = first or bad
+            raise first or _Bad("bad value")
+
+        return union
     if origin is list:
-        (item,) = typing.get_args(hint)
-        if not isinstance(value, list):
-            raise DecodeError(f"{where}: expected a list, got {type(value).__name__}")
-        return [_convert(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
+        (item_hint,) = typing.get_args(hint)
+        item = _converter(item_hint)
+
+        def as_list(v: Any) -> list:
+            if type(v) is not list:
+                raise _expect("a list", v)
+            out = []
+            for i, x in enumerate(v):
+                try:
+                    out.append(item(x))
+                except _Bad as bad:
+                    raise _Bad(bad.problem, f"[{i}]{bad.path}") from None
+            return out
+
+        return as_list
     if origin is dict:
-        kt, vt = typing.get_args(hint)
-        if not isinstance(value, dict):
-            raise DecodeError(f"{where}: expected a map, got {type(value).__name__}")
-        return {_convert(k, kt, where): _convert(v, vt, f"{where}[{k!r}]") for k, v in value.items()}
+        key_conv, val_conv = (_converter(a) for a in typing.get_args(hint))
+
+        def as_dict(v: Any) -> dict:
+            if type(v) is not dict:
+                raise _expect("a map", v)
+            out = {}
+            for k, x in v.items():
+                try:
+                    out[key_conv(k)] = val_conv(x)
+                except _Bad as bad:
+                    raise _Bad(bad.problem, f"[{k!r}]{bad.path}") from None
+            return out
+
+        return as_dict
     if dataclasses.is_dataclass(hint):
-        if not isinstance(value, dict):
-            raise DecodeError(f"{where}: expected a map, got {type(value).__name__}")
-        return _build(hint, value, where)
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise DecodeError(f"{where}: expected a number, got {type(value).__name__}")
-        return float(value)
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise DecodeError(f"{where}: expected an integer, got {type(value).__name__}")
-        return value
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise DecodeError(f"{where}: expected a boolean, got {type(value).__name__}")
-        return value
-    if hint is str:
-        if not isinstance(value, str):
-            raise DecodeError(f"{where}: expected a string, got {type(value).__name__}")
-        return value
-    if hint is bytes:
-        if not isinstance(value, (bytes, bytearray)):
-            raise DecodeError(f"{where}: expected bytes, got {type(value).__name__}")
-        return bytes(value)
-    if hint is Any:
-        return value
-    raise TypeError(f"unsupported field type {hint!r} at {where}")  # a bug in a schema, not in a payload
+        return _record_decoder(hint)
+    raise TypeError(f"unsupported field type {hint!r}")  # a bug in a schema, not in a payload
+
+
+@lru_cache(maxsize=None)
+def _record_decoder(cls: type):
+    hints = typing.get_type_hints(cls)
+    plan = []
+    for f in dataclasses.fields(cls):
+        optional = f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
+        plan.append((f.name, _converter(hints[f.name]), optional))
+
+    def decode_record(obj: Any) -> Any:
+        if type(obj) is not dict:
+            raise _expect("a map", obj)
+        kwargs = {}
+        for name, conv, optional in plan:
+            if name not in obj:
+                if optional:
+                    continue
+                raise _Bad(f"missing field {name!r}")
+            try:
+                kwargs[name] = conv(obj[name])
+            except _Bad as bad:
+                raise _Bad(bad.problem, f".{name}{bad.path}") from None
+        return cls(**kwargs)
+
+    return decode_record
 
 
 # ------------------------------------------------------------------ catalogue
@@ -371,10 +439,10 @@ def register(message_type: type[M]) -> type[M]:
 def decode_any(payload: bytes | bytearray | memoryview) -> Message:
     """Decode a payload of any known kind (for generic tools like `protege spy`)."""
     try:
-        obj = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:
         raise DecodeError(f"not msgpack: {exc}") from None
-    if not isinstance(obj, dict):
+    if type(obj) is not dict:
         raise DecodeError(f"payload is a {type(obj).__name__}, not a map")
     kind = obj.get("kind")
     cls = BY_KIND.get(kind) if isinstance(kind, str) else None

@@ -21,8 +21,9 @@ def main(settings: ZenohSettings, stop: threading.Event | None = None) -> None:
     """Open a router with `settings` and keep it open until `stop` is set."""
     stop = stop or threading.Event()
     with open_session(settings) as session:
-        log.info("router %s listening on %s", session.zid(), ", ".join(settings.listen) or "(config file)")
-        print(f"ready {' '.join(settings.listen)}", flush=True)
+        where = ", ".join(settings.listen) or f"the endpoints of {settings.config_file}"
+        log.info("router %s listening on %s", session.zid(), where)
+        print(f"ready {where}", flush=True)
         stop.wait()
     log.info("router closed")
 
@@ -34,7 +35,12 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--zenoh-config", help="a zenoh config file; replaces the defaults")
     args = parser.parse_args(argv)
     logging.basicConfig(level="INFO", format="%(asctime)s %(levelname)s router: %(message)s")
-    listen = args.listen or [tcp_endpoint(args.port if args.port is not None else 7447)]
+    if args.listen:
+        listen = args.listen
+    elif args.zenoh_config and args.port is None:
+        listen = []  # the config file says where to listen
+    else:
+        listen = [tcp_endpoint(args.port if args.port is not None else 7447)]
     settings = ZenohSettings(mode="router", listen=listen, config_file=args.zenoh_config)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
