@@ -81,7 +81,7 @@ def coerce(value: Any, hint: Any, path: str) -> Any:
             return tuple(coerce(v, args[0], f"{path}[{i}]") for i, v in enumerate(value))
         if len(args) != len(value):
             raise ConfigError(path, f"expected {len(args)} items, got {len(value)}")
-        return tuple(coerce(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(args, value)))
+        return tuple(coerce(v, a, f"{path}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
     if origin in (list,):
         (item,) = typing.get_args(hint) or (Any,)
         if not isinstance(value, (list, tuple)):

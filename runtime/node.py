@@ -188,10 +188,14 @@ class Node:
 
     # ------------------------------------------------------------ pub/sub
     def publisher(self, key: str, message_type: type[M], *, express: bool = False,
-                  priority: zenoh.Priority | None = None) -> TypedPublisher[M]:
+                  priority: zenoh.Priority | None = None, block: bool = False) -> TypedPublisher[M]:
+        """A typed publisher on `key`. ``block=True`` waits instead of dropping under congestion
+        (what lockstep wants for camera frames); the default drops, as zenoh does."""
         kwargs: dict[str, Any] = {"encoding": zenoh.Encoding(message_type.zenoh_encoding()), "express": express}
         if priority is not None:
             kwargs["priority"] = priority
+        if block:
+            kwargs["congestion_control"] = zenoh.CongestionControl.BLOCK
         pub = self.session.declare_publisher(key, **kwargs)
         self._declared.append(pub)
         return TypedPublisher(pub, message_type, self.counters, key)

@@ -240,10 +240,35 @@ def _robot_public(entry: RobotEntry) -> dict[str, Any]:
     return {k: v for k, v in params_to_dict(entry).items() if k != "restart"}
 
 
+#: LEGO-style IR has four channels; robots sharing a room get them in turn.
+IR_CHANNELS = 4
+
+
+def _wire_settings(team: Team) -> dict[str, dict[str, Any]]:
+    """Every robot's public entry, with the link settings both ends of a simulated wire must share.
+
+    sim-ir robots get distinct IR channels (in team order, unless set) and the
+    room's ``[sim] ir`` link settings, so transmitter and receiver agree.
+    """
+    robots = {}
+    ir_index = 0
+    for rid, entry in team.robots.items():
+        public = _robot_public(entry)
+        if entry.adapter == "sim-ir":
+            options = dict(public["adapter_options"])
+            options.setdefault("channel", ir_index % IR_CHANNELS)
+            if team.sections["sim"].get("ir"):
+                options.setdefault("link", team.sections["sim"]["ir"])
+            public["adapter_options"] = options
+            ir_index += 1
+        robots[rid] = public
+    return robots
+
+
 def _node_specs(team: Team) -> list[NodeSpec]:
     """The processes of a team run, in start order: sim, vision (one per camera), robots."""
     common = {"team": team.name, "clock": params_to_dict(team.clock)}
-    robots = {rid: _robot_public(e) for rid, e in team.robots.items()}
+    robots = _wire_settings(team)
     lockstep = team.clock.mode == "lockstep"
     specs: list[NodeSpec] = []
     for cam in team.cameras:
@@ -259,7 +284,7 @@ def _node_specs(team: Team) -> list[NodeSpec]:
         specs.append(NodeSpec(
             name=rid,
             module=module,
-            config={**common, "node": rid, "robot": rid, **_robot_public(entry), "robots": robots,
+            config={**common, "node": rid, "robot": rid, **robots[rid], "robots": robots,
                     "imitator": team.sections["imitator"] if entry.role == "imitator" else {}},
             policy=entry.restart,
             lockstep=lockstep,

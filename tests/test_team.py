@@ -93,3 +93,15 @@ def test_missing_and_broken_files(tmp_path):
     bad.write_text("team = [")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_team(bad)
+
+
+def test_sim_ir_robots_get_distinct_channels_and_shared_link_settings():
+    data = {"team": "t", "sim": {"ir": {"loss": 0.2}}, "robots": {
+        "a": {"body": "tank", "hat": 1, "adapter": "sim-ir"},
+        "b": {"body": "tank", "hat": 2, "adapter": "sim-can"},
+        "c": {"body": "tank", "hat": 3, "adapter": "sim-ir"},
+        "d": {"body": "tank", "hat": 4, "adapter": "sim-ir", "adapter_options": {"channel": 3}}}}
+    specs = {s.name: s for s in parse_team(data).node_specs()}
+    assert [specs[r].config["adapter_options"].get("channel") for r in "abcd"] == [0, None, 1, 3]
+    assert specs["a"].config["adapter_options"]["link"] == {"loss": 0.2}
+    assert specs["sim"].config["robots"]["c"]["adapter_options"]["channel"] == 1

@@ -1,0 +1,293 @@
+"""The sim node's configuration: what the launcher writes to the sim's ``--config`` JSON file.
+
+The shape follows the launcher (runtime/team.py ``_node_specs``)::
+
+    {"team": "demo", "node": "sim",
+     "clock":    {ClockParams fields},
+     "robots":   {"<id>": {"body": "tank", "hat": 3, "adapter": "sim-ir", "start": [x, y, theta] | null,
+                           "adapter_options": {...}, ...other nodes' fields, ignored here}},
+     "cameras":  {"<name>": {CameraSpec fields}},
+     "episodes": {"count": 3, "time_limit": 60.0, "seed": 1},
+     "sim":      {SimSection fields: world, bodies, render, field, frame_format, ir, ...},
+     "expect_lockstep": ["vision-main", "tank", ...]}
+
+Every block is optional except ``robots``; every error names the bad field
+(``robots.tank.start: expected 3 items, got 2``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from ..hardware.can_protocol import MotorControllerParams
+from ..hardware.ir_link import IRLinkParams
+from ..hardware.profiles import PROFILES
+from ..runtime.clock import ClockParams
+from ..runtime.config import ConfigError, build_params, coerce
+from ..runtime.geometry import DEFAULT_FIELD, FIELD_MARKER_ID_BASE, CameraSpec, FieldSpec, Pose2D
+from ..runtime.keys import check_chunk
+from .bodies import BodyParams, body_params
+from .render import RenderParams
+from .world import RobotSpec, Scenario, WorldParams
+
+def _fixed_tuple_args(hint: Any) -> tuple | None:
+    """The item types of a fixed-length tuple hint (also inside ``X | None``), else None."""
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        inner = [a for a in typing.get_args(hint) if a is not type(None)]
+        return _fixed_tuple_args(inner[0]) if len(inner) == 1 else None
+    if typing.get_origin(hint) is tuple:
+        args = typing.get_args(hint)
+        if args and not (len(args) == 2 and args[1] is Ellipsis):
+            return args
+    return None
+
+
+def build(cls: type, table: Any, path: str) -> Any:
+    """runtime.config.build_params, but converting fixed-length tuple fields (x, y, z) and nested
+    params here: build_params' fixed-tuple branch swaps items and types (reported to the lead)."""
+    if table is None:
+        table = {}
+    if not isinstance(table, Mapping):
+        raise ConfigError(path, f"expected a table, got {type(table).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    rest, done = {}, {}
+    for name, value in table.items():
+        hint = hints.get(name) if name in names else None
+        args = _fixed_tuple_args(hint) if hint is not None else None
+        where = f"{path}.{name}"
+        if args is not None and value is not None:
+            if not isinstance(value, (list, tuple)):
+                raise ConfigError(where, f"expected a list of {len(args)}, got {type(value).__name__} {value!r}")
+            if len(value) != len(args):
+                raise ConfigError(where, f"expected {len(args)} items, got {len(value)}")
+            done[name] = tuple(coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+        elif hint is not None and dataclasses.is_dataclass(hint) and isinstance(value, Mapping):
+            done[name] = build(hint, value, where)
+        else:
+            rest[name] = value
+    obj = build_params(cls, rest, path)
+    try:
+        return dataclasses.replace(obj, **done) if done else obj
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(path, str(exc)) from None
+
+
+#: Adapters whose simulated receiving end (the robot's motor side) the sim hosts.
+SIM_ADAPTERS = ("sim-ir", "sim-can")
+#: Pixel formats the sim can publish camera frames in.
+FRAME_FORMATS = ("bgr8", "gray8", "jpeg", "png")
+CLOCK_MODES = ("lockstep", "sim", "real")
+
+
+@dataclass(frozen=True)
+class EpisodeSchedule:
+    """The episodes the sim runs (the launcher's [episodes] table)."""
+
+    count: int = 3  # episodes before the sim ends the run (0 = run until stopped)
+    time_limit: float = 60.0  # s of sim time before an episode times out (0 = never)
+    seed: int = 1  # seed of the first episode's start poses; episode i uses seed + i
+
+
+@dataclass(frozen=True)
+class SimSection:
+    """The team file's [sim] table: everything only the simulator uses."""
+
+    world: WorldParams = WorldParams()  # physics: dt is overridden by the clock's dt
+    bodies: dict[str, dict[str, Any]] = field(default_factory=dict)  # per body kind: BodyParams overrides
+    render: RenderParams = RenderParams()  # how the camera image looks
+    frame_format: str = "bgr8"  # camera frame pixels: bgr8 | gray8 | jpeg | png
+    jpeg_quality: int = 90  # when frame_format = "jpeg"
+    ir: dict[str, Any] = field(default_factory=dict)  # IRLinkParams overrides for the room's IR channel
+    ir_seed: int = 0  # seed of the IR channel's loss (with the episode seed)
+    can: dict[str, Any] = field(default_factory=dict)  # motor-controller (sim-can) param overrides
+    ball_start: tuple[float, float] | None = None  # fixed ball start for every episode; None = seeded random
+    publish_truth: bool = True  # publish truth/world every tick (evaluation only)
+    render_seed: int = 0  # seed of the camera's pixel noise
+    reset_pause: float = 0.0  # s of sim time between an episode's end and the next start (robots see the end)
+    episode_robot: str = ""  # the robot every episode is about (EpisodeEvent.robot); "" = everyone plays
+    episode_robots: tuple[str, ...] = ()  # rotation: episode i is about robot [i % n], all on the same starts
+    # last: the name `field` shadows dataclasses.field in the class body
+    field: FieldSpec = DEFAULT_FIELD  # the field (the vision server must use the same)
+
+
+@dataclass(frozen=True)
+class SimRobot:
+    """One robot as the sim sees it."""
+
+    robot_id: str
+    body: str
+    hat: int
+    adapter: str = "sim-ir"
+    start: Pose2D | None = None
+    adapter_options: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything the sim node needs; built from the launcher's JSON by :meth:`from_dict`."""
+
+    robots: dict[str, SimRobot]
+    team: str = "default"
+    node: str = "sim"
+    clock: ClockParams = ClockParams()
+    cameras: dict[str, CameraSpec] = field(default_factory=lambda: {"main": CameraSpec()})
+    episodes: EpisodeSchedule = EpisodeSchedule()
+    sim: SimSection = SimSection()
+    expect_lockstep: tuple[str, ...] = ()
+
+    # -------------------------------------------------------------- parsing
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "SimConfig":
+        if not isinstance(data, Mapping):
+            raise ConfigError("config", f"expected a JSON object, got {type(data).__name__}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(unknown[0], "unknown field of the sim config", ", ".join(sorted(known)))
+        team = coerce(data.get("team", "default"), str, "team")
+        node = coerce(data.get("node", "sim"), str, "node")
+        for kind, name, where in (("team", team, "team"), ("node", node, "node")):
+            try:
+                check_chunk(kind, name)
+            except ValueError as exc:
+                raise ConfigError(where, str(exc)) from None
+        clock = build(ClockParams, data.get("clock"), "clock")
+        if clock.mode not in CLOCK_MODES:
+            raise ConfigError("clock.mode", f"{clock.mode!r} is not a clock mode", ", ".join(CLOCK_MODES))
+        if clock.dt <= 0:
+            raise ConfigError("clock.dt", f"{clock.dt} must be positive")
+        cams_table = data.get("cameras", {"main": {}})
+        if not isinstance(cams_table, Mapping) or not cams_table:
+            raise ConfigError("cameras", "expected a map of one or more cameras by name")
+        cameras = {}
+        for name, table in cams_table.items():
+            try:
+                check_chunk("camera", name)
+            except ValueError as exc:
+                raise ConfigError(f"cameras.{name}", str(exc)) from None
+            if not isinstance(table, Mapping):
+                raise ConfigError(f"cameras.{name}", "expected a map of CameraSpec fields")
+            cam = build(CameraSpec, {**table, "name": name}, f"cameras.{name}")
+            if cam.fps <= 0 or cam.width <= 0 or cam.height <= 0:
+                raise ConfigError(f"cameras.{name}", "fps, width and height must be positive")
+            cameras[name] = cam
+        episodes = build(EpisodeSchedule, data.get("episodes"), "episodes")
+        if episodes.count < 0 or episodes.time_limit < 0:
+            raise ConfigError("episodes", "count and time_limit must not be negative")
+        sim = build(SimSection, data.get("sim"), "sim")
+        if sim.frame_format not in FRAME_FORMATS:
+            raise ConfigError("sim.frame_format", f"{sim.frame_format!r} is not a frame format",
+                              ", ".join(FRAME_FORMATS))
+        if sim.world.substeps < 1:
+            raise ConfigError("sim.world.substeps", f"{sim.world.substeps} must be at least 1")
+        for kind, overrides in sim.bodies.items():
+            if kind not in PROFILES:
+                raise ConfigError(f"sim.bodies.{kind}", "not a body kind", ", ".join(sorted(PROFILES)))
+            if not isinstance(overrides, Mapping):
+                raise ConfigError(f"sim.bodies.{kind}", "expected a table of body parameters")
+            try:
+                body_params(kind, overrides)
+            except ValueError as exc:
+                raise ConfigError(f"sim.bodies.{kind}", str(exc)) from None
+        build(IRLinkParams, sim.ir, "sim.ir")  # checked here, built by the node
+        build(MotorControllerParams, sim.can, "sim.can")
+        robots = cls._robots(data.get("robots"), sim.field)
+        if sim.episode_robot and sim.episode_robot not in robots:
+            raise ConfigError("sim.episode_robot", f"{sim.episode_robot!r} is not a robot of the team",
+                              ", ".join(robots))
+        for i, rid in enumerate(sim.episode_robots):
+            if rid not in robots:
+                raise ConfigError(f"sim.episode_robots[{i}]", f"{rid!r} is not a robot of the team", ", ".join(robots))
+        if sim.episode_robot and sim.episode_robots:
+            raise ConfigError("sim.episode_robots", "set episode_robot or episode_robots, not both")
+        lockstep = data.get("expect_lockstep", [])
+        lockstep = tuple(coerce(lockstep, list[str], "expect_lockstep"))
+        return cls(robots=robots, team=team, node=node, clock=clock, cameras=cameras, episodes=episodes,
+                   sim=sim, expect_lockstep=lockstep)
+
+    @staticmethod
+    def _robots(table: Any, spec: FieldSpec) -> dict[str, SimRobot]:
+        if not isinstance(table, Mapping) or not table:
+            raise ConfigError("robots", "the sim needs at least one robot: {\"<id>\": {\"body\": ..., \"hat\": ...}}")
+        robots: dict[str, SimRobot] = {}
+        hats: dict[int, str] = {}
+        for rid, entry in table.items():
+            where = f"robots.{rid}"
+            try:
+                check_chunk("robot", rid)
+            except ValueError as exc:
+                raise ConfigError(where, str(exc)) from None
+            if not isinstance(entry, Mapping):
+                raise ConfigError(where, "expected a map with body, hat, adapter, start")
+            for required in ("body", "hat"):
+                if required not in entry:
+                    raise ConfigError(f"{where}.{required}", "missing")
+            body = coerce(entry["body"], str, f"{where}.body")
+            if body not in PROFILES:
+                raise ConfigError(f"{where}.body", f"{body!r} is not a known body", ", ".join(sorted(PROFILES)))
+            hat = coerce(entry["hat"], int, f"{where}.hat")
+            if not 0 <= hat < FIELD_MARKER_ID_BASE:
+                raise ConfigError(f"{where}.hat", f"{hat} is outside the hat ids", f"0..{FIELD_MARKER_ID_BASE - 1}")
+            if hat in hats:
+                raise ConfigError(f"{where}.hat", f"{hat} is already the hat of {hats[hat]}")
+            hats[hat] = rid
+            adapter = coerce(entry.get("adapter", "sim-ir"), str, f"{where}.adapter")
+            start = entry.get("start")
+            pose = None
+            if start is not None:
+                values = coerce(start, tuple[float, ...], f"{where}.start")
+                if len(values) != 3:
+                    raise ConfigError(f"{where}.start", f"expected 3 items [x, y, theta], got {len(values)}")
+                x, y, theta = values
+                r = PROFILES[body].radius
+                if not spec.inside(x, y, margin=r):
+                    raise ConfigError(f"{where}.start", f"({x}, {y}) puts the robot outside the field",
+                                      f"|x| <= {spec.half_length - r:.3f}, |y| <= {spec.half_width - r:.3f}")
+                pose = Pose2D(x, y, theta)
+            options = coerce(entry.get("adapter_options", {}), dict, f"{where}.adapter_options")
+            robots[rid] = SimRobot(rid, body, hat, adapter, pose, options)
+        return robots
+
+    @classmethod
+    def from_json_file(cls, path: str | Path) -> "SimConfig":
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise ConfigError(str(path), "config file not found") from None
+        except json.JSONDecodeError as exc:
+            raise ConfigError(str(path), f"not valid JSON: {exc}") from None
+        return cls.from_dict(data)
+
+    # -------------------------------------------------------------- derived
+    @property
+    def world_params(self) -> WorldParams:
+        """The physics params with the clock's dt: one world step per clock tick."""
+        return dataclasses.replace(self.sim.world, dt=self.clock.dt)
+
+    def robot_specs(self) -> list[RobotSpec]:
+        return [RobotSpec(r.robot_id, r.body, r.hat, body_params(r.body, self.sim.bodies.get(r.body)))
+                for r in self.robots.values()]
+
+    def scenario(self) -> Scenario:
+        starts = {rid: r.start for rid, r in self.robots.items() if r.start is not None}
+        return Scenario(robot_starts=starts, ball_start=self.sim.ball_start, time_limit=self.episodes.time_limit)
+
+    def episode_plan(self, episode: int) -> tuple[int, str]:
+        """(seed, robot) of episode `episode`: with a rotation of n robots, each round of n episodes
+        replays one seeded start for every robot of the rotation (same starts, different players)."""
+        rotation = self.sim.episode_robots
+        if rotation:
+            return self.episodes.seed + episode // len(rotation), rotation[episode % len(rotation)]
+        return self.episodes.seed + episode, self.sim.episode_robot
+
+    def body_params(self, robot_id: str) -> BodyParams:
+        r = self.robots[robot_id]
+        return body_params(r.body, self.sim.bodies.get(r.body))

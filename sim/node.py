@@ -1,0 +1,336 @@
+"""The sim node: the world, the clock, the robots' simulated motor side, the camera, the referee.
+
+A thin process around :class:`~protege.sim.world.World`. Per clock tick it
+
+1. waits (lockstep) until every lockstep node has acked the previous tick;
+2. steps the physics one tick, delivering at every substep what the robots'
+   simulated receivers produced (sim-ir: the room's lossy IR channel and each
+   robot's receiver; sim-can: each robot's simulated motor controller, whose
+   feedback frames it publishes back);
+3. publishes, stamped with the new time: episode events, a camera frame per
+   camera whose frame is due, ``truth/world``, and last the ``clock`` tick.
+
+Run by the launcher as ``python -m protege.sim.node --config sim.json`` (see
+sim/config.py and docs/protocol-sim.md for the JSON).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+
+from ..hardware.backends.sim_can import SimCANControllerHost
+from ..hardware.backends.sim_ir import SimIRReceiverHost
+from ..hardware.ir_link import IRLinkParams
+from ..hardware.can_protocol import MotorControllerParams
+from ..hardware.profiles import Actuation, profile
+from ..runtime.clock import ClockMaster
+from ..runtime.config import ConfigError
+from ..runtime.keys import Keys
+from ..runtime.messages import CameraFrame, EpisodeEvent, Truth, TruthRobot
+from ..runtime.node import Node, configure_logging
+from ..runtime.zconfig import ZenohSettings
+from .bodies import DifferentialBody
+from .config import SimConfig, build
+from .render import Renderer
+from .world import World, WorldEvent
+
+__all__ = ["SimConfig", "SimNode", "ActuationHost", "encode_frame", "main"]
+
+log = logging.getLogger("protege.sim")
+
+#: Seconds the node waits after its last publication before closing zenoh (so the `end` event gets out).
+LINGER = 0.2
+
+
+class ActuationHost(Protocol):
+    """The sim side of a wire: turns what arrived into actuation changes, by sim time (sim-ir, sim-can)."""
+
+    def attach(self, node: Any) -> None: ...
+
+    def step(self, t: float) -> dict[str, Actuation]: ...
+
+
+def encode_frame(image: np.ndarray, fmt: str, jpeg_quality: int = 90) -> tuple[bytes, str]:
+    """Pixels of a BGR image in a CameraFrame format: (data, format)."""
+    if fmt == "bgr8":
+        return image.tobytes(), fmt
+    if fmt == "gray8":
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY).tobytes(), fmt
+    if fmt == "jpeg":
+        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    elif fmt == "png":
+        ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    else:
+        raise ValueError(f"unknown frame format {fmt!r}")
+    if not ok:
+        raise RuntimeError(f"cv2 could not encode a {fmt} frame")
+    return buf.tobytes(), fmt
+
+
+@dataclass
+class _CameraOut:
+    spec: Any  # CameraSpec
+    every: int  # render on ticks divisible by this
+    publisher: Any
+    seq: int = 0
+
+
+class SimNode:
+    """The sim's logic on an open :class:`Node` (the node owns the zenoh session)."""
+
+    def __init__(self, config: SimConfig, node: Node, *, hosts: list[ActuationHost] | None = None) -> None:
+        self.config = config
+        self.node = node
+        node.role = "sim"
+        self.params = config.clock
+        self.mode = config.clock.mode
+        self.world = World(config.robot_specs(), config.sim.field, config.world_params)
+        self.scenario = config.scenario()
+        self.master = ClockMaster(node, config.clock)
+        self.hosts: list[ActuationHost] = hosts if hosts is not None else self._default_hosts()
+        for host in self.hosts:
+            host.attach(node)
+        self._can_hosts = [h for h in self.hosts if isinstance(h, SimCANControllerHost)]
+        keys = node.keys
+        # express like the clock (no batching delay), so a tick's frame and truth do not trail its clock tick
+        self.cameras = [
+            _CameraOut(spec, max(1, round(1.0 / (spec.fps * config.clock.dt))), node.publisher(
+                keys.camera_frame(name), CameraFrame, express=True))
+            for name, spec in config.cameras.items()
+        ]
+        for cam in self.cameras:
+            actual = 1.0 / (cam.every * config.clock.dt)
+            if abs(actual - cam.spec.fps) > 0.01 * cam.spec.fps:
+                log.warning("camera %s: %.2f fps asked, %.2f fps rendered (one frame every %d ticks of %.4f s)",
+                            cam.spec.name, cam.spec.fps, actual, cam.every, config.clock.dt)
+        self.truth_pub = node.publisher(keys.truth("world"), Truth, express=True) \
+            if config.sim.publish_truth else None
+        self.episode_pub = node.publisher(keys.episode(), EpisodeEvent, express=True)
+        self.renderer = Renderer()
+        self.render_rng = np.random.default_rng([config.episodes.seed, config.sim.render_seed])
+        self.episode = -1
+        self.episode_seed = 0
+        self.episode_robot = ""
+        self.done = False
+        self._reset_at: float | None = None  # sim time of the next reset (after reset_pause)
+        self._t_wall0 = time.time()
+        self._mono0 = time.monotonic()
+        self.render_seconds = 0.0
+        self.publish_seconds = 0.0
+        self.frames = 0
+        self.frame_bytes = 0
+
+    # ------------------------------------------------------------ hosts
+    def _default_hosts(self) -> list[ActuationHost]:
+        cfg = self.config
+        ir = {rid: r for rid, r in cfg.robots.items() if r.adapter == "sim-ir"}
+        can = {rid: r for rid, r in cfg.robots.items() if r.adapter == "sim-can"}
+        for rid, r in cfg.robots.items():
+            if r.adapter not in ("sim-ir", "sim-can"):
+                log.warning("robot %s uses adapter %r, which has no simulated receiver: its body will not move",
+                            rid, r.adapter)
+        hosts: list[ActuationHost] = []
+        if ir:
+            params = build(IRLinkParams, cfg.sim.ir, "sim.ir")
+            channels = {rid: int(r.adapter_options.get("channel", 0)) for rid, r in ir.items()}
+            hosts.append(SimIRReceiverHost({rid: profile(r.body) for rid, r in ir.items()}, params,
+                                           channels=channels, seed=cfg.episodes.seed * 1000 + cfg.sim.ir_seed))
+        if can:
+            params = build(MotorControllerParams, cfg.sim.can, "sim.can")
+            nodes = {rid: int(r.adapter_options.get("can_node", 0)) for rid, r in can.items()}
+            hosts.append(SimCANControllerHost({rid: profile(r.body) for rid, r in can.items()}, params=params,
+                                              can_nodes=nodes))
+        return hosts
+
+    def close(self) -> None:
+        for host in self.hosts:
+            close = getattr(host, "close", None)
+            if close is not None:
+                close()
+
+    # ------------------------------------------------------------ time
+    def stamp(self, t: float) -> float:
+        """Message time for sim time `t`: sim time, or the wall clock in real mode."""
+        return self._t_wall0 + t if self.mode == "real" else t
+
+    def _on_substep(self, t: float) -> None:
+        now = self.stamp(t)
+        for host in self.hosts:
+            for robot, actuation in host.step(now).items():
+                self._actuate(robot, actuation)
+
+    def _actuate(self, robot: str, actuation: Actuation) -> None:
+        try:
+            self.world.actuate(robot, actuation)
+            self.node.counters.add(f"actuations/{robot}")
+        except ValueError as exc:
+            self.node.counters.add(f"rejected/{robot}")
+            log.warning("rejected an actuation for %s: %s", robot, exc)
+
+    def _report_wheels(self) -> None:
+        for host in self._can_hosts:
+            for robot in host.controllers:
+                body = self.world.bodies.get(robot)
+                if isinstance(body, DifferentialBody):
+                    (lp, rp), (lv, rv) = body.wheel_travel, body.wheel_speed
+                    host.report_wheels(robot, lp, lv, rp, rv)
+
+    # ------------------------------------------------------------ episodes
+    def _event(self, event: str, detail: dict | None = None) -> None:
+        msg = EpisodeEvent(episode=self.episode, event=event, t=self.stamp(self.world.t), seed=self.episode_seed,
+                           robot=self.episode_robot, detail=detail or {})
+        self.episode_pub.put(msg)
+        log.info("episode %d: %s %s", self.episode, event, detail or "")
+
+    def start_episode(self) -> None:
+        self.episode += 1
+        self.episode_seed, self.episode_robot = self.config.episode_plan(self.episode)
+        placement = self.world.reset(self.episode_seed, self.scenario)
+        # the robots' receivers still hold their last command; the teleported bodies carry on with it
+        for host in self.hosts:
+            for robot, actuation in getattr(host, "actuations", {}).items():
+                if actuation is not None and isinstance(self.world.bodies.get(robot), DifferentialBody):
+                    self._actuate(robot, actuation)
+        poses = {rid: [p.x, p.y, p.theta] for rid, p in placement.robots.items()}
+        self._event("reset", {"robots": poses, "ball": list(placement.ball)})
+        self._event("start", {"robots": poses, "ball": list(placement.ball),
+                              "time_limit": self.scenario.time_limit})
+
+    def _handle(self, events: list[WorldEvent]) -> None:
+        for ev in events:
+            self._event(ev.kind, {**ev.detail, "episode_t": ev.episode_t})
+            self._reset_at = self.world.t + self.config.sim.reset_pause
+        if self._reset_at is not None and self.world.t >= self._reset_at - 1e-9:
+            self._reset_at = None
+            count = self.config.episodes.count
+            if count and self.episode + 1 >= count:
+                self._event("end", {"episodes": self.episode + 1})
+                self.done = True
+            else:
+                self.start_episode()
+
+    # ------------------------------------------------------------ output
+    def publish_state(self) -> None:
+        """Camera frames due at this tick, then truth (the clock tick goes last)."""
+        tick, t = self.world.tick, self.stamp(self.world.t)
+        scene = None
+        for cam in self.cameras:
+            if tick % cam.every:
+                continue
+            scene = scene or self.world.scene()
+            t0 = time.perf_counter()
+            image = self.renderer.render(cam.spec, scene, self.render_rng, self.config.sim.render)
+            data, fmt = encode_frame(image, self.config.sim.frame_format, self.config.sim.jpeg_quality)
+            t1 = time.perf_counter()
+            cam.publisher.put(CameraFrame(seq=cam.seq, t_capture=t, camera=cam.spec.name, width=cam.spec.width,
+                                          height=cam.spec.height, format=fmt, data=data))
+            t2 = time.perf_counter()
+            cam.seq += 1
+            self.frames += 1
+            self.frame_bytes += len(data)
+            self.render_seconds += t1 - t0
+            self.publish_seconds += t2 - t1
+        if self.truth_pub is not None:
+            bx, by = self.world.ball
+            robots = [TruthRobot(rid, p.x, p.y, p.theta) for rid, p in self.world.poses().items()]
+            self.truth_pub.put(Truth(tick=tick, t=t, robots=robots, ball_x=bx, ball_y=by))
+
+    def advance(self) -> None:
+        """One tick: physics, referee, outputs, clock."""
+        events = self.world.step(self._on_substep)
+        self._report_wheels()
+        self._handle(events)
+        if self.done:
+            return
+        self.publish_state()
+        self._publish_tick()
+
+    def _publish_tick(self) -> None:
+        if self.mode == "real":
+            self.master.tick += 1  # real mode: no sim clock on the wire, nodes use the wall clock
+            return
+        self.master.publish_tick()
+
+    # ------------------------------------------------------------ loop
+    def _pace(self) -> bool:
+        """True when wall time allows the next tick (real mode: 1x; else clock.real_time_factor, 0 = free)."""
+        rtf = 1.0 if self.mode == "real" else self.params.real_time_factor
+        if rtf <= 0:
+            return True
+        due = self._mono0 + (self.world.t + self.params.dt) / rtf
+        return time.monotonic() >= due
+
+    def run(self, max_ticks: int | None = None) -> int:
+        """Run the episodes; returns the process exit code (0 when the schedule completed or we were stopped)."""
+        node = self.node
+        if self.master.lockstep and self.config.expect_lockstep:
+            expected = set(self.config.expect_lockstep)
+            log.info("waiting for lockstep nodes: %s", ", ".join(sorted(expected)))
+            missing = self.master.wait_for(expected)
+            if missing:
+                log.warning("lockstep nodes not there after %.0f s, starting without them: %s",
+                            self.params.join_timeout, ", ".join(sorted(missing)))
+        if node.stopping:
+            return 0
+        self._t_wall0 = time.time()
+        self._mono0 = time.monotonic()
+        self.start_episode()
+        self.publish_state()
+        self._publish_tick()
+        ticks = 0
+        while not node.stopping and not self.done:
+            if self.master.ready() and self._pace():
+                self.advance()
+                ticks += 1
+                if max_ticks is not None and ticks >= max_ticks:
+                    break
+                node.spin_once(0.0)
+            else:
+                node.spin_once(0.002)
+        if self.frames:
+            log.info("published %d frames: %.1f ms render+encode, %.1f ms publish, %.0f kB each",
+                     self.frames, 1000 * self.render_seconds / self.frames, 1000 * self.publish_seconds / self.frames,
+                     self.frame_bytes / self.frames / 1000)
+        for host in self.hosts:
+            stats = getattr(host, "stats", None)
+            if stats is not None:
+                log.info("%s stats: %s", type(host).__name__, stats())
+        return 0
+
+
+def main(config: SimConfig, *, zenoh_settings: ZenohSettings | None = None) -> int:
+    """Run the sim node for `config` until its episodes are done or it is stopped."""
+    configure_logging(config.node)
+    with Node(config.node, keys=Keys(config.team), zenoh_settings=zenoh_settings or ZenohSettings.from_env()) as node:
+        node.install_signal_handlers()
+        sim = SimNode(config, node)
+        try:
+            return sim.run()
+        finally:
+            node.publish_status()
+            time.sleep(LINGER)  # let the last events and heartbeat leave before the session closes
+            sim.close()
+
+
+def _cli(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m protege.sim.node", description=__doc__.splitlines()[0])
+    parser.add_argument("--config", required=True, help="the sim config JSON file the launcher wrote")
+    args = parser.parse_args(argv)
+    try:
+        config = SimConfig.from_json_file(args.config)
+    except ConfigError as exc:
+        print(f"sim: bad config: {exc}", file=sys.stderr)
+        return 2
+    return main(config)
+
+
+if __name__ == "__main__":
+    sys.exit(_cli())
