@@ -1,0 +1,224 @@
+"""A python-can interface whose "wire" is a zenoh key: CAN frames of one robot on ``robot/<id>/can``.
+
+Why a python-can bus rather than a private transport: python-can's own tools
+then watch the simulated CAN traffic exactly as they would a real bus::
+
+    python -m can.logger -i protege -c <team>/<robot> --bus-kwargs router=tcp/127.0.0.1:7447
+
+(``PROTEGE_ROUTER`` in the environment works instead of ``router=``). The
+interface name ``protege`` comes from the ``can.interface`` entry point in
+pyproject.toml; in-process code can construct :class:`ZenohCanBus` directly,
+or call :func:`register_python_can_interface` to make ``can.Bus(interface=
+"protege")`` work without the installed entry point.
+
+Channel: ``"<team>/<robot>"`` (send and receive), or ``"<team>/*"`` to listen
+to every robot of a team (receive only). Every bus instance stamps its frames
+with a random sender id, so it does not hear its own frames (unless
+``receive_own_messages``) while every other bus on the key does: the key acts
+like one shared CAN segment.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+import uuid
+from dataclasses import dataclass
+from typing import Any, ClassVar, Optional
+
+import can
+import zenoh
+
+from ...runtime.keys import DEFAULT_ROOT, KeyNameError, Keys, check_chunk
+from ...runtime.messages import DecodeError, Message, register
+from ...runtime.zconfig import ZenohConfigError, ZenohSettings, client_settings, open_session
+
+log = logging.getLogger("protege.hardware.zenoh_can")
+
+#: python-can interface name (the ``can.interface`` entry point).
+INTERFACE_NAME = "protege"
+#: Default receive queue depth; the oldest frame is dropped (and counted) beyond it.
+RX_QUEUE_SIZE = 4096
+
+
+@register
+@dataclass
+class CanFrame(Message):
+    """One classic CAN frame on a robot's CAN key (``is_rx`` is the receiver's business and not sent)."""
+
+    KIND: ClassVar[str] = "can_frame"
+    arbitration_id: int
+    is_extended_id: bool
+    dlc: int
+    data: bytes
+    timestamp: float  # s, the sender's clock (epoch seconds, like python-can)
+    is_remote_frame: bool = False
+    is_error_frame: bool = False
+    sender: str = ""  # random id of the sending bus instance
+
+    @classmethod
+    def from_can(cls, msg: can.Message, sender: str, timestamp: float) -> "CanFrame":
+        return cls(int(msg.arbitration_id), bool(msg.is_extended_id), int(msg.dlc), bytes(msg.data), timestamp,
+                   bool(msg.is_remote_frame), bool(msg.is_error_frame), sender)
+
+    def to_can(self, channel: str) -> can.Message:
+        return can.Message(timestamp=self.timestamp, arbitration_id=self.arbitration_id,
+                           is_extended_id=self.is_extended_id, is_remote_frame=self.is_remote_frame,
+                           is_error_frame=self.is_error_frame, dlc=self.dlc, data=self.data, is_rx=True,
+                           channel=channel)
+
+
+def parse_channel(channel: Any, root: str = DEFAULT_ROOT) -> tuple[Keys, str | None]:
+    """``"<team>/<robot>"`` -> (Keys(team), robot); ``"<team>/*"`` -> (Keys(team), None)."""
+    if not isinstance(channel, str) or channel.count("/") != 1:
+        raise ValueError(f"protege CAN channel must be '<team>/<robot>' or '<team>/*', got {channel!r}")
+    team, robot = channel.split("/")
+    try:
+        keys = Keys(team, root)
+        return keys, (None if robot == "*" else check_chunk("robot", robot))
+    except KeyNameError as exc:
+        raise ValueError(str(exc)) from None
+
+
+class ZenohCanBus(can.BusABC):
+    """CAN frames over zenoh. Thread-safe send; frames are received through a bounded queue."""
+
+    def __init__(
+        self,
+        channel: Any = None,
+        can_filters: Optional[can.typechecking.CanFilters] = None,
+        *,
+        router: str | None = None,
+        session: zenoh.Session | None = None,
+        root: str = DEFAULT_ROOT,
+        receive_own_messages: bool = False,
+        rx_queue_size: int = RX_QUEUE_SIZE,
+        preserve_timestamps: bool = False,
+        **kwargs: Any,
+    ) -> None:
+        try:
+            keys, robot = parse_channel(channel, root)
+        except ValueError as exc:
+            raise can.CanInitializationError(str(exc)) from None
+        self.channel = str(channel)
+        self.channel_info = f"protege zenoh CAN {channel}"
+        self.key = keys.can(robot) if robot else f"{keys.prefix}/robot/*/can"
+        self.listen_only = robot is None
+        self.sender_id = uuid.uuid4().hex[:12]
+        self.receive_own_messages = receive_own_messages
+        self.preserve_timestamps = preserve_timestamps
+        self.dropped = 0  # malformed samples
+        self.overflows = 0  # frames dropped because nobody read them
+        self.sent = 0
+        self._queue: queue.Queue[can.Message] = queue.Queue(max(1, rx_queue_size))
+        self._owns_session = session is None
+        if session is None:
+            try:
+                settings = client_settings(router) if router else ZenohSettings.from_env()
+                session = open_session(settings)
+            except (ZenohConfigError, zenoh.ZError) as exc:
+                raise can.CanInitializationError(f"cannot reach the zenoh router for {channel}: {exc}") from None
+        self._session = session
+        try:
+            self._sub = session.declare_subscriber(self.key, self._on_sample)
+            self._pub = None if self.listen_only else session.declare_publisher(
+                self.key, encoding=zenoh.Encoding(CanFrame.zenoh_encoding()))
+        except zenoh.ZError as exc:
+            if self._owns_session:
+                session.close()
+            raise can.CanInitializationError(f"cannot declare {self.key}: {exc}") from None
+        self._open = True
+        super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+
+    # ---------------------------------------------------------- zenoh side
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # zenoh thread: decode, filter, enqueue; never raise
+        try:
+            frame = CanFrame.decode(sample.payload.to_bytes())
+        except DecodeError as exc:
+            self.dropped += 1
+            if self.dropped == 1:
+                log.warning("dropping malformed CAN sample on %s (logged once): %s", sample.key_expr, exc)
+            return
+        if frame.sender == self.sender_id and not self.receive_own_messages:
+            return
+        try:
+            msg = frame.to_can(self.channel if not self.listen_only else str(sample.key_expr))
+        except (TypeError, ValueError):
+            self.dropped += 1
+            return
+        if not self.preserve_timestamps:
+            msg.timestamp = time.time()
+        while True:
+            try:
+                self._queue.put_nowait(msg)
+                return
+            except queue.Full:
+                try:
+                    self._queue.get_nowait()
+                    self.overflows += 1
+                except queue.Empty:
+                    pass
+
+    # ---------------------------------------------------------- python-can API
+    def _recv_internal(self, timeout: Optional[float]) -> tuple[Optional[can.Message], bool]:
+        if not self._open:
+            raise can.CanOperationError(f"{self.channel_info} is shut down")
+        try:
+            if timeout is None:
+                return self._queue.get(block=True), False
+            if timeout <= 0:
+                return self._queue.get_nowait(), False
+            return self._queue.get(block=True, timeout=timeout), False
+        except queue.Empty:
+            return None, False
+
+    def send(self, msg: can.Message, timeout: Optional[float] = None) -> None:
+        if not self._open:
+            raise can.CanOperationError(f"{self.channel_info} is shut down")
+        if self._pub is None:
+            raise can.CanOperationError(f"{self.channel_info} listens to a whole team and cannot send; "
+                                        "open '<team>/<robot>' to send")
+        if msg.is_fd or msg.dlc > 8:
+            raise can.CanOperationError("the protege zenoh CAN bus carries classic CAN frames (8 data bytes at most)")
+        stamp = msg.timestamp if (self.preserve_timestamps and msg.timestamp) else time.time()
+        try:
+            self._pub.put(CanFrame.from_can(msg, self.sender_id, stamp).encode())
+        except zenoh.ZError as exc:
+            raise can.CanOperationError(f"zenoh put on {self.key} failed: {exc}") from None
+        self.sent += 1
+
+    def shutdown(self) -> None:
+        if not getattr(self, "_open", False):
+            super().shutdown()
+            return
+        self._open = False
+        for obj in (self._sub, self._pub):
+            if obj is not None:
+                try:
+                    obj.undeclare()
+                except Exception:
+                    pass
+        if self._owns_session:
+            try:
+                self._session.close()
+            except Exception:
+                pass
+        super().shutdown()
+
+    @staticmethod
+    def _detect_available_configs() -> list[can.typechecking.AutoDetectedConfig]:
+        return []  # channels are team/robot names, known only to the team file
+
+
+def register_python_can_interface() -> None:
+    """Make ``can.Bus(interface="protege")`` work in this process without the installed entry point."""
+    import can.interfaces
+    import can.util
+
+    can.interfaces.BACKENDS[INTERFACE_NAME] = (__name__, ZenohCanBus.__name__)
+    valid = frozenset(can.interfaces.BACKENDS)
+    can.interfaces.VALID_INTERFACES = valid
+    can.util.VALID_INTERFACES = valid  # load_config checks this copy
+    can.VALID_INTERFACES = valid
