@@ -35,6 +35,8 @@ GRACE_PERIOD = 3.0
 ROUTER_READY_TIMEOUT = 10.0
 #: First restart delay; doubles with each restart of the same node.
 RESTART_BACKOFF = 0.5
+#: Exit code by which a node says its configuration is wrong: restarting it cannot help.
+CONFIG_ERROR_EXIT = 2
 
 
 class LaunchError(RuntimeError):
@@ -214,7 +216,9 @@ class Launcher:
                     return self._finish(0, f"{spec.name} finished the run")
                 continue
             self.say(f"{spec.name} failed: {_describe_exit(code)}; log: {child.log_path}")
-            if spec.policy.restart == "on-failure" and child.restarts < spec.policy.max_restarts:
+            if code == CONFIG_ERROR_EXIT:
+                self.say(f"{spec.name} rejected its configuration; not restarting it")
+            elif spec.policy.restart == "on-failure" and child.restarts < spec.policy.max_restarts:
                 child.restarts += 1
                 delay = RESTART_BACKOFF * (2 ** (child.restarts - 1))
                 child.next_start = now + delay

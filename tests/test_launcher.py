@@ -120,3 +120,11 @@ def test_ctrl_c_stops_every_process(tmp_path):
     assert len(pids) == 3
     assert pids_alive(pids) == [], "orphan processes left behind"
     assert "stopping: interrupted" in rest
+
+
+def test_a_node_rejecting_its_configuration_is_not_restarted(tmp_path):
+    bad = ticker("badconf", exit_after=0.1, exit_code=2, policy=RestartPolicy("on-failure", 3, True))
+    launcher, out = make_launcher(tmp_path, [bad])
+    result = launcher.run(duration=30, install_signals=False)
+    assert result.exit_code == 1 and result.restarts["badconf"] == 0
+    assert "rejected its configuration; not restarting it" in out.getvalue()
