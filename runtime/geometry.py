@@ -172,7 +172,7 @@ class CameraSpec:
     width: int = 1280
     height: int = 720
     hfov_deg: float = 70.0
-    position: tuple[float, float, float] = (0.0, -2.0, 1.9)
+    position: tuple[float, float, float] = (0.0, -1.4, 2.8)  # oblique: 27 deg from vertical, all 6 field markers in view
     target: tuple[float, float, float] = (0.0, 0.05, 0.0)
     fps: float = 30.0
 

@@ -86,14 +86,15 @@ def wait_for_port(host: str, port: int, timeout: float) -> bool:
 class Launcher:
     """Runs one team. Use :meth:`run` (blocking) or :meth:`start` / :meth:`poll` / :meth:`stop`."""
 
-    def __init__(self, team: Team, run_dir: Path | None = None, *, echo: IO[str] | None = sys.stdout,
+    def __init__(self, team: Team, run_dir: Path | None = None, *, echo: IO[str] | None = None, quiet: bool = False,
                  python: str = sys.executable, grace_period: float = GRACE_PERIOD,
                  extra_env: dict[str, str] | None = None, specs: list[NodeSpec] | None = None) -> None:
         self.team = team
         self.specs = specs if specs is not None else team.node_specs()
         stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
         self.run_dir = Path(run_dir or Path("runs") / f"{team.name}-{stamp}-{os.getpid()}")
-        self.echo = echo
+        # each node's output, prefixed; sys.stdout is looked up now (it may have been replaced since import)
+        self.echo = None if quiet else (echo or sys.stdout)
         self.python = python
         self.grace_period = grace_period
         self.extra_env = dict(extra_env or {})

@@ -45,6 +45,7 @@ class NodeEntry:
     module: str | None = None  # extra node: run as `python -m <module> --config <file>`
     config: dict[str, Any] = field(default_factory=dict)  # extra node: its config (team and node are added)
     lockstep: bool = False  # extra node: the clock master waits for its acks
+    main: bool = False  # this node ending cleanly ends the run (then it, not the sim, is the main node)
 
     def policy(self) -> RestartPolicy:
         return RestartPolicy(self.restart, self.max_restarts, self.required)
@@ -265,6 +266,35 @@ def _wire_settings(team: Team) -> dict[str, dict[str, Any]]:
     return robots
 
 
+def _vision_config(team: Team, camera: str, lockstep: bool) -> dict[str, Any]:
+    """The vision node's config: its camera, every robot's hat (id, height, size from its body), the [vision] table.
+
+    ``[vision]`` fields are the vision node's VisionParams; its sub-tables
+    ``[vision.detector]`` and ``[vision.calibration]`` go to the detector and
+    the calibration monitor. They are checked here so a bad field is named at load time.
+    """
+    from protege.hardware.profiles import profile
+
+    section = dict(team.sections["vision"])
+    detector = section.pop("detector", {})
+    calibration = section.pop("calibration", {})
+    vision = {"camera": camera, "lockstep": lockstep, "hfov_deg": team.cameras[camera].hfov_deg, **section}
+    try:
+        from protege.vision_server.calibration import CalibrationParams
+        from protege.vision_server.detect import DetectorParams
+        from protege.vision_server.node import VisionParams
+    except ImportError:  # vision extras missing: the node itself will say so
+        pass
+    else:
+        build_params(VisionParams, vision, "vision")
+        build_params(DetectorParams, detector, "vision.detector")
+        build_params(CalibrationParams, calibration, "vision.calibration")
+    hats = [{"robot": rid, "hat_id": e.hat, "hat_height": profile(e.body).hat_height,
+             "hat_size": profile(e.body).hat_size} for rid, e in team.robots.items()]
+    return {"team": team.name, "name": f"vision-{camera}", "hats": hats, "vision": vision,
+            "detector": detector, "calibration": calibration}
+
+
 def _node_specs(team: Team) -> list[NodeSpec]:
     """The processes of a team run, in start order: sim, vision (one per camera), robots."""
     common = {"team": team.name, "clock": params_to_dict(team.clock)}
@@ -275,8 +305,7 @@ def _node_specs(team: Team) -> list[NodeSpec]:
         specs.append(NodeSpec(
             name=f"vision-{cam}",
             module="protege.vision_server.node",
-            config={**common, "node": f"vision-{cam}", "camera": params_to_dict(team.cameras[cam]),
-                    "robots": robots, "vision": team.sections["vision"]},
+            config=_vision_config(team, cam, lockstep),
             lockstep=lockstep,
         ))
     for rid, entry in team.robots.items():
@@ -311,5 +340,9 @@ def _node_specs(team: Team) -> list[NodeSpec]:
         else:
             specs.append(NodeSpec(name, entry.module, {**common, "node": name, **entry.config},
                                   entry.policy(), lockstep=entry.lockstep and lockstep))
+    mains = {name for name, entry in team.nodes.items() if entry.main}
+    if mains:  # an explicit main node replaces the sim as the one whose clean exit ends the run
+        for spec in specs:
+            spec.main = spec.name in mains
     sim.config["expect_lockstep"] = [s.name for s in specs if s.lockstep]
     return specs

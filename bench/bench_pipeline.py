@@ -1,0 +1,243 @@
+"""Benchmark of recognition through the FULL pipeline: rendered frames -> vision -> segmentation.
+
+    .venv/bin/python bench/bench_pipeline.py [--quick] [--seed N] [--link ir|direct]
+
+1. Self-observation in-process (agents/self_observation.py): the wheeled
+   imitator executes balanced random primitives from seeded random starts;
+   the sim renders each frame, the vision server's pipeline calibrates from
+   the field markers and detects the hat; the recogniser is trained on that.
+2. Demonstrations: each demonstrator (twin: wheeled "looping", tank
+   "expert", humanoid "humanoid", clumsy: wheeled "clumsy") plays seeded
+   episodes alone in the harness, its skill deciding from what *vision*
+   reports (the robot node's RobotBrain), through the lossy IR link. Its
+   command log is the ground truth, as the evaluator sees it: each
+   change-frame is labelled with the primitive running at its start (the
+   humanoid's side steps and step-over are "gap", its steps map to the
+   imitator's forward/backward/turns), "idle" when nothing runs.
+3. All demonstrators' vision streams go through one MultiSegmenter,
+   interleaved frame by frame, episode by episode; scored per body.
+
+Prints a table, then one JSON line with every figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections import defaultdict
+
+import numpy as np
+
+from protege.agents.evaluation import frame_labels, segment_metrics, segment_streams
+from protege.agents.recognizer import RecognizerParams
+from protege.agents.robot_node import RobotBrain, RobotNodeParams
+from protege.agents.segmenter import GAP, IDLE
+from protege.agents.self_observation import SelfObservationParams, observe_in_process, train
+from protege.agents.skills import make_skill
+from protege.hardware.profiles import profile
+from protege.runtime.messages import EpisodeEvent
+from protege.sim.config import SimConfig
+from protege.sim.harness import DirectLink, Harness, IRLossLink
+from protege.vision_server.node import HatSpec, VisionConfig, VisionParams, VisionPipeline
+from protege.vision_server.sources import Frame
+
+#: threshold_margin (nats/frame) of the "looser threshold" variant; the default is RecognizerParams'
+LOOSE_MARGIN = 2.0
+#: demonstrator id -> (body, skill, hat)
+DEMONSTRATORS = {"twin": ("wheeled", "looping", 1), "tank": ("tank", "expert", 2),
+                 "humanoid": ("humanoid", "humanoid", 3), "clumsy": ("wheeled", "clumsy", 4)}
+#: a demonstrator primitive -> the imitator primitive that explains it (absent: a gap)
+TRUTH_MAP = {"forward": "forward", "backward": "backward", "turn_left": "turn_left", "turn_right": "turn_right",
+             "step_forward": "forward", "step_backward": "backward"}
+
+
+def demonstrate(robot: str, body: str, skill: str, hat: int, episodes: int, time_limit: float, seed: int,
+                link: str) -> list[dict]:
+    """Seeded episodes of one demonstrator; per episode its vision poses and its command log."""
+    prof = profile(body)
+    cfg = SimConfig.from_dict({"robots": {robot: {"body": body, "hat": hat}},
+                               "episodes": {"time_limit": time_limit}})
+    wire = IRLossLink.from_config(cfg, seed=seed) if link == "ir" else DirectLink()
+    h = Harness(cfg, seed=seed, link=wire)
+    vision = VisionPipeline(VisionConfig(team="bench", hats=(HatSpec(robot, hat, prof.hat_height, prof.hat_size),),
+                                         vision=VisionParams(calibration_frames=3, recalibrate=False)))
+    brain = RobotBrain(robot, prof, make_skill(skill), RobotNodeParams(), seed=seed)
+    seq = 0
+    out = []
+    for ep in range(episodes):
+        h.reset(seed * 1000 + ep)
+        brain.on_episode(EpisodeEvent(ep, "start", h.t, seed=seed * 1000 + ep, robot=robot), h.t)
+        poses, log = [], []
+        while True:
+            image = h.frame()
+            res = vision.process(Frame(seq, h.t, image, "main"))
+            seq += 1
+            if res is not None:
+                det, rposes = res
+                brain.on_detections(det)
+                poses += [(p.t_capture, p.x, p.y, p.theta) for p in rposes if p.robot == robot]
+            choice = brain.decide(h.t)
+            if choice is not None:
+                ex = h.execute(robot, choice)
+                brain.executed_primitive(choice, ex.t_end)
+                log.append((choice, ex.t_start, prof.primitive(choice).duration))
+            if h.step():
+                break
+        brain.on_episode(EpisodeEvent(ep, "timeout", h.t, robot=robot), h.t)
+        out.append({"poses": np.asarray(poses, dtype=float), "log": log})
+    return out
+
+
+def truth_labels(poses: np.ndarray, log: list[tuple[str, float, float]]) -> tuple[list[str], list[str]]:
+    """(imitator-vocabulary label, demonstrator's own primitive or "idle") of every change-frame."""
+    mapped, raw = [], []
+    starts = np.array([c[1] for c in log]) if log else np.zeros(0)
+    for t in poses[:-1, 0]:
+        k = int(np.searchsorted(starts, t + 1e-9, side="right")) - 1
+        if k >= 0 and t < log[k][1] + log[k][2] - 1e-9:
+            name = log[k][0]
+            raw.append(name)
+            mapped.append(TRUTH_MAP.get(name, GAP))
+        else:
+            raw.append(IDLE)
+            mapped.append(IDLE)
+    return mapped, raw
+
+
+def _bounds(labels: list[str]) -> list[int]:
+    return [i for i in range(len(labels)) if i == 0 or labels[i] != labels[i - 1]]
+
+
+def _bounds_from_log(poses: np.ndarray, log) -> list[int]:
+    """True boundaries: every command start (back-to-back repeats of one primitive are separate pieces)."""
+    t = poses[:-1, 0]
+    b = {0}
+    for _, t0, dur in log:
+        for edge in (t0, t0 + dur):
+            i = int(np.searchsorted(t, edge - 1e-9, side="left"))
+            if 0 < i < len(t):
+                b.add(i)
+    return sorted(b)
+
+
+def score(rec, demos: dict[str, list[dict]]) -> dict:
+    """Segment every demonstrator's episodes (all demonstrators interleaved), score against the command logs."""
+    per: dict[str, dict] = {}
+    seconds = 0.0
+    frames = 0
+    preds: dict[str, list[str]] = defaultdict(list)
+    truths: dict[str, list[str]] = defaultdict(list)
+    raws: dict[str, list[str]] = defaultdict(list)
+    metrics: dict[str, list[dict]] = defaultdict(list)
+    n_eps = max(len(v) for v in demos.values())
+    for e in range(n_eps):
+        streams = {d: eps[e]["poses"] for d, eps in demos.items() if e < len(eps) and len(eps[e]["poses"]) > 2}
+        segs, s = segment_streams(rec, streams)
+        seconds += s
+        frames += sum(len(p) for p in streams.values())
+        for d, poses in streams.items():
+            log = demos[d][e]["log"]
+            true, raw = truth_labels(poses, log)
+            pred = frame_labels(segs[d], poses)
+            pb = sorted({i for i, lab in enumerate(pred) if i == 0 or lab != pred[i - 1]} |
+                        {int(np.searchsorted(poses[:-1, 0], sg.start_t - 1e-9)) for sg in segs[d]})
+            m = segment_metrics(true, pred, _bounds_from_log(poses, log), pb)
+            metrics[d].append(m)
+            preds[d] += pred
+            truths[d] += true
+            raws[d] += raw
+    for d in demos:
+        ms = metrics[d]
+        w = np.array([m["frames"] for m in ms])
+        seg_n = np.array([m["segments_true"] for m in ms])
+
+        def avg(key, weights):
+            vals = np.array([m[key] for m in ms])
+            ok = np.isfinite(vals) & (weights > 0)
+            return float(np.sum(vals[ok] * weights[ok]) / np.sum(weights[ok])) if ok.any() else float("nan")
+
+        gap_by_raw = {}
+        for name in sorted(set(raws[d])):
+            idx = [i for i, r in enumerate(raws[d]) if r == name]
+            gap_by_raw[name] = float(np.mean([preds[d][i] == GAP for i in idx]))
+        per[d] = {"frames": int(w.sum()), "segments_true": int(seg_n.sum()),
+                  "segment_accuracy": avg("segment_accuracy", seg_n), "frame_accuracy": avg("frame_accuracy", w),
+                  "boundary_error_frames": avg("boundary_error_frames", w), "gap_fraction": avg("gap_fraction", w),
+                  "idle_recall": avg("idle_recall", w), "gap_fraction_by_true_primitive": gap_by_raw,
+                  "labels_true": dict(zip(*np.unique(truths[d], return_counts=True))) if truths[d] else {}}
+        per[d]["labels_true"] = {str(k): int(v) for k, v in per[d]["labels_true"].items()}
+    return {"per_demonstrator": per, "segment_seconds": seconds, "frames_total": frames,
+            "us_per_frame_per_demo": seconds / max(frames, 1) * 1e6, "frames_per_s_all": frames / max(seconds, 1e-9)}
+
+
+def _pct(v) -> str:
+    return "n/a" if v is None or not math.isfinite(v) else f"{100 * v:.1f} %"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer executions and episodes (about a minute)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--link", choices=("ir", "direct"), default="ir", help="demonstrators' wire (default: lossy IR)")
+    args = ap.parse_args(argv)
+    executions, episodes, limit = (20, 2, 12.0) if args.quick else (40, 5, 20.0)
+    t0 = time.perf_counter()
+    sp = SelfObservationParams(executions=executions, seed=args.seed)
+    obs = observe_in_process(sp)
+    t_self = time.perf_counter() - t0
+    rec = train(obs, params=sp)
+    rec_world = train(obs, RecognizerParams(frame="world"), sp)
+    # a looser acceptance threshold (RecognizerParams.threshold_margin, a team-file setting): what it buys
+    rec_loose = train(obs, RecognizerParams(threshold_margin=LOOSE_MARGIN), sp)
+    t1 = time.perf_counter()
+    demos = {d: demonstrate(d, b, s, hat, episodes, limit, args.seed + i, args.link)
+             for i, (d, (b, s, hat)) in enumerate(DEMONSTRATORS.items())}
+    t_demo = time.perf_counter() - t1
+    robot = score(rec, demos)
+    world = score(rec_world, demos)
+    loose = score(rec_loose, demos)
+
+    print(f"pipeline recognition bench: rendered frames -> vision -> segmentation; seed {args.seed}, "
+          f"{executions} self executions per primitive, {episodes} episodes x {limit:.0f} s per demonstrator, "
+          f"{args.link} link")
+    print(f"self-observation: {obs.summary()} ({t_self:.1f} s)")
+    print(f"held-out self accuracy: robot frame {_pct(rec.report.accuracy)}, world frame "
+          f"{_pct(rec_world.report.accuracy)}; confusion (robot) {rec.report.confusion.tolist()}")
+    head = ("demonstrator", "body", "frames", "segments", "segment acc", "frame acc", "boundary err (fr)",
+            "gap frac", "idle R", "world: seg acc", "world: gap frac", f"margin {LOOSE_MARGIN:g}: seg acc",
+            f"margin {LOOSE_MARGIN:g}: gap frac")
+    print(" | ".join(head))
+    for d, (body, _skill, _hat) in DEMONSTRATORS.items():
+        r, w, lo = robot["per_demonstrator"][d], world["per_demonstrator"][d], loose["per_demonstrator"][d]
+        print(" | ".join([d, body, str(r["frames"]), str(r["segments_true"]), _pct(r["segment_accuracy"]),
+                          _pct(r["frame_accuracy"]), f"{r['boundary_error_frames']:.2f}", _pct(r["gap_fraction"]),
+                          _pct(r["idle_recall"]), _pct(w["segment_accuracy"]), _pct(w["gap_fraction"]),
+                          _pct(lo["segment_accuracy"]), _pct(lo["gap_fraction"])]))
+    hum = robot["per_demonstrator"]["humanoid"]["gap_fraction_by_true_primitive"]
+    print("humanoid: share of frames recognised as gap, by its true primitive: "
+          + ", ".join(f"{k} {_pct(v)}" for k, v in hum.items()))
+    hum = loose["per_demonstrator"]["humanoid"]["gap_fraction_by_true_primitive"]
+    print(f"  with threshold_margin {LOOSE_MARGIN:g}: " + ", ".join(f"{k} {_pct(v)}" for k, v in hum.items()))
+    print(f"online: {robot['us_per_frame_per_demo']:.0f} us per frame per demonstrator, "
+          f"{robot['frames_per_s_all']:.0f} frames/s with {len(DEMONSTRATORS)} demonstrators interleaved "
+          f"(world frame {world['us_per_frame_per_demo']:.0f} us)")
+    print(f"demonstrations generated in {t_demo:.1f} s")
+    twin = robot["per_demonstrator"]["twin"]["segment_accuracy"]
+    goals = {"heldout_accuracy>=0.98": rec.report.accuracy >= 0.98, "twin_segment_accuracy>=0.95": twin >= 0.95,
+             "online_us_per_frame_per_demo<1000": robot["us_per_frame_per_demo"] < 1000}
+    print("goals: " + ", ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in goals.items()))
+    summary = {"bench": "pipeline", "quick": args.quick, "seed": args.seed, "link": args.link,
+               "self_observation": obs.counts(), "heldout_accuracy": rec.report.accuracy,
+               "heldout_accuracy_world": rec_world.report.accuracy, "robot": robot, "world": world,
+               "loose_threshold": {"threshold_margin": LOOSE_MARGIN, "heldout_accuracy": rec_loose.report.accuracy,
+                                   **loose},
+               "goals_met": goals, "seconds": {"self_observation": t_self, "demonstrations": t_demo}}
+    print(json.dumps(summary, default=lambda o: None if isinstance(o, float) and not math.isfinite(o) else
+                     (o.item() if hasattr(o, "item") else str(o))))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

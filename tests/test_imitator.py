@@ -1,0 +1,269 @@
+"""The imitator node: config errors, what it subscribes to (never truth, never a demonstrator's own keys),
+online recognition from vision messages, and a launched team watched with plain zenoh tooling."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+import time
+from io import StringIO
+
+import numpy as np
+import pytest
+import zenoh
+
+from protege.agents import synthetic as syn
+from protege.agents.imitator_node import ImitatorConfig, ImitatorNode, load_or_learn
+from protege.agents.recognizer import ModelFileError, PrimitiveRecognizer
+from protege.hardware.profiles import profile
+from protege.runtime.config import ConfigError
+from protege.runtime.keys import Keys
+from protege.runtime.messages import DetectionFrame, EpisodeEvent, Recognized, RobotDetection
+from protege.runtime.team import load_team, parse_team
+from protege.runtime.zconfig import open_session
+
+from conftest import ROOT, start_router
+
+SOCCER = ROOT / "deploy" / "teams" / "soccer.toml"
+LEARN_SELF = ROOT / "deploy" / "teams" / "learn-self.toml"
+DEMO_KEYS = ("ir", "can", "status")
+
+
+@pytest.fixture(scope="module")
+def recognizer() -> PrimitiveRecognizer:
+    """A recogniser trained on synthetic wheeled self-observation (fast; the real one is tested elsewhere)."""
+    data = syn.self_observation(profile("wheeled"), 30, np.random.default_rng(4))
+    return PrimitiveRecognizer.fit_poses(data)
+
+
+def imitator_config(team_file, overrides=(), **imitator) -> ImitatorConfig:
+    team = load_team(team_file, list(overrides))
+    spec = next(s for s in team.node_specs() if s.module == "protege.agents.imitator_node")
+    data = dict(spec.config)
+    data["imitator"] = {**data["imitator"], **imitator}
+    return ImitatorConfig.from_dict(data)
+
+
+# ------------------------------------------------------------------ config
+
+
+@pytest.mark.parametrize("patch, field", [
+    ({"imitator": {"mode": "dance"}}, "imitator.mode"),
+    ({"imitator": {"segmenter": {"lookahead": 3}}}, "imitator.segmenter.lookahead"),
+    ({"imitator": {"self_observation": {"executions": 1}}}, "imitator"),
+    ({"imitator": {"demonstrators": ["nobody"]}}, "imitator.demonstrators"),
+    ({"body": "car"}, "body"),
+    ({"colour": "red"}, "colour"),
+])
+def test_config_errors_name_the_field(patch, field):
+    team = load_team(SOCCER)
+    data = {**next(s for s in team.node_specs() if s.name == "imitator").config, **patch}
+    with pytest.raises(ConfigError) as info:
+        ImitatorConfig.from_dict(data)
+    assert info.value.path.startswith(field), str(info.value)
+
+
+def test_observe_without_a_model_on_hardware_fails_with_the_command_to_run(tmp_path):
+    cfg = imitator_config(SOCCER, ["robots.imitator.adapter=socketcan"], model_path=str(tmp_path / "none.npz"))
+    with pytest.raises(ModelFileError, match="protege learn-self"):
+        load_or_learn(cfg)
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a model")
+    cfg = imitator_config(SOCCER, model_path=str(bad))  # sim adapter, but a corrupt file is never replaced
+    with pytest.raises(ModelFileError, match="corrupt|not a"):
+        load_or_learn(cfg)
+
+
+# ------------------------------------------------------------------ what it subscribes to
+
+
+class _SpyLiveliness:
+    def __init__(self, inner, seen):
+        self._inner, self._seen = inner, seen
+
+    def declare_subscriber(self, key, *args, **kwargs):
+        self._seen.append(str(key))
+        return self._inner.declare_subscriber(key, *args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+
+class SpySession:
+    """A zenoh session that records every key expression a subscriber is declared on (data and liveliness)."""
+
+    def __init__(self, inner: zenoh.Session) -> None:
+        self._inner = inner
+        self.subscribed: list[str] = []
+
+    def declare_subscriber(self, key, *args, **kwargs):
+        self.subscribed.append(str(key))
+        return self._inner.declare_subscriber(key, *args, **kwargs)
+
+    def liveliness(self):
+        return _SpyLiveliness(self._inner.liveliness(), self.subscribed)
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+
+def forbidden_keys(team: str, demonstrators) -> list[str]:
+    k = Keys(team)
+    out = [k.all_truth()]
+    for demo in demonstrators:
+        out += [f"{k.prefix}/robot/{demo}/{what}" for what in DEMO_KEYS]
+    return out
+
+
+@pytest.mark.parametrize("team_file, overrides, imitator", [
+    (SOCCER, (), {}),  # observe, detections, lockstep, sim-can adapter
+    (SOCCER, ("clock.mode=real",), {"vision": "poses"}),  # robot/*/pose
+    (LEARN_SELF, ("robots.twin.body=wheeled", "robots.twin.hat=1", "robots.twin.skill=expert"), {}),
+    (LEARN_SELF, ("robots.imitator.adapter=sim-can",), {"vision": "poses"}),  # its own CAN feedback only
+])
+def test_the_imitator_never_subscribes_to_truth_or_to_a_demonstrators_keys(router_endpoint, recognizer,
+                                                                           team_file, overrides, imitator):
+    from protege.runtime.zconfig import client_settings
+
+    cfg = imitator_config(team_file, overrides, **imitator)
+    demos = [r for r in cfg.robots if r != cfg.robot] or ["twin", "tank"]
+    inner = open_session(client_settings(router_endpoint))
+    spy = SpySession(inner)
+    try:
+        with ImitatorNode(cfg, session=spy, recognizer=recognizer):
+            pass
+    finally:
+        inner.close()
+    assert any(k.endswith("/episode") for k in spy.subscribed), spy.subscribed  # the spy sees subscriptions
+    assert any("/vision/" in k or k.endswith("/pose") for k in spy.subscribed)
+    for key in spy.subscribed:
+        for bad in forbidden_keys(cfg.team, demos):
+            assert not zenoh.KeyExpr(key).intersects(zenoh.KeyExpr(bad)), f"subscribes {key}, which reaches {bad}"
+    if "robots.imitator.adapter=sim-can" in overrides:  # the adapter's own feedback key is the only robot key
+        assert f"protege/{cfg.team}/robot/{cfg.robot}/can" in spy.subscribed
+
+
+# ------------------------------------------------------------------ recognition from vision messages
+
+
+def test_observe_mode_recognises_a_demonstrator_from_detection_frames(router_endpoint, recognizer):
+    from protege.runtime.zconfig import client_settings
+
+    cfg = imitator_config(SOCCER, ["clock.mode=real"])
+    rng = np.random.default_rng(8)
+    stream = syn.demo_stream(profile("wheeled"), ["forward"] * 4 + ["turn_left"] * 3 + ["backward"] * 3, rng,
+                             start=(0.0, 0.0, 0.3), t0=5.0)
+    keys = Keys(cfg.team)
+    got: list[Recognized] = []
+    settings = client_settings(router_endpoint)
+    with ImitatorNode(cfg, recognizer=recognizer, zenoh_settings=settings) as node:
+        test = open_session(settings)
+        try:
+            sub = test.declare_subscriber(keys.recognized(cfg.robot),
+                                          lambda s: got.append(Recognized.decode(s.payload.to_bytes())))
+            det = test.declare_publisher(keys.detections("main"))
+            ep = test.declare_publisher(keys.episode())
+            time.sleep(0.3)
+            for i, (t, x, y, th) in enumerate(stream.poses):
+                robots = [RobotDetection("twin", 1, x, y, th, 1.0, 0.0, 0.0),
+                          RobotDetection("imitator", 0, 0.5, 0.5, 0.0, 1.0, 0.0, 0.0)]  # itself: ignored
+                det.put(DetectionFrame(i, t, t, "main", robots).encode())
+                node.spin_once(0.0)
+            deadline = time.monotonic() + 5  # every frame handled before the episode ends, as lockstep ensures
+            while time.monotonic() < deadline and node.counters.get("frames/twin") < len(stream.poses):
+                node.spin_once(0.05)
+            ep.put(EpisodeEvent(0, "timeout", float(stream.poses[-1, 0]) + 0.01, robot="twin").encode())
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline and sum(r.frames for r in got) < len(stream.labels):
+                node.spin_once(0.05)
+            sub.undeclare()
+        finally:
+            test.close()
+        frames = node.counters.get("frames/twin")
+    assert frames == len(stream.poses)
+    assert {r.demonstrator for r in got} == {"twin"} and {r.imitator for r in got} == {"imitator"}
+    assert sum(r.frames for r in got) == len(stream.labels)  # the flush on the episode end explains the rest
+    labels = [r.label for r in got if r.label not in ("idle", "gap")]
+    assert labels[:4] == ["forward"] * 4 and labels.count("turn_left") >= 2 and labels.count("backward") >= 2
+
+
+# ------------------------------------------------------------------ a launched team, watched with plain zenoh
+
+SUBSCRIBER = textwrap.dedent("""
+    # plain zenoh-python + msgpack: no protege import
+    import json, sys, time
+    import msgpack, zenoh
+    endpoint, key, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(conf) as session:
+        def on_sample(sample):
+            msg = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+            print(json.dumps({"key": str(sample.key_expr), "encoding": str(sample.encoding), "msg": msg}), flush=True)
+        sub = session.declare_subscriber(key, on_sample)
+        print("ready", flush=True)
+        time.sleep(seconds)
+""")
+
+
+@pytest.fixture(scope="module")
+def self_model(tmp_path_factory):
+    from protege.agents.self_observation import SelfObservationParams, observe_in_process, train
+
+    params = SelfObservationParams(executions=10, seed=2)
+    path = tmp_path_factory.mktemp("model") / "self-model.npz"
+    train(observe_in_process(params), params=params).save(path)
+    return path
+
+
+@pytest.mark.integration
+def test_a_launched_team_publishes_recognized_segments_seen_by_plain_zenoh(tmp_path, self_model):
+    from protege.runtime.launcher import Launcher
+
+    router, endpoint = start_router()
+    team = parse_team({
+        "team": "imitest", "zenoh": {"router": endpoint},
+        "clock": {"mode": "lockstep"}, "episodes": {"count": 1, "time_limit": 5.0, "seed": 3},
+        "robots": {"imitator": {"role": "imitator", "body": "wheeled", "hat": 0, "adapter": "sim-can",
+                                "start": [-1.0, -0.5, 0.0]},
+                   "twin": {"body": "wheeled", "hat": 1, "adapter": "sim-ir", "skill": "random"}},
+        "sim": {"episode_robot": "twin"},
+        "imitator": {"model_path": str(self_model)},
+    })
+    key = "protege/imitest/imitator/imitator/recognized"
+    sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, endpoint, key, "60"], stdout=subprocess.PIPE,
+                           text=True)
+    out = StringIO()
+    launcher = Launcher(team, tmp_path / "run", echo=out, specs=team.node_specs())
+    try:
+        assert sub.stdout.readline().strip() == "ready"
+        launcher.start()
+        deadline = time.monotonic() + 50
+        result = None
+        while result is None and time.monotonic() < deadline:
+            result = launcher.poll()
+            time.sleep(0.1)
+        assert result is not None and result.exit_code == 0, out.getvalue()[-3000:]
+        time.sleep(0.5)
+    finally:
+        if launcher.children:
+            launcher.stop()
+        sub.terminate()
+        lines = sub.communicate(timeout=10)[0].splitlines()
+        router.terminate()
+        router.wait(timeout=5)
+    samples = [json.loads(line) for line in lines if line.startswith("{")]
+    assert len(samples) >= 5, out.getvalue()[-3000:]
+    prims = set(profile("wheeled").primitives)
+    for s in samples:
+        m = s["msg"]
+        assert s["key"] == key and s["encoding"].startswith("application/msgpack")
+        assert m["kind"] == "recognized" and m["v"] == 1
+        assert m["demonstrator"] == "twin" and m["imitator"] == "imitator"
+        assert m["label"] in prims | {"idle", "gap"} and m["end_t"] >= m["start_t"] and m["frames"] >= 1
+    assert any(s["msg"]["label"] in prims for s in samples)
+    assert "Traceback" not in out.getvalue()
