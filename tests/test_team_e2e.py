@@ -1,0 +1,136 @@
+"""A launched team, end to end: robots move over both sim backends, the vision server's traffic is readable
+with only zenoh-python + msgpack, and python-can's own logger sees the CAN robot's frames."""
+
+import json
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from io import StringIO
+
+import pytest
+
+from protege.runtime.launcher import Launcher
+from protege.runtime.team import parse_team
+
+from conftest import start_router
+
+pytestmark = pytest.mark.integration
+
+# A subscriber written with zenoh-python and msgpack only, from docs/protocol.md: no protege import.
+PLAIN_SUBSCRIBER = textwrap.dedent("""
+    import json, sys, time
+    import msgpack, zenoh
+    endpoint, keyexprs, seconds, out_path = sys.argv[1], sys.argv[2].split(","), float(sys.argv[3]), sys.argv[4]
+    out = open(out_path, "w", buffering=1)
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(conf) as session:
+        def on_sample(sample):
+            msg = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+            if isinstance(msg.get("data"), bytes):
+                msg["data"] = len(msg["data"])
+            print(json.dumps({"key": str(sample.key_expr), "encoding": str(sample.encoding), "msg": msg}), file=out)
+        subscribers = [session.declare_subscriber(k, on_sample) for k in keyexprs]
+        print("ready", flush=True)
+        time.sleep(seconds)
+""")
+
+
+def _can_logger_env(tmp_path):
+    # python-can finds interfaces through the `can.interface` entry point; an installed protege declares it
+    # in pyproject.toml. Declare the same entry point here so the test does not depend on how it was installed.
+    dist = tmp_path / "protege_can_entry-0.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: protege-can-entry\nVersion: 0\n")
+    (dist / "entry_points.txt").write_text("[can.interface]\nprotege = protege.hardware.backends.zenoh_can:ZenohCanBus\n")
+    env = {**os.environ, "PYTHONPATH": str(tmp_path), "PYTHONUNBUFFERED": "1"}
+    env.pop("PROTEGE_ROUTER", None)
+    return env
+
+
+def test_launched_team_moves_robots_over_ir_and_can_and_is_readable_with_plain_tools(tmp_path):
+    router, endpoint = start_router()
+    team = parse_team({
+        "team": "e2e", "zenoh": {"router": endpoint},
+        "clock": {"mode": "lockstep"}, "episodes": {"count": 1, "time_limit": 6.0, "seed": 5},
+        "robots": {
+            "twin": {"body": "wheeled", "hat": 1, "adapter": "sim-ir", "skill": "random"},
+            "tank": {"body": "tank", "hat": 2, "adapter": "sim-can", "skill": "random"},
+        },
+    })
+    keys = ",".join(f"protege/e2e/{k}" for k in ("vision/**", "robot/**", "truth/**", "episode"))
+    received = tmp_path / "plain.jsonl"
+    plain = subprocess.Popen([sys.executable, "-c", PLAIN_SUBSCRIBER, endpoint, keys, "90", str(received)],
+                             stdout=subprocess.PIPE, text=True)
+    logger = subprocess.Popen(
+        [sys.executable, "-m", "can.logger", "-i", "protege", "-c", "e2e/tank", "--bus-kwargs", f"router={endpoint}"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_can_logger_env(tmp_path))
+    guard = threading.Timer(90.0, lambda: (logger.kill(), plain.kill()))
+    guard.start()
+    out = StringIO()
+    launcher = Launcher(team, tmp_path / "run", echo=out)
+    try:
+        assert plain.stdout.readline().strip() == "ready"
+        assert "Connected to ZenohCanBus" in logger.stdout.readline()
+        launcher.start()
+        deadline = time.monotonic() + 75
+        result = None
+        while result is None and time.monotonic() < deadline:
+            result = launcher.poll()
+            time.sleep(0.1)
+        assert result is not None and result.exit_code == 0, out.getvalue()[-3000:]
+        time.sleep(0.3)
+    finally:
+        if launcher.children:
+            launcher.stop()
+        logger.send_signal(signal.SIGINT)
+        can_log, _ = logger.communicate(timeout=10)
+        plain.send_signal(signal.SIGINT)
+        plain.communicate(timeout=10)
+        guard.cancel()
+        router.terminate()
+        router.wait(timeout=5)
+    samples = [json.loads(line) for line in received.read_text().splitlines() if line.endswith("}")]
+    by_kind: dict[str, list] = {}
+    for s in samples:
+        assert s["encoding"] == f"application/msgpack;protege.{s['msg']['kind']}/{s['msg']['v']}", s["key"]
+        by_kind.setdefault(s["msg"]["kind"], []).append(s)
+
+    # vision: one detection frame per camera frame, fields as docs/protocol.md says, both hats found
+    frames = by_kind["detection_frame"]
+    assert len(frames) >= 100
+    seen = {r["id"] for f in frames for r in f["msg"]["robots"]}
+    assert seen == {"twin", "tank"}
+    for f in frames[-20:]:
+        m = f["msg"]
+        assert f["key"] == "protege/e2e/vision/main/detections"
+        assert set(m) >= {"v", "kind", "seq", "t_capture", "t_sent", "camera", "robots", "balls"}
+        for r in m["robots"]:
+            assert set(r) >= {"id", "hat", "x", "y", "theta", "confidence", "px", "py"}
+            assert abs(r["x"]) < 1.4 and abs(r["y"]) < 0.8 and -math.pi <= r["theta"] <= math.pi
+    poses = {s["msg"]["robot"] for s in by_kind["robot_pose"]}
+    assert poses == {"twin", "tank"}
+
+    # both robots moved, one over the IR link, one over CAN (ground truth, as the evaluator sees it)
+    truths = [s["msg"] for s in by_kind["truth"]]
+    first, last = truths[0], truths[-1]
+    for rid in ("twin", "tank"):
+        a = next(r for r in first["robots"] if r["id"] == rid)
+        b = next(r for r in last["robots"] if r["id"] == rid)
+        moved = math.hypot(b["x"] - a["x"], b["y"] - a["y"]) + abs(b["theta"] - a["theta"])
+        assert moved > 0.05, f"{rid} did not move: {a} -> {b}"
+    assert by_kind["ir_packet"] and all(s["key"] == "protege/e2e/robot/twin/ir" for s in by_kind["ir_packet"])
+    assert by_kind["can_frame"] and all(s["key"] == "protege/e2e/robot/tank/can" for s in by_kind["can_frame"])
+    assert {e["msg"]["event"] for e in by_kind["episode_event"]} >= {"start", "timeout", "end"}
+
+    # python-can's own logger recorded the tank's wheel set-points and its controller's feedback
+    ids = {int(m, 16) for m in re.findall(r"ID:\s+([0-9a-f]+)", can_log)}
+    assert {0x00D, 0x02D, 0x001, 0x009} <= ids, can_log[-2000:]
