@@ -1,0 +1,551 @@
+"""The robot process: a skill and a hardware adapter, wired to vision and the clock.
+
+A demonstrator robot knows the world only through the vision server (the
+``vision/*/detections`` frames, or the ``robot/*/pose`` fan-out); it never
+subscribes to ``truth/**``. Each time its previous primitive has finished (the
+primitive's duration, in sim time under a sim clock), it asks its skill for
+the next one and executes it through its adapter. In lockstep it does that in
+the tick handler, so the command is on the wire before the tick is acked and a
+run does not depend on machine load.
+
+Each executed primitive is logged as a :class:`CommandRecord` on
+``truth/commands``: the demonstrator's own command log, which only the
+evaluator reads (to score the imitator's recognition). Adapter errors are
+counted and reported in the status, and never end the loop.
+
+:class:`RobotBrain` is the pure core (tested without zenoh);
+:class:`RobotNode` is the thin process around it; :func:`main` is what the
+launcher runs: ``python -m protege.agents.robot_node --config robot.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import inspect
+import json
+import logging
+import math
+import sys
+import time
+import typing
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar, Mapping
+
+import numpy as np
+
+from ..hardware.adapter import AdapterError, CommandReceipt, HardwareAdapter, adapter_class, known_backends, make_adapter
+from ..hardware.profiles import PROFILES, BodyProfile, profile as body_profile
+from ..runtime.clock import ClockParams, LockstepParticipant
+from ..runtime.config import ConfigError, build_params
+from ..runtime.keys import Keys, check_chunk
+from ..runtime.messages import CommandRecord, DetectionFrame, EpisodeEvent, Message, RobotPose, register
+from ..runtime.node import Node, configure_logging
+from ..runtime.zconfig import ZenohSettings
+from .skills import Skill, SkillError, known_skills, make_skill
+from .worldview import WorldView
+
+log = logging.getLogger("protege.robot")
+
+CLOCK_MODES = ("lockstep", "sim", "real")
+VISION_SOURCES = ("detections", "poses")
+#: Episode events after which the robot stands still until the next start.
+STOP_EVENTS = ("goal", "own_goal", "timeout", "reset", "end")
+
+
+# ---------------------------------------------------------------- messages
+
+
+@register
+@dataclass
+class RobotStatus(Message):
+    """A demonstrator's state, on robot/<id>/status (about once a second and on every change of state)."""
+
+    KIND: ClassVar[str] = "robot_status"
+    robot: str
+    t: float  # s, the robot's clock (sim time under a sim clock)
+    state: str  # "waiting" (no episode yet) | "playing" | "paused" (someone else's episode, or it ended)
+    episode: int  # the last episode event's number (-1 before any)
+    body: str
+    skill: str
+    adapter: str
+    phase: str = ""  # what the skill was doing at its last decision (e.g. "approach", "push", "blind")
+    last_primitive: str = ""
+    executed: int = 0  # primitives executed since the process started
+    idle: int = 0  # decisions that chose to stand still (no fresh pose of me or of the ball, or by skill)
+    adapter_errors: int = 0
+    last_error: str = ""
+    adapter_healthy: bool = True
+    pose_age: float = -1.0  # s since my own pose was captured (-1: never seen)
+    ball_age: float = -1.0  # s since the ball was captured (-1: never seen)
+
+
+# ---------------------------------------------------------------- params and config
+
+
+@dataclass(frozen=True)
+class RobotNodeParams:
+    """Timing of the robot process (a config's "node_params" table overrides by field name)."""
+
+    control_period: float = 0.01  # s of wall time between control-loop passes in real-time mode
+    status_period: float = 1.0  # s of wall time between RobotStatus messages
+    settle: float = 0.0  # s after a primitive ends before the next decision (lets vision catch up)
+    idle_retry: float = 0.1  # s to wait before deciding again after an idle decision
+    error_backoff: float = 0.25  # s to wait after an adapter error before trying again
+    vision: str = "detections"  # "detections" (vision/*/detections) or "poses" (robot/*/pose)
+    autostart: bool = False  # play from launch without waiting for an episode start (hardware without a referee)
+    stop_on_pause: bool = True  # send a stop to a differential body when its episode ends mid-primitive
+
+
+# fields the launcher writes for every robot that this node does not need
+_IGNORED_FIELDS = ("hat", "role", "start", "robots", "imitator", "restart")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """Everything one robot process needs, as the launcher writes it (JSON)."""
+
+    team: str
+    robot: str
+    body: str
+    adapter: str = "sim-ir"
+    adapter_options: dict[str, Any] = field(default_factory=dict)
+    skill: str = "expert"
+    skill_params: dict[str, Any] = field(default_factory=dict)
+    clock: ClockParams = ClockParams()
+    node: str = ""  # zenoh node name (liveliness, lockstep ack); "" = the robot id
+    seed: int = 0  # mixed with each episode's seed and the robot id into the skill's random generator
+    node_params: RobotNodeParams = RobotNodeParams()
+
+    @property
+    def node_name(self) -> str:
+        return self.node or self.robot
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "RobotConfig":
+        """Validate a config mapping; errors name the bad field and what is allowed."""
+        if not isinstance(data, Mapping):
+            raise ConfigError("config", f"expected a JSON object, got {type(data).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names - set(_IGNORED_FIELDS))
+        if unknown:
+            raise ConfigError(unknown[0], "unknown field", ", ".join(sorted(names)))
+        for required in ("team", "robot", "body"):
+            if required not in data:
+                raise ConfigError(required, "missing (required)")
+        team, robot, node = data["team"], data["robot"], data.get("node", "")
+        for what, value in (("team", team), ("robot", robot)):
+            if not isinstance(value, str):
+                raise ConfigError(what, f"expected a string, got {type(value).__name__} {value!r}")
+            try:
+                check_chunk(what, value)
+            except ValueError as exc:
+                raise ConfigError(what, str(exc)) from None
+        if not isinstance(node, str) or (node and not _is_chunk(node)):
+            raise ConfigError("node", f"{node!r} cannot be a node name: use lowercase letters, digits, '_' or '-'")
+        body = data["body"]
+        if body not in PROFILES:
+            raise ConfigError("body", f"unknown body {body!r}", ", ".join(sorted(PROFILES)))
+        adapter = data.get("adapter", cls.adapter)
+        backends = known_backends()
+        if not isinstance(adapter, str) or adapter not in backends:
+            raise ConfigError("adapter", f"{adapter!r} is not a known adapter", ", ".join(sorted(backends)))
+        skill = data.get("skill", cls.skill)
+        if not isinstance(skill, str) or not (skill in known_skills() or ":" in skill):
+            raise ConfigError("skill", f"{skill!r} is not a known skill",
+                              ", ".join(known_skills()) + ", or 'module:Class'")
+        adapter_options = _table(data, "adapter_options")
+        skill_params = _table(data, "skill_params")
+        clock_value = data.get("clock", {})
+        if isinstance(clock_value, str):  # shorthand: just the mode
+            clock_value = {"mode": clock_value}
+        clock = build_params(ClockParams, clock_value, "clock")
+        if clock.mode not in CLOCK_MODES:
+            raise ConfigError("clock.mode", f"{clock.mode!r} is not a clock mode", ", ".join(CLOCK_MODES))
+        seed = data.get("seed", 0)
+        if isinstance(seed, bool) or not isinstance(seed, int):
+            raise ConfigError("seed", f"expected an integer, got {seed!r}")
+        node_params = build_params(RobotNodeParams, _table(data, "node_params"), "node_params")
+        if node_params.vision not in VISION_SOURCES:
+            raise ConfigError("node_params.vision", f"{node_params.vision!r} is not a vision source",
+                              ", ".join(VISION_SOURCES))
+        for name in ("control_period", "status_period", "idle_retry"):
+            if not getattr(node_params, name) > 0:
+                raise ConfigError(f"node_params.{name}", "must be > 0")
+        for name in ("settle", "error_backoff"):
+            if not getattr(node_params, name) >= 0:
+                raise ConfigError(f"node_params.{name}", "must be >= 0")
+        # build the skill once now, so a bad parameter fails at load time with its name
+        try:
+            make_skill(skill, skill_params)
+        except ConfigError:
+            raise
+        except SkillError as exc:
+            raise ConfigError("skill", str(exc)) from None
+        return cls(team=team, robot=robot, body=body, adapter=adapter, adapter_options=adapter_options,
+                   skill=skill, skill_params=skill_params, clock=clock, node=node, seed=seed,
+                   node_params=node_params)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "RobotConfig":
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise ConfigError(str(path), "no such config file") from None
+        except json.JSONDecodeError as exc:
+            raise ConfigError(str(path), f"not valid JSON: {exc}") from None
+        return cls.from_dict(data)
+
+
+def _is_chunk(name: str) -> bool:
+    try:
+        check_chunk("node", name)
+        return True
+    except ValueError:
+        return False
+
+
+def _table(data: Mapping[str, Any], name: str) -> dict[str, Any]:
+    value = data.get(name, {})
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise ConfigError(name, f"expected a table, got {type(value).__name__} {value!r}")
+    return dict(value)
+
+
+def episode_rng(seed: int, episode_seed: int, robot: str) -> np.random.Generator:
+    """The skill's random generator for one episode: reproducible per (config seed, episode seed, robot)."""
+    return np.random.default_rng([int(seed) & 0xFFFFFFFF, int(episode_seed) & 0xFFFFFFFF,
+                                  zlib.crc32(robot.encode())])
+
+
+# ---------------------------------------------------------------- the pure core
+
+
+class RobotBrain:
+    """When to decide, what the skill said, whether this robot plays: no zenoh, no adapter.
+
+    The node feeds it vision messages and episode events and calls
+    :meth:`decide` on every tick or control pass; it answers with a primitive
+    to execute now, or None.
+    """
+
+    def __init__(self, robot: str, profile: BodyProfile, skill: Skill, params: RobotNodeParams = RobotNodeParams(),
+                 *, seed: int = 0, view: WorldView | None = None) -> None:
+        self.robot = robot
+        self.profile = profile
+        self.skill = skill
+        self.params = params
+        self.seed = seed
+        self.view = view if view is not None else WorldView()
+        self.rng = episode_rng(seed, 0, robot)
+        self.state = "playing" if params.autostart else "waiting"
+        self.episode = -1
+        self.busy_until = -math.inf  # the running primitive (or wait) ends then
+        self.executed = 0
+        self.idle = 0
+        self.errors = 0
+        self.last_error = ""
+        self.last_primitive = ""
+        self.ignored_events = 0
+
+    @property
+    def playing(self) -> bool:
+        return self.state == "playing"
+
+    # -------------------------------------------------- inputs
+    def on_detections(self, frame: DetectionFrame) -> None:
+        self.view.update_detections(frame)
+
+    def on_pose(self, pose: RobotPose) -> None:
+        self.view.update_pose(pose)
+
+    def on_episode(self, event: EpisodeEvent, now: float) -> bool:
+        """Apply a referee event; True when it changed whether this robot plays."""
+        before = self.state
+        if event.event == "start":
+            self.episode = event.episode
+            if event.robot in ("", self.robot):
+                self.state = "playing"
+                self.busy_until = -math.inf
+                self.rng = episode_rng(self.seed, event.seed, self.robot)
+                reset = getattr(self.skill, "reset", None)
+                if callable(reset):
+                    reset()
+                # poses from before the reset are of another placement
+                self.view.forget(before=event.t)
+            else:
+                self.state = "paused"
+        elif event.event in STOP_EVENTS:
+            self.episode = event.episode
+            if self.state == "playing":
+                self.state = "paused"
+        else:
+            self.ignored_events += 1
+        return self.state != before
+
+    # -------------------------------------------------- decisions
+    def due(self, now: float) -> bool:
+        return self.playing and now >= self.busy_until - 1e-9
+
+    def decide(self, now: float) -> str | None:
+        """The primitive to execute now, or None (not playing, still busy, or the skill idles)."""
+        self.view.advance(now)
+        if not self.due(now):
+            return None
+        choice = self.skill.decide(self.view, self.robot, self.profile, self.rng)
+        if choice is None:
+            self.idle += 1
+            self.busy_until = now + self.params.idle_retry
+            return None
+        if choice not in self.profile.primitives:
+            raise SkillError(f"skill {getattr(self.skill, 'name', self.skill)!r} chose {choice!r}, which the "
+                             f"{self.profile.kind} body does not have ({', '.join(sorted(self.profile.primitives))})")
+        return choice
+
+    def executed_primitive(self, name: str, t_end: float) -> None:
+        """The adapter took the primitive; it runs until `t_end` (its clock)."""
+        self.executed += 1
+        self.last_primitive = name
+        self.busy_until = t_end + self.params.settle
+
+    def failed(self, now: float, error: BaseException) -> None:
+        self.errors += 1
+        self.last_error = f"{type(error).__name__}: {error}"
+        self.busy_until = now + self.params.error_backoff
+
+    def status(self, now: float, adapter: str, adapter_healthy: bool = True) -> RobotStatus:
+        mine = self.view.robots.get(self.robot)
+        ball = self.view.ball
+        return RobotStatus(
+            robot=self.robot, t=now, state=self.state, episode=self.episode, body=self.profile.kind,
+            skill=str(getattr(self.skill, "name", type(self.skill).__name__)), adapter=adapter,
+            phase=str(getattr(self.skill, "phase", "")), last_primitive=self.last_primitive,
+            executed=self.executed, idle=self.idle, adapter_errors=self.errors, last_error=self.last_error,
+            adapter_healthy=adapter_healthy,
+            pose_age=mine.age(now) if mine is not None else -1.0,
+            ball_age=ball.age(now) if ball is not None else -1.0,
+        )
+
+
+# ---------------------------------------------------------------- the node
+
+
+def _adapter_accepts(cls: type, name: str) -> bool:
+    try:
+        return name in inspect.signature(cls.__init__).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def _adapter_params_fields(cls: type) -> set[str]:
+    """Field names of the backend's params dataclass (from its __init__'s `params` annotation), if any."""
+    try:
+        hint = typing.get_type_hints(cls.__init__).get("params")
+    except Exception:
+        return set()
+    candidates = typing.get_args(hint) or (hint,)
+    for c in candidates:
+        if isinstance(c, type) and dataclasses.is_dataclass(c):
+            return {f.name for f in dataclasses.fields(c)}
+    return set()
+
+
+class RobotNode(Node):
+    """One demonstrator robot as a zenoh node (role "robot")."""
+
+    role = "robot"
+
+    def __init__(self, config: RobotConfig, *, zenoh_settings: ZenohSettings | None = None,
+                 adapter: HardwareAdapter | None = None, session: Any = None) -> None:
+        super().__init__(config.node_name, keys=Keys(config.team), zenoh_settings=zenoh_settings, session=session)
+        self.config = config
+        self.profile = body_profile(config.body)
+        self.skill = make_skill(config.skill, config.skill_params)
+        self.brain = RobotBrain(config.robot, self.profile, self.skill, config.node_params, seed=config.seed)
+        self.mode = config.clock.mode
+        self.adapter: HardwareAdapter | None = adapter
+        self._owns_adapter = adapter is None
+        self.participant: LockstepParticipant | None = None
+        self._t_real = time.time
+
+    # -------------------------------------------------- lifecycle
+    def now(self) -> float:
+        """The robot's clock: sim time of the last tick under a sim clock, else wall time (epoch seconds)."""
+        if self.participant is not None:
+            return self.participant.clock.now()
+        return self._t_real()
+
+    def __enter__(self) -> "RobotNode":
+        super().__enter__()
+        try:
+            self._open()
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def _open(self) -> None:
+        keys, params = self.keys, self.config.node_params
+        self._commands = self.publisher(keys.truth("commands"), CommandRecord)
+        self._status = self.publisher(keys.robot_status(self.config.robot), RobotStatus)
+        if params.vision == "detections":
+            self.subscribe(keys.all_detections(), DetectionFrame, self._on_detections)
+        else:
+            self.subscribe(keys.poses(), RobotPose, self._on_pose)
+        self.subscribe(keys.episode(), EpisodeEvent, self._on_episode)
+        if self.mode in ("lockstep", "sim"):
+            # before the adapter, so the adapter's clock is sim time from the start
+            self.participant = LockstepParticipant(self, lockstep=self.mode == "lockstep")
+            self.participant.on_tick(self._on_tick)
+        else:
+            self.every(params.control_period, self._on_control)
+        if self.adapter is None:
+            self.adapter = self._make_adapter()
+        self.every(params.status_period, self.publish_robot_status)
+        self.log.info("robot %s (%s, skill %s, adapter %s, clock %s) ready", self.config.robot, self.profile.kind,
+                      self.config.skill, self.config.adapter, self.mode)
+
+    def _make_adapter(self) -> HardwareAdapter:
+        cfg = self.config
+        cls = adapter_class(cfg.adapter)
+        options = dict(cfg.adapter_options)
+        options.setdefault("clock", self.now)
+        if _adapter_accepts(cls, "session") and "router" not in options:
+            options.setdefault("session", self.session)  # share the node's zenoh session
+        if "team" in _adapter_params_fields(cls):
+            options.setdefault("team", cfg.team)
+        return make_adapter(cfg.adapter, cfg.robot, self.profile, **options)
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            if self.adapter is not None and self._owns_adapter:
+                try:
+                    self.adapter.close()
+                except Exception as err:  # a failing wire must not stop the shutdown
+                    self.log.warning("closing the adapter failed: %s", err)
+        finally:
+            super().__exit__(*exc)
+
+    # -------------------------------------------------- handlers
+    def _on_detections(self, frame: DetectionFrame, _key: str) -> None:
+        self.brain.on_detections(frame)
+
+    def _on_pose(self, pose: RobotPose, _key: str) -> None:
+        self.brain.on_pose(pose)
+
+    def _on_episode(self, event: EpisodeEvent, _key: str) -> None:
+        now = self.now()
+        was_playing = self.brain.playing
+        if self.brain.on_episode(event, now):
+            self.log.info("episode %d %s: %s", event.episode, event.event, self.brain.state)
+            if was_playing and not self.brain.playing:
+                self._stop_motors()
+            self.publish_robot_status()
+
+    def _on_tick(self, _tick: int, t: float) -> None:
+        self.control(t)
+
+    def _on_control(self) -> None:
+        self.control(self.now())
+
+    def control(self, now: float) -> None:
+        """One pass of the loop: decide and execute if due, then let the adapter send what is due."""
+        adapter = self.adapter
+        assert adapter is not None
+        try:
+            choice = self.brain.decide(now)
+        except SkillError as exc:  # a custom skill naming a primitive the body lacks: report, keep running
+            self.counters.add("skill_errors")
+            self.brain.failed(now, exc)
+            choice = None
+        if choice is not None:
+            self._execute(adapter, choice, now)
+        try:
+            adapter.poll(now)
+        except AdapterError as exc:
+            self.counters.add("adapter_errors")
+            self.brain.errors += 1
+            self.brain.last_error = f"{type(exc).__name__}: {exc}"
+
+    def _execute(self, adapter: HardwareAdapter, name: str, now: float) -> None:
+        prim = self.profile.primitive(name)
+        try:
+            receipt: CommandReceipt = adapter.execute(name)
+        except AdapterError as exc:
+            self.counters.add("adapter_errors")
+            self.brain.failed(now, exc)
+            if self.brain.errors == 1 or self.brain.errors % 50 == 0:
+                self.log.warning("adapter error %d (%s): %s", self.brain.errors, name, exc)
+            self._commands.put(CommandRecord(robot=self.config.robot, primitive=name, t_start=now,
+                                             duration=prim.duration, skill=self.config.skill, delivered=False))
+            return
+        self.brain.executed_primitive(name, receipt.t_end)
+        self.counters.add("executed")
+        self._commands.put(CommandRecord(robot=self.config.robot, primitive=name, t_start=receipt.t_sent,
+                                         duration=prim.duration, skill=self.config.skill, delivered=True))
+
+    def _stop_motors(self) -> None:
+        adapter = self.adapter
+        if adapter is None or not self.config.node_params.stop_on_pause or self.profile.drive != "differential":
+            return
+        try:
+            if adapter.status().busy:
+                adapter.stop()
+        except AdapterError as exc:
+            self.counters.add("adapter_errors")
+            self.brain.errors += 1
+            self.brain.last_error = f"{type(exc).__name__}: {exc}"
+
+    def publish_robot_status(self) -> None:
+        healthy = True
+        if self.adapter is not None:
+            try:
+                healthy = self.adapter.status().healthy
+            except Exception:
+                healthy = False
+        self._status.put(self.brain.status(self.now(), self.config.adapter, healthy))
+
+
+# ---------------------------------------------------------------- entry point
+
+
+def main(config: RobotConfig | Mapping[str, Any], *, zenoh_settings: ZenohSettings | None = None) -> int:
+    """Run one robot until SIGINT/SIGTERM. Returns the exit status (1: adapter cannot open, 2: bad config)."""
+    if not isinstance(config, RobotConfig):
+        try:
+            config = RobotConfig.from_dict(config)
+        except ConfigError as exc:
+            print(f"robot config: {exc}", file=sys.stderr)
+            return 2
+    try:
+        with RobotNode(config, zenoh_settings=zenoh_settings) as node:
+            node.install_signal_handlers()
+            node.spin()
+    except AdapterError as exc:
+        log.error("robot %s: cannot open its %s adapter: %s", config.robot, config.adapter, exc)
+        return 1
+    return 0
+
+
+def _cli(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m protege.agents.robot_node",
+                                     description="Run one demonstrator robot (skill + hardware adapter).")
+    parser.add_argument("--config", required=True, help="robot config JSON written by the launcher")
+    parser.add_argument("--log-level", default=None, help="DEBUG, INFO (default), WARNING, ...")
+    args = parser.parse_args(argv)
+    try:
+        config = RobotConfig.load(args.config)
+    except ConfigError as exc:
+        print(f"robot config {args.config}: {exc}", file=sys.stderr)
+        return 2
+    configure_logging(config.node_name, args.log_level)
+    return main(config)
+
+
+if __name__ == "__main__":
+    sys.exit(_cli())

@@ -1,0 +1,183 @@
+"""The robot node over real zenoh: in-process with a recording adapter, and as its own process with sim-ir."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+
+from protege.agents.robot_node import RobotConfig, RobotNode, RobotStatus
+from protege.hardware.adapter import AdapterOperationError, HardwareAdapter
+from protege.hardware.profiles import Actuation, profile
+from protege.runtime.clock import ClockMaster, ClockParams
+from protege.runtime.keys import Keys
+from protege.runtime.messages import (
+    Ack,
+    BallDetection,
+    Clock,
+    CommandRecord,
+    DetectionFrame,
+    EpisodeEvent,
+    RobotDetection,
+)
+from protege.runtime.node import Node
+
+from conftest import node_env, wait_until
+
+pytestmark = pytest.mark.integration
+
+
+class RecordingAdapter(HardwareAdapter):
+    """A real adapter subclass whose wire is a list; it can be told to fail every n-th send."""
+
+    backend = "recording"
+
+    def __init__(self, robot_id, body, *, clock=None, fail_every: int = 0):
+        super().__init__(robot_id, body, clock=clock)
+        self.wire: list[tuple[float, Actuation]] = []
+        self.fail_every = fail_every
+        self.sends = 0
+
+    def _transmit(self, actuation, now):
+        self.sends += 1
+        if self.fail_every and self.sends % self.fail_every == 0:
+            raise AdapterOperationError("transmitter unplugged")
+        self.wire.append((now, actuation))
+
+    def _shutdown(self):
+        pass
+
+
+def detections(t: float, me=(-0.15, 0.0, 0.0), ball=(0.0, 0.0), robot="twin") -> DetectionFrame:
+    return DetectionFrame(seq=round(t * 30), t_capture=t, t_sent=t, camera="main",
+                          robots=[RobotDetection(robot, 1, *me, 0.9, 0.0, 0.0)], balls=[BallDetection(*ball, 0.9)])
+
+
+def collect(node: Node, key: str, kind, into: list) -> None:
+    node.subscribe(key, kind, lambda m, k: into.append(m))
+
+
+def test_sim_clock_robot_decides_when_each_primitive_ends_and_logs_it(zenoh_client):
+    keys = Keys("rn-sim")
+    cfg = RobotConfig.from_dict({"team": keys.team, "robot": "twin", "body": "wheeled", "clock": "sim",
+                                 "node_params": {"status_period": 0.2}})
+    body = profile("wheeled")
+    records: list[CommandRecord] = []
+    statuses: list[RobotStatus] = []
+    robot = RobotNode(cfg, zenoh_settings=zenoh_client)
+    robot.adapter = RecordingAdapter("twin", body, clock=robot.now)
+    with robot, Node("referee", keys=keys, zenoh_settings=zenoh_client) as ref:
+        collect(ref, keys.truth("commands"), CommandRecord, records)
+        collect(ref, keys.robot_status("twin"), RobotStatus, statuses)
+        clock = ref.publisher(keys.clock(), Clock)
+        vision = ref.publisher(keys.detections("main"), DetectionFrame)
+        episode = ref.publisher(keys.episode(), EpisodeEvent)
+        time.sleep(0.3)
+        episode.put(EpisodeEvent(episode=0, event="start", t=0.0, seed=3))
+        assert wait_until(lambda: robot.spin_once(0.01) >= 0 and robot.brain.playing, 3)
+        dt = 1 / 30
+        for tick in range(40):  # 1.33 s of sim time
+            t = tick * dt
+            vision.put(detections(t))
+            # like a lockstep vision server: the frame of a tick is in before the tick
+            assert wait_until(lambda: robot.spin_once(0.01) >= 0 and robot.brain.view.frames > tick, 2)
+            clock.put(Clock(tick=tick, t=t, dt=dt))
+            deadline = time.monotonic() + 2
+            while robot.participant.clock.tick < tick and time.monotonic() < deadline:
+                robot.spin_once(0.01)
+        episode.put(EpisodeEvent(episode=0, event="goal", t=40 * dt))
+        assert wait_until(lambda: robot.spin_once(0.01) >= 0 and robot.brain.state == "paused", 3)
+        assert wait_until(lambda: ref.spin_once(0.01) >= 0 and len(records) >= 5
+                          and any(s.state == "paused" for s in statuses), 3)
+    # lined up behind the ball: the expert pushes, one primitive every 0.3 s of sim time
+    assert [r.primitive for r in records] == ["forward"] * len(records)
+    starts = [r.t_start for r in records]
+    assert starts[0] == pytest.approx(0.0)
+    assert all(b - a == pytest.approx(0.3, abs=1e-6) for a, b in zip(starts, starts[1:]))
+    assert all(r.robot == "twin" and r.skill == "expert" and r.delivered and r.duration == 0.3 for r in records)
+    # the wire saw each forward and the stop at the end of each (the next forward supersedes it), then a stop
+    wire = robot.adapter.wire
+    assert wire[0] == (0.0, body.primitive("forward").command)
+    assert wire[-1][1].left == 0.0 and wire[-1][1].right == 0.0  # the pause stopped the motors
+    assert statuses[-1].executed == len(records)
+
+
+def test_adapter_errors_are_counted_reported_and_never_stop_the_loop(zenoh_client):
+    keys = Keys("rn-err")
+    cfg = RobotConfig.from_dict({"team": keys.team, "robot": "twin", "body": "wheeled", "clock": "sim",
+                                 "node_params": {"error_backoff": 0.0, "autostart": True}})
+    records: list[CommandRecord] = []
+    robot = RobotNode(cfg, zenoh_settings=zenoh_client)
+    robot.adapter = RecordingAdapter("twin", profile("wheeled"), clock=robot.now, fail_every=2)
+    with robot, Node("referee", keys=keys, zenoh_settings=zenoh_client) as ref:
+        collect(ref, keys.truth("commands"), CommandRecord, records)
+        clock = ref.publisher(keys.clock(), Clock)
+        vision = ref.publisher(keys.detections("main"), DetectionFrame)
+        time.sleep(0.3)
+        for tick in range(60):
+            t = tick * 0.1
+            vision.put(detections(t))
+            clock.put(Clock(tick=tick, t=t, dt=0.1))
+            deadline = time.monotonic() + 2
+            while robot.participant.clock.tick < tick and time.monotonic() < deadline:
+                robot.spin_once(0.01)
+        assert wait_until(lambda: ref.spin_once(0.01) >= 0 and len(records) >= 10, 3)
+        status = robot.brain.status(robot.now(), "recording")
+        assert robot.state == "running"
+    assert status.adapter_errors > 0 and "transmitter unplugged" in status.last_error
+    assert robot.counters.get("adapter_errors") == status.adapter_errors
+    delivered = [r.delivered for r in records]
+    assert True in delivered and False in delivered  # failed sends are logged as not delivered
+
+
+def test_robot_process_in_lockstep_with_sim_ir(router_endpoint, zenoh_client, tmp_path):
+    keys = Keys("rn-lock")
+    config = {"team": keys.team, "node": "twin", "robot": "twin", "body": "wheeled", "hat": 1,
+              "adapter": "sim-ir", "skill": "expert", "clock": {"mode": "lockstep", "dt": 1 / 30},
+              "robots": {}, "imitator": {}}
+    path = tmp_path / "twin.json"
+    path.write_text(json.dumps(config))
+    proc = subprocess.Popen([sys.executable, "-m", "protege.agents.robot_node", "--config", str(path)],
+                            env=node_env(router_endpoint), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        records: list[CommandRecord] = []
+        acks: list[Ack] = []
+        ir: list[bytes] = []
+        with Node("sim", keys=keys, zenoh_settings=zenoh_client) as sim:
+            master = ClockMaster(sim, ClockParams(mode="lockstep", dt=1 / 30, ack_timeout=5.0))
+            collect(sim, keys.truth("commands"), CommandRecord, records)
+            collect(sim, keys.ack("twin"), Ack, acks)
+            sim.subscribe_raw(keys.ir("twin"), lambda payload, key: ir.append(payload))
+            truth_pub = sim.session.declare_publisher(keys.truth("world"))
+            vision = sim.publisher(keys.detections("main"), DetectionFrame)
+            episode = sim.publisher(keys.episode(), EpisodeEvent)
+            assert master.wait_for({"twin"}, timeout=20) == set(), "the robot never joined the lockstep"
+            time.sleep(0.3)
+            episode.put(EpisodeEvent(episode=0, event="start", t=0.0, seed=1, robot="twin"))
+            for _ in range(30):  # 1 s of sim time, each tick waiting for the robot's ack
+                vision.put(detections((master.tick + 1) * master.params.dt))  # the frame of the coming tick
+                message = master.publish_tick()
+                deadline = time.monotonic() + 5
+                while not master.ready() and time.monotonic() < deadline:
+                    sim.spin_once(0.01)
+                assert master.ready(), f"tick {message.tick} was never acked"
+            assert wait_until(lambda: sim.spin_once(0.01) >= 0 and len(records) >= 3 and len(ir) > 0
+                              and any(a.tick == 29 for a in acks), 3)
+            # the robot never subscribes to ground truth: nobody matches a truth/ publisher
+            assert not truth_pub.matching_status.matching
+            truth_pub.undeclare()
+        assert master.dropped() == set()
+        assert sorted({a.tick for a in acks}) == list(range(30))
+        assert [r.primitive for r in records][:3] == ["forward"] * 3
+        # sim time: the first decision comes with the first tick that has a frame (at most one idle retry
+        # later), then one every 9 ticks (0.3 s), whatever the wall-clock timing of the processes
+        ticks = [round(r.t_start * 30) for r in records]
+        assert ticks[0] <= 3
+        assert all(b - a == 9 for a, b in zip(ticks, ticks[1:]))
+    finally:
+        proc.terminate()
+        out, _ = proc.communicate(timeout=10)
+    assert proc.returncode == 0, out.decode(errors="replace")[-2000:]
