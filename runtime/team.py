@@ -134,6 +134,24 @@ def _known_bodies() -> list[str]:
     return sorted(PROFILES)
 
 
+#: Adapter options the robot node fills in itself; a team file does not set them.
+_RUNTIME_OPTIONS = ("team", "router", "root", "clock", "session")
+
+
+def _check_adapter_options(entry: RobotEntry, where: str) -> None:
+    """Check a robot's adapter_options against its backend's params, so a typo is named at load time."""
+    try:
+        from protege.hardware.adapter import adapter_class
+
+        params_type = getattr(adapter_class(entry.adapter), "params_type", None)
+    except ImportError:
+        return
+    if params_type is None:
+        return
+    options = {k: v for k, v in entry.adapter_options.items() if k not in _RUNTIME_OPTIONS}
+    build_params(params_type, options, f"{where}.adapter_options")
+
+
 def parse_team(data: dict[str, Any], source: Path | None = None) -> Team:
     """Validate a team-file mapping (already parsed from TOML) and build a :class:`Team`."""
     unknown = sorted(set(data) - set(_TOP_LEVEL))
@@ -194,6 +212,7 @@ def parse_team(data: dict[str, Any], source: Path | None = None) -> Team:
         if entry.role == "demonstrator" and skills is not None and ":" not in entry.skill and entry.skill not in skills:
             raise ConfigError(f"{where}.skill", f"{entry.skill!r} is not a known skill",
                               ", ".join(skills) + ", or 'package.module:Class'")
+        _check_adapter_options(entry, where)
         if not 0 <= entry.hat < FIELD_MARKER_ID_BASE:
             raise ConfigError(f"{where}.hat", f"{entry.hat} is outside the hat ids", f"0..{FIELD_MARKER_ID_BASE - 1}")
         if entry.hat in hats:

@@ -105,3 +105,13 @@ def test_sim_ir_robots_get_distinct_channels_and_shared_link_settings():
     assert [specs[r].config["adapter_options"].get("channel") for r in "abcd"] == [0, None, 1, 3]
     assert specs["a"].config["adapter_options"]["link"] == {"loss": 0.2}
     assert specs["sim"].config["robots"]["c"]["adapter_options"]["channel"] == 1
+
+
+def test_adapter_options_are_checked_against_the_backend():
+    with pytest.raises(ConfigError) as info:
+        parse_team(minimal(adapter="socketcan", adapter_options={"chanel": "can0"}))
+    assert info.value.path == "robots.tank.adapter_options.chanel" and "channel" in str(info.value)
+    with pytest.raises(ConfigError, match="expected an integer"):
+        parse_team(minimal(adapter="sim-ir", adapter_options={"channel": "two"}))
+    team = parse_team(minimal(adapter="serial-ir", adapter_options={"device": "/dev/ttyUSB1", "channel": 2}))
+    assert team.robots["tank"].adapter_options["device"] == "/dev/ttyUSB1"

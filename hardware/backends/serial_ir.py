@@ -92,6 +92,7 @@ class SerialIRParams:
 
 class SerialIRAdapter(HardwareAdapter):
     backend = "serial-ir"
+    params_type = SerialIRParams  # its options, checked when a team file is loaded
 
     def __init__(self, robot_id: str, profile: BodyProfile, *, clock: Clock | None = None,
                  params: SerialIRParams | None = None, **options: Any) -> None:

@@ -67,6 +67,7 @@ class SimIRAdapter(HardwareAdapter):
     """Publishes IR packets on zenoh for the sim's IR receiver host."""
 
     backend = "sim-ir"
+    params_type = SimIRParams  # its options, checked when a team file is loaded
 
     def __init__(self, robot_id: str, profile: BodyProfile, *, clock: Clock | None = None,
                  session: zenoh.Session | None = None, params: SimIRParams | None = None, **options: Any) -> None:

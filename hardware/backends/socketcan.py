@@ -30,6 +30,7 @@ class SocketCANParams(CanAdapterParams):
 
 class SocketCANAdapter(CanAdapter):
     backend = "socketcan"
+    params_type = SocketCANParams  # its options, checked when a team file is loaded
 
     def __init__(self, robot_id: str, profile: BodyProfile, *, clock: Clock | None = None,
                  params: SocketCANParams | None = None, **options: Any) -> None:
