@@ -9,6 +9,7 @@ by the launcher, else ``tcp/127.0.0.1:7447``.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from pathlib import Path
@@ -47,7 +48,11 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from .launcher import LaunchError, Launcher
     from .team import load_team
 
-    team = load_team(args.team_file, args.set or [])
+    overrides = list(args.set or [])
+    config = args.zenoh_config or os.environ.get(CONFIG_ENV)
+    if config:
+        overrides.append(f"zenoh.config={json.dumps(config)}")
+    team = load_team(args.team_file, overrides)
     launcher = Launcher(team, Path(args.run_dir) if args.run_dir else None)
     try:
         result = launcher.run(duration=args.duration)
@@ -107,15 +112,9 @@ def cmd_nodes(args: argparse.Namespace) -> int:
 
 
 def cmd_learn_self(args: argparse.Namespace) -> int:
-    from protege.agents.self_observation import learn_self_command  # type: ignore[attr-defined]
+    from protege.agents.self_observation import learn_self_command
 
     return learn_self_command(args)
-
-
-def cmd_calibrate(args: argparse.Namespace) -> int:
-    from protege.vision_server.calibration import calibrate_cli  # type: ignore[attr-defined]
-
-    return calibrate_cli(args.rest)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -127,6 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override a team-file field")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--run-dir", help="where logs and node configs go (default runs/<team>-<time>)")
+    p.add_argument("--zenoh-config", help=f"a zenoh config file for every node (replaces the loopback default; "
+                                          f"same as zenoh.config in the team file, or ${CONFIG_ENV})")
     p.set_defaults(fn=cmd_launch)
 
     p = sub.add_parser("check", help="validate a team file and list the nodes it would start")
@@ -169,13 +170,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_learn_self)
 
-    p = sub.add_parser("calibrate", help="calibrate a camera from the field markers; writes a calibration file")
-    p.add_argument("rest", nargs=argparse.REMAINDER)
-    p.set_defaults(fn=cmd_calibrate)
+    # handled before parsing (see main); listed here so `protege --help` shows it
+    sub.add_parser("calibrate", add_help=False,
+                   help="calibrate a camera from the field markers; writes a calibration file (--help for more)")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["calibrate"]:  # its own parser takes every flag, --help included
+        from protege.vision_server.calibration import main as calibrate_main
+
+        return calibrate_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args)

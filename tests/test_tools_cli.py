@@ -1,0 +1,59 @@
+"""protege spy / hz / nodes against a live node, and the CLI's exit codes."""
+
+import io
+import subprocess
+import sys
+
+import pytest
+
+from protege.runtime.cli import main as cli_main
+from protege.runtime.tools import describe, hz, nodes, spy
+
+from conftest import ROOT, node_env, wait_until
+
+
+@pytest.fixture
+def ticker(router_endpoint, tmp_path):
+    config = tmp_path / "ticker.json"
+    config.write_text('{"node": "tick", "team": "toolstest"}')  # heartbeat every 0.2 s
+    proc = subprocess.Popen([sys.executable, "-m", "support.ticker_node", "--config", str(config)],
+                            env=node_env(router_endpoint), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    yield proc
+    proc.terminate()
+    proc.wait(timeout=5)
+
+
+@pytest.mark.integration
+def test_spy_hz_and_nodes_see_a_live_node(ticker, zenoh_client):
+    out = io.StringIO()
+    assert wait_until(lambda: "tick" in nodes(zenoh_client, "protege/toolstest", listen=0.5, out=out), 10)
+    assert "role=node" in out.getvalue() and "state=running" in out.getvalue()
+
+    out = io.StringIO()
+    assert spy(zenoh_client, "protege/toolstest/status/*", count=3, duration=10, out=out) == 3
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 3 and all(" protege/toolstest/status/tick node_status " in l for l in lines)
+    assert "'node': 'tick'" in lines[0]
+
+    out = io.StringIO()
+    rates = hz(zenoh_client, "protege/toolstest/status/*", window=1.0, duration=2.5, out=out)
+    assert 2.5 < rates["protege/toolstest/status/tick"] < 8.0  # 5 Hz heartbeat
+    assert "Hz" in out.getvalue()
+
+
+def test_describe_never_raises_on_junk():
+    assert describe(b"\xc1")[0] == "undecodable"
+    assert describe(b"\x93\x01\x02\x03")[0] == "?msgpack"
+    kind, fields = describe(b"\x82\xa4kind\xa3new\xa1x\x01")
+    assert kind == "?new" and fields == {"x": 1}
+
+
+def test_check_lists_nodes_and_bad_fields_exit_2(capsys):
+    soccer = str(ROOT / "deploy" / "teams" / "soccer.toml")
+    assert cli_main(["check", soccer]) == 0
+    out = capsys.readouterr().out
+    assert "vision-main" in out and "imitator" in out and "OK" in out
+    assert cli_main(["check", soccer, "--set", "robots.tank.adapter=sim-irr"]) == 2
+    err = capsys.readouterr().err
+    assert "robots.tank.adapter" in err and "sim-can" in err
+    assert cli_main(["check", str(ROOT / "missing.toml")]) == 2
