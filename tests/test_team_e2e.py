@@ -134,3 +134,44 @@ def test_launched_team_moves_robots_over_ir_and_can_and_is_readable_with_plain_t
     # python-can's own logger recorded the tank's wheel set-points and its controller's feedback
     ids = {int(m, 16) for m in re.findall(r"ID:\s+([0-9a-f]+)", can_log)}
     assert {0x00D, 0x02D, 0x001, 0x009} <= ids, can_log[-2000:]
+
+
+def test_launched_team_in_real_time_mode(tmp_path):
+    """Wall-clock mode (what hardware runs): no lockstep, epoch timestamps, robots still move."""
+    router, endpoint = start_router()
+    team = parse_team({
+        "team": "e2ereal", "zenoh": {"router": endpoint},
+        "clock": {"mode": "real"}, "episodes": {"count": 1, "time_limit": 4.0, "seed": 2},
+        "robots": {"twin": {"body": "wheeled", "hat": 1, "adapter": "sim-can", "skill": "random"}},
+    })
+    received = tmp_path / "plain.jsonl"
+    keys = ",".join(f"protege/e2ereal/{k}" for k in ("vision/**", "truth/**"))
+    plain = subprocess.Popen([sys.executable, "-c", PLAIN_SUBSCRIBER, endpoint, keys, "60", str(received)],
+                             stdout=subprocess.PIPE, text=True)
+    out = StringIO()
+    launcher = Launcher(team, tmp_path / "run", echo=out)
+    t0 = time.time()
+    try:
+        assert plain.stdout.readline().strip() == "ready"
+        launcher.start()
+        deadline = time.monotonic() + 45
+        result = None
+        while result is None and time.monotonic() < deadline:
+            result = launcher.poll()
+            time.sleep(0.1)
+        assert result is not None and result.exit_code == 0, out.getvalue()[-3000:]
+    finally:
+        if launcher.children:
+            launcher.stop()
+        plain.send_signal(signal.SIGINT)
+        plain.communicate(timeout=10)
+        router.terminate()
+        router.wait(timeout=5)
+    samples = [json.loads(line)["msg"] for line in received.read_text().splitlines() if line.endswith("}")]
+    frames = [m for m in samples if m["kind"] == "detection_frame"]
+    truths = [m for m in samples if m["kind"] == "truth"]
+    assert len(frames) > 30 and all(abs(f["t_capture"] - t0) < 120 for f in frames)  # epoch seconds, not sim time
+    assert any(r["id"] == "twin" for f in frames for r in f["robots"])
+    a = next(r for r in truths[0]["robots"] if r["id"] == "twin")
+    b = next(r for r in truths[-1]["robots"] if r["id"] == "twin")
+    assert math.hypot(b["x"] - a["x"], b["y"] - a["y"]) + abs(b["theta"] - a["theta"]) > 0.05
