@@ -15,19 +15,11 @@ import sys
 from pathlib import Path
 
 from .config import ConfigError
-from .team import DEFAULT_PORT
-from .zconfig import CONFIG_ENV, ROUTER_ENV, ZenohConfigError, ZenohSettings, tcp_endpoint
+from .zconfig import CONFIG_ENV, ZenohConfigError, ZenohSettings, default_router_endpoint
 
 
 def _router_endpoint(arg: str | None) -> str:
-    if arg:
-        return arg
-    if os.environ.get(ROUTER_ENV):
-        return os.environ[ROUTER_ENV]
-    latest = Path("runs") / "latest" / "endpoint"
-    if latest.is_file():
-        return latest.read_text().strip()
-    return tcp_endpoint(DEFAULT_PORT)
+    return arg or default_router_endpoint()
 
 
 def _settings(args: argparse.Namespace) -> ZenohSettings:
@@ -161,9 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_nodes)
 
     p = sub.add_parser("learn-self", help="self-observation: execute random primitives, train the HMMs")
-    p.add_argument("--out", default="runs/self-model.npz")
-    p.add_argument("--executions", type=int, default=40, help="executions per primitive")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="model file to write (default: the imitator's model_path)")
+    p.add_argument("--executions", type=int, help="usable executions per primitive (default: SelfObservationParams)")
+    p.add_argument("--seed", type=int, help="seed (default: SelfObservationParams)")
     p.add_argument("--in-process", action="store_true", help="use the in-process harness instead of a team")
     p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
     p.add_argument("--robot", default="imitator")

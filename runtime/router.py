@@ -12,7 +12,7 @@ import logging
 import signal
 import threading
 
-from .zconfig import ZenohSettings, open_session, tcp_endpoint
+from .zconfig import DEFAULT_PORT, ZenohSettings, open_session, tcp_endpoint
 
 log = logging.getLogger("protege.router")
 
@@ -30,7 +30,7 @@ def main(settings: ZenohSettings, stop: threading.Event | None = None) -> None:
 
 def cli(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="protege router", description=__doc__)
-    parser.add_argument("--listen", action="append", help="endpoint to listen on (default tcp/127.0.0.1:7447)")
+    parser.add_argument("--listen", action="append", help=f"endpoint to listen on (default tcp/127.0.0.1:{DEFAULT_PORT})")
     parser.add_argument("--port", type=int, help="shorthand for --listen tcp/127.0.0.1:PORT")
     parser.add_argument("--zenoh-config", help="a zenoh config file; replaces the defaults")
     args = parser.parse_args(argv)
@@ -40,7 +40,7 @@ def cli(argv: list[str] | None = None) -> int:
     elif args.zenoh_config and args.port is None:
         listen = []  # the config file says where to listen
     else:
-        listen = [tcp_endpoint(args.port if args.port is not None else 7447)]
+        listen = [tcp_endpoint(args.port if args.port is not None else DEFAULT_PORT)]
     settings = ZenohSettings(mode="router", listen=listen, config_file=args.zenoh_config)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

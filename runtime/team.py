@@ -24,8 +24,8 @@ from .clock import ClockParams
 from .config import ConfigError, apply_override, build_params, parse_override, params_to_dict
 from .geometry import FIELD_MARKER_ID_BASE, CameraSpec
 from .keys import check_chunk
+from .zconfig import DEFAULT_PORT
 
-DEFAULT_PORT = 7447  # zenoh's customary router port; `zenoh.port = 0` picks a free one
 
 
 @dataclass(frozen=True)
@@ -39,9 +39,9 @@ class RestartPolicy:
 class NodeEntry:
     """A [nodes.<name>] table: a restart policy for a built-in node, or an extra node of the user's."""
 
-    restart: Literal["never", "on-failure"] = "on-failure"
-    max_restarts: int = 3
-    required: bool = True
+    restart: Literal["never", "on-failure"] = RestartPolicy.restart
+    max_restarts: int = RestartPolicy.max_restarts
+    required: bool = RestartPolicy.required
     module: str | None = None  # extra node: run as `python -m <module> --config <file>`
     config: dict[str, Any] = field(default_factory=dict)  # extra node: its config (team and node are added)
     lockstep: bool = False  # extra node: the clock master waits for its acks

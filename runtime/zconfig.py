@@ -22,6 +22,10 @@ ROUTER_ENV = "PROTEGE_ROUTER"
 #: Environment variable (zenoh's own) naming a user config file.
 CONFIG_ENV = "ZENOH_CONFIG"
 LOOPBACK = "127.0.0.1"
+#: zenoh's customary router port: the embedded router's default (team file `zenoh.port`).
+DEFAULT_PORT = 7447
+#: Where the launcher records the router endpoint of the newest run.
+LATEST_ENDPOINT_FILE = Path("runs") / "latest" / "endpoint"
 
 
 class ZenohConfigError(ValueError):
@@ -59,16 +63,32 @@ class ZenohSettings:
         return build_config(self)
 
 
+def default_router_endpoint() -> str:
+    """The router a tool should reach: $PROTEGE_ROUTER, else the newest launched run's, else loopback:7447."""
+    if os.environ.get(ROUTER_ENV):
+        return os.environ[ROUTER_ENV]
+    if LATEST_ENDPOINT_FILE.is_file():
+        return LATEST_ENDPOINT_FILE.read_text().strip()
+    return tcp_endpoint(DEFAULT_PORT)
+
+
 def build_config(settings: ZenohSettings) -> zenoh.Config:
-    """A zenoh.Config for `settings`: the user's file if given, else the loopback default."""
+    """A zenoh.Config for `settings`: the user's file if given, else the loopback default.
+
+    A user's file that does not mention multicast scouting gets it turned off
+    (zenoh's own default is on); only an explicit ``enabled: true`` turns it on.
+    """
     if settings.config_file:
         path = Path(settings.config_file)
         if not path.is_file():
             raise ZenohConfigError(f"zenoh config file {path} does not exist")
         try:
-            return zenoh.Config.from_file(str(path))
+            conf = zenoh.Config.from_file(str(path))
         except Exception as exc:
             raise ZenohConfigError(f"zenoh config file {path} is not valid: {exc}") from None
+        if json.loads(conf.get_json("scouting/multicast/enabled")) is None:
+            conf.insert_json5("scouting/multicast/enabled", "false")
+        return conf
     if settings.mode not in ("client", "peer", "router"):
         raise ZenohConfigError(f"zenoh mode {settings.mode!r}: use client, peer or router")
     if settings.mode == "client" and not settings.connect:

@@ -30,12 +30,20 @@ def _records(cls):
     return out
 
 
+def _sections_about(kind: str) -> str:
+    """The text near every place the doc names the kind (its tables follow the name)."""
+    spans = [DOC[m.start(): m.start() + 4000] for m in re.finditer(rf"`{re.escape(kind)}`", DOC)]
+    return "\n".join(spans)
+
+
 @pytest.mark.parametrize("kind", sorted(BY_KIND))
 def test_every_message_kind_and_field_is_documented(kind):
-    assert f"`{kind}`" in DOC, f"docs/protocol.md does not document message kind {kind}"
+    near = _sections_about(kind)
+    assert near, f"docs/protocol.md does not document message kind {kind}"
     missing = [f.name for rec in _records(BY_KIND[kind]) for f in dataclasses.fields(rec)
-               if not re.search(rf"`{re.escape(f.name)}`|\b{re.escape(f.name)}\b", DOC)]
-    assert not missing, f"{kind}: fields not in docs/protocol.md: {missing}"
+               if not re.search(rf"`{re.escape(f.name)}`|\| *{re.escape(f.name)} *\||\b{re.escape(f.name)}\b(?=[^|]*\|)",
+                                near)]
+    assert not missing, f"{kind}: fields not documented next to it in docs/protocol.md: {missing}"
 
 
 def _key_methods():
