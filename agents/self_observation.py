@@ -431,10 +431,13 @@ def learn_self_command(args: Any) -> int:
     """
     from protege.agents.recognizer import ModelFileError
 
-    out = Path(args.out)
+    from protege.agents.imitator_node import ImitatorParams
+
+    out = Path(args.out or ImitatorParams.model_path)
     out.parent.mkdir(parents=True, exist_ok=True)
+    chosen = {k: int(v) for k, v in (("executions", args.executions), ("seed", args.seed)) if v is not None}
     try:
-        params = SelfObservationParams(executions=int(args.executions), seed=int(args.seed))
+        params = SelfObservationParams(**chosen)
     except ValueError as exc:
         print(f"protege learn-self: {exc}", file=sys.stderr)
         return 2

@@ -90,11 +90,15 @@ class LockstepBarrier:
         self._waiting_since = now_wall
 
     def ack(self, node: str, tick: int) -> None:
-        if node in self.dropped:  # a dropped node rejoins with its next ack
+        self._acked[node] = max(tick, self._acked.get(node, -1))
+        if node in self.dropped:
+            # a dropped node rejoins only once it has caught up with the current tick; a late ack for an
+            # old tick would make it pending again and stall the team for another ack_timeout
+            if tick < self._tick:
+                return
             self.dropped.discard(node)
             log.warning("lockstep: %s is back (acked tick %d) and rejoins", node, tick)
         self.members.add(node)
-        self._acked[node] = max(tick, self._acked.get(node, -1))
 
     def pending(self) -> set[str]:
         """Members that have not yet acked the current tick."""

@@ -32,7 +32,9 @@ def test_barrier_drops_a_silent_member_and_takes_it_back():
     b.begin(1, 2.0)
     b.ack("a", 1)
     assert b.ready(2.0)
-    b.ack("slow", 0)  # it comes back
+    b.ack("slow", 0)  # a late ack for an old tick: still behind, still not waited for
+    assert b.dropped == {"slow"} and b.ready(2.0)
+    b.ack("slow", 1)  # caught up: it rejoins
     assert "slow" in b.members and not b.dropped
 
 
@@ -83,3 +85,46 @@ def test_lockstep_over_zenoh(zenoh_client):
     done.set()
     thread.join(5)
     assert seen == list(range(30))  # every tick, in order, none skipped while the master waited
+
+
+@pytest.mark.integration
+def test_a_member_that_stops_acking_is_dropped_and_the_team_goes_on(zenoh_client):
+    keys = Keys("clocktest2")
+    mute = threading.Event()
+    done = threading.Event()
+    ready = threading.Event()
+
+    def member():
+        with Node("stuck", keys=keys, zenoh_settings=zenoh_client) as node:
+            p = LockstepParticipant(node)
+            p.on_tick(lambda tick, t: p.hold(tick) if mute.is_set() else None)  # alive, but never acks
+            ready.set()
+            while not done.is_set():
+                node.spin_once(0.01)
+
+    thread = threading.Thread(target=member)
+    thread.start()
+    ready.wait(5)
+    try:
+        with Node("sim", keys=keys, zenoh_settings=zenoh_client) as sim:
+            master = ClockMaster(sim, ClockParams(ack_timeout=0.3))
+            assert master.wait_for({"stuck"}, timeout=5) == set()
+
+            def run(ticks):
+                n, t0 = 0, time.monotonic()
+                while n < ticks:
+                    if master.ready():
+                        master.publish_tick()
+                        n += 1
+                    else:
+                        sim.spin_once(0.002)
+                return time.monotonic() - t0
+
+            run(5)
+            mute.set()
+            elapsed = run(40)
+            assert master.dropped() == {"stuck"}
+            assert elapsed < 0.3 + 2.0, "the team stalled on a member that stopped acking"
+    finally:
+        done.set()
+        thread.join(5)
