@@ -8,6 +8,7 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 
 import pytest
 
@@ -78,7 +79,11 @@ def test_nodes_on_two_hosts_talk_through_the_router(three_hosts, tmp_path):
              "--zenoh-config", str(ROOT / "deploy" / "zenoh" / "router-multihost.json5")],
             env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         procs.append(router)
-        assert router.stdout.readline().startswith("ready"), "router did not start"
+        guard = threading.Timer(20.0, router.kill)  # a router that never says "ready" must not hang the suite
+        guard.start()
+        ready = router.stdout.readline()
+        guard.cancel()
+        assert ready.startswith("ready"), "router did not start"
         ticker_cfg = tmp_path / "ticker.json"
         ticker_cfg.write_text('{"node": "robot-a", "team": "nettest"}')
         publisher = subprocess.Popen(

@@ -78,7 +78,7 @@ def test_node_process_shows_liveliness_and_stops_on_sigterm(router_endpoint, tmp
     config = tmp_path / "ticker.json"
     config.write_text('{"node": "ticker", "team": "nodetest4"}')
     proc = subprocess.Popen([sys.executable, "-m", "support.ticker_node", "--config", str(config)],
-                            env=node_env(router_endpoint), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                            env=node_env(router_endpoint), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     events = []
     with open_session(zenoh_client) as s:
         s.liveliness().declare_subscriber("protege/nodetest4/alive/*",

@@ -52,16 +52,19 @@ def test_ball_is_orange_at_its_projection():
     assert r > 200 and 80 < g < 160 and b < 40
 
 
-def test_fast_enough_for_30_fps_with_five_robots():
+def test_the_static_background_is_drawn_once_per_camera():
+    # what keeps a 5-robot frame at a few ms (bench/bench_sim.py measures it): moving things only per frame
     renderer = Renderer()
     rng = np.random.default_rng(3)
-    scenes = [random_scene(rng, BODIES) for _ in range(20)]
-    renderer.render(CameraSpec(), scenes[0], rng)  # build the background cache
-    t = time.perf_counter()
-    for s in scenes:
+    scenes = [random_scene(rng, BODIES) for _ in range(5)]
+    first = renderer.render(CameraSpec(), scenes[0], rng, RenderParams(noise_sigma=0.0, blur_sigma=0.0))
+    cached = next(iter(renderer._backgrounds.values()))
+    for s in scenes[1:]:
         renderer.render(CameraSpec(), s, rng, RenderParams(blur_sigma=0.7))
-    ms = (time.perf_counter() - t) / len(scenes) * 1000
-    assert ms < 25.0, f"{ms:.1f} ms per frame"
+    assert len(renderer._backgrounds) == 1 and next(iter(renderer._backgrounds.values())) is cached
+    renderer.render(CameraSpec(position=(0.5, -1.5, 2.5)), scenes[0], rng)
+    assert len(renderer._backgrounds) == 2
+    assert not np.array_equal(first, cached)  # robots and ball were drawn on a copy, not on the cache
 
 
 def test_occluded_and_out_of_view_hats_are_not_visible():

@@ -15,10 +15,11 @@ from io import StringIO
 
 import pytest
 
+from protege.runtime.geometry import wrap_angle
 from protege.runtime.launcher import Launcher
 from protege.runtime.team import parse_team
 
-from conftest import start_router
+from conftest import start_router, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -70,16 +71,18 @@ def test_launched_team_moves_robots_over_ir_and_can_and_is_readable_with_plain_t
     received = tmp_path / "plain.jsonl"
     plain = subprocess.Popen([sys.executable, "-c", PLAIN_SUBSCRIBER, endpoint, keys, "90", str(received)],
                              stdout=subprocess.PIPE, text=True)
-    logger = subprocess.Popen(
+    can_log_path = tmp_path / "can.log"
+    can_log_file = open(can_log_path, "w")
+    logger = subprocess.Popen(  # output to a file: a pipe read only at the end could fill and stall the logger
         [sys.executable, "-m", "can.logger", "-i", "protege", "-c", "e2e/tank", "--bus-kwargs", f"router={endpoint}"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_can_logger_env(tmp_path))
+        stdout=can_log_file, stderr=subprocess.STDOUT, text=True, env=_can_logger_env(tmp_path))
     guard = threading.Timer(90.0, lambda: (logger.kill(), plain.kill()))
     guard.start()
     out = StringIO()
     launcher = Launcher(team, tmp_path / "run", echo=out)
     try:
         assert plain.stdout.readline().strip() == "ready"
-        assert "Connected to ZenohCanBus" in logger.stdout.readline()
+        assert wait_until(lambda: "Connected to ZenohCanBus" in can_log_path.read_text(), 20), can_log_path.read_text()
         launcher.start()
         deadline = time.monotonic() + 75
         result = None
@@ -92,7 +95,9 @@ def test_launched_team_moves_robots_over_ir_and_can_and_is_readable_with_plain_t
         if launcher.children:
             launcher.stop()
         logger.send_signal(signal.SIGINT)
-        can_log, _ = logger.communicate(timeout=10)
+        logger.wait(timeout=10)
+        can_log_file.close()
+        can_log = can_log_path.read_text()
         plain.send_signal(signal.SIGINT)
         plain.communicate(timeout=10)
         guard.cancel()
@@ -125,7 +130,7 @@ def test_launched_team_moves_robots_over_ir_and_can_and_is_readable_with_plain_t
     for rid in ("twin", "tank"):
         a = next(r for r in first["robots"] if r["id"] == rid)
         b = next(r for r in last["robots"] if r["id"] == rid)
-        moved = math.hypot(b["x"] - a["x"], b["y"] - a["y"]) + abs(b["theta"] - a["theta"])
+        moved = math.hypot(b["x"] - a["x"], b["y"] - a["y"]) + abs(wrap_angle(b["theta"] - a["theta"]))
         assert moved > 0.05, f"{rid} did not move: {a} -> {b}"
     assert by_kind["ir_packet"] and all(s["key"] == "protege/e2e/robot/twin/ir" for s in by_kind["ir_packet"])
     assert by_kind["can_frame"] and all(s["key"] == "protege/e2e/robot/tank/can" for s in by_kind["can_frame"])
@@ -174,4 +179,4 @@ def test_launched_team_in_real_time_mode(tmp_path):
     assert any(r["id"] == "twin" for f in frames for r in f["robots"])
     a = next(r for r in truths[0]["robots"] if r["id"] == "twin")
     b = next(r for r in truths[-1]["robots"] if r["id"] == "twin")
-    assert math.hypot(b["x"] - a["x"], b["y"] - a["y"]) + abs(b["theta"] - a["theta"]) > 0.05
+    assert math.hypot(b["x"] - a["x"], b["y"] - a["y"]) + abs(wrap_angle(b["theta"] - a["theta"])) > 0.05

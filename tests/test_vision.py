@@ -254,11 +254,13 @@ def test_video_file_gives_the_same_detections_as_arrays(tmp_path):
     images = [render(cam, random_scene(rng, BODIES), rng) for _ in range(6)]
     path = str(tmp_path / "clip.mkv")
     write_video(path, images, fourcc="FFV1")
-    detector = Detector(_calibrated(cam, rng), HATS)
+    calibration = _calibrated(cam, rng)
+    video_detector, array_detector = Detector(calibration, HATS), Detector(calibration, HATS)  # no shared hints
     with VideoCaptureSource(path) as video:
-        from_video = [detector.detect(f.image) for f in video]
+        from_video = [video_detector.detect(f.image) for f in video]
     assert video.exhausted and len(from_video) == len(images)
-    from_arrays = [detector.detect(f.image) for f in ArraySource(images)]
+    from_arrays = [array_detector.detect(f.image) for f in ArraySource(images)]
+    assert sum(len(r) for r, _ in from_arrays) >= 5 * len(images) - 2  # the comparison is not of empty lists
     for (rv, bv), (ra, ba) in zip(from_video, from_arrays):
         assert [(r.hat_id, r.x, r.y, r.theta) for r in rv] == [(r.hat_id, r.x, r.y, r.theta) for r in ra]
         assert [(b.x, b.y) for b in bv] == [(b.x, b.y) for b in ba]
