@@ -24,29 +24,24 @@ Run by the launcher: ``python -m protege.agents.imitator_node --config imitator.
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import inspect
-import json
 import logging
 import math
 import sys
 import time
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Mapping
 
 import numpy as np
 
-from ..hardware.adapter import AdapterError, HardwareAdapter, adapter_class, known_backends, make_adapter
+from ..hardware.adapter import AdapterError, HardwareAdapter, known_backends, make_node_adapter
 from ..hardware.profiles import PROFILES, profile as body_profile
 from ..runtime.clock import ClockParams, LockstepParticipant
-from ..runtime.config import ConfigError, build_params
+from ..runtime.config import ConfigError, build_params, check_fields, read_config_file
 from ..runtime.geometry import DEFAULT_FIELD
 from ..runtime.keys import Keys, check_chunk
 from ..runtime.messages import DetectionFrame, EpisodeEvent, Recognized, RobotPose
-from ..runtime.node import Node, configure_logging
+from ..runtime.node import Node, configure_logging, run_node_cli
 from ..runtime.zconfig import ZenohSettings
 from .recognizer import ModelFileError, PrimitiveRecognizer, RecognizerParams
 from .segmenter import MultiSegmenter, Segment, SegmenterParams
@@ -108,15 +103,7 @@ class ImitatorConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "ImitatorConfig":
-        if not isinstance(data, Mapping):
-            raise ConfigError("config", f"expected a JSON object, got {type(data).__name__}")
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names - set(_IGNORED))
-        if unknown:
-            raise ConfigError(unknown[0], "unknown field of the imitator config", ", ".join(sorted(names)))
-        for required in ("team", "robot", "body"):
-            if required not in data:
-                raise ConfigError(required, "missing (required)")
+        check_fields(data, cls, ignored=_IGNORED, required=("team", "robot", "body"), what="imitator")
         for what in ("team", "robot"):
             try:
                 check_chunk(what, data[what])
@@ -146,14 +133,7 @@ class ImitatorConfig:
 
     @classmethod
     def load(cls, path: str | Path) -> "ImitatorConfig":
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise ConfigError(str(path), "no such config file") from None
-        except json.JSONDecodeError as exc:
-            raise ConfigError(str(path), f"not valid JSON: {exc}") from None
-        return cls.from_dict(data)
+        return cls.from_dict(read_config_file(path))
 
 
 class ImitatorNode(Node):
@@ -170,9 +150,7 @@ class ImitatorNode(Node):
         self.profile = body_profile(config.body)
         self.mode = config.clock.mode
         self.recognizer = recognizer
-        self.adapter = adapter
-        self._owns_adapter = adapter is None
-        self.participant: LockstepParticipant | None = None
+        self.adapter = adapter  # None: opened (and closed) by the node in self-observe mode
         self.exit_code = 0
         self.frames: dict[str, int] = {}  # demonstrator -> poses segmented
         self.segments: dict[str, dict[str, int]] = {}  # demonstrator -> label -> segments
@@ -187,21 +165,7 @@ class ImitatorNode(Node):
         self._episode_done = True
 
     # ------------------------------------------------------------ lifecycle
-    def now(self) -> float:
-        if self.participant is not None:
-            return self.participant.clock.now()
-        return time.time()
-
-    def __enter__(self) -> "ImitatorNode":
-        super().__enter__()
-        try:
-            self._open()
-        except BaseException:
-            self.__exit__(None, None, None)
-            raise
-        return self
-
-    def _open(self) -> None:
+    def open(self) -> None:
         keys, p = self.keys, self.params
         if p.mode == "observe":
             if self.recognizer is None:
@@ -227,43 +191,13 @@ class ImitatorNode(Node):
         else:
             self.every(p.control_period, lambda: self.control(self.now()))
         if p.mode == "self-observe" and self.adapter is None:
-            self.adapter = self._make_adapter()
+            cfg = self.config
+            self.adapter = make_node_adapter(cfg.adapter, cfg.robot, self.profile, cfg.adapter_options,
+                                             clock=self.now, session=self.session, team=cfg.team)
+            self.close_on_exit(self.adapter.close, "the adapter")
         self.log.info("imitator %s (%s, %s mode, adapter %s, clock %s) ready; demonstrators: %s",
                       self.config.robot, self.profile.kind, p.mode, self.config.adapter, self.mode,
                       ", ".join(sorted(self._demos)) or "none")
-
-    def _make_adapter(self) -> HardwareAdapter:
-        cfg = self.config
-        cls = adapter_class(cfg.adapter)
-        options = dict(cfg.adapter_options)
-        options.setdefault("clock", self.now)
-        try:
-            accepts_session = "session" in inspect.signature(cls.__init__).parameters
-        except (TypeError, ValueError):
-            accepts_session = False
-        if accepts_session and "router" not in options:
-            options.setdefault("session", self.session)
-        try:
-            hint = typing.get_type_hints(cls.__init__).get("params")
-            fields_ = set()
-            for c in typing.get_args(hint) or (hint,):
-                if isinstance(c, type) and dataclasses.is_dataclass(c):
-                    fields_ = {f.name for f in dataclasses.fields(c)}
-            if "team" in fields_:
-                options.setdefault("team", cfg.team)
-        except Exception:
-            pass
-        return make_adapter(cfg.adapter, cfg.robot, self.profile, **options)
-
-    def __exit__(self, *exc: object) -> None:
-        try:
-            if self.adapter is not None and self._owns_adapter:
-                try:
-                    self.adapter.close()
-                except Exception as err:
-                    self.log.warning("closing the adapter failed: %s", err)
-        finally:
-            super().__exit__(*exc)
 
     # ------------------------------------------------------------ vision in
     def _on_detections(self, frame: DetectionFrame, _key: str) -> None:
@@ -480,19 +414,9 @@ def load_or_learn(config: ImitatorConfig) -> PrimitiveRecognizer:
     return rec
 
 
-def main(config: ImitatorConfig | Mapping[str, Any] | None = None, argv: list[str] | None = None) -> int:
+def main(config: ImitatorConfig | Mapping[str, Any]) -> int:
     """Run the imitator. Exit 0 when done (self-observe: model saved), 1 on failure, 2 for a bad config."""
-    if config is None:
-        parser = argparse.ArgumentParser(prog="python -m protege.agents.imitator_node",
-                                         description="Run the imitator (self-observation or online recognition).")
-        parser.add_argument("--config", required=True, help="imitator config JSON written by the launcher")
-        args = parser.parse_args(argv)
-        try:
-            config = ImitatorConfig.load(args.config)
-        except ConfigError as exc:
-            print(f"imitator config {args.config}: {exc}", file=sys.stderr)
-            return 2
-    elif not isinstance(config, ImitatorConfig):
+    if not isinstance(config, ImitatorConfig):
         try:
             config = ImitatorConfig.from_dict(config)
         except ConfigError as exc:
@@ -519,5 +443,11 @@ def main(config: ImitatorConfig | Mapping[str, Any] | None = None, argv: list[st
         return 1
 
 
+def _cli(argv: list[str] | None = None) -> int:
+    return run_node_cli("python -m protege.agents.imitator_node",
+                        "Run the imitator (self-observation or online recognition).",
+                        ImitatorConfig.load, lambda config, _args: main(config), argv, what="imitator")
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(_cli())

@@ -21,14 +21,9 @@ launcher runs: ``python -m protege.agents.robot_node --config robot.json``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import inspect
-import json
 import logging
 import math
 import sys
-import time
-import typing
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,13 +31,13 @@ from typing import Any, ClassVar, Mapping
 
 import numpy as np
 
-from ..hardware.adapter import AdapterError, CommandReceipt, HardwareAdapter, adapter_class, known_backends, make_adapter
+from ..hardware.adapter import AdapterError, CommandReceipt, HardwareAdapter, known_backends, make_node_adapter
 from ..hardware.profiles import PROFILES, BodyProfile, profile as body_profile
 from ..runtime.clock import ClockParams, LockstepParticipant
-from ..runtime.config import ConfigError, build_params
+from ..runtime.config import ConfigError, build_params, check_fields, read_config_file
 from ..runtime.keys import Keys, check_chunk
 from ..runtime.messages import CommandRecord, DetectionFrame, EpisodeEvent, Message, RobotPose, register
-from ..runtime.node import Node, configure_logging
+from ..runtime.node import Node, configure_logging, run_node_cli
 from ..runtime.zconfig import ZenohSettings
 from .skills import Skill, SkillError, known_skills, make_skill
 from .worldview import WorldView
@@ -126,15 +121,7 @@ class RobotConfig:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "RobotConfig":
         """Validate a config mapping; errors name the bad field and what is allowed."""
-        if not isinstance(data, Mapping):
-            raise ConfigError("config", f"expected a JSON object, got {type(data).__name__}")
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names - set(_IGNORED_FIELDS))
-        if unknown:
-            raise ConfigError(unknown[0], "unknown field", ", ".join(sorted(names)))
-        for required in ("team", "robot", "body"):
-            if required not in data:
-                raise ConfigError(required, "missing (required)")
+        check_fields(data, cls, ignored=_IGNORED_FIELDS, required=("team", "robot", "body"))
         team, robot, node = data["team"], data["robot"], data.get("node", "")
         for what, value in (("team", team), ("robot", robot)):
             if not isinstance(value, str):
@@ -190,14 +177,7 @@ class RobotConfig:
 
     @classmethod
     def load(cls, path: str | Path) -> "RobotConfig":
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise ConfigError(str(path), "no such config file") from None
-        except json.JSONDecodeError as exc:
-            raise ConfigError(str(path), f"not valid JSON: {exc}") from None
-        return cls.from_dict(data)
+        return cls.from_dict(read_config_file(path))
 
 
 def _is_chunk(name: str) -> bool:
@@ -335,26 +315,6 @@ class RobotBrain:
 # ---------------------------------------------------------------- the node
 
 
-def _adapter_accepts(cls: type, name: str) -> bool:
-    try:
-        return name in inspect.signature(cls.__init__).parameters
-    except (TypeError, ValueError):
-        return False
-
-
-def _adapter_params_fields(cls: type) -> set[str]:
-    """Field names of the backend's params dataclass (from its __init__'s `params` annotation), if any."""
-    try:
-        hint = typing.get_type_hints(cls.__init__).get("params")
-    except Exception:
-        return set()
-    candidates = typing.get_args(hint) or (hint,)
-    for c in candidates:
-        if isinstance(c, type) and dataclasses.is_dataclass(c):
-            return {f.name for f in dataclasses.fields(c)}
-    return set()
-
-
 class RobotNode(Node):
     """One demonstrator robot as a zenoh node (role "robot")."""
 
@@ -368,28 +328,10 @@ class RobotNode(Node):
         self.skill = make_skill(config.skill, config.skill_params)
         self.brain = RobotBrain(config.robot, self.profile, self.skill, config.node_params, seed=config.seed)
         self.mode = config.clock.mode
-        self.adapter: HardwareAdapter | None = adapter
-        self._owns_adapter = adapter is None
-        self.participant: LockstepParticipant | None = None
-        self._t_real = time.time
+        self.adapter: HardwareAdapter | None = adapter  # None: opened (and closed) by the node
 
     # -------------------------------------------------- lifecycle
-    def now(self) -> float:
-        """The robot's clock: sim time of the last tick under a sim clock, else wall time (epoch seconds)."""
-        if self.participant is not None:
-            return self.participant.clock.now()
-        return self._t_real()
-
-    def __enter__(self) -> "RobotNode":
-        super().__enter__()
-        try:
-            self._open()
-        except BaseException:
-            self.__exit__(None, None, None)
-            raise
-        return self
-
-    def _open(self) -> None:
+    def open(self) -> None:
         keys, params = self.keys, self.config.node_params
         self._commands = self.publisher(keys.truth("commands"), CommandRecord)
         self._status = self.publisher(keys.robot_status(self.config.robot), RobotStatus)
@@ -405,31 +347,13 @@ class RobotNode(Node):
         else:
             self.every(params.control_period, self._on_control)
         if self.adapter is None:
-            self.adapter = self._make_adapter()
+            cfg = self.config
+            self.adapter = make_node_adapter(cfg.adapter, cfg.robot, self.profile, cfg.adapter_options,
+                                             clock=self.now, session=self.session, team=cfg.team)
+            self.close_on_exit(self.adapter.close, "the adapter")
         self.every(params.status_period, self.publish_robot_status)
         self.log.info("robot %s (%s, skill %s, adapter %s, clock %s) ready", self.config.robot, self.profile.kind,
                       self.config.skill, self.config.adapter, self.mode)
-
-    def _make_adapter(self) -> HardwareAdapter:
-        cfg = self.config
-        cls = adapter_class(cfg.adapter)
-        options = dict(cfg.adapter_options)
-        options.setdefault("clock", self.now)
-        if _adapter_accepts(cls, "session") and "router" not in options:
-            options.setdefault("session", self.session)  # share the node's zenoh session
-        if "team" in _adapter_params_fields(cls):
-            options.setdefault("team", cfg.team)
-        return make_adapter(cfg.adapter, cfg.robot, self.profile, **options)
-
-    def __exit__(self, *exc: object) -> None:
-        try:
-            if self.adapter is not None and self._owns_adapter:
-                try:
-                    self.adapter.close()
-                except Exception as err:  # a failing wire must not stop the shutdown
-                    self.log.warning("closing the adapter failed: %s", err)
-        finally:
-            super().__exit__(*exc)
 
     # -------------------------------------------------- handlers
     def _on_detections(self, frame: DetectionFrame, _key: str) -> None:
@@ -533,18 +457,15 @@ def main(config: RobotConfig | Mapping[str, Any], *, zenoh_settings: ZenohSettin
 
 
 def _cli(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m protege.agents.robot_node",
-                                     description="Run one demonstrator robot (skill + hardware adapter).")
-    parser.add_argument("--config", required=True, help="robot config JSON written by the launcher")
-    parser.add_argument("--log-level", default=None, help="DEBUG, INFO (default), WARNING, ...")
-    args = parser.parse_args(argv)
-    try:
-        config = RobotConfig.load(args.config)
-    except ConfigError as exc:
-        print(f"robot config {args.config}: {exc}", file=sys.stderr)
-        return 2
-    configure_logging(config.node_name, args.log_level)
-    return main(config)
+    def log_level_arg(parser: argparse.ArgumentParser) -> None:
+        parser.add_argument("--log-level", default=None, help="DEBUG, INFO (default), WARNING, ...")
+
+    def run(config: RobotConfig, args: argparse.Namespace) -> int:
+        configure_logging(config.node_name, args.log_level)
+        return main(config)
+
+    return run_node_cli("python -m protege.agents.robot_node", "Run one demonstrator robot (skill + hardware adapter).",
+                        RobotConfig.load, run, argv, what="robot", extra_args=log_level_arg)
 
 
 if __name__ == "__main__":

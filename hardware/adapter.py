@@ -24,9 +24,11 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import inspect
 import logging
 import math
 import time
+import typing
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
@@ -347,6 +349,40 @@ def make_adapter(name: str, robot_id: str, profile: BodyProfile, **options: Any)
     """Open the adapter `name` for one robot. `options` are the backend's params fields (plus ``clock``)."""
     cls = adapter_class(name)
     return cls(robot_id, profile, **options)
+
+
+def make_node_adapter(name: str, robot_id: str, profile: BodyProfile, options: Mapping[str, Any], *,
+                      clock: Callable[[], float], session: Any = None, team: str = "") -> HardwareAdapter:
+    """Open an adapter inside a node process: it keeps the node's clock (sim time under a sim clock), shares
+    the node's zenoh `session` unless the options name a router, and gets the `team` when its params take one.
+    Explicit `options` always win."""
+    cls = adapter_class(name)
+    opts = dict(options)
+    opts.setdefault("clock", clock)
+    if session is not None and "router" not in opts and _init_takes(cls, "session"):
+        opts.setdefault("session", session)
+    if team and "team" in _params_fields(cls):
+        opts.setdefault("team", team)
+    return make_adapter(name, robot_id, profile, **opts)
+
+
+def _init_takes(cls: type, name: str) -> bool:
+    try:
+        return name in inspect.signature(cls.__init__).parameters
+    except (TypeError, ValueError):
+        return False
+
+
+def _params_fields(cls: type) -> set[str]:
+    """Field names of the backend's params dataclass (from its __init__'s `params` annotation), if any."""
+    try:
+        hint = typing.get_type_hints(cls.__init__).get("params")
+    except Exception:
+        return set()
+    for candidate in typing.get_args(hint) or (hint,):
+        if isinstance(candidate, type) and dataclasses.is_dataclass(candidate):
+            return {f.name for f in dataclasses.fields(candidate)}
+    return set()
 
 
 def split_options(params_type: type, options: Mapping[str, Any], backend: str) -> Any:

@@ -9,9 +9,12 @@ what it got and what is allowed.
 from __future__ import annotations
 
 import dataclasses
+import json
+import tomllib
 import types
 import typing
-from typing import Any, Literal, Mapping, TypeVar, Union
+from pathlib import Path
+from typing import Any, Iterable, Literal, Mapping, TypeVar, Union
 
 T = TypeVar("T")
 
@@ -27,6 +30,47 @@ class ConfigError(ValueError):
         if allowed:
             text += f" (allowed: {allowed})"
         super().__init__(text)
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """The top-level table of a node's config file: TOML when the name ends in ``.toml``, else JSON.
+
+    One reader for every node, so a missing or broken file is the same clear
+    ConfigError (naming the file) whichever node the launcher started.
+    """
+    path = Path(path)
+    toml = path.suffix == ".toml"
+    try:
+        text = path.read_text()
+        data = tomllib.loads(text) if toml else json.loads(text)
+    except FileNotFoundError:
+        raise ConfigError(str(path), "no such config file") from None
+    except OSError as exc:
+        raise ConfigError(str(path), f"cannot read the config file: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(str(path), f"not UTF-8 text: {exc}") from None
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+        raise ConfigError(str(path), f"not valid {'TOML' if toml else 'JSON'}: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(str(path), f"expected a JSON object at the top, got {type(data).__name__}")
+    return data
+
+
+def check_fields(data: Any, cls: type, *, ignored: Iterable[str] = (), required: Iterable[str] = (),
+                 what: str = "") -> Mapping[str, Any]:
+    """`data` as a node config mapping for dataclass `cls`: a typo'd or missing field fails here, by name,
+    before any value is looked at. `ignored`: fields the launcher writes for other nodes."""
+    if not isinstance(data, Mapping):
+        raise ConfigError("config", f"expected a JSON object, got {type(data).__name__}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names - set(ignored))
+    if unknown:
+        of = f" of the {what} config" if what else ""
+        raise ConfigError(unknown[0], f"unknown field{of}", ", ".join(sorted(names)))
+    for name in required:
+        if name not in data:
+            raise ConfigError(name, "missing (required)")
+    return data
 
 
 def build_params(cls: type[T], table: Mapping[str, Any] | None, path: str) -> T:

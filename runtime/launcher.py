@@ -25,7 +25,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import IO, Callable
 
-from .node import PARENT_ENV
+from .node import CONFIG_ERROR_EXIT, PARENT_ENV
 from .team import NodeSpec, RestartPolicy, Team
 from .zconfig import CONFIG_ENV, LOOPBACK, ROUTER_ENV, free_port, tcp_endpoint
 
@@ -35,8 +35,6 @@ GRACE_PERIOD = 3.0
 ROUTER_READY_TIMEOUT = 10.0
 #: First restart delay; doubles with each restart of the same node.
 RESTART_BACKOFF = 0.5
-#: Exit code by which a node says its configuration is wrong: restarting it cannot help.
-CONFIG_ERROR_EXIT = 2
 
 
 class LaunchError(RuntimeError):

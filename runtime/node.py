@@ -19,22 +19,29 @@ Usage::
 
 from __future__ import annotations
 
+import argparse
 import collections
 import logging
 import os
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Generic, TypeVar
+from typing import TYPE_CHECKING, Any, Callable, Generic, Iterable, Sequence, TypeVar
 
 import zenoh
 
+from .config import ConfigError
 from .keys import Keys
 from .messages import DecodeError, Message, NodeStatus
 from .zconfig import ZenohSettings, open_session
 
+if TYPE_CHECKING:
+    from .clock import LockstepParticipant
+
 M = TypeVar("M", bound=Message)
+C = TypeVar("C")
 log = logging.getLogger("protege.node")
 
 #: Default seconds between heartbeats (NodeStatus).
@@ -43,6 +50,8 @@ HEARTBEAT_PERIOD = 1.0
 PARENT_ENV = "PROTEGE_PARENT_PID"
 #: Default depth of a subscription's queue; the oldest sample is dropped (and counted) past it.
 QUEUE_DEPTH = 256
+#: Exit status by which a node says its config is wrong: the launcher does not restart it (it cannot help).
+CONFIG_ERROR_EXIT = 2
 
 
 class Counters:
@@ -126,6 +135,9 @@ class Node:
         self._stop = threading.Event()
         self._started = time.monotonic()
         self._status_pub: TypedPublisher[NodeStatus] | None = None
+        #: Set by a subclass that follows the sim clock; then :meth:`now` is sim time.
+        self.participant: LockstepParticipant | None = None
+        self._closers: list[tuple[Callable[[], None], str]] = []
 
     # ------------------------------------------------------------ lifecycle
     @property
@@ -144,9 +156,34 @@ class Node:
         if parent and parent.isdigit():
             self.every(0.5, lambda: self._check_parent(int(parent)))
         self.state = "running"
+        try:
+            self.open()
+        except BaseException:
+            self.__exit__(None, None, None)  # a half-open node must not leak its session and tokens
+            raise
         return self
 
+    def open(self) -> None:
+        """Subclass hook, called once the session is up: declare the node's publishers and subscriptions."""
+
+    def now(self) -> float:
+        """The node's clock: sim time of the last tick under a sim clock, else wall time (epoch seconds)."""
+        if self.participant is not None:
+            return self.participant.clock.now()
+        return time.time()
+
+    def close_on_exit(self, close: Callable[[], None], what: str) -> None:
+        """Call ``close()`` first when the node exits (e.g. its hardware adapter); a failure is logged and
+        the shutdown goes on, because a failing wire must not keep the session open."""
+        self._closers.append((close, what))
+
     def __exit__(self, *exc: object) -> None:
+        while self._closers:
+            close, what = self._closers.pop()
+            try:
+                close()
+            except Exception as err:
+                self.log.warning("closing %s failed: %s", what, err)
         self.state = "stopping"
         try:
             self.publish_status()
@@ -298,6 +335,49 @@ def _undeclare(obj: Any) -> None:
         obj.undeclare()
     except Exception:
         pass
+
+
+def release_zenoh(declared: Iterable[Any], session: zenoh.Session | None = None) -> None:
+    """Undeclare publishers/subscribers (None skipped), then close `session` if given, ignoring errors:
+    a shutdown must finish even when the router is already gone."""
+    for obj in declared:
+        if obj is not None:
+            _undeclare(obj)
+    if session is not None:
+        try:
+            session.close()
+        except Exception:
+            pass
+
+
+def run_node_cli(
+    prog: str,
+    description: str,
+    load: Callable[[str], C],
+    run: Callable[[C, argparse.Namespace], int],
+    argv: Sequence[str] | None = None,
+    *,
+    what: str = "node",
+    extra_args: Callable[[argparse.ArgumentParser], None] | None = None,
+) -> int:
+    """The ``python -m <module> --config <file>`` shell every launched node shares.
+
+    A config that `load` rejects is reported on stderr and exits
+    CONFIG_ERROR_EXIT, which the launcher does not restart (it would only fail
+    again); otherwise the exit status is what ``run(config, args)`` returns.
+    """
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    parser.add_argument("--config", required=True, help=f"the {what} config file the launcher wrote")
+    if extra_args is not None:
+        extra_args(parser)
+    args = parser.parse_args(argv)
+    try:
+        config = load(args.config)
+    except ConfigError as exc:
+        where = "" if exc.path == args.config else f"{args.config}: "  # a file error already names the file
+        print(f"{what} config {where}{exc}", file=sys.stderr)
+        return CONFIG_ERROR_EXIT
+    return run(config, args)
 
 
 def configure_logging(name: str, level: str | int | None = None) -> None:

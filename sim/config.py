@@ -18,7 +18,6 @@ Every block is optional except ``robots``; every error names the bad field
 from __future__ import annotations
 
 import dataclasses
-import json
 import types
 import typing
 from dataclasses import dataclass, field
@@ -29,7 +28,7 @@ from ..hardware.can_protocol import MotorControllerParams
 from ..hardware.ir_link import IRLinkParams
 from ..hardware.profiles import PROFILES
 from ..runtime.clock import ClockParams
-from ..runtime.config import ConfigError, build_params, coerce
+from ..runtime.config import ConfigError, build_params, check_fields, coerce, read_config_file
 from ..runtime.geometry import DEFAULT_FIELD, FIELD_MARKER_ID_BASE, CameraSpec, FieldSpec, Pose2D
 from ..runtime.keys import check_chunk
 from .bodies import BodyParams, body_params
@@ -145,12 +144,7 @@ class SimConfig:
     # -------------------------------------------------------------- parsing
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "SimConfig":
-        if not isinstance(data, Mapping):
-            raise ConfigError("config", f"expected a JSON object, got {type(data).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ConfigError(unknown[0], "unknown field of the sim config", ", ".join(sorted(known)))
+        check_fields(data, cls, what="sim")
         team = coerce(data.get("team", "default"), str, "team")
         node = coerce(data.get("node", "sim"), str, "node")
         for kind, name, where in (("team", team, "team"), ("node", node, "node")):
@@ -257,14 +251,7 @@ class SimConfig:
 
     @classmethod
     def from_json_file(cls, path: str | Path) -> "SimConfig":
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise ConfigError(str(path), "config file not found") from None
-        except json.JSONDecodeError as exc:
-            raise ConfigError(str(path), f"not valid JSON: {exc}") from None
-        return cls.from_dict(data)
+        return cls.from_dict(read_config_file(path))
 
     # -------------------------------------------------------------- derived
     @property

@@ -16,7 +16,6 @@ sim/config.py and docs/protocol-sim.md for the JSON).
 
 from __future__ import annotations
 
-import argparse
 import logging
 import sys
 import time
@@ -32,10 +31,9 @@ from ..hardware.ir_link import IRLinkParams
 from ..hardware.can_protocol import MotorControllerParams
 from ..hardware.profiles import Actuation, profile
 from ..runtime.clock import ClockMaster
-from ..runtime.config import ConfigError
 from ..runtime.keys import Keys
 from ..runtime.messages import CameraFrame, EpisodeEvent, Truth, TruthRobot
-from ..runtime.node import Node, configure_logging
+from ..runtime.node import Node, configure_logging, run_node_cli
 from ..runtime.zconfig import ZenohSettings
 from .bodies import DifferentialBody
 from .config import SimConfig, build
@@ -321,15 +319,8 @@ def main(config: SimConfig, *, zenoh_settings: ZenohSettings | None = None) -> i
 
 
 def _cli(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m protege.sim.node", description=__doc__.splitlines()[0])
-    parser.add_argument("--config", required=True, help="the sim config JSON file the launcher wrote")
-    args = parser.parse_args(argv)
-    try:
-        config = SimConfig.from_json_file(args.config)
-    except ConfigError as exc:
-        print(f"sim: bad config: {exc}", file=sys.stderr)
-        return 2
-    return main(config)
+    return run_node_cli("python -m protege.sim.node", __doc__.splitlines()[0], SimConfig.from_json_file,
+                        lambda config, _args: main(config), argv, what="sim")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Shared fixtures: a zenoh router process on loopback, and helpers to run nodes."""
+"""Shared fixtures: a zenoh router (own process, or in-process) on loopback, and helpers to run nodes."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from protege.runtime.launcher import wait_for_port
-from protege.runtime.zconfig import LOOPBACK, client_settings, free_port, tcp_endpoint
+from protege.runtime.zconfig import LOOPBACK, client_settings, free_port, open_session, router_settings, tcp_endpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,6 +34,15 @@ def router_endpoint():
     yield endpoint
     proc.terminate()
     proc.wait(timeout=5)
+
+
+@pytest.fixture(scope="module")
+def router():
+    """A zenoh router inside the test process (one per test module): its endpoint."""
+    settings = router_settings()
+    session = open_session(settings)
+    yield settings.listen[0]
+    session.close()
 
 
 @pytest.fixture

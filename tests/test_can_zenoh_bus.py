@@ -20,17 +20,9 @@ from protege.hardware.backends.zenoh_can import CanFrame, ZenohCanBus, register_
 from protege.hardware.adapter import make_adapter
 from protege.hardware.profiles import profile
 from protege.runtime.keys import Keys
-from protege.runtime.zconfig import client_settings, open_session, router_settings
+from protege.runtime.zconfig import client_settings, open_session
 
 pytestmark = pytest.mark.integration
-
-
-@pytest.fixture(scope="module")
-def router():
-    settings = router_settings()
-    session = open_session(settings)
-    yield settings.listen[0]
-    session.close()
 
 
 def _recv(bus: can.BusABC, timeout: float = 2.0) -> can.Message | None:

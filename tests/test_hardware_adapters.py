@@ -28,20 +28,12 @@ from protege.hardware.ir_link import IRLinkParams, IRReceiver
 from protege.hardware.profiles import STOP, ActionCommand, MotorCommand, profile
 from protege.runtime.keys import Keys
 from protege.runtime.node import Node
-from protege.runtime.zconfig import client_settings, open_session, router_settings
+from protege.runtime.zconfig import client_settings, open_session
 
 #: A link that loses nothing, so behaviour (not luck) is under test here; loss has its own tests.
 LOSSLESS = IRLinkParams(loss=0.0, burst_enter=0.0, bit_error=0.0, collisions=False)
 BACKENDS = ["sim-ir", "sim-can", "socketcan", "serial-ir"]
 TEAM = "b2b"
-
-
-@pytest.fixture(scope="module")
-def router():
-    settings = router_settings()
-    session = open_session(settings)
-    yield settings.listen[0]
-    session.close()
 
 
 class Rig:

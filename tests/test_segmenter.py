@@ -211,3 +211,79 @@ def test_net_change_gate_rejects_drift_but_accepts_a_shorter_forward():
             found[name, angle] = "forward" in [s.label for s in segs]
     assert found["drift", 180.0] and not found["drift", 30.0]  # the HMM alone accepts the drift; the gate does not
     assert found["short", 30.0]
+
+
+def _walker_steps(steps, rng, p=syn.SyntheticParams(), frames=18, sway=0.012):
+    """Per-frame changes of a legged walker: each step follows s(u) = u - sin(2 pi u) / (2 pi) and sways
+    sideways by sway * sin(2 pi u) (back to zero at the step's end), as the sim's humanoid body does."""
+    u = np.linspace(0.0, 1.0, frames + 1)
+    s = u - np.sin(2.0 * np.pi * u) / (2.0 * np.pi)
+    ds, dsway = np.diff(s), sway * np.diff(np.sin(2.0 * np.pi * u))
+    chunks, labels = [], []
+    for name, (fwd, left, turn) in steps:
+        a = max(0.0, 1.0 + rng.normal(0.0, 0.2))  # the sway amplitude varies per step
+        ch = np.column_stack([fwd * ds, left * ds + a * dsway, turn * ds]) + syn._noise(rng, frames, p)
+        chunks.append(ch)
+        labels += [name] * frames
+    return np.concatenate(chunks), labels
+
+
+WALK = ([("forward", (0.05, 0.0, 0.0))] * 4 + [(GAP, (0.0, 0.05, 0.0))] * 2 + [("turn_left", (0.0, 0.0, 0.35))] * 2
+        + [(GAP, (0.0, -0.05, 0.0))] * 2 + [("backward", (-0.04, 0.0, 0.0))] * 2 + [("turn_right", (0.0, 0.0, -0.35))] * 2)
+
+
+def test_a_swaying_walker_is_recognised_by_its_net_change_and_side_steps_stay_gaps(recognizer):
+    """Another body's per-frame nuisance (sway, half the speed, twice the cadence) must not hide a plain forward
+    or turn; a side step, which the wheeled imitator cannot make, must still be a gap."""
+    rng = np.random.default_rng(15)
+    ch, labels = _walker_steps(WALK, rng)
+    still = syn.piece_changes(WHEELED, IDLE, rng, syn.SyntheticParams(), 15)
+    p = syn.SyntheticParams()
+    poses = syn.integrate((0.0, 0.0, 0.4), np.concatenate([still, ch, still]), 0.0, p, rng)
+    labels = [IDLE] * 15 + labels + [IDLE] * 15
+
+    def shares(segs):
+        """Per true step kind: share of its frames labelled as each of right primitive, another primitive, gap."""
+        pred = frame_labels(segs, poses)
+        out = {}
+        for name in ("forward", "backward", "turn_left", "turn_right", GAP):
+            got = [pred[i] for i, lab in enumerate(labels) if lab == name]
+            out[name] = {"right": float(np.mean([g == name for g in got])),
+                         "gap": float(np.mean([g == GAP for g in got])),
+                         "primitive": float(np.mean([g not in (GAP, IDLE) for g in got])),
+                         "wrong": float(np.mean([g not in (GAP, IDLE, name) for g in got]))}
+        return out
+
+    robust = shares(_run(recognizer, poses)[0])
+    assert robust["forward"]["right"] >= 0.75, robust
+    for name in ("forward", "backward", "turn_left", "turn_right"):
+        # never another primitive, rarely a gap; the rest is idle: between two steps the walker nearly
+        # stops, and a slow half-turn that sways sideways at the same time is the least clear case
+        assert robust[name]["right"] >= 0.25 and robust[name]["gap"] <= 0.2 and robust[name]["wrong"] <= 0.05, robust
+    assert robust[GAP]["primitive"] <= 0.1, robust  # the side steps are no primitive of the imitator
+    # the strict rule (HMM threshold, outlier frames veto) explains the walker's forward steps far less
+    strict = shares(_run(recognizer, poses, SegmenterParams(acceptance="hmm", max_outlier_frames=0))[0])
+    assert strict["forward"]["right"] < 0.3 and strict["forward"]["gap"] > 0.6, strict
+
+
+def test_change_cost_keeps_primitives_from_swallowing_a_neighbouring_gap(recognizer, stream):
+    def gap_recall(params):
+        segs, _ = _run(recognizer, stream.poses, params)
+        pred = frame_labels(segs, stream.poses)
+        return segment_metrics(stream.labels, pred, stream.boundaries, _bounds(segs, stream.poses))["gap_recall"]
+
+    assert gap_recall(SegmenterParams()) >= 0.9
+    assert gap_recall(SegmenterParams(change_weight=0.0)) < gap_recall(SegmenterParams())
+
+
+def test_acceptance_params_are_checked(recognizer):
+    assert SegmenterParams.from_dict({"acceptance": "hmm"}).acceptance == "hmm"
+    assert OnlineSegmenter(recognizer).acceptance == "change"
+    # without the net-change gate there is nothing to accept on but the HMM threshold
+    assert OnlineSegmenter(recognizer, SegmenterParams(max_change_angle=180.0)).acceptance == "hmm"
+    with pytest.raises(ValueError, match="acceptance"):
+        SegmenterParams(acceptance="vibes")
+    with pytest.raises(ValueError):
+        SegmenterParams(change_weight=-1.0)
+    with pytest.raises(ValueError):
+        SegmenterParams(max_outlier_frames=-2)

@@ -18,19 +18,17 @@ The router comes from PROTEGE_ROUTER / ZENOH_CONFIG (runtime.zconfig).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 import threading
 import time
-import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from ..runtime.config import ConfigError, build_params
+from ..runtime.config import ConfigError, build_params, read_config_file
 from ..runtime.keys import Keys
 from ..runtime.messages import BallDetection, DetectionFrame, RobotDetection, RobotPose
 from ..runtime.zconfig import ZenohSettings
@@ -111,14 +109,7 @@ def parse_hats(text: str) -> tuple[HatSpec, ...]:
 def load_config(path: str | Path) -> VisionConfig:
     """A VisionConfig from a TOML or JSON file: team, name, hats = [{robot, hat_id, hat_height, hat_size}],
     and optional [vision], [detector] (with [detector.markers]) and [calibration] tables."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(str(path), "config file does not exist")
-    try:
-        data = tomllib.loads(path.read_text()) if path.suffix == ".toml" else json.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-        raise ConfigError(str(path), f"cannot parse: {exc}") from None
-    return config_from_dict(data, str(path))
+    return config_from_dict(read_config_file(path), str(path))
 
 
 def config_from_dict(data: dict[str, Any], where: str = "vision") -> VisionConfig:

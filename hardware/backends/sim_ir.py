@@ -20,6 +20,7 @@ import zenoh
 
 from ...runtime.keys import DEFAULT_ROOT, Keys
 from ...runtime.messages import Message, register
+from ...runtime.node import release_zenoh
 from ...runtime.zconfig import ZenohConfigError, ZenohSettings, client_settings, open_session
 from ..adapter import AdapterInitError, AdapterOperationError, Clock, HardwareAdapter, split_options
 from ..ir_link import IRChannel, IRLinkParams, IRReceiver, IRTransmitter, stable_seed
@@ -125,15 +126,7 @@ class SimIRAdapter(HardwareAdapter):
             self._publish(self.tx.flush())  # the final stop's repeats
         except AdapterOperationError:
             pass
-        try:
-            self._pub.undeclare()
-        except Exception:
-            pass
-        if self._owns_session:
-            try:
-                self._session.close()
-            except Exception:
-                pass
+        release_zenoh([self._pub], self._session if self._owns_session else None)
 
 
 @dataclass

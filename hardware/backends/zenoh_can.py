@@ -32,6 +32,7 @@ import zenoh
 
 from ...runtime.keys import DEFAULT_ROOT, KeyNameError, Keys, check_chunk
 from ...runtime.messages import DecodeError, Message, register
+from ...runtime.node import release_zenoh
 from ...runtime.zconfig import ZenohConfigError, ZenohSettings, client_settings, open_session
 
 log = logging.getLogger("protege.hardware.zenoh_can")
@@ -194,17 +195,7 @@ class ZenohCanBus(can.BusABC):
             super().shutdown()
             return
         self._open = False
-        for obj in (self._sub, self._pub):
-            if obj is not None:
-                try:
-                    obj.undeclare()
-                except Exception:
-                    pass
-        if self._owns_session:
-            try:
-                self._session.close()
-            except Exception:
-                pass
+        release_zenoh([self._sub, self._pub], self._session if self._owns_session else None)
         super().shutdown()
 
     @staticmethod
