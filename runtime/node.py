@@ -34,7 +34,7 @@ import zenoh
 
 from .config import ConfigError
 from .keys import Keys
-from .messages import DecodeError, Message, NodeStatus
+from .messages import Message, NodeStatus
 from .zconfig import ZenohSettings, open_session
 
 if TYPE_CHECKING:
@@ -81,18 +81,23 @@ class TypedPublisher(Generic[M]):
         self._pub = publisher
         self._type = message_type
         self._counters = counters
+        self._sent = f"sent/{key}"  # built once: put() is on every publishing hot path
         self.key = key
 
     def put(self, message: M) -> None:
-        if not isinstance(message, self._type):
+        if type(message) is not self._type and not isinstance(message, self._type):
             raise TypeError(f"{self.key} carries {self._type.__name__}, not {type(message).__name__}")
         self._pub.put(message.encode())
-        self._counters.add(f"sent/{self.key}")
+        self._counters.add(self._sent)
 
     def put_raw(self, payload: bytes) -> None:
         """Publish pre-encoded bytes (the caller vouches they are a valid message)."""
         self._pub.put(payload)
-        self._counters.add(f"sent/{self.key}")
+        self._counters.add(self._sent)
+
+    def matched(self) -> bool:
+        """True when at least one subscriber matches this key (tests wait on it instead of sleeping)."""
+        return bool(self._pub.matching_status.matching)
 
 
 @dataclass
@@ -101,7 +106,6 @@ class _Subscription:
     decode: Callable[[bytes], Any]
     handler: Callable[[Any, str], None]
     queue: collections.deque = field(default_factory=collections.deque)
-    warned: bool = False
     zsub: Any = None
 
 
@@ -133,6 +137,8 @@ class Node:
         self._timers: list[list[Any]] = []  # [next_due, period, fn]
         self._wake = threading.Event()
         self._stop = threading.Event()
+        self._warned_keys: set[str] = set()
+        self._warned_lock = threading.Lock()
         self._started = time.monotonic()
         self._status_pub: TypedPublisher[NodeStatus] | None = None
         #: Set by a subclass that follows the sim clock; then :meth:`now` is sim time.
@@ -149,19 +155,34 @@ class Node:
     def __enter__(self) -> "Node":
         if self._session is None:
             self._session = open_session(self._settings)
-        self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.name)))
         self._status_pub = self.publisher(self.keys.status(self.name), NodeStatus)
         self.every(self._heartbeat_period, self.publish_status)
         parent = os.environ.get(PARENT_ENV)
         if parent and parent.isdigit():
             self.every(0.5, lambda: self._check_parent(int(parent)))
-        self.state = "running"
         try:
             self.open()
         except BaseException:
             self.__exit__(None, None, None)  # a half-open node must not leak its session and tokens
             raise
+        # alive only once open() has declared the node's subscriptions: whoever waits for the token
+        # (the sim before the first episode) can rely on the node hearing what comes next
+        self._declared.append(self.session.liveliness().declare_token(self.keys.alive(self.name)))
+        self.state = "running"
         return self
+
+    def wait_for_nodes(self, names: set[str], timeout: float) -> set[str]:
+        """Spin until every node in `names` holds its liveliness token; returns the ones still missing."""
+        deadline = time.monotonic() + timeout
+        missing = set(names)
+        while missing and not self.stopping:
+            replies = self.session.liveliness().get(self.keys.all_alive(), timeout=1.0)
+            alive = {self.keys.node_of(str(r.ok.key_expr)) for r in replies if r.ok is not None}
+            missing = set(names) - alive
+            if not missing or time.monotonic() >= deadline:
+                break
+            self.spin_once(0.1)
+        return missing
 
     def open(self) -> None:
         """Subclass hook, called once the session is up: declare the node's publishers and subscriptions."""
@@ -255,12 +276,13 @@ class Node:
             sample_key = str(sample.key_expr)
             try:
                 message = sub.decode(sample.payload.to_bytes())
-            except (DecodeError, ValueError, TypeError) as exc:
+            except Exception as exc:  # DecodeError, or a decoder's own bug: either way, not zenoh's problem
                 self.counters.add(f"dropped/{sample_key}")
-                if not sub.warned:
-                    sub.warned = True
-                    self.log.warning("dropping malformed sample on %s (logged once per subscription): %s",
-                                     sample_key, exc)
+                with self._warned_lock:
+                    first = sample_key not in self._warned_keys
+                    self._warned_keys.add(sample_key)
+                if first:
+                    self.log.warning("dropping malformed sample on %s (logged once per key): %s", sample_key, exc)
                 return
             if len(sub.queue) == sub.queue.maxlen:
                 self.counters.add(f"overflow/{sample_key}")

@@ -364,4 +364,5 @@ def _node_specs(team: Team) -> list[NodeSpec]:
         for spec in specs:
             spec.main = spec.name in mains
     sim.config["expect_lockstep"] = [s.name for s in specs if s.lockstep]
+    sim.config["expect_nodes"] = [s.name for s in specs if s is not sim]
     return specs

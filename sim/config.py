@@ -140,6 +140,7 @@ class SimConfig:
     episodes: EpisodeSchedule = EpisodeSchedule()
     sim: SimSection = SimSection()
     expect_lockstep: tuple[str, ...] = ()
+    expect_nodes: tuple[str, ...] = ()  # every node of the team: outside lockstep, the first episode waits for them
 
     # -------------------------------------------------------------- parsing
     @classmethod
@@ -203,8 +204,9 @@ class SimConfig:
             raise ConfigError("sim.episode_robots", "set episode_robot or episode_robots, not both")
         lockstep = data.get("expect_lockstep", [])
         lockstep = tuple(coerce(lockstep, list[str], "expect_lockstep"))
+        nodes = tuple(coerce(data.get("expect_nodes", []), list[str], "expect_nodes"))
         return cls(robots=robots, team=team, node=node, clock=clock, cameras=cameras, episodes=episodes,
-                   sim=sim, expect_lockstep=lockstep)
+                   sim=sim, expect_lockstep=lockstep, expect_nodes=nodes)
 
     @staticmethod
     def _robots(table: Any, spec: FieldSpec) -> dict[str, SimRobot]:

@@ -276,6 +276,14 @@ class SimNode:
             if missing:
                 log.warning("lockstep nodes not there after %.0f s, starting without them: %s",
                             self.params.join_timeout, ", ".join(sorted(missing)))
+        elif self.config.expect_nodes:
+            # no lockstep barrier: still let every node come up, so none misses the first episode's start
+            expected = set(self.config.expect_nodes)
+            log.info("waiting for nodes: %s", ", ".join(sorted(expected)))
+            missing = node.wait_for_nodes(expected, self.params.join_timeout)
+            if missing:
+                log.warning("nodes not there after %.0f s, starting without them: %s",
+                            self.params.join_timeout, ", ".join(sorted(missing)))
         if node.stopping:
             return 0
         self._t_wall0 = time.time()

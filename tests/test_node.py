@@ -24,7 +24,7 @@ def test_malformed_samples_are_dropped_and_counted(zenoh_client):
             Node("writer", keys=keys, zenoh_settings=zenoh_client) as writer:
         reader.subscribe(keys.clock(), Clock, lambda msg, key: got.append(msg))
         pub = writer.publisher(keys.clock(), Clock)
-        time.sleep(0.3)
+        assert wait_until(pub.matched, 5)
         pub.put(Clock(1, 0.1, 0.1))
         for junk in (b"", b"\xc1", msgpack.packb({"v": 9, "kind": "clock"}), msgpack.packb([1])):
             writer.session.put(keys.clock(), junk)
@@ -49,7 +49,7 @@ def test_handler_errors_do_not_stop_the_node(zenoh_client):
     with Node("reader", keys=keys, zenoh_settings=zenoh_client) as reader:
         reader.subscribe(keys.clock(), Clock, flaky)
         pub = reader.publisher(keys.clock(), Clock)
-        time.sleep(0.2)
+        assert wait_until(pub.matched, 5)
         for tick in (1, 2):
             pub.put(Clock(tick, 0.0, 0.1))
         deadline = time.monotonic() + 5
@@ -87,3 +87,19 @@ def test_node_process_shows_liveliness_and_stops_on_sigterm(router_endpoint, tmp
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=5) == 0
         assert wait_until(lambda: zenoh.SampleKind.DELETE in events, 5)  # token undeclared on the way out
+
+
+def test_malformed_samples_are_logged_once_per_key(zenoh_client, caplog):
+    keys = Keys("nodetest5")
+    with Node("reader", keys=keys, zenoh_settings=zenoh_client) as reader, \
+            Node("writer", keys=keys, zenoh_settings=zenoh_client) as writer:
+        reader.subscribe(f"{keys.prefix}/junk/*", Clock, lambda msg, key: None)
+        probe = writer.publisher(f"{keys.prefix}/junk/a", Clock)
+        assert wait_until(probe.matched, 5)
+        with caplog.at_level("WARNING"):
+            for key in ("a", "b", "a", "b", "a"):
+                writer.session.put(f"{keys.prefix}/junk/{key}", b"\xc1")
+            assert wait_until(lambda: reader.counters.get(f"dropped/{keys.prefix}/junk/a") == 3, 5)
+            assert wait_until(lambda: reader.counters.get(f"dropped/{keys.prefix}/junk/b") == 2, 5)
+    warnings = [r.getMessage() for r in caplog.records if "dropping malformed sample" in r.getMessage()]
+    assert len(warnings) == 2 and any("/junk/a" in w for w in warnings) and any("/junk/b" in w for w in warnings)
