@@ -88,7 +88,7 @@ class ImitatorConfig:
     adapter: str = "sim-ir"
     adapter_options: dict[str, Any] = field(default_factory=dict)
     clock: ClockParams = ClockParams()
-    robots: dict[str, Any] = field(default_factory=dict)  # every robot of the team: id -> public entry
+    robots: dict[str, Any] = field(default_factory=dict)  # the team roster: robot id -> {"hat": id}, nothing more
     imitator: ImitatorParams = ImitatorParams()
 
     @property
@@ -225,8 +225,7 @@ class ImitatorNode(Node):
                 self.observer.add_pose(t, x, y, theta)
             return
         if self.observer is not None:
-            prof = PROFILES.get(self.config.robots.get(robot, {}).get("body", ""), None)
-            self.observer.add_obstacle(t, x, y, prof.radius if prof else 0.08)
+            self.observer.add_obstacle(t, x, y, self.params.self_observation.other_robot_radius)
             return
         if robot not in self._demos:
             self.counters.add("ignored_poses")

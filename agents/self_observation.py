@@ -61,6 +61,7 @@ class SelfObservationParams:
     # still start that back-to-back demonstrations never show, and twin segment accuracy fell from 100 to 91 %
     wall_margin: float = 0.15  # m; an execution starting closer than this to a wall is not used
     contact_margin: float = 0.02  # m; passing closer than this to the ball or a robot (edge to edge) = a hit
+    other_robot_radius: float = 0.08  # m; footprint assumed for another robot: the camera shows hats, not bodies
     min_translation: float = MIN_TRANSLATION  # m; moved less than this (and turned less) = lost command
     min_rotation: float = MIN_ROTATION  # rad; see min_translation
     max_missing_frames: int = 0  # camera frames vision may miss inside an execution

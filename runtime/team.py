@@ -318,6 +318,7 @@ def _node_specs(team: Team) -> list[NodeSpec]:
     """The processes of a team run, in start order: sim, vision (one per camera), robots."""
     common = {"team": team.name, "clock": params_to_dict(team.clock)}
     robots = _wire_settings(team)
+    roster = {rid: {"hat": entry.hat} for rid, entry in team.robots.items()}
     lockstep = team.clock.mode == "lockstep"
     specs: list[NodeSpec] = []
     for cam in team.cameras:
@@ -332,7 +333,8 @@ def _node_specs(team: Team) -> list[NodeSpec]:
         specs.append(NodeSpec(
             name=rid,
             module=module,
-            config={**common, "node": rid, "robot": rid, **robots[rid], "robots": robots,
+            # a robot knows its own wire settings and its teammates only as names and hats (what a camera shows)
+            config={**common, "node": rid, "robot": rid, **robots[rid], "robots": roster,
                     "imitator": team.sections["imitator"] if entry.role == "imitator" else {}},
             policy=entry.restart,
             lockstep=lockstep,

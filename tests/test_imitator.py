@@ -132,8 +132,8 @@ def test_the_imitator_never_subscribes_to_truth_or_to_a_demonstrators_keys(route
     inner = open_session(client_settings(router_endpoint))
     spy = SpySession(inner)
     try:
-        with ImitatorNode(cfg, session=spy, recognizer=recognizer):
-            pass
+        with ImitatorNode(cfg, session=spy, recognizer=recognizer) as node:
+            node.spin(0.5)  # whatever it declares while running counts too, not only at start-up
     finally:
         inner.close()
     assert any(k.endswith("/episode") for k in spy.subscribed), spy.subscribed  # the spy sees subscriptions

@@ -115,3 +115,10 @@ def test_adapter_options_are_checked_against_the_backend():
         parse_team(minimal(adapter="sim-ir", adapter_options={"channel": "two"}))
     team = parse_team(minimal(adapter="serial-ir", adapter_options={"device": "/dev/ttyUSB1", "channel": 2}))
     assert team.robots["tank"].adapter_options["device"] == "/dev/ttyUSB1"
+
+
+def test_robots_know_teammates_only_by_name_and_hat():
+    team = load_team(SOCCER)
+    imitator = next(s for s in team.node_specs() if s.name == "imitator")
+    assert imitator.config["robots"] == {rid: {"hat": e.hat} for rid, e in team.robots.items()}
+    assert imitator.config["adapter"] == team.robots["imitator"].adapter  # its own wire, and only its own
