@@ -214,12 +214,14 @@ def _record_decoder(cls: type):
             raise _expect("a map", obj)
         kwargs = {}
         for name, conv, optional in plan:
-            if name not in obj:
+            try:
+                value = obj[name]
+            except KeyError:
                 if optional:
                     continue
-                raise _Bad(f"missing field {name!r}")
+                raise _Bad(f"missing field {name!r}") from None
             try:
-                kwargs[name] = conv(obj[name])
+                kwargs[name] = conv(value)
             except _Bad as bad:
                 raise _Bad(bad.problem, f".{name}{bad.path}") from None
         return cls(**kwargs)

@@ -287,7 +287,8 @@ class Node:
             if len(sub.queue) == sub.queue.maxlen:
                 self.counters.add(f"overflow/{sample_key}")
             sub.queue.append((message, sample_key))
-            self._wake.set()
+            if not self._wake.is_set():  # setting an already-set Event still takes its lock
+                self._wake.set()
 
         sub.zsub = self.session.declare_subscriber(key, on_sample)
         self._subs.append(sub)
