@@ -245,3 +245,26 @@ class PinholeModel:
         out = c[None, :2] + s[:, None] * rays[:, :2]
         out[~np.isfinite(s) | (s <= 0)] = np.nan
         return out
+
+
+def sphere_outline(camera_centre: np.ndarray, centre: Sequence[float], radius: float, n: int = 48) -> np.ndarray | None:
+    """World points (n, 3) of a sphere's outline as a camera at `camera_centre` sees it: the circle where
+    rays from the camera graze the sphere. None when the camera is inside the sphere.
+
+    The renderer draws the ball from it and the detector uses it to find where the ball's image centroid
+    lies, so both agree on what a ball looks like under perspective.
+    """
+    c = np.asarray(centre, dtype=float)
+    to_cam = np.asarray(camera_centre, dtype=float) - c
+    d = float(np.linalg.norm(to_cam))
+    if d <= radius * 1.001:
+        return None
+    axis = to_cam / d
+    ring_centre = c + axis * (radius * radius / d)
+    ring_radius = radius * math.sqrt(1.0 - (radius / d) ** 2)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(axis, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    a = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+    return ring_centre + ring_radius * (np.cos(a)[:, None] * u + np.sin(a)[:, None] * v)

@@ -37,6 +37,7 @@ from ..runtime.geometry import (
     PinholeModel,
     default_field_markers,
     hat_corners,
+    sphere_outline,
 )
 
 BGR = tuple[int, int, int]
@@ -165,20 +166,9 @@ def _rect3d(x0: float, y0: float, x1: float, y1: float, z: float = 0.0) -> np.nd
 
 def sphere_silhouette(model: PinholeModel, centre: Sequence[float], radius: float, n: int = 48) -> np.ndarray:
     """Pixels of a sphere's outline: the circle where rays from the camera graze the sphere."""
-    c = np.asarray(centre, dtype=float)
-    to_cam = model.centre - c
-    d = float(np.linalg.norm(to_cam))
-    if d <= radius * 1.0001:
+    ring = sphere_outline(model.centre, centre, radius, n)
+    if ring is None:
         return np.empty((0, 2))
-    axis = to_cam / d
-    ring_centre = c + axis * (radius * radius / d)
-    ring_radius = radius * math.sqrt(1.0 - (radius / d) ** 2)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    u = np.cross(axis, helper)
-    u /= np.linalg.norm(u)
-    v = np.cross(axis, u)
-    a = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
-    ring = ring_centre + ring_radius * (np.cos(a)[:, None] * u + np.sin(a)[:, None] * v)
     return _project_polygon(model, ring)
 
 

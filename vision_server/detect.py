@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Mapping, Union
 import cv2
 import numpy as np
 
-from ..runtime.geometry import DEFAULT_FIELD, FIELD_MARKER_ID_BASE, PinholeModel, wrap_angle
+from ..runtime.geometry import DEFAULT_FIELD, FIELD_MARKER_ID_BASE, PinholeModel, sphere_outline, wrap_angle
 from .markers import FrameError, MarkerFinder, MarkerParams, to_gray
 
 if TYPE_CHECKING:
@@ -319,19 +319,9 @@ class Detector:
 
     def _sphere_image(self, centre: np.ndarray, radius: float, n: int = 32) -> tuple[np.ndarray | None, float]:
         """Centroid and area (px) of a sphere's silhouette."""
-        to_cam = self._model.centre - centre
-        d = float(np.linalg.norm(to_cam))
-        if d <= radius * 1.001:
+        ring = sphere_outline(self._model.centre, centre, radius, n)
+        if ring is None:
             return None, 0.0
-        axis = to_cam / d
-        ring_c = centre + axis * (radius * radius / d)
-        ring_r = radius * math.sqrt(1.0 - (radius / d) ** 2)
-        helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        u = np.cross(axis, helper)
-        u /= np.linalg.norm(u)
-        v = np.cross(axis, u)
-        a = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
-        ring = ring_c + ring_r * (np.cos(a)[:, None] * u + np.sin(a)[:, None] * v)
         uv = self._model.project(ring)
         if not np.all(np.isfinite(uv)):
             return None, 0.0
