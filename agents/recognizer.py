@@ -51,7 +51,8 @@ class RecognizerParams:
     min_translation: float = MIN_TRANSLATION  # m; an execution moving less (and turning less) was a lost command
     min_rotation: float = MIN_ROTATION  # rad; see min_translation
     threshold_quantile: float = 0.02  # quantile of held-out correct-class scores the threshold starts from
-    threshold_margin: float = 0.5  # nats per frame below that quantile still accepted
+    threshold_margin: float = 0.5  # nats per frame below that quantile still accepted (a gate only under the
+    # segmenter's acceptance="hmm"; by default the thresholds set the idle and gap scores, see segmenter.py)
     min_calibration: int = 10  # fewer held-out executions than this: use the pooled quantile
     outlier_quantile: float = 0.999  # quantile of training quantisation distance ...
     outlier_scale: float = 2.0  # ... times this is "unexplainable" (own symbol); <= 0 disables

@@ -1,12 +1,31 @@
 """Online segmentation of a demonstrator's pose stream into the imitator's own primitives.
 
 The stream is explained piece by piece from the start of its unexplained part:
-a piece is one of the imitator's primitives (its HMM scores the piece's
-length-normalised log-likelihood at or above that primitive's threshold,
-calibrated on held-out self data, and the length is one of its self-observed
+a piece is one of the imitator's primitives (its net state change matches
+the primitive's and its length is one of the primitive's self-observed
 durations, mean +/- k std frames), *idle* (standing still, decided from net
 motion, not by an HMM) or one frame of *gap* (nothing explains it; kept with
 its state change so forward models can bridge it).
+
+What makes a piece explainable (``acceptance``). The imitator's HMMs are
+trained on its own body, so they also learn its nuisance: a wheeled robot
+never sways sideways between frames, never moves at a tank's speed, never
+pauses mid-step. Measured through the full pipeline (bench_pipeline.py), a
+per-primitive HMM threshold rejected nearly every window of a humanoid
+(sway makes ~4 mm/frame sideways changes the imitator never makes) and many
+of a tank's (half the speed, twice the heading noise of its small hat),
+even where they plainly drive forward or turn. So by default ("change") a
+piece is accepted on what the paper matches on, "the accuracy of
+approximating the state change": its net change must be bigger than
+standing still's and point within ``max_change_angle`` of the primitive's
+mean change (direction, not size: a tank's shorter forward, a humanoid's
+slower turn are still a forward and a turn), and frames no codeword
+explains are no veto (they get only the emission floor under every HMM).
+The HMMs still decide *which* primitive and *where* pieces start and end
+(they rank explanations), and a direction cost (``change_weight``) lets the
+state-change accuracy enter that ranking too. ``acceptance = "hmm"`` adds
+the per-primitive HMM threshold calibrated on held-out self data (the
+strict rule, right for a body like the imitator's own).
 
 Choosing the length by the best length-normalised score alone (greedy) drifts
 at boundaries: a 7-frame prefix of a 9-frame "forward" scores as well as the
@@ -17,12 +36,10 @@ prior as tie-break) and commits the first pieces once they lie
 ``lookahead_frames`` behind the newest frame. ``lookahead_frames = 0`` is the
 greedy rule.
 
-Two gates keep a primitive honest where per-frame codes blur under vision
-noise: a piece may not hold a frame no codeword explains (the outlier
-symbol), and its net change must be bigger than standing still's and point
-within ``max_change_angle`` of its primitive's mean change (the paper: the
-match "is based on the accuracy of approximating the state change"). Only the
-direction is gated, so a tank's shorter forward is still a forward.
+The net change is the robust part: per-frame codes blur under vision noise
+and body nuisance; the net change over a whole piece does not (its noise is
+that of two poses), so a sideways drift, a side step or a wiggle is caught
+there whatever the HMMs say.
 
 Work per new frame is bounded and nothing behind the start is rescored: one
 stacked forward step advances every open window (one per candidate start,
@@ -45,6 +62,7 @@ from protege.runtime.messages import Recognized
 
 IDLE = "idle"
 GAP = "gap"
+ACCEPTANCE = ("change", "hmm")
 _GAP, _IDLE = -1, -2  # piece kinds in the decoder's back-pointers (primitives are >= 0)
 
 
@@ -54,9 +72,18 @@ class SegmenterParams:
     min_length_spread: int = 2  # ... but at least +/- this many frames (timing jitter of real robots)
     duration_weight: float = 0.5  # nats per piece per squared spread its length is off the mean (tie-break)
     gap_penalty: float = 1.0  # nats per gap frame below the lowest acceptance threshold: gaps are a last resort
-    max_outlier_frames: int = 0  # frames no codeword explains that a primitive piece may still contain
+    max_outlier_frames: int = -1  # frames no codeword explains that a primitive piece may still contain; -1: any
+    # (such a frame gets only the emission floor under every HMM, so it is no evidence either way; another body's
+    # sway is "unexplainable" per frame yet its net change can be a plain forward). 0 = the strict rule
     max_change_angle: float = 30.0  # deg; a piece's net change must point within this of its primitive's
     # (robot-frame models only; 180 disables)
+    change_weight: float = 30.0  # nats a piece pays when its net change points max_change_angle off its
+    # primitive's (scaled by 1 - cos: 0 when it points exactly along it): the state-change accuracy enters the
+    # comparison of explanations, so a primitive does not swallow neighbouring frames that bend its direction
+    acceptance: str = "change"  # what makes a piece explainable: "change" = its net state change matches the
+    # primitive (direction gate) and every frame is one a codeword explains, the HMMs only rank primitives and
+    # place boundaries (robust to another body's sway, slip, cadence); "hmm" = also the HMM score >= the
+    # primitive's self-calibrated threshold (the imitator's own body only: other bodies fall mostly to gap)
     idle_score: float | None = None  # nats per idle frame; None: the mean acceptance threshold
     lookahead_frames: int = -1  # commit pieces this far behind the newest frame; -1: the longest candidate
     max_run_frames: int = 60  # an idle or gap run is emitted at this length even if it goes on
@@ -64,6 +91,10 @@ class SegmenterParams:
     frame_period: float = 0.0  # s between camera frames; 0: the recogniser's self-observation period
 
     def __post_init__(self) -> None:
+        if self.change_weight < 0:
+            raise ValueError("change_weight must be >= 0")
+        if self.max_outlier_frames < -1:
+            raise ValueError("max_outlier_frames must be >= 0, or -1 for no limit")
         if self.length_k < 0 or self.min_length_spread < 0 or self.duration_weight < 0:
             raise ValueError("length_k, min_length_spread and duration_weight must be >= 0")
         if self.lookahead_frames < -1:
@@ -72,6 +103,8 @@ class SegmenterParams:
             raise ValueError("max_run_frames must be >= 1")
         if self.max_fill_frames < 0 or self.frame_period < 0:
             raise ValueError("max_fill_frames and frame_period must be >= 0")
+        if self.acceptance not in ACCEPTANCE:
+            raise ValueError(f"unknown acceptance {self.acceptance!r}; use one of {ACCEPTANCE}")
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "SegmenterParams":
@@ -133,19 +166,30 @@ class OnlineSegmenter:
         self._penalty = params.duration_weight * ((L[None, :] - np.array(mean)[:, None])
                                                   / np.array(spread)[:, None]) ** 2
         self._inv_len = 1.0 / L
-        self._thr = rec.thresholds[:, None] * L[None, :]  # threshold on the summed log-likelihood
+        # the gate is a robot-frame idea; the field-frame ablation stays the paper's HMM-only match
+        self._gate = params.max_change_angle < 180.0 and rec.frame == "robot"
+        # "change" acceptance needs the net-change gate; without it the HMM threshold is the only test left
+        self.acceptance = params.acceptance if self._gate else "hmm"
+        if self.acceptance == "hmm":
+            self._thr = rec.thresholds[:, None] * L[None, :]  # threshold on the summed log-likelihood
+        else:  # "change": the gates below decide; any finite HMM score is good enough
+            self._thr = np.full((P, K), -np.inf)
         # per-frame scores of the two non-primitive pieces, in a primitive frame's units (nats):
         # a gap frame is worth less than any accepted primitive frame; an idle frame like a barely
         # accepted one, so a frame a primitive explains well goes to the primitive even when still-ish
-        self._gap_score = float(rec.thresholds.min()) - params.gap_penalty
+        lowest = float(rec.thresholds.min())
+        floor = rec.params.hmm.emission_floor
+        if self.acceptance == "change" and floor > 0.0:
+            # every frame scores at least log(floor) under every HMM: a piece that passes the gates
+            # always beats gap, so gap means "no primitive's state change matches"
+            lowest = min(lowest, math.log(floor))
+        self._gap_score = lowest - params.gap_penalty
         self._idle_score = float(rec.thresholds.mean()) if params.idle_score is None else float(params.idle_score)
         # direction of each primitive's mean net change, in units where a typical primitive is ~1
         self._scale = np.array([rec.idle.trans_scale, rec.idle.trans_scale, rec.idle.rot_scale])
         means = np.array([rec.summaries[n].mean_change for n in rec.primitives]) / self._scale
         self._dir = means / np.maximum(np.linalg.norm(means, axis=1, keepdims=True), 1e-12)
         self._cos_min = math.cos(math.radians(params.max_change_angle))
-        # the gate is a robot-frame idea; the field-frame ablation stays the paper's HMM-only match
-        self._gate = params.max_change_angle < 180.0 and rec.frame == "robot"
         self._outlier = rec.outlier_symbol
         self.lag = K if params.lookahead_frames < 0 else params.lookahead_frames
         self._W = rec.idle.window
@@ -165,7 +209,8 @@ class OnlineSegmenter:
         self._alpha = np.zeros((P, K, N))
         self._cum = np.full((P, K), -np.inf)
         self._nout = np.zeros(K, dtype=np.int64)  # outlier frames in each open window
-        self._win: list[np.ndarray] = []  # per frontier j > base: window log-likelihoods (P, K)
+        self._win: list[np.ndarray] = []  # per frontier j > base: window log-likelihoods minus change cost (P, K)
+        self._cost: list[np.ndarray] = []  # per frontier j > base: the change cost taken off (P, K)
         self._f: list[float] = [0.0]  # Viterbi score of explaining frames base .. base+i-1
         self._back: list[tuple[int, int]] = [(0, 0)]  # (kind, length) of the last piece
         self._run: list | None = None  # open idle/gap run: [label, start pose, frames, best score]
@@ -272,14 +317,16 @@ class OnlineSegmenter:
         self._fed = j + 1
         win = self._cum.copy()
         # a window holding frames no codeword explains cannot be a primitive
-        win[:, self._nout > self.params.max_outlier_frames] = -np.inf
-        if self._gate:
-            self._gate_direction(win, j + 1)
-        self._win.append(win)
+        if self.params.max_outlier_frames >= 0:
+            win[:, self._nout > self.params.max_outlier_frames] = -np.inf
+        cost = self._gate_direction(win, j + 1) if self._gate else np.zeros_like(win)
+        self._win.append(win - cost)
+        self._cost.append(cost)
         self._viterbi_step(len(self._win))
 
-    def _gate_direction(self, win: np.ndarray, end: int) -> None:
-        """Reject candidate windows ending at pose ``end`` whose net change is too small or points away.
+    def _gate_direction(self, win: np.ndarray, end: int) -> np.ndarray:
+        """Reject candidate windows ending at pose ``end`` whose net change is too small or points away;
+        return the change cost (P, K) of the others (``change_weight`` x (1 - cos) / (1 - cos max angle)).
 
         Per-frame codes blur under vision noise; the net change over a whole
         piece does not (its noise is that of two poses), so a sideways drift
@@ -301,6 +348,10 @@ class OnlineSegmenter:
         bad = (cos < self._cos_min) | (size < self.recognizer.idle.threshold)[None, :]
         part = win[:, :n]
         part[bad & self._cand[:, :n]] = -np.inf
+        cost = np.zeros_like(win)
+        if self.params.change_weight > 0.0:
+            cost[:, :n] = self.params.change_weight * np.clip(1.0 - cos, 0.0, 2.0) / max(1.0 - self._cos_min, 1e-9)
+        return cost
 
     def _viterbi_step(self, i: int) -> None:
         """f[i] from f[i-1 ..]: frontier i frames after base (window table already appended)."""
@@ -309,7 +360,7 @@ class OnlineSegmenter:
         n = min(i, K)  # pieces may not reach behind base
         f = self._f
         fprev = np.asarray(f[i - 1: i - n - 1 if i - n - 1 >= 0 else None: -1])  # f[i-1], f[i-2], .. f[i-n]
-        valid = self._cand[:, :n] & (win[:, :n] >= self._thr[:, :n])
+        valid = self._cand[:, :n] & (win[:, :n] > -np.inf) & (win[:, :n] >= self._thr[:, :n])
         best, back = f[i - 1] + self._gap_score, (_GAP, 1)
         if self._idle[self._base + i - 1 - self._off]:
             idle = f[i - 1] + self._idle_score
@@ -341,7 +392,7 @@ class OnlineSegmenter:
         if open_end:
             n = min(i, self.max_len)
             win = self._win[i - 1][:, :n]
-            ok = self._partial[:, :n] & (win >= self._thr[:, :n])
+            ok = self._partial[:, :n] & (win > -np.inf) & (win >= self._thr[:, :n])
             if ok.any():
                 fprev = np.asarray(self._f[i - 1: i - n - 1 if i - n - 1 >= 0 else None: -1])
                 tot = np.where(ok, win + fprev[None, :], -np.inf)
@@ -388,7 +439,7 @@ class OnlineSegmenter:
         if kind >= 0:
             if self._run is not None:
                 out.append(self._close_run(a))
-            win = self._win[rel + (b - a) - 1]
+            win = self._win[rel + (b - a) - 1] + self._cost[rel + (b - a) - 1]
             score = float(win[kind, b - a - 1]) / (b - a)
             pa, pb = self._pose(a), self._pose(b)
             d = body_frame_delta(pa[1], pa[2], pa[3], pb[1], pb[2], pb[3])
@@ -402,7 +453,7 @@ class OnlineSegmenter:
         self._run[2] += b - a
         # best score of any primitive window lying inside the run and ending here: how close it came
         inside = min(b - self._run[1], self.max_len)
-        win = self._win[rel + (b - a) - 1][:, :inside]
+        win = (self._win[rel + (b - a) - 1] + self._cost[rel + (b - a) - 1])[:, :inside]
         ok = self._cand[:, :inside]
         if ok.any():
             self._run[3] = max(self._run[3], float((win * self._inv_len[:inside])[ok].max()))
@@ -424,6 +475,7 @@ class OnlineSegmenter:
         """Move base past committed frames and redo the Viterbi recursion over the rest (no HMM work)."""
         self._base += done
         del self._win[:done]
+        del self._cost[:done]
         self._f, self._back = [0.0], [(0, 0)]
         for i in range(1, len(self._win) + 1):
             self._viterbi_step(i)

@@ -23,6 +23,7 @@ Prints a table, then one JSON line with every figure.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -33,7 +34,7 @@ import numpy as np
 from protege.agents.evaluation import frame_labels, segment_metrics, segment_streams
 from protege.agents.recognizer import RecognizerParams
 from protege.agents.robot_node import RobotBrain, RobotNodeParams
-from protege.agents.segmenter import GAP, IDLE
+from protege.agents.segmenter import GAP, IDLE, SegmenterParams
 from protege.agents.self_observation import SelfObservationParams, observe_in_process, train
 from protege.agents.skills import make_skill
 from protege.hardware.profiles import profile
@@ -43,8 +44,9 @@ from protege.sim.harness import DirectLink, Harness, IRLossLink
 from protege.vision_server.node import HatSpec, VisionConfig, VisionParams, VisionPipeline
 from protege.vision_server.sources import Frame
 
-#: threshold_margin (nats/frame) of the "looser threshold" variant; the default is RecognizerParams'
-LOOSE_MARGIN = 2.0
+#: the segmenter's previous acceptance rule, for comparison: a piece needs its HMM score above the primitive's
+#: self-calibrated threshold and may hold no frame no codeword explains; no state-change cost in the decoder
+PREVIOUS_RULE = SegmenterParams(acceptance="hmm", max_outlier_frames=0, change_weight=0.0)
 #: demonstrator id -> (body, skill, hat)
 DEMONSTRATORS = {"twin": ("wheeled", "looping", 1), "tank": ("tank", "expert", 2),
                  "humanoid": ("humanoid", "humanoid", 3), "clumsy": ("wheeled", "clumsy", 4)}
@@ -122,7 +124,7 @@ def _bounds_from_log(poses: np.ndarray, log) -> list[int]:
     return sorted(b)
 
 
-def score(rec, demos: dict[str, list[dict]]) -> dict:
+def score(rec, demos: dict[str, list[dict]], seg_params: SegmenterParams = SegmenterParams()) -> dict:
     """Segment every demonstrator's episodes (all demonstrators interleaved), score against the command logs."""
     per: dict[str, dict] = {}
     seconds = 0.0
@@ -134,7 +136,7 @@ def score(rec, demos: dict[str, list[dict]]) -> dict:
     n_eps = max(len(v) for v in demos.values())
     for e in range(n_eps):
         streams = {d: eps[e]["poses"] for d, eps in demos.items() if e < len(eps) and len(eps[e]["poses"]) > 2}
-        segs, s = segment_streams(rec, streams)
+        segs, s = segment_streams(rec, streams, seg_params)
         seconds += s
         frames += sum(len(p) for p in streams.values())
         for d, poses in streams.items():
@@ -158,14 +160,20 @@ def score(rec, demos: dict[str, list[dict]]) -> dict:
             ok = np.isfinite(vals) & (weights > 0)
             return float(np.sum(vals[ok] * weights[ok]) / np.sum(weights[ok])) if ok.any() else float("nan")
 
-        gap_by_raw = {}
+        gap_by_raw, recognised_by_raw = {}, {}
         for name in sorted(set(raws[d])):
             idx = [i for i, r in enumerate(raws[d]) if r == name]
             gap_by_raw[name] = float(np.mean([preds[d][i] == GAP for i in idx]))
+            # share of its frames labelled as what the imitator's vocabulary calls it (gap for side steps ...)
+            recognised_by_raw[name] = {"frames": len(idx),
+                                       "as_true": float(np.mean([preds[d][i] == truths[d][i] for i in idx])),
+                                       "gap": gap_by_raw[name],
+                                       "idle": float(np.mean([preds[d][i] == IDLE for i in idx]))}
         per[d] = {"frames": int(w.sum()), "segments_true": int(seg_n.sum()),
                   "segment_accuracy": avg("segment_accuracy", seg_n), "frame_accuracy": avg("frame_accuracy", w),
                   "boundary_error_frames": avg("boundary_error_frames", w), "gap_fraction": avg("gap_fraction", w),
                   "idle_recall": avg("idle_recall", w), "gap_fraction_by_true_primitive": gap_by_raw,
+                  "recognition_by_true_primitive": recognised_by_raw,
                   "labels_true": dict(zip(*np.unique(truths[d], return_counts=True))) if truths[d] else {}}
         per[d]["labels_true"] = {str(k): int(v) for k, v in per[d]["labels_true"].items()}
     return {"per_demonstrator": per, "segment_seconds": seconds, "frames_total": frames,
@@ -189,15 +197,13 @@ def main(argv: list[str] | None = None) -> int:
     t_self = time.perf_counter() - t0
     rec = train(obs, params=sp)
     rec_world = train(obs, RecognizerParams(frame="world"), sp)
-    # a looser acceptance threshold (RecognizerParams.threshold_margin, a team-file setting): what it buys
-    rec_loose = train(obs, RecognizerParams(threshold_margin=LOOSE_MARGIN), sp)
     t1 = time.perf_counter()
     demos = {d: demonstrate(d, b, s, hat, episodes, limit, args.seed + i, args.link)
              for i, (d, (b, s, hat)) in enumerate(DEMONSTRATORS.items())}
     t_demo = time.perf_counter() - t1
     robot = score(rec, demos)
     world = score(rec_world, demos)
-    loose = score(rec_loose, demos)
+    previous = score(rec, demos, PREVIOUS_RULE)
 
     print(f"pipeline recognition bench: rendered frames -> vision -> segmentation; seed {args.seed}, "
           f"{executions} self executions per primitive, {episodes} episodes x {limit:.0f} s per demonstrator, "
@@ -206,33 +212,38 @@ def main(argv: list[str] | None = None) -> int:
     print(f"held-out self accuracy: robot frame {_pct(rec.report.accuracy)}, world frame "
           f"{_pct(rec_world.report.accuracy)}; confusion (robot) {rec.report.confusion.tolist()}")
     head = ("demonstrator", "body", "frames", "segments", "segment acc", "frame acc", "boundary err (fr)",
-            "gap frac", "idle R", "world: seg acc", "world: gap frac", f"margin {LOOSE_MARGIN:g}: seg acc",
-            f"margin {LOOSE_MARGIN:g}: gap frac")
+            "gap frac", "idle R", "world: seg acc", "world: gap frac", "previous rule: seg acc",
+            "previous rule: gap frac")
     print(" | ".join(head))
     for d, (body, _skill, _hat) in DEMONSTRATORS.items():
-        r, w, lo = robot["per_demonstrator"][d], world["per_demonstrator"][d], loose["per_demonstrator"][d]
+        r, w, lo = robot["per_demonstrator"][d], world["per_demonstrator"][d], previous["per_demonstrator"][d]
         print(" | ".join([d, body, str(r["frames"]), str(r["segments_true"]), _pct(r["segment_accuracy"]),
                           _pct(r["frame_accuracy"]), f"{r['boundary_error_frames']:.2f}", _pct(r["gap_fraction"]),
                           _pct(r["idle_recall"]), _pct(w["segment_accuracy"]), _pct(w["gap_fraction"]),
                           _pct(lo["segment_accuracy"]), _pct(lo["gap_fraction"])]))
-    hum = robot["per_demonstrator"]["humanoid"]["gap_fraction_by_true_primitive"]
-    print("humanoid: share of frames recognised as gap, by its true primitive: "
-          + ", ".join(f"{k} {_pct(v)}" for k, v in hum.items()))
-    hum = loose["per_demonstrator"]["humanoid"]["gap_fraction_by_true_primitive"]
-    print(f"  with threshold_margin {LOOSE_MARGIN:g}: " + ", ".join(f"{k} {_pct(v)}" for k, v in hum.items()))
+    print("humanoid, by its true primitive (expected label: step_forward -> forward, step_backward -> backward, "
+          "turns -> turns, side steps and step_over -> gap):")
+    print(" | ".join(("true primitive", "frames", "as expected", "gap", "idle", "previous rule: as expected",
+                      "previous rule: gap")))
+    hum = robot["per_demonstrator"]["humanoid"]["recognition_by_true_primitive"]
+    hum_prev = previous["per_demonstrator"]["humanoid"]["recognition_by_true_primitive"]
+    for k, v in hum.items():
+        print(" | ".join((k, str(v["frames"]), _pct(v["as_true"]), _pct(v["gap"]), _pct(v["idle"]),
+                          _pct(hum_prev[k]["as_true"]), _pct(hum_prev[k]["gap"]))))
     print(f"online: {robot['us_per_frame_per_demo']:.0f} us per frame per demonstrator, "
           f"{robot['frames_per_s_all']:.0f} frames/s with {len(DEMONSTRATORS)} demonstrators interleaved "
           f"(world frame {world['us_per_frame_per_demo']:.0f} us)")
     print(f"demonstrations generated in {t_demo:.1f} s")
     twin = robot["per_demonstrator"]["twin"]["segment_accuracy"]
+    tank = robot["per_demonstrator"]["tank"]["segment_accuracy"]
     goals = {"heldout_accuracy>=0.98": rec.report.accuracy >= 0.98, "twin_segment_accuracy>=0.95": twin >= 0.95,
+             "tank_segment_accuracy>=0.95": tank >= 0.95,
              "online_us_per_frame_per_demo<1000": robot["us_per_frame_per_demo"] < 1000}
     print("goals: " + ", ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in goals.items()))
     summary = {"bench": "pipeline", "quick": args.quick, "seed": args.seed, "link": args.link,
                "self_observation": obs.counts(), "heldout_accuracy": rec.report.accuracy,
                "heldout_accuracy_world": rec_world.report.accuracy, "robot": robot, "world": world,
-               "loose_threshold": {"threshold_margin": LOOSE_MARGIN, "heldout_accuracy": rec_loose.report.accuracy,
-                                   **loose},
+               "previous_rule": {"segmenter": dataclasses.asdict(PREVIOUS_RULE), **previous},
                "goals_met": goals, "seconds": {"self_observation": t_self, "demonstrations": t_demo}}
     print(json.dumps(summary, default=lambda o: None if isinstance(o, float) and not math.isfinite(o) else
                      (o.item() if hasattr(o, "item") else str(o))))
