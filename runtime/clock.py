@@ -33,7 +33,7 @@ class ClockParams:
     dt: float = 1.0 / 30.0  # s per tick: one camera frame per tick
     ack_timeout: float = 2.0  # s of wall time a lockstep node may be silent before it is dropped
     resend_interval: float = 0.25  # s of wall time before an un-acked tick is published again (lost/raced sample)
-    join_timeout: float = 30.0  # s of wall time to wait for the expected lockstep nodes at start
+    join_timeout: float = 60.0  # s of wall time to wait for the expected nodes at start (an imitator may train first)
     real_time_factor: float = 0.0  # 0 = as fast as possible; 1 = pace sim time to wall time
 
 

@@ -42,9 +42,9 @@ class Message:
         return msgpack.unpackb(self.encode(), raw=False)
 
     def encode(self) -> bytes:
-        fields = {"v": self.VERSION, "kind": self.KIND}
-        fields.update({name: getattr(self, name) for name in _field_names(type(self))})
-        return msgpack.packb(fields, use_bin_type=True, default=_record_to_map)
+        # a (non-slotted) dataclass instance's __dict__ holds exactly its fields, in declaration order
+        return msgpack.packb({"v": self.VERSION, "kind": self.KIND, **self.__dict__}, use_bin_type=True,
+                             default=_record_to_map)
 
     @classmethod
     def zenoh_encoding(cls) -> str:
@@ -85,14 +85,9 @@ class _Bad(Exception):
         self.problem, self.path = problem, path
 
 
-@lru_cache(maxsize=None)
-def _field_names(cls: type) -> tuple[str, ...]:
-    return tuple(f.name for f in dataclasses.fields(cls))
-
-
 def _record_to_map(obj: Any) -> Any:
     if dataclasses.is_dataclass(obj):
-        return {name: getattr(obj, name) for name in _field_names(type(obj))}
+        return obj.__dict__
     if isinstance(obj, memoryview):
         return bytes(obj)
     raise TypeError(f"cannot encode {type(obj).__name__}")
