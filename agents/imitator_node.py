@@ -385,10 +385,16 @@ class ImitatorNode(Node):
         self.stop()
 
     def finish(self) -> None:
-        """Flush every demonstrator (end of the run)."""
+        """Flush every demonstrator (end of the run) and say what was recognised of each."""
         if self.params.mode == "observe":
             for robot in sorted(self.multi.segmenters):
                 self._flush(robot)
+            for robot in sorted(self.segments):
+                counts = self.segments[robot]
+                total = sum(counts.values())
+                parts = ", ".join(f"{label} {n}" for label, n in sorted(counts.items(), key=lambda kv: -kv[1]))
+                self.log.info("recognised of %s: %d frames, %d pieces (%s)", robot, self.frames.get(robot, 0),
+                              total, parts)
 
 
 def load_or_learn(config: ImitatorConfig) -> PrimitiveRecognizer:

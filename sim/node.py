@@ -118,6 +118,7 @@ class SimNode:
         self.episode_seed = 0
         self.episode_robot = ""
         self.done = False
+        self.outcomes: list[tuple[int, str, str, float]] = []  # (episode, robot, goal|own_goal|timeout, episode time)
         self._reset_at: float | None = None  # sim time of the next reset (after reset_pause)
         self._t_wall0 = time.time()
         self._mono0 = time.monotonic()
@@ -182,6 +183,18 @@ class SimNode:
                     host.report_wheels(robot, lp, lv, rp, rv)
 
     # ------------------------------------------------------------ episodes
+    def log_outcomes(self) -> None:
+        """One line per robot the episodes were about: goals, own goals, timeouts, median time to goal."""
+        by_robot: dict[str, list[tuple[str, float]]] = {}
+        for _episode, robot, kind, t in self.outcomes:
+            by_robot.setdefault(robot or "everyone", []).append((kind, t))
+        for robot, results in sorted(by_robot.items()):
+            goals = sorted(t for kind, t in results if kind == "goal")
+            own = sum(kind == "own_goal" for kind, _ in results)
+            median = f"{goals[len(goals) // 2]:.1f} s" if goals else "-"
+            log.info("episodes about %s: %d, goals %d, own goals %d, timeouts %d, median time to goal %s",
+                     robot, len(results), len(goals), own, sum(kind == "timeout" for kind, _ in results), median)
+
     def _event(self, event: str, detail: dict | None = None) -> None:
         msg = EpisodeEvent(episode=self.episode, event=event, t=self.stamp(self.world.t), seed=self.episode_seed,
                            robot=self.episode_robot, detail=detail or {})
@@ -205,6 +218,7 @@ class SimNode:
     def _handle(self, events: list[WorldEvent]) -> None:
         for ev in events:
             self._event(ev.kind, {**ev.detail, "episode_t": ev.episode_t})
+            self.outcomes.append((self.episode, self.episode_robot, ev.kind, ev.episode_t))
             self._reset_at = self.world.t + self.config.sim.reset_pause
         if self._reset_at is not None and self.world.t >= self._reset_at - 1e-9:
             self._reset_at = None
@@ -301,6 +315,7 @@ class SimNode:
                 node.spin_once(0.0)
             else:
                 node.spin_once(0.002)
+        self.log_outcomes()
         if self.frames:
             log.info("published %d frames: %.1f ms render+encode, %.1f ms publish, %.0f kB each",
                      self.frames, 1000 * self.render_seconds / self.frames, 1000 * self.publish_seconds / self.frames,
