@@ -18,6 +18,7 @@ Every block is optional except ``robots``; every error names the bad field
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -112,6 +113,8 @@ class SimSection:
     reset_pause: float = 0.0  # s of sim time between an episode's end and the next start (robots see the end)
     episode_robot: str = ""  # the robot every episode is about (EpisodeEvent.robot); "" = everyone plays
     episode_robots: tuple[str, ...] = ()  # rotation: episode i is about robot [i % n], all on the same starts
+    bench_others: bool = True  # in an episode about one robot, park the rest on the far touchline (no blocking,
+    #                            and nothing between the camera and the one playing)
     # last: the name `field` shadows dataclasses.field in the class body
     field: FieldSpec = DEFAULT_FIELD  # the field (the vision server must use the same)
 
@@ -265,9 +268,27 @@ class SimConfig:
         return [RobotSpec(r.robot_id, r.body, r.hat, body_params(r.body, self.sim.bodies.get(r.body)))
                 for r in self.robots.values()]
 
-    def scenario(self) -> Scenario:
+    def scenario(self, robot: str = "") -> Scenario:
+        """How episodes start; for an episode about `robot` with ``sim.bench_others``, the others sit out."""
         starts = {rid: r.start for rid, r in self.robots.items() if r.start is not None}
+        if robot and self.sim.bench_others:
+            starts.update(self.bench(robot))
         return Scenario(robot_starts=starts, ball_start=self.sim.ball_start, time_limit=self.episodes.time_limit)
+
+    def bench(self, playing: str) -> dict[str, Pose2D]:
+        """Parking poses for every robot but `playing`: spread along the far touchline, facing the field.
+
+        The camera looks from the near (-y) side, so robots parked on the far side hide nobody, and the
+        one playing has the pitch to itself.
+        """
+        others = [rid for rid in self.robots if rid != playing]
+        if not others:
+            return {}
+        f = self.sim.field
+        span = f.length - 0.6  # keep clear of the goal mouths
+        y = f.half_width - 0.09
+        xs = [-span / 2 + span * (i + 0.5) / len(others) for i in range(len(others))]
+        return {rid: Pose2D(x, y, -math.pi / 2) for rid, x in zip(others, xs)}
 
     def episode_plan(self, episode: int) -> tuple[int, str]:
         """(seed, robot) of episode `episode`: with a rotation of n robots, each round of n episodes

@@ -204,6 +204,7 @@ class SimNode:
     def start_episode(self) -> None:
         self.episode += 1
         self.episode_seed, self.episode_robot = self.config.episode_plan(self.episode)
+        self.scenario = self.config.scenario(self.episode_robot)
         placement = self.world.reset(self.episode_seed, self.scenario)
         # the robots' receivers still hold their last command; the teleported bodies carry on with it
         for host in self.hosts:

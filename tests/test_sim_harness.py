@@ -194,3 +194,17 @@ def test_a_reset_mid_command_leaves_the_ir_link_consistent_with_the_bodies():
     h.reset(5)
     h.run_primitive("me", "forward", settle=0.1)  # the same command again must move the robot
     assert h.world.robot_pose("me").x > -0.5 + 0.03
+
+
+def test_episodes_about_one_robot_park_the_others_on_the_far_touchline():
+    from protege.sim.world import World
+
+    c = _config(sim={"episode_robots": ["me", "tank"]})
+    scenario = c.scenario("tank")
+    assert set(scenario.robot_starts) == set(c.robots) - {"tank"}
+    world = World(c.robot_specs(), c.sim.field, c.world_params)
+    placement = world.reset(3, scenario)
+    far = c.sim.field.half_width - 0.2
+    assert all(placement.robots[r].y > far for r in scenario.robot_starts)
+    assert placement.robots["tank"].y < far  # the one playing starts on the pitch, at a seeded random pose
+    assert c.scenario("").robot_starts == {}  # an episode about everyone: nobody is parked
