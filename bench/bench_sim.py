@@ -5,8 +5,10 @@
 Every robot runs random primitives of its body back to back (so contacts,
 slip draws and humanoid steps are all exercised). "physics" steps the world
 only; "physics+camera" also renders the default camera every step (30 Hz at
-the default dt). One core: OpenCV is limited to one thread. --zenoh adds the
-cost of publishing one frame through a loopback router to a subscriber.
+the default dt); those rows are the median of --repeats runs, since a shared
+machine's load moves single runs by 10-20 %. One core: OpenCV is limited to
+one thread. --zenoh adds the cost of publishing one frame through a loopback
+router to a subscriber.
 Prints a table, then one JSON line.
 """
 
@@ -67,6 +69,15 @@ def run(n: int, seconds: float, render: bool) -> dict:
             "rtf": sps * h.world.params.dt, "render_ms": 1000 * render_s / steps if render else 0.0}
 
 
+def median_run(n: int, seconds: float, render: bool, repeats: int) -> dict:
+    """The run with the median steps/s of `repeats` runs (the spread of all of them in `rtf_range`)."""
+    runs = sorted((run(n, seconds, render) for _ in range(max(1, repeats))), key=lambda r: r["steps_per_s"])
+    out = dict(runs[len(runs) // 2])
+    out["repeats"] = len(runs)
+    out["rtf_range"] = [runs[0]["rtf"], runs[-1]["rtf"]]
+    return out
+
+
 def encode_costs(frames: int) -> dict:
     h = make_harness(5)
     image = h.frame()
@@ -112,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="short runs (a smoke test of the benchmark)")
     parser.add_argument("--zenoh", action="store_true", help="also measure frame publication over loopback zenoh")
+    parser.add_argument("--repeats", type=int, default=3, help="runs per physics+camera row (the median is shown)")
     args = parser.parse_args(argv)
     cv2.setNumThreads(1)
     seconds = 3.0 if args.quick else 20.0
@@ -119,17 +131,18 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for n in (1, 5, 20):
         rows.append(run(n, seconds, render=False))
-        rows.append(run(n, cam_seconds, render=True))
+        rows.append(median_run(n, cam_seconds, True, args.repeats))
     enc = encode_costs(5 if args.quick else 20)
     pub = zenoh_publish_costs(5 if args.quick else 30) if args.zenoh else {}
     render_default = next(r["render_ms"] for r in rows if r["robots"] == 5 and r["render"])
     five_cam = next(r for r in rows if r["robots"] == 5 and r["render"])
 
-    print(f"{'robots':>6} {'mode':<15} {'steps/s':>9} {'x real time':>11} {'render ms/frame':>16}")
+    print(f"{'robots':>6} {'mode':<15} {'steps/s':>9} {'x real time':>11} {'(min-max)':>12} {'render ms/frame':>16}")
     for r in rows:
         mode = "physics+camera" if r["render"] else "physics"
         rms = f"{r['render_ms']:.2f}" if r["render"] else "-"
-        print(f"{r['robots']:>6} {mode:<15} {r['steps_per_s']:>9.0f} {r['rtf']:>11.1f} {rms:>16}")
+        spread = f"{r['rtf_range'][0]:.1f}-{r['rtf_range'][1]:.1f}" if "rtf_range" in r else "-"
+        print(f"{r['robots']:>6} {mode:<15} {r['steps_per_s']:>9.0f} {r['rtf']:>11.1f} {spread:>12} {rms:>16}")
     print(f"\ncamera 1280x720, 5 robots: render {render_default:.2f} ms/frame")
     print("frame encode (5 robots, 1280x720): " + ", ".join(f"{k} {v['ms']:.2f} ms / {v['kB']:.0f} kB"
                                                            for k, v in enc.items()))

@@ -9,10 +9,15 @@ height parallax is in the picture exactly as a real camera would record it.
 
 Speed matters (the sim renders every camera frame): the static background
 (floor, lines, goals, calibration markers) is drawn once per camera and
-cached; each frame copies it and draws only the robots and the ball, far to
-near (painter's order). Noise comes from a per-shape bank of pre-drawn noise
-read at a random offset, two saturating uint8 operations instead of millions of
-fresh normal draws per frame.
+cached. Each frame draws only the robots and the ball, far to near (painter's
+order), onto a per-camera canvas that is the background except where the
+previous frame drew (those boxes are restored first, so no full-frame copy).
+All robots' points are projected in one batch. Noise comes from a per-shape
+bank of pre-drawn noise read at a random offset, instead of millions of new
+normal draws per frame: one wrapping uint8 add writes the fresh output frame,
+and the few boxes whose pixels could over- or underflow (markers, hats, the
+ball) are redone with saturating adds, so the result is exactly a saturated
+signed add.
 
 Walls are not drawn: the calibration markers lie just outside them and a
 solid wall would hide their near edges from a low camera.
@@ -20,7 +25,9 @@ solid wall would hide their near edges from a low camera.
 
 from __future__ import annotations
 
+import functools
 import math
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -36,7 +43,6 @@ from ..runtime.geometry import (
     FieldSpec,
     PinholeModel,
     default_field_markers,
-    hat_corners,
     sphere_outline,
 )
 
@@ -98,7 +104,12 @@ class Scene:
     markers: tuple[FieldMarker, ...] | None = None  # None: geometry.default_field_markers(field)
 
     def field_markers(self) -> tuple[FieldMarker, ...]:
-        return default_field_markers(self.field) if self.markers is None else self.markers
+        return _default_markers(self.field) if self.markers is None else self.markers
+
+
+@functools.lru_cache(maxsize=8)
+def _default_markers(spec: FieldSpec) -> tuple[FieldMarker, ...]:
+    return default_field_markers(spec)  # the same few fields every frame: built once each
 
 
 # ------------------------------------------------------------------ helpers
@@ -142,7 +153,10 @@ def _project_polygon(model: PinholeModel, pts: np.ndarray) -> np.ndarray:
 
 def _fixed(uv: np.ndarray) -> np.ndarray:
     lim = 1 << 26  # keep far-off vertices inside int32 after the shift
-    return np.clip(np.round(uv * _SCALE), -lim, lim).astype(np.int32)
+    px = np.rint(uv * _SCALE)
+    if not np.abs(px).max() < lim:  # rare: only vertices far outside the image
+        np.clip(px, -lim, lim, out=px)
+    return px.astype(np.int32)
 
 
 def _fill(img: np.ndarray, uv: np.ndarray, colour: BGR, convex: bool = True) -> None:
@@ -155,9 +169,21 @@ def _fill(img: np.ndarray, uv: np.ndarray, colour: BGR, convex: bool = True) -> 
         cv2.fillPoly(img, [pts], colour, cv2.LINE_AA, _SHIFT)
 
 
+_UNIT_CIRCLES: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _unit_circle(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of n angles evenly around the circle (cached: every frame uses the same few n)."""
+    cs = _UNIT_CIRCLES.get(n)
+    if cs is None:
+        a = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
+        cs = _UNIT_CIRCLES[n] = (np.cos(a), np.sin(a))
+    return cs
+
+
 def _circle3d(cx: float, cy: float, z: float, r: float, n: int) -> np.ndarray:
-    a = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
-    return np.stack([cx + r * np.cos(a), cy + r * np.sin(a), np.full(n, z)], axis=1)
+    cos, sin = _unit_circle(n)
+    return np.stack([cx + r * cos, cy + r * sin, np.full(n, z)], axis=1)
 
 
 def _rect3d(x0: float, y0: float, x1: float, y1: float, z: float = 0.0) -> np.ndarray:
@@ -218,28 +244,68 @@ class _MarkerBitmaps:
         return best
 
 
+_BITMAP_SRC: dict[int, np.ndarray] = {}
+
+
+def _bitmap_corners(side: int) -> np.ndarray:
+    """Outer pixel corners of a square bitmap (TL, TR, BR, BL), cached per side."""
+    src = _BITMAP_SRC.get(side)
+    if src is None:
+        s = side - 0.5
+        src = _BITMAP_SRC[side] = np.array([[-0.5, -0.5], [s, -0.5], [s, s], [-0.5, s]], dtype=np.float32)
+    return src
+
+
+def _longest_side(quad_px: np.ndarray) -> float:
+    d = quad_px - quad_px[[3, 0, 1, 2]]
+    return float(np.sqrt((d * d).sum(axis=1).max()))
+
+
 def _warp_bitmap(img: np.ndarray, bitmap: np.ndarray, quad_px: np.ndarray) -> None:
-    """Warp a BGRA bitmap onto the image so its corners land on quad_px (TL, TR, BR, BL), alpha-blended."""
+    """Warp a BGRA bitmap onto the image so its corners land on quad_px (TL, TR, BR, BL), alpha-blended.
+
+    Only the quad's bounding box is warped and blended (in OpenCV, uint8 in and out).
+    """
     h, w = img.shape[:2]
-    x0 = max(int(math.floor(quad_px[:, 0].min())) - 1, 0)
-    y0 = max(int(math.floor(quad_px[:, 1].min())) - 1, 0)
-    x1 = min(int(math.ceil(quad_px[:, 0].max())) + 2, w)
-    y1 = min(int(math.ceil(quad_px[:, 1].max())) + 2, h)
+    xs, ys = quad_px[:, 0], quad_px[:, 1]
+    x0 = max(int(math.floor(xs.min())) - 1, 0)
+    y0 = max(int(math.floor(ys.min())) - 1, 0)
+    x1 = min(int(math.ceil(xs.max())) + 2, w)
+    y1 = min(int(math.ceil(ys.max())) + 2, h)
     if x1 <= x0 or y1 <= y0:
         return
-    s = bitmap.shape[0]
-    src = np.array([[-0.5, -0.5], [s - 0.5, -0.5], [s - 0.5, s - 0.5], [-0.5, s - 0.5]], dtype=np.float32)
     dst = (quad_px - np.array([x0, y0])).astype(np.float32)
-    hom = cv2.getPerspectiveTransform(src, dst)
+    hom = cv2.getPerspectiveTransform(_bitmap_corners(bitmap.shape[0]), dst)
     warped = cv2.warpPerspective(bitmap, hom, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR,
                                  borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
+    alpha = cv2.extractChannel(warped, 3).astype(np.float32)
+    alpha *= np.float32(1.0 / 255.0)
     roi = img[y0:y1, x0:x1]
-    alpha = warped[:, :, 3:4].astype(np.float32) * (1.0 / 255.0)
-    blended = roi.astype(np.float32) * (1.0 - alpha) + warped[:, :, :3].astype(np.float32) * alpha
-    roi[:] = np.clip(blended + 0.5, 0, 255).astype(np.uint8)
+    cv2.blendLinear(roi, cv2.cvtColor(warped, cv2.COLOR_BGRA2BGR), 1.0 - alpha, alpha, dst=roi)
+
+
+def _boxes(uv: np.ndarray, width: int, height: int) -> list[tuple[int, int, int, int] | None]:
+    """Per point set uv[i] (K, 2): the pixel box (x0, y0, x1, y1), clipped to the image, holding everything
+    drawn from those points; None when off-image (or not finite).
+
+    The margin covers anti-aliasing (1 px) and the hat warp's own box (-1/+2 px).
+    """
+    lo, hi = uv.min(axis=1), uv.max(axis=1)
+    ok = np.all(np.isfinite(lo), axis=1) & np.all(np.isfinite(hi), axis=1)
+    lo = np.floor(np.where(ok[:, None], lo, 0.0)) - 2
+    hi = np.ceil(np.where(ok[:, None], hi, 0.0)) + 3
+    size = (width, height)
+    lo = np.clip(lo, 0, size).astype(int).tolist()
+    hi = np.clip(hi, 0, size).astype(int).tolist()
+    return [(x0, y0, x1, y1) if good and x1 > x0 and y1 > y0 else None
+            for good, (x0, y0), (x1, y1) in zip(ok.tolist(), lo, hi)]
 
 
 # ------------------------------------------------------------------ the renderer
+
+#: Hat corners (TL, TR, BR, BL) in half-sides along (forward, left), as geometry.hat_corners orders them.
+_HAT_FORWARD = np.array([1.0, 1.0, -1.0, -1.0])
+_HAT_LEFT = np.array([1.0, -1.0, -1.0, 1.0])
 
 
 @dataclass
@@ -248,6 +314,32 @@ class _Drawable:
     kind: str  # "robot" | "ball"
     robot: SceneRobot | None = None
     silhouette: np.ndarray = field(default_factory=lambda: np.empty((0, 2)))
+    box: tuple[int, int, int, int] | None = None  # pixels drawing touches; None: nothing is drawn
+    top: np.ndarray | None = None  # robot: pixels of the top disc
+    hat_quad: np.ndarray | None = None  # robot: pixels of the hat's corners (margin included)
+
+
+@dataclass
+class _Canvas:
+    """A camera's working image: its background plus the last frame's moving things, inside `dirty`."""
+
+    background: np.ndarray
+    image: np.ndarray
+    dirty: list[tuple[int, int, int, int]] = field(default_factory=list)
+    risky: tuple[tuple, list[tuple[int, int, int, int]] | None] | None = None  # (bank key, boxes) of the background
+
+    def risky_boxes(self, bank: "_NoiseBank") -> list[tuple[int, int, int, int]] | None:
+        """Boxes of the background a wrapping add of `bank` could overflow (None: too many, add saturated)."""
+        if self.risky is None or self.risky[0] != bank.key:
+            self.risky = (bank.key, _risky_boxes(self.background, bank.max_pos, bank.max_neg))
+        return self.risky[1]
+
+    def clean(self) -> np.ndarray:
+        bg, img = self.background, self.image
+        for x0, y0, x1, y1 in self.dirty:
+            img[y0:y1, x0:x1] = bg[y0:y1, x0:x1]
+        self.dirty.clear()
+        return img
 
 
 class Renderer:
@@ -255,28 +347,47 @@ class Renderer:
 
     def __init__(self, max_cached_cameras: int = 8) -> None:
         self._backgrounds: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self._canvases: OrderedDict[tuple, _Canvas] = OrderedDict()
+        self._models: OrderedDict[CameraSpec, PinholeModel] = OrderedDict()
         self._max = max_cached_cameras
         self._bitmaps: dict[float, _MarkerBitmaps] = {}
-        self._noise: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        self._noise: _NoiseBank | None = None  # one bank: frames of one shape dominate
+        self._lock = threading.Lock()  # the canvases are shared working state: one frame at a time
 
     # ---------------------------------------------------------- public
     def render(self, camera: CameraSpec | PinholeModel, scene: Scene, rng: np.random.Generator,
                params: RenderParams = RenderParams()) -> np.ndarray:
-        """One BGR uint8 frame (H, W, 3) of `scene` seen by `camera`."""
-        model = _as_model(camera)
-        img = self.background(model, scene.field, scene.field_markers(), params).copy()
+        """One BGR uint8 frame (H, W, 3) of `scene` seen by `camera` (a new array the caller owns)."""
+        with self._lock:
+            return self._render(camera, scene, rng, params)
+
+    def _render(self, camera: CameraSpec | PinholeModel, scene: Scene, rng: np.random.Generator,
+                params: RenderParams) -> np.ndarray:
+        model = self._model(camera)
+        canvas = self._canvas(model, scene.field, scene.field_markers(), params)
+        img = canvas.clean()
         for item in self._drawables(model, scene, params):
+            if item.box is None:
+                continue
+            canvas.dirty.append(item.box)  # before drawing: a failed draw is still cleaned up next frame
             if item.kind == "ball":
                 _fill(img, item.silhouette, params.ball_bgr)
             else:
-                self._draw_robot(img, model, item.robot, params)
-        if params.gain != 1.0 or params.bias != 0.0:
-            img = cv2.convertScaleAbs(img, alpha=params.gain, beta=params.bias)
+                self._draw_robot(img, item, params)
+        adjust = params.gain != 1.0 or params.bias != 0.0
+        if not adjust and params.blur_sigma <= 0.0:
+            if params.noise_sigma > 0.0:
+                bank = self._noise_bank(img, params)
+                risky = canvas.risky_boxes(bank) if bank.wrapped is not None else None
+                fix = None if risky is None else risky + canvas.dirty
+                return self._add_noise(img, rng, params, out=np.empty_like(img), fix=fix)
+            return img.copy()
+        out = cv2.convertScaleAbs(img, alpha=params.gain, beta=params.bias) if adjust else img
         if params.blur_sigma > 0.0:
-            img = cv2.GaussianBlur(img, (0, 0), params.blur_sigma)
+            out = cv2.GaussianBlur(out, (0, 0), params.blur_sigma)
         if params.noise_sigma > 0.0:
-            self._add_noise(img, rng, params)
-        return img
+            self._add_noise(out, rng, params)
+        return out
 
     def visible_hats(self, camera: CameraSpec | PinholeModel, scene: Scene, min_margin_px: float = 2.0,
                      params: RenderParams = RenderParams()) -> dict[int, bool]:
@@ -284,16 +395,13 @@ class Renderer:
 
         This is the ground truth of what a detector can be asked to find.
         """
-        model = _as_model(camera)
+        model = self._model(camera)
         items = self._drawables(model, scene, params)  # far to near
-        bitmaps = self._bitmap_set(params)
         out: dict[int, bool] = {}
         for i, item in enumerate(items):
             if item.kind != "robot":
                 continue
-            r = item.robot
-            quad = model.project(hat_corners(r.x, r.y, r.theta, r.hat_size * bitmaps.total_cells() / MARKER_CELLS,
-                                             r.hat_height))
+            quad = item.hat_quad
             ok = bool(np.all(np.isfinite(quad)))
             if ok:
                 ok = bool(np.all(quad[:, 0] >= min_margin_px) and np.all(quad[:, 0] <= model.width - 1 - min_margin_px)
@@ -308,13 +416,13 @@ class Renderer:
                     if area > 0.5:
                         ok = False
                         break
-            out[r.hat_id] = ok
+            out[item.robot.hat_id] = ok
         return out
 
     def ball_visible(self, camera: CameraSpec | PinholeModel, scene: Scene, max_hidden: float = 0.25,
                      params: RenderParams = RenderParams()) -> bool:
         """The ball is in the image and at most `max_hidden` of its outline is covered by nearer things."""
-        model = _as_model(camera)
+        model = self._model(camera)
         items = self._drawables(model, scene, params)
         for i, item in enumerate(items):
             if item.kind != "ball":
@@ -334,9 +442,32 @@ class Renderer:
     def background(self, model: PinholeModel, spec: FieldSpec, markers: Sequence[FieldMarker],
                    params: RenderParams) -> np.ndarray:
         """The static picture for one camera (cached; do not modify the returned array)."""
-        key = (_camera_key(model), spec, tuple(markers), params.floor_bgr, params.surround_bgr, params.carpet_margin,
-               params.line_bgr, params.goal_area_depth, params.goal_area_width, params.attack_goal_bgr,
-               params.own_goal_bgr, params.marker_margin_cells, params.circle_segments)
+        return self._background(self._background_key(model, spec, markers, params), model, spec, markers, params)
+
+    # ---------------------------------------------------------- caches
+    def _model(self, camera: CameraSpec | PinholeModel) -> PinholeModel:
+        """The pinhole model of a camera spec, built once per spec (specs are frozen, so hashable)."""
+        if isinstance(camera, PinholeModel):
+            return camera
+        try:
+            model = self._models.get(camera)
+        except TypeError:  # a spec holding lists: not hashable, build it every time
+            return PinholeModel.from_spec(camera)
+        if model is None:
+            model = self._models[camera] = PinholeModel.from_spec(camera)
+            while len(self._models) > self._max:
+                self._models.popitem(last=False)
+        return model
+
+    @staticmethod
+    def _background_key(model: PinholeModel, spec: FieldSpec, markers: Sequence[FieldMarker],
+                        params: RenderParams) -> tuple:
+        return (_camera_key(model), spec, tuple(markers), params.floor_bgr, params.surround_bgr, params.carpet_margin,
+                params.line_bgr, params.goal_area_depth, params.goal_area_width, params.attack_goal_bgr,
+                params.own_goal_bgr, params.marker_margin_cells, params.circle_segments)
+
+    def _background(self, key: tuple, model: PinholeModel, spec: FieldSpec, markers: Sequence[FieldMarker],
+                    params: RenderParams) -> np.ndarray:
         bg = self._backgrounds.get(key)
         if bg is not None:
             self._backgrounds.move_to_end(key)
@@ -347,6 +478,18 @@ class Renderer:
         while len(self._backgrounds) > self._max:
             self._backgrounds.popitem(last=False)
         return bg
+
+    def _canvas(self, model: PinholeModel, spec: FieldSpec, markers: Sequence[FieldMarker],
+                params: RenderParams) -> _Canvas:
+        key = self._background_key(model, spec, markers, params)
+        bg = self._background(key, model, spec, markers, params)
+        canvas = self._canvases.get(key)
+        if canvas is None or canvas.background is not bg:  # new, or its background was evicted and redrawn
+            canvas = self._canvases[key] = _Canvas(bg, bg.copy())
+        self._canvases.move_to_end(key)
+        while len(self._canvases) > self._max:
+            self._canvases.popitem(last=False)
+        return canvas
 
     # ---------------------------------------------------------- static parts
     def _draw_background(self, model: PinholeModel, spec: FieldSpec, markers: Sequence[FieldMarker],
@@ -412,60 +555,129 @@ class Renderer:
         return b
 
     def _drawables(self, model: PinholeModel, scene: Scene, params: RenderParams) -> list[_Drawable]:
+        """Everything that moves, far to near, with its pixels; all robots' points go through one projection."""
         items: list[_Drawable] = []
-        cam = model.centre
-        n = params.circle_segments // 2
-        for r in scene.robots:
-            pts = np.vstack([_circle3d(r.x, r.y, 0.0, r.body_radius, n),
-                             _circle3d(r.x, r.y, r.hat_height, r.body_radius, n)])
-            uv = model.project(pts)
-            sil = np.empty((0, 2))
-            if np.all(np.isfinite(uv)):
-                sil = cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2).astype(float)
-            depth = float(np.linalg.norm(np.array([r.x, r.y, r.hat_height / 2.0]) - cam))
-            items.append(_Drawable(depth, "robot", r, sil))
+        cam_centre = model.centre
+        width, height = model.width, model.height
+        robots = scene.robots
+        if robots:
+            n = params.circle_segments // 2
+            cos, sin = _unit_circle(n)
+            total_cells = self._bitmap_set(params).total_cells()
+            x, y, theta, radius, hat_h, hat_s = (np.array(v, dtype=float) for v in zip(*(
+                (r.x, r.y, r.theta, r.body_radius, r.hat_height, r.hat_size) for r in robots)))
+            # per robot: bottom ring (n), top ring (n), hat corners (4), in world coordinates
+            pts = np.empty((len(robots), 2 * n + 4, 3))
+            pts[:, :n, 0] = x[:, None] + radius[:, None] * cos
+            pts[:, :n, 1] = y[:, None] + radius[:, None] * sin
+            pts[:, :n, 2] = 0.0
+            pts[:, n:2 * n, :2] = pts[:, :n, :2]
+            pts[:, n:2 * n, 2] = hat_h[:, None]
+            half = (hat_s * total_cells / MARKER_CELLS / 2.0)[:, None]
+            forward, left = half * _HAT_FORWARD, half * _HAT_LEFT
+            c, s = np.cos(theta)[:, None], np.sin(theta)[:, None]
+            pts[:, 2 * n:, 0] = x[:, None] + c * forward - s * left
+            pts[:, 2 * n:, 1] = y[:, None] + s * forward + c * left
+            pts[:, 2 * n:, 2] = hat_h[:, None]
+            cam = pts.reshape(-1, 3) @ model.R.T + model.t
+            z = cam[:, 2].reshape(len(robots), -1)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                uvw = cam @ model.K.T
+                uv = uvw[:, :2] / uvw[:, 2:3]
+            uv[cam[:, 2] <= 1e-9] = np.nan  # behind the camera, as PinholeModel.project
+            uv = uv.reshape(len(robots), -1, 2)
+            rings_seen = np.all(z[:, :2 * n] > 1e-9, axis=1)
+            drawn = np.all(z[:, :2 * n] >= _NEAR, axis=1)  # a body touching the near plane is not drawn
+            rings32 = uv[:, :2 * n].astype(np.float32)
+            depth = np.sqrt((x - cam_centre[0]) ** 2 + (y - cam_centre[1]) ** 2 + (hat_h / 2.0 - cam_centre[2]) ** 2)
+            with np.errstate(invalid="ignore"):
+                boxes = _boxes(uv, width, height)
+            for i, r in enumerate(robots):
+                sil = cv2.convexHull(rings32[i]).reshape(-1, 2).astype(float) if rings_seen[i] else np.empty((0, 2))
+                box = boxes[i] if drawn[i] else None
+                items.append(_Drawable(float(depth[i]), "robot", r, sil, box, uv[i, n:2 * n], uv[i, 2 * n:]))
         if scene.ball is not None:
             br = scene.field.ball_radius
             centre = (scene.ball[0], scene.ball[1], br)
             sil = sphere_silhouette(model, centre, br, params.circle_segments)
-            items.append(_Drawable(float(np.linalg.norm(np.asarray(centre) - cam)), "ball", None, sil))
+            box = _boxes(sil[None], width, height)[0] if len(sil) >= 3 else None
+            items.append(_Drawable(float(np.linalg.norm(np.asarray(centre) - cam_centre)), "ball", None, sil, box))
         items.sort(key=lambda d: -d.depth)
         return items
 
-    def _draw_robot(self, img: np.ndarray, model: PinholeModel, r: SceneRobot, params: RenderParams) -> None:
-        n = params.circle_segments // 2
-        bottom = _circle3d(r.x, r.y, 0.0, r.body_radius, n)
-        top = _circle3d(r.x, r.y, r.hat_height, r.body_radius, n)
-        cam = np.vstack([bottom, top]) @ model.R.T + model.t
-        if np.any(cam[:, 2] < _NEAR):
-            return  # a body touching the camera's near plane is not drawn
-        uv = model.project(np.vstack([bottom, top]))
-        hull = cv2.convexHull(uv.astype(np.float32)).reshape(-1, 2).astype(float)
-        _fill(img, hull, r.body_bgr)
+    def _draw_robot(self, img: np.ndarray, item: _Drawable, params: RenderParams) -> None:
+        r = item.robot
+        _fill(img, item.silhouette, r.body_bgr)
         d = params.hat_top_bgr_delta
-        _fill(img, model.project(top), tuple(min(255, c + d) for c in r.body_bgr))
-        bitmaps = self._bitmap_set(params)
-        total = r.hat_size * bitmaps.total_cells() / MARKER_CELLS
-        quad = model.project(hat_corners(r.x, r.y, r.theta, total, r.hat_height))
-        side = float(np.max(np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1)))
-        _warp_bitmap(img, bitmaps.pick(r.hat_id, side), quad)
+        _fill(img, item.top, tuple(min(255, c + d) for c in r.body_bgr))
+        quad = item.hat_quad
+        _warp_bitmap(img, self._bitmap_set(params).pick(r.hat_id, _longest_side(quad)), quad)
 
-    def _add_noise(self, img: np.ndarray, rng: np.random.Generator, params: RenderParams) -> None:
+    def _noise_bank(self, img: np.ndarray, params: RenderParams) -> "_NoiseBank":
+        key = (img.shape, params.noise_sigma, params.noise_bank_pad)
+        if self._noise is None or self._noise.key != key:
+            self._noise = _NoiseBank(key)
+        return self._noise
+
+    def _add_noise(self, img: np.ndarray, rng: np.random.Generator, params: RenderParams,
+                   out: np.ndarray | None = None, fix: list[tuple[int, int, int, int]] | None = None) -> np.ndarray:
+        """img plus gaussian noise, saturated, into `out` (default: in place); returns the noisy image.
+
+        With `fix` (boxes holding every pixel a wrapping add could over- or underflow) the frame is one
+        wrapping add, then those boxes are redone saturated; the result is the same.
+        """
         h, w = img.shape[:2]
+        bank = self._noise_bank(img, params)
         pad = params.noise_bank_pad
-        key = (h, w, img.shape[2] if img.ndim == 3 else 1, params.noise_sigma, pad)
-        bank = self._noise.get(key)
-        if bank is None:
-            # drawn once per shape from a fixed seed; frames differ by a random offset into it
-            gen = np.random.default_rng(0x5EED)
-            noise = gen.normal(0.0, params.noise_sigma, size=(h + pad, w + pad) + img.shape[2:])
-            noise = np.clip(np.round(noise), -255, 255)
-            bank = (np.maximum(noise, 0).astype(np.uint8), np.maximum(-noise, 0).astype(np.uint8))
-            self._noise = {key: bank}  # keep one bank: frames of one shape dominate
         dy, dx = (int(v) for v in rng.integers(0, pad + 1, size=2))
-        pos, neg = bank[0][dy:dy + h, dx:dx + w], bank[1][dy:dy + h, dx:dx + w]
-        cv2.add(img, pos, dst=img)
-        cv2.subtract(img, neg, dst=img)
+        pos, neg = bank.pos[dy:dy + h, dx:dx + w], bank.neg[dy:dy + h, dx:dx + w]
+        out = img if out is None else out
+        if fix is None or bank.wrapped is None or out is img:
+            cv2.add(img, pos, dst=out)  # the positive and negative parts never overlap: one signed add
+            cv2.subtract(out, neg, dst=out)
+            return out
+        np.add(img, bank.wrapped[dy:dy + h, dx:dx + w], out=out)  # uint8 wraps: exact where nothing overflows
+        for x0, y0, x1, y1 in fix:
+            o = out[y0:y1, x0:x1]
+            cv2.add(img[y0:y1, x0:x1], pos[y0:y1, x0:x1], dst=o)
+            cv2.subtract(o, neg[y0:y1, x0:x1], dst=o)
+        return out
+
+
+class _NoiseBank:
+    """Gaussian pixel noise for one frame shape, drawn once from a fixed seed; frames read it at an offset."""
+
+    def __init__(self, key: tuple) -> None:
+        shape, sigma, pad = key
+        self.key = key
+        gen = np.random.default_rng(0x5EED)
+        noise = gen.normal(0.0, sigma, size=(shape[0] + pad, shape[1] + pad) + tuple(shape[2:]))
+        noise = np.clip(np.round(noise), -255, 255)
+        self.pos = np.maximum(noise, 0).astype(np.uint8)
+        self.neg = np.maximum(-noise, 0).astype(np.uint8)
+        self.max_pos, self.max_neg = int(self.pos.max()), int(self.neg.max())
+        # the signed noise as int8 bytes, for a wrapping uint8 add (None when it does not fit in int8)
+        self.wrapped = noise.astype(np.int8).view(np.uint8) if max(self.max_pos, self.max_neg) <= 127 else None
+
+
+#: A background whose risky pixels need more boxes, or more area, than this is noised with saturating adds.
+_MAX_RISKY_BOXES = 64
+_MAX_RISKY_AREA = 0.25
+
+
+def _risky_boxes(bg: np.ndarray, max_pos: int, max_neg: int) -> list[tuple[int, int, int, int]] | None:
+    """Boxes covering every pixel that adding noise in [-max_neg, max_pos] could push outside 0..255."""
+    lo, hi = (bg.min(axis=2), bg.max(axis=2)) if bg.ndim == 3 else (bg, bg)
+    mask = ((hi.astype(np.int16) + max_pos > 255) | (lo.astype(np.int16) - max_neg < 0)).astype(np.uint8)
+    if not mask.any():
+        return []
+    mask = cv2.dilate(mask, np.ones((9, 9), np.uint8))  # neighbours merge: a few boxes, not many specks
+    count, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    boxes = [(int(x), int(y), int(x + w), int(y + h)) for x, y, w, h, _ in stats[1:count]]
+    area = sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in boxes)
+    if len(boxes) > _MAX_RISKY_BOXES or area > _MAX_RISKY_AREA * mask.size:
+        return None
+    return boxes
 
 
 _DEFAULT_RENDERER = Renderer()
