@@ -8,7 +8,8 @@ and a ground-plane homography's), heading error, ball error, and the latency
 from publishing a camera frame on zenoh to receiving its DetectionFrame in
 another process (the vision node runs as a subprocess; loopback router).
 
-    .venv/bin/python bench/bench_vision.py [--quick] [--frames N] [--camera default|high]
+    .venv/bin/python bench/bench_vision.py [--quick] [--frames N] [--camera default|low]
+        [--set FIELD=VALUE ...]   (DetectorParams overrides, e.g. --set track=false --set full_search_every=5)
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from protege.runtime.messages import DetectionFrame
 from protege.runtime.zconfig import ROUTER_ENV, open_session, router_settings
 from protege.sim.render import Renderer, RenderParams, Scene, SceneRobot
 from protege.vision_server.calibration import calibrate_from_frames
-from protege.vision_server.detect import Detector
+from protege.vision_server.detect import Detector, DetectorParams
 from protege.vision_server.sources import encode_camera_frame
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -81,23 +82,40 @@ class Motion:
         return Scene(ball=(b[0], b[1]), robots=robots)
 
 
-def accuracy(camera: CameraSpec, frames: int, seed: int) -> tuple[dict, object]:
+def detector_overrides(items: list[str]) -> dict:
+    """FIELD=VALUE strings (VALUE as JSON, else a string) for DetectorParams; unknown fields are refused."""
+    known = set(DetectorParams.__dataclass_fields__)
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or name not in known:
+            raise SystemExit(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(known))}")
+        try:
+            out[name] = json.loads(value)
+        except json.JSONDecodeError:
+            out[name] = value
+    return out
+
+
+def accuracy(camera: CameraSpec, frames: int, seed: int, overrides: dict | None = None) -> tuple[dict, object]:
     cv2.setNumThreads(1)
     rng = np.random.default_rng(seed)
     renderer = Renderer()
     calibration = calibrate_from_frames([renderer.render(camera, Scene(), rng) for _ in range(5)], camera.name,
                                         hfov_deg=camera.hfov_deg)
-    detector = Detector(calibration, {r[1]: (r[0], r[3], r[2]) for r in ROBOTS})
+    params = DetectorParams(**(overrides or {}))
+    detector = Detector(calibration, {r[1]: (r[0], r[3], r[2]) for r in ROBOTS}, params)
     motion = Motion(rng)
-    times, pos, ground, head, ball = [], [], [], [], []
+    times, cpu, pos, ground, head, ball = [], [], [], [], [], []
     visible = found = false_ids = ball_visible = ball_found = 0
     for _ in range(frames):
         scene = motion.step()
         img = renderer.render(camera, scene, rng, RenderParams())
         vis = renderer.visible_hats(camera, scene)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         robots, balls = detector.detect(img)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
         got = {r.hat_id: r for r in robots}
         false_ids += sum(1 for r in robots if r.hat_id not in vis)
         for truth in scene.robots:
@@ -114,13 +132,15 @@ def accuracy(camera: CameraSpec, frames: int, seed: int) -> tuple[dict, object]:
             ball_found += bool(balls)
         if balls:
             ball.append(math.hypot(balls[0].x - scene.ball[0], balls[0].y - scene.ball[1]))
-    ms = np.array(times) * 1000
+    ms, cpu_ms = np.array(times) * 1000, np.array(cpu) * 1000
     pos_mm, ground_mm, ball_mm = np.array(pos) * 1000, np.array(ground) * 1000, np.array(ball) * 1000
     return {
         "frames": frames,
         "calibration_error_px": round(calibration.reprojection_error_px, 3),
         "detect_ms_mean": round(float(ms.mean()), 2), "detect_ms_p99": round(float(np.percentile(ms, 99)), 2),
         "fps_one_core": round(float(1000.0 / ms.mean()), 1),
+        "detect_cpu_ms_mean": round(float(cpu_ms.mean()), 2),
+        "detect_cpu_ms_p99": round(float(np.percentile(cpu_ms, 99)), 2),
         "detection_rate": round(found / max(visible, 1), 5), "visible_hats": visible, "false_ids": false_ids,
         "pos_err_mm_median": round(float(np.median(pos_mm)), 2), "pos_err_mm_p95": round(float(np.percentile(pos_mm, 95)), 2),
         "pos_err_mm_max": round(float(pos_mm.max()), 2),
@@ -130,10 +150,14 @@ def accuracy(camera: CameraSpec, frames: int, seed: int) -> tuple[dict, object]:
         "heading_err_deg_p95": round(float(np.percentile(head, 95)), 3),
         "ball_rate": round(ball_found / max(ball_visible, 1), 4), "ball_visible_frames": ball_visible, "ball_err_mm_median": round(float(np.median(ball_mm)), 2),
         "ball_err_mm_p95": round(float(np.percentile(ball_mm, 95)), 2),
+        "tracking": params.track, "full_searches": detector.stats["full_searches"],
+        "forced_full_searches": detector.stats["forced_full_searches"],
+        "ball_full_searches": detector.stats["ball_full_searches"],
     }, calibration
 
 
-def latency(camera: CameraSpec, calibration, frames: int, seed: int, node_threads: int = 1) -> dict:
+def latency(camera: CameraSpec, calibration, frames: int, seed: int, node_threads: int = 1,
+            overrides: dict | None = None) -> dict:
     """Publish frames at 30 fps; the vision node (another process) detects; we time the round trip."""
     rng = np.random.default_rng(seed + 1)
     renderer = Renderer()
@@ -148,7 +172,8 @@ def latency(camera: CameraSpec, calibration, frames: int, seed: int, node_thread
         env = dict(os.environ, **{ROUTER_ENV: settings.listen[0], "PROTEGE_LOG_LEVEL": "WARNING"})
         hats = ",".join(f"{r[0]}:{r[1]}:{r[3]}:{r[2]}" for r in ROBOTS)
         config_path = os.path.join(tmp, "vision.json")
-        Path(config_path).write_text(json.dumps({"vision": {"cv_threads": node_threads}}))
+        Path(config_path).write_text(json.dumps({"vision": {"cv_threads": node_threads},
+                                                 "detector": overrides or {}}))
         proc = subprocess.Popen([sys.executable, "-m", "protege.vision_server.node", "--config", config_path,
                                  "--team", team, "--camera", camera.name, "--hats", hats, "--calibration", cal_path],
                                 env=env, cwd=str(ROOT))
@@ -217,18 +242,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--camera", choices=sorted(CAMERAS), default="default")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--node-threads", type=int, default=1, help="OpenCV threads of the vision node (0 = default)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a DetectorParams field (repeatable), e.g. track=false")
     a = ap.parse_args(argv)
+    overrides = detector_overrides(a.set)
     frames = a.frames or (300 if a.quick else 3000)
     lat_frames = a.latency_frames or (300 if a.quick else 1500)
     camera = CAMERAS[a.camera]
-    acc, calibration = accuracy(camera, frames, a.seed)
-    lat = latency(camera, calibration, lat_frames, a.seed, a.node_threads)
-    out = {"bench": "vision", "camera": a.camera, "node_threads": a.node_threads, **acc, **lat}
+    acc, calibration = accuracy(camera, frames, a.seed, overrides)
+    lat = latency(camera, calibration, lat_frames, a.seed, a.node_threads, overrides)
+    out = {"bench": "vision", "camera": a.camera, "node_threads": a.node_threads, "detector_overrides": overrides,
+           **acc, **lat}
     rows = [
         ("camera", f"{a.camera} {camera.width}x{camera.height} at {camera.position}"),
         ("calibration reprojection error", f"{acc['calibration_error_px']} px"),
         ("detection time (1 core)", f"{acc['detect_ms_mean']} ms mean, {acc['detect_ms_p99']} ms p99"),
+        ("detection CPU time (this thread)", f"{acc['detect_cpu_ms_mean']} ms mean, {acc['detect_cpu_ms_p99']} ms p99"),
         ("frames/s (1 core)", f"{acc['fps_one_core']}"),
+        ("whole-image searches", f"{acc['full_searches']} of {frames} frames ({acc['forced_full_searches']} forced "
+                                 f"by a lost hat), ball {acc['ball_full_searches']}" if acc["tracking"] else "every frame"),
         ("detection rate of visible hats", f"{acc['detection_rate'] * 100:.2f} % of {acc['visible_hats']}"),
         ("hats reported that are not there", f"{acc['false_ids']}"),
         ("position error (hat height)", f"{acc['pos_err_mm_median']} mm median, {acc['pos_err_mm_p95']} mm p95, "

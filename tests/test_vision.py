@@ -318,3 +318,114 @@ def test_vision_config_from_toml_and_flags(tmp_path):
     assert node_main(["--team", "Bad Team", "--hats", "a:1:0.1"]) == 2
     missing = str(tmp_path / "none.json")
     assert node_main(["--team", "demo", "--hats", "a:1:0.1", "--calibration", missing]) == 1
+
+
+# ------------------------------------------------------------------ tracking windows
+
+
+def _moving_scenes(n, rng, bodies=BODIES, speed=0.01):
+    """n scenes of robots driving on straight-ish lines (about 0.3 m/s at 30 fps) and a rolling ball."""
+    state = [[-1.0 + 0.5 * i, rng.uniform(-0.4, 0.4), rng.uniform(-math.pi, math.pi)] for i in range(len(bodies))]
+    scenes = []
+    for k in range(n):
+        robots = []
+        for s, (hat_id, size, height, radius) in zip(state, bodies):
+            s[2] = wrap_angle(s[2] + 0.05)
+            s[0] = max(-1.2, min(1.2, s[0] + speed * math.cos(s[2])))
+            s[1] = max(-0.6, min(0.6, s[1] + speed * math.sin(s[2])))
+            robots.append(SceneRobot(hat_id, s[0], s[1], s[2], size, height, radius))
+        scenes.append(Scene(ball=(-0.3 + 0.008 * k, 0.2 - 0.004 * k), robots=tuple(robots)))
+    return scenes
+
+
+def _tracking_pair(cam, rng, **params):
+    from dataclasses import replace
+
+    from protege.vision_server.detect import DetectorParams
+
+    cal = _calibrated(cam, rng)
+    full = Detector(cal, HATS, replace(DetectorParams(), track=False))
+    tracked = Detector(cal, HATS, replace(DetectorParams(), **params))
+    return full, tracked
+
+
+def test_tracking_windows_give_the_same_detections_as_the_whole_image():
+    cam = CameraSpec()
+    rng = np.random.default_rng(21)
+    full, tracked = _tracking_pair(cam, rng)
+    compared = 0
+    for scene in _moving_scenes(40, rng):
+        img = render(cam, scene, rng)
+        (ra, ba), (rb, bb) = full.detect(img), tracked.detect(img)
+        ids = [r.hat_id for r in rb]
+        assert len(ids) == len(set(ids)), ids  # never the same robot twice
+        assert ids == [r.hat_id for r in ra]  # never one more or one fewer
+        for a, b in zip(ra, rb):
+            assert math.hypot(a.x - b.x, a.y - b.y) <= 0.0005
+            assert abs(math.degrees(wrap_angle(a.theta - b.theta))) <= 0.1
+            compared += 1
+        assert len(ba) == len(bb) == 1 and math.hypot(ba[0].x - bb[0].x, ba[0].y - bb[0].y) <= 0.0005
+    assert compared >= 190
+    # the windows did the work: whole-image searches at the start, every full_search_every frames, and when a
+    # hat vanished from its window (here: a tank driving behind the humanoid, at most a couple of times)
+    every = tracked.params.full_search_every
+    forced = tracked.stats["forced_full_searches"]
+    assert forced <= 2 and tracked.stats["full_searches"] <= 1 + 40 // every + forced
+    assert tracked.stats["ball_full_searches"] == 1
+
+
+def test_tracking_finds_a_robot_that_jumps_in_the_same_frame():
+    cam = CameraSpec()
+    rng = np.random.default_rng(22)
+    full, tracked = _tracking_pair(cam, rng, full_search_every=1000)
+    scenes = _moving_scenes(6, rng)
+    for scene in scenes:
+        tracked.detect(render(cam, scene, rng))
+    forced = tracked.stats["forced_full_searches"]
+    last = scenes[-1]
+    moved = tuple(SceneRobot(r.hat_id, -r.x * 0.8, -r.y, r.theta + 2.0, r.hat_size, r.hat_height, r.body_radius)
+                  if r.hat_id == 1 else r for r in last.robots)  # a reset: robot 1 teleported across the field
+    robots, _ = tracked.detect(render(cam, Scene(ball=last.ball, robots=moved), rng))
+    got = {r.hat_id: r for r in robots}
+    truth = {r.hat_id: r for r in moved}
+    assert set(got) == set(truth)
+    assert math.hypot(got[1].x - truth[1].x, got[1].y - truth[1].y) < 0.005
+    assert tracked.stats["forced_full_searches"] == forced + 1
+    # a robot taken off the field is absent, never held over
+    robots, _ = tracked.detect(render(cam, Scene(ball=last.ball, robots=moved[1:]), rng))
+    assert {r.hat_id for r in robots} == set(truth) - {moved[0].hat_id}
+
+
+@pytest.mark.parametrize("bands", [False, True])
+def test_tracking_finds_a_new_robot_within_the_full_search_period(bands):
+    cam = CameraSpec()
+    rng = np.random.default_rng(23)
+    every = 6
+    _, tracked = _tracking_pair(cam, rng, full_search_every=every, full_search_in_bands=bands)
+    scenes = _moving_scenes(3 + every, rng)
+    first = None
+    for k, scene in enumerate(scenes):
+        robots = scene.robots if k >= 3 else scene.robots[:2]  # robots 3.. enter at frame 3
+        found, _ = tracked.detect(render(cam, Scene(ball=scene.ball, robots=robots), rng))
+        ids = {r.hat_id for r in found}
+        assert ids <= {r.hat_id for r in robots}
+        if k >= 3 and ids == {r.hat_id for r in robots} and first is None:
+            first = k
+    assert first is not None and first - 3 < every, first
+    if not bands:
+        assert tracked.stats["full_searches"] >= 2
+
+
+def test_touching_hats_in_overlapping_windows_are_reported_once():
+    cam = CameraSpec()
+    rng = np.random.default_rng(24)
+    full, tracked = _tracking_pair(cam, rng)
+    for k in range(8):
+        pair = (SceneRobot(1, 0.005 * k, 0.0, 0.3, 0.08, 0.12, 0.075),
+                SceneRobot(2, 0.15 + 0.005 * k, 0.0, -1.0, 0.08, 0.12, 0.075))
+        img = render(cam, Scene(robots=pair), rng)
+        d = tracked.detect_all(img)
+        assert [r.hat_id for r in d.robots] == [1, 2] and d.duplicates == 0
+        for a, b in zip(full.detect(img)[0], d.robots):
+            assert math.hypot(a.x - b.x, a.y - b.y) <= 0.0005
+    assert tracked.stats["full_searches"] == 1

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from ..runtime.geometry import DEFAULT_FIELD, FIELD_MARKER_ID_BASE, PinholeModel, sphere_outline, wrap_angle
-from .markers import FrameError, MarkerFinder, MarkerParams, to_gray
+from .markers import FrameError, MarkerFinder, MarkerParams, check_frame, to_gray
 
 if TYPE_CHECKING:
     from .calibration import Calibration
@@ -50,6 +50,18 @@ class DetectorParams:
     ball_min_area_px: float = 4.0  # full-size pixels; smaller blobs are noise
     ball_area_ratio_max: float = 3.0  # a blob this many times larger/smaller than a ball there is rejected
     max_balls: int = 1  # report at most this many balls, best first
+    ball_search_nearest: bool = True  # coarse colour search samples every k-th pixel (no averaging): cheaper
+    # tracking: read hats, field markers and the ball in windows around where they are expected
+    track: bool = True  # False = search the whole image every frame
+    full_search_every: int = 10  # frames; the whole image is looked at at least this often (finds new hats)
+    full_search_in_bands: bool = False  # spread that look: one band of rows per frame (steady cost per frame)
+    band_overlap_px: int = 40  # rows a band shares with each neighbour: more than the tallest marker
+    field_markers_per_frame: int = 2  # field-marker windows read per frame, in turn (calibration monitoring)
+    track_margin_m: float = 0.04  # m a hat may stray from its constant-velocity prediction in one frame
+    ball_track_margin_m: float = 0.08  # m the same for the ball (kicks are sudden)
+    track_pad_px: float = 10.0  # px of context around a window (ArUco's threshold and border need it)
+    track_min_window_px: int = 128  # windows are at least this wide and high: ArUco misses markers in tiny crops
+    track_keep_frames: int = 5  # frames a lost hat's window is still read (occlusions), without forcing searches
 
 
 @dataclass(frozen=True)
@@ -93,6 +105,44 @@ class Detections:
 HatTable = Mapping[int, Union[tuple[str, float], tuple[str, float, float]]]
 
 
+def _side_lengths(quad: np.ndarray) -> np.ndarray:
+    """Lengths of a quad's four sides, TL-TR, TR-BR, BR-BL, BL-TL."""
+    d = quad[[1, 2, 3, 0]] - quad
+    return np.sqrt((d * d).sum(axis=1))
+
+
+def _grow_rect(rect: tuple[int, int, int, int], min_side: int, size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """`rect` widened about its centre to at least min_side x min_side, kept inside an image of `size` (w, h)."""
+    x0, y0, x1, y1 = rect
+    w, h = size
+    if x1 - x0 < min_side:
+        x0 = max(min((x0 + x1 - min_side) // 2, w - min_side), 0)
+        x1 = min(x0 + min_side, w)
+    if y1 - y0 < min_side:
+        y0 = max(min((y0 + y1 - min_side) // 2, h - min_side), 0)
+        y1 = min(y0 + min_side, h)
+    return x0, y0, x1, y1
+
+
+def _merge_rects(rects: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
+    """Overlapping (x0, y0, x1, y1) boxes joined into their bounding boxes, so no marker is split or read twice."""
+    out = list(rects)
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(out)):
+            for j in range(i + 1, len(out)):
+                a, b = out[i], out[j]
+                if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
+                    out[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+                    del out[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return out
+
+
 def diagonal_intersection(quad: np.ndarray) -> np.ndarray:
     """Where the diagonals TL-BR and TR-BL cross: the true centre of a square seen in perspective."""
     p0, p1, p2, p3 = quad
@@ -118,12 +168,33 @@ def heading_from_plane_corners(plane: np.ndarray) -> float:
     return math.atan2(v[1], v[0])
 
 
+@dataclass
+class _Track:
+    """Where a hat (or the ball) was seen, to place the next frame's search window."""
+
+    px: float
+    py: float
+    vx: float  # px per frame
+    vy: float
+    radius_px: float  # how far the thing reaches from its centre in the image
+    height: float  # m, plane used to turn the motion margin into pixels
+    x: float  # m, field position at that height
+    y: float
+    missed: int = 0  # frames since last seen
+
+
 class Detector:
     """Finds hats and the ball in images of one calibrated camera.
 
-    The only state kept between images is where each hat was last seen: when
-    a hat is missing, unread marker candidates near that place get a second,
-    enlarged read first. It orders the search; it never produces a pose.
+    State kept between images only decides where to look, never what is
+    reported. Where each hat was last seen: when a hat is missing, unread
+    marker candidates near that place get a second, enlarged read first.
+    Tracking (``params.track``): hats, field markers and the ball are read
+    in windows around their predicted image positions; the whole image is
+    searched at the start, every ``full_search_every`` frames, and in any
+    frame in which a hat seen in the previous frame (or the ball) is not in
+    its window, so a robot that jumps is found again in the same frame and a
+    new one within ``full_search_every`` frames. A robot not seen is absent.
     """
 
     def __init__(self, calibration: "Calibration | PinholeModel", hats: HatTable,
@@ -142,6 +213,15 @@ class Detector:
         field_ids = range(FIELD_MARKER_ID_BASE, n_ids)
         self._finder = MarkerFinder(params.markers, [*self._hats, *field_ids] if params.team_hats_only else None)
         self._last_seen: dict[int, HatDetection] = {}
+        self._tracks: dict[int, _Track] = {}  # hat id -> track (seen in the last track_keep_frames frames)
+        self._field_tracks: dict[int, np.ndarray] = {}  # field marker id -> last quad (the camera is still)
+        self._ball_track: _Track | None = None
+        self._since_full = 0  # frames since the whole image was searched
+        self._started = False  # the first frame is searched whole
+        self._band_index = 0  # next band of the spread-out whole-image search
+        self._field_turn = 0  # next field marker whose window is read
+        self.stats: dict[str, int] = {"frames": 0, "full_searches": 0, "forced_full_searches": 0,
+                                      "ball_full_searches": 0}
         self.calibration = calibration
 
     # ------------------------------------------------------------ calibration
@@ -160,6 +240,8 @@ class Detector:
             dist = np.asarray(calibration.dist, dtype=float)
             self._dist = dist if np.any(dist != 0.0) else None
         self._calibration = calibration
+        if hasattr(self, "_tracks"):
+            self.reset_tracking()  # image positions from the old pose would mislead the windows
         self._rays_from_px = (self._model.R.T @ np.linalg.inv(self._model.K)).T  # pixel (u, v, 1) row -> world ray
         self._centre = self._model.centre
 
@@ -175,15 +257,36 @@ class Detector:
 
     def detect_all(self, image: np.ndarray) -> Detections:
         """Like :meth:`detect`, plus the field markers and a duplicate count. Raises FrameError on a bad frame."""
-        gray = to_gray(image)
-        h, w = gray.shape[:2]
+        check_frame(image)
+        h, w = image.shape[:2]
         if (w, h) != (self._model.width, self._model.height):
             raise FrameError(f"frame is {w}x{h} but the camera is calibrated for "
                              f"{self._model.width}x{self._model.height}")
+        p = self.params
+        self.stats["frames"] += 1
         out = Detections()
-        best: dict[int, HatDetection] = {}
         hints = {i: np.array([r.px, r.py, r.side_px]) for i, r in self._last_seen.items()}
-        for marker_id, quad in self._finder.find_with_retry(gray, self._hats, hints):
+        every = max(1, p.full_search_every)
+        banded = p.full_search_in_bands and every > 1
+        full = not p.track or not self._started or (not banded and self._since_full + 1 >= every)
+        found = None
+        if not full:
+            band = None
+            if banded:
+                band = self._band(self._band_index % every, every)
+                self._band_index += 1
+            found = self._find_in_windows(image, hints, band)
+            if found is None:  # a hat seen last frame is not in its window: it jumped, or left
+                self.stats["forced_full_searches"] += 1
+        if found is None:
+            found = self._finder.find_with_retry(to_gray(image), self._hats, hints)
+            self.stats["full_searches"] += 1
+            self._since_full = 0
+            self._started = True
+        else:
+            self._since_full += 1
+        best: dict[int, HatDetection] = {}
+        for marker_id, quad in found:
             if marker_id >= FIELD_MARKER_ID_BASE:
                 out.field_markers[marker_id] = quad
                 continue
@@ -197,9 +300,97 @@ class Detector:
             best[marker_id] = hat
         out.robots = sorted(best.values(), key=lambda r: r.hat_id)
         self._last_seen.update(best)  # where to look first if a hat goes missing (a search hint only)
-        if self.params.ball and image.ndim == 3 and image.shape[2] >= 3:
-            out.balls = self._balls(image[:, :, :3])
+        self._update_tracks(best, out.field_markers, full)
+        if p.ball and image.ndim == 3 and image.shape[2] >= 3:
+            out.balls = self._find_balls(image[:, :, :3])
         return out
+
+    # ------------------------------------------------------------ tracking
+    def reset_tracking(self) -> None:
+        """Forget where things were: the next frame is searched whole."""
+        self._tracks.clear()
+        self._field_tracks.clear()
+        self._ball_track = None
+        self._since_full = 0
+        self._started = False
+
+    def _band(self, i: int, n: int) -> tuple[int, int, int, int]:
+        """Rows of the i-th of n bands that together cover the image, overlapping so no marker is split."""
+        h, w = self._model.height, self._model.width
+        y0 = max(i * h // n - self.params.band_overlap_px, 0)
+        y1 = min((i + 1) * h // n + self.params.band_overlap_px, h)
+        return 0, y0, w, y1
+
+    def _px_per_m(self, x: float, y: float, z: float) -> float:
+        """Image scale (px per metre) on the plane z around field point (x, y)."""
+        uv = self._model.project(np.array([[x, y, z], [x + 0.05, y, z], [x, y + 0.05, z]]))
+        if not np.all(np.isfinite(uv)):
+            return 0.0
+        return float(max(np.linalg.norm(uv[1] - uv[0]), np.linalg.norm(uv[2] - uv[0]))) / 0.05
+
+    def _window(self, t: _Track, margin_m: float) -> tuple[int, int, int, int]:
+        p = self.params
+        reach = t.radius_px + margin_m * (1 + t.missed) * self._px_per_m(t.x, t.y, t.height) + p.track_pad_px
+        cx, cy = t.px + t.vx * (1 + t.missed), t.py + t.vy * (1 + t.missed)
+        w, h = self._model.width, self._model.height
+        x0, y0 = max(int(math.floor(cx - reach)), 0), max(int(math.floor(cy - reach)), 0)
+        x1, y1 = min(int(math.ceil(cx + reach)) + 1, w), min(int(math.ceil(cy + reach)) + 1, h)
+        return min(x0, x1), min(y0, y1), x1, y1  # empty when predicted off the image
+
+    def _find_in_windows(self, image: np.ndarray, hints: dict[int, np.ndarray],
+                         band: tuple[int, int, int, int] | None) -> list[tuple[int, np.ndarray]] | None:
+        """Markers read in the tracking windows (and `band`); None when a hat seen last frame is not found."""
+        p = self.params
+        rects = [self._window(t, p.track_margin_m) for t in self._tracks.values()]
+        pad = int(p.track_pad_px)
+        field_ids = sorted(self._field_tracks)
+        n = min(max(p.field_markers_per_frame, 0), len(field_ids))
+        turn = [field_ids[(self._field_turn + k) % len(field_ids)] for k in range(n)]
+        self._field_turn += n
+        for quad in (self._field_tracks[i] for i in turn):
+            lo, hi = quad.min(axis=0), quad.max(axis=0)
+            rects.append((max(int(lo[0]) - pad, 0), max(int(lo[1]) - pad, 0),
+                          min(int(hi[0]) + pad + 2, self._model.width), min(int(hi[1]) + pad + 2, self._model.height)))
+        size = (self._model.width, self._model.height)
+        rects = _merge_rects([_grow_rect(r, p.track_min_window_px, size) for r in rects])
+        if band is not None:
+            rects.append(band)  # not merged: a window and the band may read one marker twice (removed below)
+        found: list[tuple[int, np.ndarray]] = []
+        for x0, y0, x1, y1 in rects:
+            if x1 - x0 < 4 or y1 - y0 < 4:
+                continue
+            gray = to_gray(image[y0:y1, x0:x1])
+            inside = [i for i, t in self._tracks.items() if x0 <= t.px + t.vx < x1 and y0 <= t.py + t.vy < y1]
+            for marker_id, quad in self._finder.find_with_retry(gray, inside, hints, (x0, y0), size):
+                centre = quad.mean(axis=0)
+                if not any(i == marker_id and np.abs(q.mean(axis=0) - centre).max() < 2.0 for i, q in found):
+                    found.append((marker_id, quad))
+        seen = {i for i, _ in found}
+        if any(t.missed == 0 and i not in seen for i, t in self._tracks.items()):
+            return None
+        return found
+
+    def _update_tracks(self, hats: dict[int, HatDetection], field_markers: dict[int, np.ndarray],
+                       full: bool) -> None:
+        keep = self.params.track_keep_frames
+        for hat_id in list(self._tracks):
+            if hat_id not in hats:
+                t = self._tracks[hat_id]
+                t.missed += 1
+                t.vx = t.vy = 0.0  # a lost hat's window grows around where it was last seen
+                if t.missed > keep:
+                    del self._tracks[hat_id]
+        for hat_id, d in hats.items():
+            old = self._tracks.get(hat_id)
+            vx, vy = (d.px - old.px, d.py - old.py) if old is not None and old.missed == 0 else (0.0, 0.0)
+            radius = float(np.linalg.norm(d.corners - np.array([d.px, d.py]), axis=1).max())
+            height = self._hats.get(hat_id, ("", self.params.unknown_hat_height, None))[1]
+            # 1.6x the marker's reach: its white margin and some of the dark body around it
+            self._tracks[hat_id] = _Track(d.px, d.py, vx, vy, 1.6 * radius, height, d.x, d.y)
+        if full:
+            self._field_tracks = dict(field_markers)
+        else:
+            self._field_tracks.update(field_markers)
 
     # ------------------------------------------------------------ hats
     def _undistort(self, pts: np.ndarray) -> np.ndarray:
@@ -211,8 +402,7 @@ class Detector:
 
     def _hat(self, hat_id: int, quad_px: np.ndarray) -> HatDetection | None:
         p = self.params
-        sides_px = np.linalg.norm(quad_px - np.roll(quad_px, -1, axis=0), axis=1)
-        side_px = float(sides_px.min())
+        side_px = float(_side_lengths(quad_px).min())
         if side_px < p.min_side_px:
             return None
         robot, height, size = self._hats.get(hat_id, ("", p.unknown_hat_height, None))
@@ -255,9 +445,10 @@ class Detector:
         p = self.params
         span = max(p.full_confidence_side_px - p.min_side_px, 1e-6)
         c_size = min(1.0, max(0.0, (side_px - p.min_side_px) / span)) * 0.5 + 0.5
-        sides = np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)
+        sides = _side_lengths(corners)
         mean_side = float(sides.mean())
-        diags = np.array([np.linalg.norm(corners[2] - corners[0]), np.linalg.norm(corners[3] - corners[1])])
+        diag_vectors = corners[[2, 3]] - corners[[0, 1]]
+        diags = np.sqrt((diag_vectors * diag_vectors).sum(axis=1))
         misfit = float(sides.std() / mean_side + np.abs(diags / (mean_side * math.sqrt(2.0)) - 1.0).mean())
         if size is not None:
             misfit += abs(mean_side / size - 1.0)
@@ -265,13 +456,64 @@ class Detector:
         return round(float(c_size * c_shape), 4)
 
     # ------------------------------------------------------------ ball
+    def _find_balls(self, bgr: np.ndarray) -> list[BallSighting]:
+        """The ball in its window when it was seen last frame, else (or if not there) in the whole image."""
+        p = self.params
+        balls = None
+        t = self._ball_track
+        if p.track and t is not None and p.max_balls == 1:
+            x0, y0, x1, y1 = self._window(t, p.ball_track_margin_m)
+            balls = self._balls_in_window(bgr, x0, y0, x1, y1)
+        if balls is None:
+            balls = self._balls(bgr)
+            self.stats["ball_full_searches"] += 1
+        if balls:
+            b = balls[0]
+            vx, vy = (b.px - t.px, b.py - t.py) if t is not None else (0.0, 0.0)
+            self._ball_track = _Track(b.px, b.py, vx, vy, math.sqrt(b.area_px / math.pi), p.ball_radius, b.x, b.y)
+        else:
+            self._ball_track = None
+        return balls
+
+    def _ball_range(self) -> tuple[np.ndarray, np.ndarray]:
+        p = self.params
+        return (np.array([p.ball_hue_min, p.ball_saturation_min, p.ball_value_min], np.uint8),
+                np.array([p.ball_hue_max, 255, 255], np.uint8))
+
+    def _balls_in_window(self, bgr: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> list[BallSighting] | None:
+        """The ball measured inside one window at full size; None if it is not wholly there."""
+        if x1 - x0 < 4 or y1 - y0 < 4:
+            return None  # predicted out of the image
+        lo, hi = self._ball_range()
+        mask = cv2.inRange(cv2.cvtColor(bgr[y0:y1, x0:x1], cv2.COLOR_BGR2HSV), lo, hi)
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        if len(contours) == 0:
+            return None
+        xs, ys, xe, ye = [], [], [], []
+        for contour in contours:
+            x, y, cw, ch = cv2.boundingRect(contour)
+            xs.append(x), ys.append(y), xe.append(x + cw), ye.append(y + ch)
+        h, w = bgr.shape[:2]
+        bx0, by0, bx1, by1 = min(xs) + x0, min(ys) + y0, max(xe) + x0, max(ye) + y0
+        # an orange blob reaching the window's edge may be cut (or be more than the ball): search whole
+        if (bx0 <= x0 and x0 > 0) or (by0 <= y0 and y0 > 0) or (bx1 >= x1 and x1 < w) or (by1 >= y1 and y1 < h):
+            return None
+        if len(contours) > 1:
+            return None  # several blobs: let the whole-image search sort them out
+        sighting = self._measure_blob(bgr, bx0, by0, bx1, by1, 2)
+        return None if sighting is None else [sighting]
+
     def _balls(self, bgr: np.ndarray) -> list[BallSighting]:
         p = self.params
         k = max(1, int(p.ball_search_scale))
         h, w = bgr.shape[:2]
-        small = cv2.resize(bgr, (w // k, h // k), interpolation=cv2.INTER_AREA) if k > 1 else bgr
-        lo = np.array([p.ball_hue_min, p.ball_saturation_min, p.ball_value_min], np.uint8)
-        hi = np.array([p.ball_hue_max, 255, 255], np.uint8)
+        if k == 1:
+            small = bgr
+        elif p.ball_search_nearest:
+            small = cv2.resize(bgr, (w // k, h // k), interpolation=cv2.INTER_NEAREST)
+        else:
+            small = cv2.resize(bgr, (w // k, h // k), interpolation=cv2.INTER_AREA)
+        lo, hi = self._ball_range()
         mask = cv2.inRange(cv2.cvtColor(small, cv2.COLOR_BGR2HSV), lo, hi)
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         found = []
@@ -279,20 +521,23 @@ class Detector:
             x, y, cw, ch = cv2.boundingRect(contour)
             if cw * ch * k * k < p.ball_min_area_px * 0.5:
                 continue
-            x0, y0 = max(x * k - 2 * k, 0), max(y * k - 2 * k, 0)
-            x1, y1 = min((x + cw) * k + 2 * k, w), min((y + ch) * k + 2 * k, h)
-            roi = bgr[y0:y1, x0:x1]
-            m = cv2.inRange(cv2.cvtColor(roi, cv2.COLOR_BGR2HSV), lo, hi)
-            mo = cv2.moments(m, binaryImage=True)
-            area = mo["m00"]
-            if area < p.ball_min_area_px:
-                continue
-            cx, cy = x0 + mo["m10"] / area, y0 + mo["m01"] / area
-            sighting = self._ball_at(np.array([cx, cy]), area)
+            sighting = self._measure_blob(bgr, x * k, y * k, (x + cw) * k, (y + ch) * k, 2 * k)
             if sighting is not None:
                 found.append(sighting)
         found.sort(key=lambda b: -b.confidence)
         return found[: p.max_balls]
+
+    def _measure_blob(self, bgr: np.ndarray, x0: int, y0: int, x1: int, y1: int, pad: int) -> BallSighting | None:
+        """Sub-pixel centroid and area of the orange in a box (padded) at full size, as a ball sighting."""
+        h, w = bgr.shape[:2]
+        x0, y0, x1, y1 = max(x0 - pad, 0), max(y0 - pad, 0), min(x1 + pad, w), min(y1 + pad, h)
+        lo, hi = self._ball_range()
+        m = cv2.inRange(cv2.cvtColor(bgr[y0:y1, x0:x1], cv2.COLOR_BGR2HSV), lo, hi)
+        mo = cv2.moments(m, binaryImage=True)
+        area = mo["m00"]
+        if area < self.params.ball_min_area_px:
+            return None
+        return self._ball_at(np.array([x0 + mo["m10"] / area, y0 + mo["m01"] / area]), area)
 
     def _ball_at(self, centroid_px: np.ndarray, area: float) -> BallSighting | None:
         p = self.params

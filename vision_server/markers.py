@@ -73,12 +73,15 @@ class MarkerFinder:
                 raise ValueError(f"marker ids must be in 0..{n - 1} for {params.dictionary}, got {self.ids.tolist()}")
             dictionary = cv2.aruco.Dictionary(base.bytesList[self.ids], base.markerSize, base.maxCorrectionBits)
         self.detector = make_aruco_detector(params, dictionary)
+        self._aruco_params = self.detector.getDetectorParameters()
+        self._max_perimeter_rate = float(self._aruco_params.maxMarkerPerimeterRate)
 
     def find(self, gray: np.ndarray) -> list[tuple[int, np.ndarray]]:
         return [(int(self.ids[i]), quad) for i, quad in find_markers(self.detector, gray, self.params)]
 
     def find_with_retry(self, gray: np.ndarray, wanted: Iterable[int] = (),
-                        hints: dict[int, np.ndarray] | None = None) -> list[tuple[int, np.ndarray]]:
+                        hints: dict[int, np.ndarray] | None = None, origin: tuple[int, int] = (0, 0),
+                        image_size: tuple[int, int] | None = None) -> list[tuple[int, np.ndarray]]:
         """Like :meth:`find`; then, if a `wanted` id is missing, re-read small rejected candidates enlarged.
 
         A hat of 1.5-2 px per cell is often found as a quad whose bits cannot
@@ -87,9 +90,44 @@ class MarkerFinder:
         are tried first, at most `retry_max_candidates` per frame; a missing id
         with a hint (px, py, side_px) but no candidate near it gets its last
         place re-read.
+
+        `gray` may be a window of a larger image (tracking): `origin` is the
+        window's top-left pixel and `image_size` (w, h) the whole image's
+        size. The smallest marker perimeter stays the whole image's, a marker
+        cut by the window's edge is dropped (the caller searches wider), and
+        quads and hints are in whole-image pixels.
         """
+        if image_size is None:
+            return self._find_with_retry(gray, wanted, hints)
+        ox, oy = origin
+        shift = np.array([ox, oy], dtype=float)
+        local_hints = None if hints is None else {m: np.concatenate([v[:2] - shift, v[2:]]) for m, v in hints.items()}
+        found = self._find_with_retry(gray, wanted, local_hints, max(image_size) / max(gray.shape[:2]))
+        w, h = image_size
+        margin = self.params.border_margin_px
+        out = []
+        for marker_id, quad in found:
+            quad = quad + shift
+            if _inside(quad, w, h, margin):
+                out.append((marker_id, quad))
+        return out
+
+    def _find_with_retry(self, gray: np.ndarray, wanted: Iterable[int], hints: dict[int, np.ndarray] | None,
+                         window_scale: float = 1.0) -> list[tuple[int, np.ndarray]]:
         p = self.params
-        found, rejected = _find(self.detector, gray, p)
+        if window_scale != 1.0:
+            # the perimeter limits are fractions of the input's size: keep them the whole image's
+            a = self._aruco_params
+            a.minMarkerPerimeterRate = p.min_perimeter_rate * window_scale
+            a.maxMarkerPerimeterRate = self._max_perimeter_rate * window_scale
+            self.detector.setDetectorParameters(a)
+            try:
+                found, rejected = _find(self.detector, gray, p)
+            finally:
+                a.minMarkerPerimeterRate, a.maxMarkerPerimeterRate = p.min_perimeter_rate, self._max_perimeter_rate
+                self.detector.setDetectorParameters(a)
+        else:
+            found, rejected = _find(self.detector, gray, p)
         found = [(int(self.ids[i]), quad) for i, quad in found]
         missing = set(wanted) - {i for i, _ in found}
         if not missing or p.retry_scale <= 1:
@@ -159,12 +197,19 @@ def make_aruco_detector(params: MarkerParams = MarkerParams(),
     return cv2.aruco.ArucoDetector(dictionary, p)
 
 
-def to_gray(image: np.ndarray) -> np.ndarray:
-    """A uint8 single-channel view of a gray, BGR or BGRA image."""
+def check_frame(image: np.ndarray) -> None:
+    """Raise FrameError unless `image` is a non-empty uint8 gray, BGR or BGRA image."""
     if not isinstance(image, np.ndarray) or image.size == 0:
         raise FrameError("frame is empty or not an array")
     if image.dtype != np.uint8:
         raise FrameError(f"frame has dtype {image.dtype}, expected uint8")
+    if not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] in (1, 3, 4))):
+        raise FrameError(f"frame has shape {image.shape}: expected (H, W), (H, W, 3) or (H, W, 4)")
+
+
+def to_gray(image: np.ndarray) -> np.ndarray:
+    """A uint8 single-channel view of a gray, BGR or BGRA image."""
+    check_frame(image)
     if image.ndim == 2:
         return image
     if image.ndim == 3 and image.shape[2] == 3:
