@@ -45,7 +45,7 @@ __all__ = ["SimConfig", "SimNode", "ActuationHost", "encode_frame", "main"]
 log = logging.getLogger("protege.sim")
 
 #: Seconds the node waits after its last publication before closing zenoh (so the `end` event gets out).
-LINGER = 0.2
+LINGER = 0.5
 
 
 class ActuationHost(Protocol):
@@ -98,7 +98,10 @@ class SimNode:
             host.attach(node)
         self._can_hosts = [h for h in self.hosts if isinstance(h, SimCANControllerHost)]
         keys = node.keys
-        # express like the clock (no batching delay), so a tick's frame and truth do not trail its clock tick
+        # express like the clock (no batching delay), so a tick's frame and truth do not trail its clock tick.
+        # Episode events and truth (small) block rather than drop under congestion. Camera frames (2.7 MB) are
+        # dropped, as a real camera's would be: blocking on them would let any slow subscriber (a `protege spy`
+        # on **) stall the whole team.
         self.cameras = [
             _CameraOut(spec, max(1, round(1.0 / (spec.fps * config.clock.dt))), node.publisher(
                 keys.camera_frame(name), CameraFrame, express=True))
@@ -109,9 +112,9 @@ class SimNode:
             if abs(actual - cam.spec.fps) > 0.01 * cam.spec.fps:
                 log.warning("camera %s: %.2f fps asked, %.2f fps rendered (one frame every %d ticks of %.4f s)",
                             cam.spec.name, cam.spec.fps, actual, cam.every, config.clock.dt)
-        self.truth_pub = node.publisher(keys.truth("world"), Truth, express=True) \
+        self.truth_pub = node.publisher(keys.truth("world"), Truth, express=True, block=True) \
             if config.sim.publish_truth else None
-        self.episode_pub = node.publisher(keys.episode(), EpisodeEvent, express=True)
+        self.episode_pub = node.publisher(keys.episode(), EpisodeEvent, express=True, block=True)
         self.renderer = Renderer()
         self.render_rng = np.random.default_rng([config.episodes.seed, config.sim.render_seed])
         self.episode = -1

@@ -22,9 +22,9 @@ from protege.runtime.config import ConfigError
 from protege.runtime.keys import Keys
 from protege.runtime.messages import DetectionFrame, EpisodeEvent, Recognized, RobotDetection
 from protege.runtime.team import load_team, parse_team
-from protege.runtime.zconfig import open_session
+from protege.runtime.zconfig import client_settings, open_session
 
-from conftest import ROOT, start_router
+from conftest import ROOT, start_router, wait_until
 
 SOCCER = ROOT / "deploy" / "teams" / "soccer.toml"
 LEARN_SELF = ROOT / "deploy" / "teams" / "learn-self.toml"
@@ -165,7 +165,9 @@ def test_observe_mode_recognises_a_demonstrator_from_detection_frames(router_end
                                           lambda s: got.append(Recognized.decode(s.payload.to_bytes())))
             det = test.declare_publisher(keys.detections("main"))
             ep = test.declare_publisher(keys.episode())
-            time.sleep(0.3)
+            # both ways routed: the node hears our frames and episode, we hear what it recognises
+            assert wait_until(lambda: det.matching_status.matching and ep.matching_status.matching
+                              and node._recognized.matched(), 10), "subscriptions never propagated"
             for i, (t, x, y, th) in enumerate(stream.poses):
                 robots = [RobotDetection("twin", 1, x, y, th, 1.0, 0.0, 0.0),
                           RobotDetection("imitator", 0, 0.5, 0.5, 0.0, 1.0, 0.0, 0.0)]  # itself: ignored
@@ -192,22 +194,48 @@ def test_observe_mode_recognises_a_demonstrator_from_detection_frames(router_end
 # ------------------------------------------------------------------ a launched team, watched with plain zenoh
 
 SUBSCRIBER = textwrap.dedent("""
-    # plain zenoh-python + msgpack: no protege import
-    import json, sys, time
+    # plain zenoh-python + msgpack: no protege import. One JSON line per sample, to a file (never a pipe:
+    # nobody reads a pipe while the team runs, and a full pipe would stall this process)
+    import json, sys, threading, time
     import msgpack, zenoh
-    endpoint, key, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
+    endpoint, out_path, seconds, keys = sys.argv[1], sys.argv[2], float(sys.argv[3]), sys.argv[4:]
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
     conf.insert_json5("scouting/multicast/enabled", "false")
-    with zenoh.open(conf) as session:
+    lock = threading.Lock()
+    with open(out_path, "w") as out, zenoh.open(conf) as session:
         def on_sample(sample):
             msg = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
-            print(json.dumps({"key": str(sample.key_expr), "encoding": str(sample.encoding), "msg": msg}), flush=True)
-        sub = session.declare_subscriber(key, on_sample)
-        print("ready", flush=True)
+            line = json.dumps({"key": str(sample.key_expr), "encoding": str(sample.encoding), "msg": msg})
+            with lock:
+                print(line, file=out, flush=True)
+        subs = [session.declare_subscriber(key, on_sample) for key in keys]
         time.sleep(seconds)
 """)
+
+
+def read_samples(path) -> list[dict]:
+    """The complete lines the watcher wrote so far (the last one may still be half written)."""
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        return []
+    return [json.loads(line) for line in text.split("\n")[:-1] if line.startswith("{")]
+
+
+def command_matching(segment: dict, commands: list[dict], frame: float) -> bool:
+    """Did the demonstrator run the segment's primitive when the segment happened? The segment's midpoint
+    must fall inside a command of the same name: [t_start, t_start + duration + one frame of latency]."""
+    mid = 0.5 * (segment["start_t"] + segment["end_t"])
+    return any(c["primitive"] == segment["label"] and c["t_start"] <= mid <= c["t_start"] + c["duration"] + frame
+               for c in commands)
+
+
+#: Share of primitive-labelled segments that must agree with the twin's own command log. The seeded
+#: lockstep episode below gave 16/16 on every run; relabelling the same segments with any other mapping of
+#: the four primitives agrees at most 10/16 (swapped turns: 9/16), and any one constant label at most 6/16.
+MIN_RECOGNITION_AGREEMENT = 0.75
 
 
 @pytest.fixture(scope="module")
@@ -234,29 +262,57 @@ def test_a_launched_team_publishes_recognized_segments_seen_by_plain_zenoh(tmp_p
         "sim": {"episode_robot": "twin"},
         "imitator": {"model_path": str(self_model)},
     })
-    key = "protege/imitest/imitator/imitator/recognized"
-    sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, endpoint, key, "60"], stdout=subprocess.PIPE,
-                           text=True)
+    keys = Keys("imitest")
+    key = keys.recognized("imitator")
+    watched = [key, keys.truth("commands"), keys.status("imitator")]
+    samples_path, watcher_log = tmp_path / "watched.jsonl", tmp_path / "watcher.log"
+    with open(watcher_log, "w") as log:
+        sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, endpoint, str(samples_path), "90", *watched],
+                               stdout=subprocess.DEVNULL, stderr=log)
     out = StringIO()
     launcher = Launcher(team, tmp_path / "run", echo=out, specs=team.node_specs())
     try:
-        assert sub.stdout.readline().strip() == "ready"
+        # the watcher's subscriptions are in the router before any node exists: a probe publisher on each
+        # watched key matches (nobody else subscribes to them yet)
+        probe = open_session(client_settings(endpoint))
+        try:
+            pubs = [probe.declare_publisher(k) for k in watched]
+            assert wait_until(lambda: all(p.matching_status.matching for p in pubs) or sub.poll() is not None, 20)
+            assert sub.poll() is None, watcher_log.read_text()[-2000:]
+            assert all(p.matching_status.matching for p in pubs), "the watcher's subscriptions never reached the router"
+            for p in pubs:
+                p.undeclare()
+        finally:
+            probe.close()
         launcher.start()
-        deadline = time.monotonic() + 50
-        result = None
-        while result is None and time.monotonic() < deadline:
-            result = launcher.poll()
-            time.sleep(0.1)
-        assert result is not None and result.exit_code == 0, out.getvalue()[-3000:]
-        time.sleep(0.5)
+        result = []
+        assert wait_until(lambda: result.append(launcher.poll()) or result[-1] is not None, 50, 0.1), \
+            out.getvalue()[-3000:]
+        assert result[-1].exit_code == 0, out.getvalue()[-3000:]
+
+        def final_status() -> dict | None:
+            return next((s["msg"] for s in read_samples(samples_path)
+                         if s["key"] == watched[2] and s["msg"]["state"] == "stopping"), None)
+
+        def all_segments_arrived() -> bool:
+            final = final_status()  # published on the node's way out, after its last segment
+            if final is None:
+                return False
+            published = sum(n for name, n in final["counters"].items() if name.startswith("segments/twin/"))
+            return sum(s["key"] == key for s in read_samples(samples_path)) >= published
+
+        assert wait_until(all_segments_arrived, 10), (final_status(), watcher_log.read_text()[-2000:])
     finally:
         if launcher.children:
             launcher.stop()
         sub.terminate()
-        lines = sub.communicate(timeout=10)[0].splitlines()
+        sub.wait(timeout=10)
         router.terminate()
         router.wait(timeout=5)
-    samples = [json.loads(line) for line in lines if line.startswith("{")]
+    everything = read_samples(samples_path)
+    samples = [s for s in everything if s["key"] == key]
+    final = final_status()
+    assert len(samples) == sum(n for name, n in final["counters"].items() if name.startswith("segments/twin/"))
     assert len(samples) >= 5, out.getvalue()[-3000:]
     prims = set(profile("wheeled").primitives)
     for s in samples:
@@ -265,5 +321,18 @@ def test_a_launched_team_publishes_recognized_segments_seen_by_plain_zenoh(tmp_p
         assert m["kind"] == "recognized" and m["v"] == 1
         assert m["demonstrator"] == "twin" and m["imitator"] == "imitator"
         assert m["label"] in prims | {"idle", "gap"} and m["end_t"] >= m["start_t"] and m["frames"] >= 1
-    assert any(s["msg"]["label"] in prims for s in samples)
     assert "Traceback" not in out.getvalue()
+
+    # recognition, checked against what the twin really did: its own command log (the random skill runs
+    # the same four wheeled primitives the imitator knows)
+    commands = [s["msg"] for s in everything if s["key"] == watched[1] and s["msg"]["robot"] == "twin"]
+    assert len(commands) >= 5 and {c["primitive"] for c in commands} <= prims, commands
+    assert len({c["primitive"] for c in commands}) >= 3  # "random" really varies what it does
+    labelled = [s["msg"] for s in samples if s["msg"]["label"] in prims]
+    assert len(labelled) >= 5, [s["msg"]["label"] for s in samples]
+    frame = team.clock.dt
+    agreeing = [m for m in labelled if command_matching(m, commands, frame)]
+    agreement = len(agreeing) / len(labelled)
+    print(f"recognition agreement with the twin's command log: {len(agreeing)}/{len(labelled)} = {agreement:.2f}")
+    assert agreement >= MIN_RECOGNITION_AGREEMENT, [
+        (m["label"], round(m["start_t"], 3), round(m["end_t"], 3)) for m in labelled if m not in agreeing]

@@ -23,7 +23,7 @@ from protege.runtime.messages import (
     EpisodeEvent,
     RobotDetection,
 )
-from protege.runtime.node import Node
+from protege.runtime.node import Node, TypedPublisher
 
 from conftest import node_env, wait_until
 
@@ -60,6 +60,11 @@ def collect(node: Node, key: str, kind, into: list) -> None:
     node.subscribe(key, kind, lambda m, k: into.append(m))
 
 
+def routed(*publishers: TypedPublisher) -> bool:
+    """Every publisher has a matching subscriber: what the test sends next reaches the other side."""
+    return wait_until(lambda: all(p.matched() for p in publishers), 10)
+
+
 def test_sim_clock_robot_decides_when_each_primitive_ends_and_logs_it(zenoh_client):
     keys = Keys("rn-sim")
     cfg = RobotConfig.from_dict({"team": keys.team, "robot": "twin", "body": "wheeled", "clock": "sim",
@@ -75,7 +80,8 @@ def test_sim_clock_robot_decides_when_each_primitive_ends_and_logs_it(zenoh_clie
         clock = ref.publisher(keys.clock(), Clock)
         vision = ref.publisher(keys.detections("main"), DetectionFrame)
         episode = ref.publisher(keys.episode(), EpisodeEvent)
-        time.sleep(0.3)
+        # both ways: the robot hears the referee, and the referee hears the robot's log and status
+        assert routed(clock, vision, episode, robot._commands, robot._status), "subscriptions never propagated"
         episode.put(EpisodeEvent(episode=0, event="start", t=0.0, seed=3))
         assert wait_until(lambda: robot.spin_once(0.01) >= 0 and robot.brain.playing, 3)
         dt = 1 / 30
@@ -116,7 +122,7 @@ def test_adapter_errors_are_counted_reported_and_never_stop_the_loop(zenoh_clien
         collect(ref, keys.truth("commands"), CommandRecord, records)
         clock = ref.publisher(keys.clock(), Clock)
         vision = ref.publisher(keys.detections("main"), DetectionFrame)
-        time.sleep(0.3)
+        assert routed(clock, vision, robot._commands), "subscriptions never propagated"
         for tick in range(60):
             t = tick * 0.1
             vision.put(detections(t))
@@ -140,8 +146,10 @@ def test_robot_process_in_lockstep_with_sim_ir(router_endpoint, zenoh_client, tm
               "robots": {}, "imitator": {}}
     path = tmp_path / "twin.json"
     path.write_text(json.dumps(config))
-    proc = subprocess.Popen([sys.executable, "-m", "protege.agents.robot_node", "--config", str(path)],
-                            env=node_env(router_endpoint), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    log_path = tmp_path / "twin.log"  # a file, not a pipe: nobody reads a pipe while the robot runs
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "protege.agents.robot_node", "--config", str(path)],
+                                env=node_env(router_endpoint), stdout=log, stderr=subprocess.STDOUT)
     try:
         records: list[CommandRecord] = []
         acks: list[Ack] = []
@@ -155,7 +163,8 @@ def test_robot_process_in_lockstep_with_sim_ir(router_endpoint, zenoh_client, tm
             vision = sim.publisher(keys.detections("main"), DetectionFrame)
             episode = sim.publisher(keys.episode(), EpisodeEvent)
             assert master.wait_for({"twin"}, timeout=20) == set(), "the robot never joined the lockstep"
-            time.sleep(0.3)
+            # its lockstep token came after its subscriptions; still, wait until ours match them
+            assert routed(vision, episode), "the robot's subscriptions never matched"
             episode.put(EpisodeEvent(episode=0, event="start", t=0.0, seed=1, robot="twin"))
             for _ in range(30):  # 1 s of sim time, each tick waiting for the robot's ack
                 vision.put(detections((master.tick + 1) * master.params.dt))  # the frame of the coming tick
@@ -179,5 +188,5 @@ def test_robot_process_in_lockstep_with_sim_ir(router_endpoint, zenoh_client, tm
         assert all(b - a == 9 for a, b in zip(ticks, ticks[1:]))
     finally:
         proc.terminate()
-        out, _ = proc.communicate(timeout=10)
-    assert proc.returncode == 0, out.decode(errors="replace")[-2000:]
+        proc.wait(timeout=10)
+    assert proc.returncode == 0, log_path.read_text(errors="replace")[-2000:]

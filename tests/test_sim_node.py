@@ -22,6 +22,8 @@ from protege.runtime.messages import CameraFrame, Clock, EpisodeEvent, NodeStatu
 from protege.runtime.node import Node
 from protege.runtime.zconfig import ROUTER_ENV, client_settings, open_session, router_settings
 
+from conftest import wait_until
+
 pytestmark = pytest.mark.integration
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,6 +51,17 @@ def _sim_config() -> dict:
     }
 
 
+def _router_routes(router_session, keys: list[str], timeout: float = 10.0) -> bool:
+    """The in-process router has a subscriber on every key: a publisher it declares on each one matches.
+    (A sim that starts later then gets them with its first declarations: no fixed delay needed.)"""
+    probes = [router_session.declare_publisher(key) for key in keys]
+    try:
+        return wait_until(lambda: all(p.matching_status.matching for p in probes), timeout)
+    finally:
+        for probe in probes:
+            probe.undeclare()
+
+
 def test_sim_node_runs_episodes_in_lockstep_and_publishes_everything(tmp_path):
     router_conf = router_settings()
     endpoint = router_conf.listen[0]
@@ -61,7 +74,8 @@ def test_sim_node_runs_episodes_in_lockstep_and_publishes_everything(tmp_path):
     events: list[EpisodeEvent] = []
     statuses: list[NodeStatus] = []
     held = {"released": False, "max_tick_while_held": -1}
-    with open_session(router_conf):
+    log_path = tmp_path / "sim.log"  # a file, not a pipe: nobody reads a pipe while the sim runs
+    with open_session(router_conf) as router_session:
         env = dict(os.environ, **{ROUTER_ENV: endpoint})
         with Node("fake", keys=keys, zenoh_settings=client_settings(endpoint)) as node:
             node.subscribe(keys.camera_frame("main"), CameraFrame, lambda m, k: frames.append(m))
@@ -106,8 +120,11 @@ def test_sim_node_runs_episodes_in_lockstep_and_publishes_everything(tmp_path):
                 twin.poll()
 
             member.on_tick(on_tick)
-            proc = subprocess.Popen([sys.executable, "-m", "protege.sim.node", "--config", str(config_path)],
-                                    cwd=str(ROOT.parent), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+            assert _router_routes(router_session, [keys.camera_frame("main"), keys.truth("world"), keys.episode(),
+                                                   keys.clock(), keys.status("sim")])
+            with open(log_path, "wb") as log:
+                proc = subprocess.Popen([sys.executable, "-m", "protege.sim.node", "--config", str(config_path)],
+                                        cwd=str(ROOT.parent), env=env, stdout=log, stderr=subprocess.STDOUT)
             try:
                 deadline = time.monotonic() + 60.0
                 while proc.poll() is None and time.monotonic() < deadline:
@@ -116,7 +133,8 @@ def test_sim_node_runs_episodes_in_lockstep_and_publishes_everything(tmp_path):
             finally:
                 if proc.poll() is None:
                     proc.kill()
-                output = proc.communicate(timeout=10)[0].decode(errors="replace")
+                proc.wait(timeout=10)
+                output = log_path.read_text(errors="replace")
                 ir.close()
                 can.close()
                 twin.close()
@@ -175,20 +193,26 @@ def test_free_running_sim_mode_publishes_gray_frames_without_waiting(tmp_path):
     path.write_text(json.dumps(cfg))
     keys = Keys(TEAM)
     frames, clocks, events = [], [], []
-    with open_session(router_conf):
+    log_path = tmp_path / "sim.log"  # a file, not a pipe: nobody reads a pipe while the sim runs
+    with open_session(router_conf) as router_session:
         with Node("watcher", keys=keys, zenoh_settings=client_settings(endpoint)) as node:
             node.subscribe(keys.camera_frame("main"), CameraFrame, lambda m, k: frames.append(m))
             node.subscribe(keys.clock(), Clock, lambda m, k: clocks.append(m))
             node.subscribe(keys.episode(), EpisodeEvent, lambda m, k: events.append(m))
-            time.sleep(0.3)
-            proc = subprocess.Popen([sys.executable, "-m", "protege.sim.node", "--config", str(path)],
-                                    env=dict(os.environ, **{ROUTER_ENV: endpoint}), stdout=subprocess.PIPE,
-                                    stderr=subprocess.STDOUT)
+            # a free-running sim waits for nobody: our subscriptions must be in the router before it starts
+            assert _router_routes(router_session, [keys.camera_frame("main"), keys.clock(), keys.episode()])
+            with open(log_path, "wb") as log:
+                proc = subprocess.Popen([sys.executable, "-m", "protege.sim.node", "--config", str(path)],
+                                        env=dict(os.environ, **{ROUTER_ENV: endpoint}), stdout=log,
+                                        stderr=subprocess.STDOUT)
             deadline = time.monotonic() + 30.0
             while proc.poll() is None and time.monotonic() < deadline:
                 node.spin_once(0.02)
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait(timeout=10)
             node.spin(0.3)
-            output = proc.communicate(timeout=10)[0].decode(errors="replace")
+            output = log_path.read_text(errors="replace")
     assert proc.returncode == 0, output
     assert [e.event for e in events] == ["reset", "start", "timeout", "end"]
     assert clocks and not any(c.lockstep for c in clocks) and clocks[-1].dt == 0.05

@@ -51,11 +51,13 @@ def _junk_counted(status: NodeStatus) -> bool:
     return c.get("frames_dropped", 0) + c.get("frames_skipped", 0) >= 2 and c.get("frames_bad", 0) >= 1
 
 
-def test_node_process_publishes_detections_and_poses_and_survives_junk(router_endpoint, zenoh_client):
+def test_node_process_publishes_detections_and_poses_and_survives_junk(router_endpoint, zenoh_client, tmp_path):
     keys = Keys("visiontest")
-    proc = subprocess.Popen([sys.executable, "-m", "protege.vision_server.node", "--team", "visiontest",
-                             "--camera", "main", "--hats", HATS, "--hfov", "70", "--duration", "60"],
-                            env=node_env(router_endpoint), stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    log_path = tmp_path / "vision.log"  # a file, not a pipe: nobody reads a pipe while the node runs
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "protege.vision_server.node", "--team", "visiontest",
+                                 "--camera", "main", "--hats", HATS, "--hfov", "70", "--duration", "60"],
+                                env=node_env(router_endpoint), stdout=log, stderr=subprocess.STDOUT)
     detections, poses, status = [], [], []
     images = _frames(4)
     try:
@@ -69,6 +71,8 @@ def test_node_process_publishes_detections_and_poses_and_survives_junk(router_en
             assert wait_until(lambda: alive, 20.0), "vision node did not come up"
             key = keys.camera_frame("main")
             raw = feeder.session.declare_publisher(key)
+            # the junk must reach the node to be counted: wait until our publisher matches its subscription
+            assert wait_until(lambda: raw.matching_status.matching, 10), "the vision node's subscription never matched"
             junk = [b"", b"\x93\x01\x02", encode_camera_frame(np.zeros((48, 64, 3), np.uint8), 0, 0.0, "main").encode()]
             for payload in junk:
                 raw.put(payload)
@@ -93,8 +97,8 @@ def test_node_process_publishes_detections_and_poses_and_survives_junk(router_en
         assert any(_junk_counted(s) for s in status), [s.counters for s in status[-1:]]
     finally:
         proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=15)
-    assert proc.returncode == 0, out.decode(errors="replace")[-2000:]
+        proc.wait(timeout=15)
+    assert proc.returncode == 0, log_path.read_text(errors="replace")[-2000:]
 
 
 def test_lockstep_acks_each_tick_after_its_frame(zenoh_client):
