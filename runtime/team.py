@@ -152,6 +152,46 @@ def _check_adapter_options(entry: RobotEntry, where: str) -> None:
     build_params(params_type, options, f"{where}.adapter_options")
 
 
+def parse_robots(table: Any, where: str = "robots") -> dict[str, RobotEntry]:
+    """Check a robots table (team file, or a node's own config) and build its entries.
+
+    One place for these rules, so the launcher and a node started by hand reject the same mistakes.
+    """
+    if not isinstance(table, dict) or not table:
+        raise ConfigError(where, "at least one robot is needed: a [robots.<id>] table with body and hat")
+    bodies, adapters, skills = _known_bodies(), _known_adapters(), _known_skills()
+    robots: dict[str, RobotEntry] = {}
+    hats: dict[int, str] = {}
+    for rid, entry_table in table.items():
+        at = f"{where}.{rid}"
+        try:
+            check_chunk("robot", rid)
+        except ValueError as exc:
+            raise ConfigError(at, str(exc)) from None
+        if not isinstance(entry_table, dict):
+            raise ConfigError(at, "expected a table")
+        for required in ("body", "hat"):
+            if required not in entry_table:
+                raise ConfigError(f"{at}.{required}", "missing")
+        entry = build_params(RobotEntry, entry_table, at)
+        if entry.body not in bodies:
+            raise ConfigError(f"{at}.body", f"{entry.body!r} is not a known body", ", ".join(bodies))
+        if entry.adapter not in adapters:
+            raise ConfigError(f"{at}.adapter", f"{entry.adapter!r} is not a known adapter", ", ".join(adapters))
+        if entry.role == "demonstrator" and skills is not None and ":" not in entry.skill and entry.skill not in skills:
+            raise ConfigError(f"{at}.skill", f"{entry.skill!r} is not a known skill",
+                              ", ".join(skills) + ", or 'package.module:Class'")
+        _check_adapter_options(entry, at)
+        if not 0 <= entry.hat < FIELD_MARKER_ID_BASE:
+            raise ConfigError(f"{at}.hat", f"{entry.hat} is outside the hat ids", f"0..{FIELD_MARKER_ID_BASE - 1}")
+        if entry.hat in hats:
+            raise ConfigError(f"{at}.hat", f"{entry.hat} is already the hat of {hats[entry.hat]}",
+                              "a hat id no other robot uses")
+        hats[entry.hat] = rid
+        robots[rid] = entry
+    return robots
+
+
 def parse_team(data: dict[str, Any], source: Path | None = None) -> Team:
     """Validate a team-file mapping (already parsed from TOML) and build a :class:`Team`."""
     unknown = sorted(set(data) - set(_TOP_LEVEL))
@@ -187,39 +227,7 @@ def parse_team(data: dict[str, Any], source: Path | None = None) -> Team:
         spec = build_params(CameraSpec, {**(table or {}), "name": cam}, f"camera.{cam}")
         cameras[cam] = spec
 
-    robots_table = data.get("robots")
-    if not isinstance(robots_table, dict) or not robots_table:
-        raise ConfigError("robots", "a team needs at least one [robots.<id>] table")
-    bodies, adapters, skills = _known_bodies(), _known_adapters(), _known_skills()
-    robots: dict[str, RobotEntry] = {}
-    hats: dict[int, str] = {}
-    for rid, table in robots_table.items():
-        where = f"robots.{rid}"
-        try:
-            check_chunk("robot", rid)
-        except ValueError as exc:
-            raise ConfigError(where, str(exc)) from None
-        if not isinstance(table, dict):
-            raise ConfigError(where, "expected a table")
-        for required in ("body", "hat"):
-            if required not in table:
-                raise ConfigError(f"{where}.{required}", "missing")
-        entry = build_params(RobotEntry, table, where)
-        if entry.body not in bodies:
-            raise ConfigError(f"{where}.body", f"{entry.body!r} is not a known body", ", ".join(bodies))
-        if entry.adapter not in adapters:
-            raise ConfigError(f"{where}.adapter", f"{entry.adapter!r} is not a known adapter", ", ".join(adapters))
-        if entry.role == "demonstrator" and skills is not None and ":" not in entry.skill and entry.skill not in skills:
-            raise ConfigError(f"{where}.skill", f"{entry.skill!r} is not a known skill",
-                              ", ".join(skills) + ", or 'package.module:Class'")
-        _check_adapter_options(entry, where)
-        if not 0 <= entry.hat < FIELD_MARKER_ID_BASE:
-            raise ConfigError(f"{where}.hat", f"{entry.hat} is outside the hat ids", f"0..{FIELD_MARKER_ID_BASE - 1}")
-        if entry.hat in hats:
-            raise ConfigError(f"{where}.hat", f"{entry.hat} is already the hat of {hats[entry.hat]}",
-                              "a hat id no other robot uses")
-        hats[entry.hat] = rid
-        robots[rid] = entry
+    robots = parse_robots(data.get("robots"))
 
     nodes = {}
     for node, table in (data.get("nodes") or {}).items():

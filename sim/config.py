@@ -213,45 +213,19 @@ class SimConfig:
 
     @staticmethod
     def _robots(table: Any, spec: FieldSpec) -> dict[str, SimRobot]:
-        if not isinstance(table, Mapping) or not table:
-            raise ConfigError("robots", "the sim needs at least one robot: {\"<id>\": {\"body\": ..., \"hat\": ...}}")
+        from ..runtime.team import parse_robots  # the same rules as the launcher's
+
         robots: dict[str, SimRobot] = {}
-        hats: dict[int, str] = {}
-        for rid, entry in table.items():
-            where = f"robots.{rid}"
-            try:
-                check_chunk("robot", rid)
-            except ValueError as exc:
-                raise ConfigError(where, str(exc)) from None
-            if not isinstance(entry, Mapping):
-                raise ConfigError(where, "expected a map with body, hat, adapter, start")
-            for required in ("body", "hat"):
-                if required not in entry:
-                    raise ConfigError(f"{where}.{required}", "missing")
-            body = coerce(entry["body"], str, f"{where}.body")
-            if body not in PROFILES:
-                raise ConfigError(f"{where}.body", f"{body!r} is not a known body", ", ".join(sorted(PROFILES)))
-            hat = coerce(entry["hat"], int, f"{where}.hat")
-            if not 0 <= hat < FIELD_MARKER_ID_BASE:
-                raise ConfigError(f"{where}.hat", f"{hat} is outside the hat ids", f"0..{FIELD_MARKER_ID_BASE - 1}")
-            if hat in hats:
-                raise ConfigError(f"{where}.hat", f"{hat} is already the hat of {hats[hat]}")
-            hats[hat] = rid
-            adapter = coerce(entry.get("adapter", "sim-ir"), str, f"{where}.adapter")
-            start = entry.get("start")
+        for rid, entry in parse_robots(dict(table) if isinstance(table, Mapping) else table).items():
             pose = None
-            if start is not None:
-                values = coerce(start, tuple[float, ...], f"{where}.start")
-                if len(values) != 3:
-                    raise ConfigError(f"{where}.start", f"expected 3 items [x, y, theta], got {len(values)}")
-                x, y, theta = values
-                r = PROFILES[body].radius
+            if entry.start is not None:
+                x, y, theta = entry.start
+                r = PROFILES[entry.body].radius
                 if not spec.inside(x, y, margin=r):
-                    raise ConfigError(f"{where}.start", f"({x}, {y}) puts the robot outside the field",
+                    raise ConfigError(f"robots.{rid}.start", f"({x}, {y}) puts the robot outside the field",
                                       f"|x| <= {spec.half_length - r:.3f}, |y| <= {spec.half_width - r:.3f}")
                 pose = Pose2D(x, y, theta)
-            options = coerce(entry.get("adapter_options", {}), dict, f"{where}.adapter_options")
-            robots[rid] = SimRobot(rid, body, hat, adapter, pose, options)
+            robots[rid] = SimRobot(rid, entry.body, entry.hat, entry.adapter, pose, dict(entry.adapter_options))
         return robots
 
     @classmethod

@@ -127,7 +127,7 @@ def test_config_from_the_launchers_json_shape(tmp_path):
 
 
 @pytest.mark.parametrize("patch, message", [
-    ({"robots": {}}, "robots: the sim needs at least one robot"),
+    ({"robots": {}}, "robots: at least one robot is needed"),
     ({"robots": {"me": {"hat": 1}}}, "robots.me.body: missing"),
     ({"robots": {"me": {"body": "wheeled", "hat": 44}}}, "robots.me.hat: 44 is outside the hat ids"),
     ({"robots": {"me": {"body": "wheeled", "hat": 1, "start": [5.0, 0.0, 0.0]}}}, "robots.me.start"),
