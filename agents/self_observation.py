@@ -340,7 +340,8 @@ def observe_in_process(params: SelfObservationParams = SelfObservationParams(), 
     """
     from protege.hardware.ir_link import IRLinkParams
     from protege.hardware.profiles import profile as body_profile
-    from protege.sim.config import SimConfig, build
+    from protege.runtime.config import build_params
+    from protege.sim.config import SimConfig
     from protege.sim.harness import DirectLink, Harness, IRLossLink
     from protege.vision_server.node import HatSpec, VisionConfig, VisionParams, VisionPipeline
     from protege.vision_server.sources import Frame
@@ -349,7 +350,7 @@ def observe_in_process(params: SelfObservationParams = SelfObservationParams(), 
     cfg = SimConfig.from_dict({"robots": {robot: {"body": body, "hat": hat}},
                                "cameras": {"main": dict(camera or {})}, "sim": dict(sim or {})})
     if ir:
-        link_params = build(IRLinkParams, {} if ir is True else dict(ir), "ir")
+        link_params = build_params(IRLinkParams, {} if ir is True else dict(ir), "ir")
         link = IRLossLink({robot: prof}, link_params, seed=params.seed)
     else:
         link = DirectLink()

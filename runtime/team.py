@@ -14,7 +14,6 @@ Swapping a robot from the simulated IR link to CAN is one line:
 from __future__ import annotations
 
 import copy
-import dataclasses
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -30,54 +28,11 @@ from ..hardware.ir_link import IRLinkParams
 from ..hardware.profiles import PROFILES
 from ..runtime.clock import ClockParams
 from ..runtime.config import ConfigError, build_params, check_fields, coerce, read_config_file
-from ..runtime.geometry import DEFAULT_FIELD, FIELD_MARKER_ID_BASE, CameraSpec, FieldSpec, Pose2D
+from ..runtime.geometry import DEFAULT_FIELD, CameraSpec, FieldSpec, Pose2D
 from ..runtime.keys import check_chunk
 from .bodies import BodyParams, body_params
 from .render import RenderParams
 from .world import RobotSpec, Scenario, WorldParams
-
-def _fixed_tuple_args(hint: Any) -> tuple | None:
-    """The item types of a fixed-length tuple hint (also inside ``X | None``), else None."""
-    if typing.get_origin(hint) in (typing.Union, types.UnionType):
-        inner = [a for a in typing.get_args(hint) if a is not type(None)]
-        return _fixed_tuple_args(inner[0]) if len(inner) == 1 else None
-    if typing.get_origin(hint) is tuple:
-        args = typing.get_args(hint)
-        if args and not (len(args) == 2 and args[1] is Ellipsis):
-            return args
-    return None
-
-
-def build(cls: type, table: Any, path: str) -> Any:
-    """runtime.config.build_params, but converting fixed-length tuple fields (x, y, z) and nested
-    params here: build_params' fixed-tuple branch swaps items and types (reported to the lead)."""
-    if table is None:
-        table = {}
-    if not isinstance(table, Mapping):
-        raise ConfigError(path, f"expected a table, got {type(table).__name__}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    rest, done = {}, {}
-    for name, value in table.items():
-        hint = hints.get(name) if name in names else None
-        args = _fixed_tuple_args(hint) if hint is not None else None
-        where = f"{path}.{name}"
-        if args is not None and value is not None:
-            if not isinstance(value, (list, tuple)):
-                raise ConfigError(where, f"expected a list of {len(args)}, got {type(value).__name__} {value!r}")
-            if len(value) != len(args):
-                raise ConfigError(where, f"expected {len(args)} items, got {len(value)}")
-            done[name] = tuple(coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
-        elif hint is not None and dataclasses.is_dataclass(hint) and isinstance(value, Mapping):
-            done[name] = build(hint, value, where)
-        else:
-            rest[name] = value
-    obj = build_params(cls, rest, path)
-    try:
-        return dataclasses.replace(obj, **done) if done else obj
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(path, str(exc)) from None
-
 
 #: Adapters whose simulated receiving end (the robot's motor side) the sim hosts.
 SIM_ADAPTERS = ("sim-ir", "sim-can")
@@ -156,7 +111,7 @@ class SimConfig:
                 check_chunk(kind, name)
             except ValueError as exc:
                 raise ConfigError(where, str(exc)) from None
-        clock = build(ClockParams, data.get("clock"), "clock")
+        clock = build_params(ClockParams, data.get("clock"), "clock")
         if clock.mode not in CLOCK_MODES:
             raise ConfigError("clock.mode", f"{clock.mode!r} is not a clock mode", ", ".join(CLOCK_MODES))
         if clock.dt <= 0:
@@ -172,14 +127,14 @@ class SimConfig:
                 raise ConfigError(f"cameras.{name}", str(exc)) from None
             if not isinstance(table, Mapping):
                 raise ConfigError(f"cameras.{name}", "expected a map of CameraSpec fields")
-            cam = build(CameraSpec, {**table, "name": name}, f"cameras.{name}")
+            cam = build_params(CameraSpec, {**table, "name": name}, f"cameras.{name}")
             if cam.fps <= 0 or cam.width <= 0 or cam.height <= 0:
                 raise ConfigError(f"cameras.{name}", "fps, width and height must be positive")
             cameras[name] = cam
-        episodes = build(EpisodeSchedule, data.get("episodes"), "episodes")
+        episodes = build_params(EpisodeSchedule, data.get("episodes"), "episodes")
         if episodes.count < 0 or episodes.time_limit < 0:
             raise ConfigError("episodes", "count and time_limit must not be negative")
-        sim = build(SimSection, data.get("sim"), "sim")
+        sim = build_params(SimSection, data.get("sim"), "sim")
         if sim.frame_format not in FRAME_FORMATS:
             raise ConfigError("sim.frame_format", f"{sim.frame_format!r} is not a frame format",
                               ", ".join(FRAME_FORMATS))
@@ -194,8 +149,8 @@ class SimConfig:
                 body_params(kind, overrides)
             except ValueError as exc:
                 raise ConfigError(f"sim.bodies.{kind}", str(exc)) from None
-        build(IRLinkParams, sim.ir, "sim.ir")  # checked here, built by the node
-        build(MotorControllerParams, sim.can, "sim.can")
+        build_params(IRLinkParams, sim.ir, "sim.ir")  # checked here, built by the node
+        build_params(MotorControllerParams, sim.can, "sim.can")
         robots = cls._robots(data.get("robots"), sim.field)
         if sim.episode_robot and sim.episode_robot not in robots:
             raise ConfigError("sim.episode_robot", f"{sim.episode_robot!r} is not a robot of the team",

@@ -27,7 +27,8 @@ from ..hardware.ir_link import IRChannel, IRLinkParams, IRReceiver, IRTransmitte
 from ..hardware.profiles import STOP, Actuation, MotorCommand, profile
 from ..runtime.geometry import CameraSpec
 from ..runtime.messages import Truth, TruthRobot
-from .config import SimConfig, build
+from ..runtime.config import build_params
+from .config import SimConfig
 from .render import Renderer
 from .world import Placement, Scenario, World, WorldEvent
 
@@ -91,7 +92,7 @@ class IRLossLink:
     @classmethod
     def from_config(cls, config: SimConfig, seed: int = 0) -> "IRLossLink":
         """An IR link for every robot of `config`: params from ``sim.ir``, channels from ``adapter_options.channel``."""
-        params = build(IRLinkParams, config.sim.ir, "sim.ir")
+        params = build_params(IRLinkParams, config.sim.ir, "sim.ir")
         channels = {rid: int(r.adapter_options.get("channel", i % 4)) for i, (rid, r) in enumerate(config.robots.items())}
         return cls({rid: profile(r.body) for rid, r in config.robots.items()}, params, seed=seed, channels=channels)
 

@@ -36,7 +36,8 @@ from ..runtime.messages import CameraFrame, EpisodeEvent, Truth, TruthRobot
 from ..runtime.node import Node, configure_logging, run_node_cli
 from ..runtime.zconfig import ZenohSettings
 from .bodies import DifferentialBody
-from .config import SimConfig, build
+from ..runtime.config import build_params
+from .config import SimConfig
 from .render import Renderer
 from .world import World, WorldEvent
 
@@ -141,12 +142,12 @@ class SimNode:
                             rid, r.adapter)
         hosts: list[ActuationHost] = []
         if ir:
-            params = build(IRLinkParams, cfg.sim.ir, "sim.ir")
+            params = build_params(IRLinkParams, cfg.sim.ir, "sim.ir")
             channels = {rid: int(r.adapter_options.get("channel", 0)) for rid, r in ir.items()}
             hosts.append(SimIRReceiverHost({rid: profile(r.body) for rid, r in ir.items()}, params,
                                            channels=channels, seed=cfg.episodes.seed * 1000 + cfg.sim.ir_seed))
         if can:
-            params = build(MotorControllerParams, cfg.sim.can, "sim.can")
+            params = build_params(MotorControllerParams, cfg.sim.can, "sim.can")
             nodes = {rid: int(r.adapter_options.get("can_node", 0)) for rid, r in can.items()}
             hosts.append(SimCANControllerHost({rid: profile(r.body) for rid, r in can.items()}, params=params,
                                               can_nodes=nodes))

@@ -1,6 +1,5 @@
 """The simulated camera: geometry, speed, caching, visibility, and that its fast paths draw the plain definition."""
 
-import time
 
 import cv2
 import numpy as np
