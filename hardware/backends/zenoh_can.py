@@ -5,7 +5,8 @@ then watch the simulated CAN traffic exactly as they would a real bus::
 
     python -m can.logger -i protege -c <team>/<robot> --bus-kwargs router=tcp/127.0.0.1:7447
 
-(``PROTEGE_ROUTER`` in the environment works instead of ``router=``). The
+(``PROTEGE_ROUTER`` in the environment works instead of ``router=``; with neither, the router of the
+newest ``protege launch`` run, from ``runs/latest/endpoint``, else ``tcp/127.0.0.1:7447``). The
 interface name ``protege`` comes from the ``can.interface`` entry point in
 pyproject.toml; in-process code can construct :class:`ZenohCanBus` directly,
 or call :func:`register_python_can_interface` to make ``can.Bus(interface=
@@ -33,7 +34,8 @@ import zenoh
 from ...runtime.keys import DEFAULT_ROOT, KeyNameError, Keys, check_chunk
 from ...runtime.messages import DecodeError, Message, register
 from ...runtime.node import release_zenoh
-from ...runtime.zconfig import ZenohConfigError, ZenohSettings, client_settings, open_session
+from ...runtime.zconfig import (ZenohConfigError, ZenohSettings, client_settings, default_router_endpoint,
+                                open_session)
 
 log = logging.getLogger("protege.hardware.zenoh_can")
 
@@ -116,7 +118,10 @@ class ZenohCanBus(can.BusABC):
         self._owns_session = session is None
         if session is None:
             try:
-                settings = client_settings(router) if router else ZenohSettings.from_env()
+                # like `protege spy`: router=, else $PROTEGE_ROUTER / $ZENOH_CONFIG, else the newest launched run
+                settings = ZenohSettings.from_env()
+                if router or (not settings.connect and not settings.config_file):
+                    settings = client_settings(router or default_router_endpoint())
                 session = open_session(settings)
             except (ZenohConfigError, zenoh.ZError) as exc:
                 raise can.CanInitializationError(f"cannot reach the zenoh router for {channel}: {exc}") from None
