@@ -36,7 +36,7 @@ import numpy as np
 
 from ..hardware.adapter import AdapterError, HardwareAdapter, known_backends, make_node_adapter
 from ..hardware.profiles import PROFILES, profile as body_profile
-from ..runtime.clock import ClockParams, LockstepParticipant
+from ..runtime.clock import ClockParams, LockstepParticipant, clock_params
 from ..runtime.config import ConfigError, build_params, check_fields, read_config_file
 from ..runtime.geometry import DEFAULT_FIELD
 from ..runtime.keys import Keys, check_chunk
@@ -114,7 +114,7 @@ class ImitatorConfig:
         adapter = data.get("adapter", "sim-ir")
         if adapter not in known_backends():
             raise ConfigError("adapter", f"{adapter!r} is not a known adapter", ", ".join(sorted(known_backends())))
-        clock = build_params(ClockParams, data.get("clock"), "clock")
+        clock = clock_params(data.get("clock"))
         if clock.mode not in ("lockstep", "sim", "real"):
             raise ConfigError("clock.mode", f"{clock.mode!r} is not a clock mode", "lockstep, sim, real")
         params = build_params(ImitatorParams, data.get("imitator") or {}, "imitator")

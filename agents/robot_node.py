@@ -33,7 +33,7 @@ import numpy as np
 
 from ..hardware.adapter import AdapterError, CommandReceipt, HardwareAdapter, known_backends, make_node_adapter
 from ..hardware.profiles import PROFILES, BodyProfile, profile as body_profile
-from ..runtime.clock import ClockParams, LockstepParticipant
+from ..runtime.clock import ClockParams, LockstepParticipant, clock_params
 from ..runtime.config import ConfigError, build_params, check_fields, read_config_file
 from ..runtime.keys import Keys, check_chunk
 from ..runtime.messages import CommandRecord, DetectionFrame, EpisodeEvent, Message, RobotPose, register
@@ -44,7 +44,6 @@ from .worldview import WorldView
 
 log = logging.getLogger("protege.robot")
 
-CLOCK_MODES = ("lockstep", "sim", "real")
 VISION_SOURCES = ("detections", "poses")
 #: Episode events after which the robot stands still until the next start.
 STOP_EVENTS = ("goal", "own_goal", "timeout", "reset", "end")
@@ -145,12 +144,7 @@ class RobotConfig:
                               ", ".join(known_skills()) + ", or 'module:Class'")
         adapter_options = _table(data, "adapter_options")
         skill_params = _table(data, "skill_params")
-        clock_value = data.get("clock", {})
-        if isinstance(clock_value, str):  # shorthand: just the mode
-            clock_value = {"mode": clock_value}
-        clock = build_params(ClockParams, clock_value, "clock")
-        if clock.mode not in CLOCK_MODES:
-            raise ConfigError("clock.mode", f"{clock.mode!r} is not a clock mode", ", ".join(CLOCK_MODES))
+        clock = clock_params(data.get("clock", {}))
         seed = data.get("seed", 0)
         if isinstance(seed, bool) or not isinstance(seed, int):
             raise ConfigError("seed", f"expected an integer, got {seed!r}")

@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
+from .config import ConfigError, build_params
 from .messages import Ack, Clock
 
 log = logging.getLogger("protege.clock")
@@ -35,6 +36,24 @@ class ClockParams:
     resend_interval: float = 0.25  # s of wall time before an un-acked tick is published again (lost/raced sample)
     join_timeout: float = 60.0  # s of wall time to wait for the expected nodes at start (an imitator may train first)
     real_time_factor: float = 0.0  # 0 = as fast as possible; 1 = pace sim time to wall time
+
+
+CLOCK_MODES = ("lockstep", "sim", "real")
+
+
+def clock_params(table: object, where: str = "clock") -> ClockParams:
+    """A team file's or a node config's clock table (or just its mode, ``"lockstep"``), checked.
+
+    Every node reads its clock through here, so they all accept and reject the same values.
+    """
+    if isinstance(table, str):  # shorthand: the mode alone
+        table = {"mode": table}
+    clock = build_params(ClockParams, table, where)  # type: ignore[arg-type]
+    if clock.mode not in CLOCK_MODES:
+        raise ConfigError(f"{where}.mode", f"{clock.mode!r} is not a clock mode", ", ".join(CLOCK_MODES))
+    if clock.dt <= 0:
+        raise ConfigError(f"{where}.dt", f"{clock.dt} must be positive")
+    return clock
 
 
 class TimeSource(Protocol):

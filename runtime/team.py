@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from .clock import ClockParams
+from .clock import ClockParams, clock_params
 from .config import ConfigError, apply_override, build_params, parse_override, params_to_dict
 from .geometry import FIELD_MARKER_ID_BASE, CameraSpec
 from .keys import check_chunk
@@ -207,11 +207,7 @@ def parse_team(data: dict[str, Any], source: Path | None = None) -> Team:
                           "'embedded' or 'tcp/<host>:<port>'")
     if not 0 <= zenoh_section.port <= 65535:
         raise ConfigError("zenoh.port", f"{zenoh_section.port} is not a TCP port", "0..65535 (0 = any free port)")
-    clock = build_params(ClockParams, data.get("clock"), "clock")
-    if clock.mode not in ("lockstep", "sim", "real"):
-        raise ConfigError("clock.mode", f"{clock.mode!r} is not a clock mode", "'lockstep', 'sim', 'real'")
-    if clock.dt <= 0:
-        raise ConfigError("clock.dt", f"{clock.dt} must be positive")
+    clock = clock_params(data.get("clock"))
     episodes = build_params(EpisodeParams, data.get("episodes"), "episodes")
 
     cameras_table = data.get("camera", {"main": {}})

@@ -26,7 +26,7 @@ from typing import Any, Mapping
 from ..hardware.can_protocol import MotorControllerParams
 from ..hardware.ir_link import IRLinkParams
 from ..hardware.profiles import PROFILES
-from ..runtime.clock import ClockParams
+from ..runtime.clock import ClockParams, clock_params
 from ..runtime.config import ConfigError, build_params, check_fields, coerce, read_config_file
 from ..runtime.geometry import DEFAULT_FIELD, CameraSpec, FieldSpec, Pose2D
 from ..runtime.keys import check_chunk
@@ -38,7 +38,6 @@ from .world import RobotSpec, Scenario, WorldParams
 SIM_ADAPTERS = ("sim-ir", "sim-can")
 #: Pixel formats the sim can publish camera frames in.
 FRAME_FORMATS = ("bgr8", "gray8", "jpeg", "png")
-CLOCK_MODES = ("lockstep", "sim", "real")
 
 
 @dataclass(frozen=True)
@@ -111,11 +110,7 @@ class SimConfig:
                 check_chunk(kind, name)
             except ValueError as exc:
                 raise ConfigError(where, str(exc)) from None
-        clock = build_params(ClockParams, data.get("clock"), "clock")
-        if clock.mode not in CLOCK_MODES:
-            raise ConfigError("clock.mode", f"{clock.mode!r} is not a clock mode", ", ".join(CLOCK_MODES))
-        if clock.dt <= 0:
-            raise ConfigError("clock.dt", f"{clock.dt} must be positive")
+        clock = clock_params(data.get("clock"))
         cams_table = data.get("cameras", {"main": {}})
         if not isinstance(cams_table, Mapping) or not cams_table:
             raise ConfigError("cameras", "expected a map of one or more cameras by name")

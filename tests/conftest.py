@@ -65,3 +65,14 @@ def wait_until(predicate, timeout: float = 10.0, interval: float = 0.05) -> bool
             return True
         time.sleep(interval)
     return predicate()
+
+
+def run_to_end(launcher, timeout: float):
+    """Supervise a started launcher until its run ends (a LaunchResult), or None after `timeout` s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        result = launcher.poll()
+        if result is not None:
+            return result
+        time.sleep(0.1)
+    return None

@@ -24,7 +24,7 @@ from protege.runtime.messages import DetectionFrame, EpisodeEvent, Recognized, R
 from protege.runtime.team import load_team, parse_team
 from protege.runtime.zconfig import client_settings, open_session
 
-from conftest import ROOT, start_router, wait_until
+from conftest import ROOT, run_to_end, start_router, wait_until
 
 SOCCER = ROOT / "deploy" / "teams" / "soccer.toml"
 LEARN_SELF = ROOT / "deploy" / "teams" / "learn-self.toml"
@@ -285,10 +285,8 @@ def test_a_launched_team_publishes_recognized_segments_seen_by_plain_zenoh(tmp_p
         finally:
             probe.close()
         launcher.start()
-        result = []
-        assert wait_until(lambda: result.append(launcher.poll()) or result[-1] is not None, 50, 0.1), \
-            out.getvalue()[-3000:]
-        assert result[-1].exit_code == 0, out.getvalue()[-3000:]
+        result = run_to_end(launcher, 50)
+        assert result is not None and result.exit_code == 0, out.getvalue()[-3000:]
 
         def final_status() -> dict | None:
             return next((s["msg"] for s in read_samples(samples_path)

@@ -19,7 +19,7 @@ from protege.runtime.geometry import wrap_angle
 from protege.runtime.launcher import Launcher
 from protege.runtime.team import parse_team
 
-from conftest import start_router, wait_until
+from conftest import run_to_end, start_router, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -84,11 +84,7 @@ def test_launched_team_moves_robots_over_ir_and_can_and_is_readable_with_plain_t
         assert plain.stdout.readline().strip() == "ready"
         assert wait_until(lambda: "Connected to ZenohCanBus" in can_log_path.read_text(), 20), can_log_path.read_text()
         launcher.start()
-        deadline = time.monotonic() + 75
-        result = None
-        while result is None and time.monotonic() < deadline:
-            result = launcher.poll()
-            time.sleep(0.1)
+        result = run_to_end(launcher, 75)
         assert result is not None and result.exit_code == 0, out.getvalue()[-3000:]
         time.sleep(0.3)
     finally:
@@ -159,11 +155,7 @@ def test_launched_team_in_real_time_mode(tmp_path):
     try:
         assert plain.stdout.readline().strip() == "ready"
         launcher.start()
-        deadline = time.monotonic() + 45
-        result = None
-        while result is None and time.monotonic() < deadline:
-            result = launcher.poll()
-            time.sleep(0.1)
+        result = run_to_end(launcher, 45)
         assert result is not None and result.exit_code == 0, out.getvalue()[-3000:]
     finally:
         if launcher.children:
