@@ -1,0 +1,1 @@
+"""Acting: the learned repertoire and the situation -> the next primitive."""

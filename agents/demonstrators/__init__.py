@@ -1,0 +1,1 @@
+"""Demonstrators: the named soccer skills that drive teammates' bodies."""

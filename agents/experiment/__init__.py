@@ -1,0 +1,1 @@
+"""The experiment: in-process episode runner, baselines, metrics, report."""

@@ -1,0 +1,1 @@
+"""Learning: recognised primitives -> behaviours, forward models, learning preference, candidate buffer."""

@@ -1,0 +1,1 @@
+"""Recognition: the imitator's own primitives seen in pixels' poses (features, VQ, HMMs, segmentation, self-observation)."""
