@@ -1,0 +1,349 @@
+"""The experiment's figures, computed from plain per-episode records (pure: no sim, no zenoh).
+
+Whoever runs episodes (the in-process runner or the multi-process experiment)
+turns each one into an :class:`EpisodeRecord`; this module folds them into
+per-agent :class:`AgentStats` (success rate, median and mean time to goal over
+successful episodes only, own goals, path length), scores recognition against
+the demonstrators' own command logs (:class:`Confusion`, per body) and measures
+the gap fraction. Every result is a frozen dataclass with ``to_dict()`` giving
+JSON-able values, so the report can write it as is.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from dataclasses import dataclass, field
+from typing import Any, Iterable, Mapping, Sequence
+
+#: What can end an episode (the referee's event kinds).
+OUTCOMES: tuple[str, ...] = ("goal", "own_goal", "timeout")
+
+#: The recogniser's label for motion none of the imitator's primitives explains.
+GAP_LABEL = "gap"
+
+
+@dataclass(frozen=True)
+class MetricsParams:
+    """Defaults of the figures (one place, so a report can say what it used)."""
+
+    gap_label: str = GAP_LABEL  # the recognised label counted by gap_fraction
+    ignore_true_labels: tuple[str, ...] = ()  # true labels left out of recognition accuracy (e.g. "idle")
+
+
+@dataclass(frozen=True)
+class Start:
+    """Where an episode started: the playing robot's pose and the ball (field metres, rad)."""
+
+    robot: tuple[float, float, float]
+    ball: tuple[float, float]
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {"robot": [float(v) for v in self.robot], "ball": [float(v) for v in self.ball]}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "Start":
+        rx, ry, rt = (float(v) for v in data["robot"])
+        bx, by = (float(v) for v in data["ball"])
+        return cls((rx, ry, rt), (bx, by))
+
+
+@dataclass(frozen=True)
+class TrajectoryPoint:
+    """One sample of an episode: time since its start, the playing robot's pose and the ball."""
+
+    t: float
+    x: float
+    y: float
+    theta: float
+    ball_x: float
+    ball_y: float
+
+    def to_list(self) -> list[float]:
+        return [self.t, self.x, self.y, self.theta, self.ball_x, self.ball_y]
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """One episode of one agent, as the evaluator saw it (ground truth is allowed here).
+
+    ``path_length`` may be left None: it is then measured from the trajectory.
+    """
+
+    agent: str
+    seed: int
+    start: Start
+    outcome: str  # one of OUTCOMES
+    time: float  # s of episode time until the outcome
+    trajectory: tuple[TrajectoryPoint, ...] = ()
+    path_length: float | None = None  # m the robot travelled
+    body: str = ""
+
+    def __post_init__(self) -> None:
+        if self.outcome not in OUTCOMES:
+            raise ValueError(f"episode of {self.agent!r}: outcome {self.outcome!r} is not one of {', '.join(OUTCOMES)}")
+        if not math.isfinite(self.time) or self.time < 0:
+            raise ValueError(f"episode of {self.agent!r}: time {self.time!r} must be a finite number >= 0")
+
+    @property
+    def travelled(self) -> float:
+        """Metres the robot travelled: the recorded figure, else measured from the trajectory."""
+        if self.path_length is not None:
+            return float(self.path_length)
+        return path_length(self.trajectory)
+
+    def to_dict(self, with_trajectory: bool = True) -> dict[str, Any]:
+        out: dict[str, Any] = {"agent": self.agent, "seed": int(self.seed), "start": self.start.to_dict(),
+                               "outcome": self.outcome, "time": float(self.time),
+                               "path_length": float(self.travelled), "body": self.body}
+        if with_trajectory:
+            out["trajectory"] = [p.to_list() for p in self.trajectory]
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "EpisodeRecord":
+        traj = tuple(TrajectoryPoint(*(float(v) for v in row)) for row in data.get("trajectory", ()))
+        pl = data.get("path_length")
+        return cls(agent=str(data["agent"]), seed=int(data["seed"]), start=Start.from_dict(data["start"]),
+                   outcome=str(data["outcome"]), time=float(data["time"]), trajectory=traj,
+                   path_length=None if pl is None else float(pl), body=str(data.get("body", "")))
+
+
+def path_length(trajectory: Sequence[TrajectoryPoint]) -> float:
+    """Sum of the straight steps between consecutive robot positions (m)."""
+    total = 0.0
+    for a, b in zip(trajectory, trajectory[1:]):
+        total += math.hypot(b.x - a.x, b.y - a.y)
+    return total
+
+
+@dataclass(frozen=True)
+class AgentStats:
+    """One agent's results over its episodes. Times are over successful episodes only (None without any)."""
+
+    episodes: int
+    goals: int
+    success_rate: float
+    median_time_to_goal: float | None
+    mean_time_to_goal: float | None
+    own_goals: int
+    path_length: float | None  # mean metres travelled per episode (None without episodes)
+    timeouts: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"episodes": self.episodes, "goals": self.goals, "success_rate": self.success_rate,
+                "median_time_to_goal": self.median_time_to_goal, "mean_time_to_goal": self.mean_time_to_goal,
+                "own_goals": self.own_goals, "path_length": self.path_length, "timeouts": self.timeouts}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "AgentStats":
+        def opt(key: str) -> float | None:
+            v = data.get(key)
+            return None if v is None else float(v)
+
+        return cls(episodes=int(data["episodes"]), goals=int(data["goals"]),
+                   success_rate=float(data["success_rate"]), median_time_to_goal=opt("median_time_to_goal"),
+                   mean_time_to_goal=opt("mean_time_to_goal"), own_goals=int(data["own_goals"]),
+                   path_length=opt("path_length"), timeouts=int(data.get("timeouts", 0)))
+
+
+def agent_stats(records: Iterable[EpisodeRecord]) -> AgentStats:
+    """Fold one agent's episodes into its figures."""
+    recs = list(records)
+    goal_times = [r.time for r in recs if r.outcome == "goal"]
+    n = len(recs)
+    return AgentStats(
+        episodes=n,
+        goals=len(goal_times),
+        success_rate=len(goal_times) / n if n else 0.0,
+        median_time_to_goal=float(statistics.median(goal_times)) if goal_times else None,
+        mean_time_to_goal=float(statistics.fmean(goal_times)) if goal_times else None,
+        own_goals=sum(r.outcome == "own_goal" for r in recs),
+        path_length=float(statistics.fmean(r.travelled for r in recs)) if recs else None,
+        timeouts=sum(r.outcome == "timeout" for r in recs),
+    )
+
+
+def stats_by_agent(records: Iterable[EpisodeRecord]) -> dict[str, AgentStats]:
+    """Per-agent figures, agents in the order they first appear."""
+    grouped: dict[str, list[EpisodeRecord]] = {}
+    for r in records:
+        grouped.setdefault(r.agent, []).append(r)
+    return {agent: agent_stats(recs) for agent, recs in grouped.items()}
+
+
+# ---------------------------------------------------------------- recognition
+
+
+@dataclass(frozen=True)
+class LabelPair:
+    """One recognised piece (or frame) beside the label the demonstrator's command log gives it."""
+
+    body: str
+    recognised: str
+    true: str
+    demonstrator: str = ""
+
+
+@dataclass(frozen=True)
+class Confusion:
+    """Recognition against truth for one body: rows are true labels, columns recognised labels."""
+
+    body: str
+    true_labels: tuple[str, ...]
+    recognised_labels: tuple[str, ...]
+    counts: tuple[tuple[int, ...], ...]
+    accuracy: float | None  # share of pairs whose recognised label equals the true one (None without pairs)
+    gap_fraction: float | None  # share of pairs recognised as a gap
+    pairs: int = 0
+
+    def count(self, true: str, recognised: str) -> int:
+        return self.counts[self.true_labels.index(true)][self.recognised_labels.index(recognised)]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"body": self.body, "true_labels": list(self.true_labels),
+                "recognised_labels": list(self.recognised_labels), "counts": [list(r) for r in self.counts],
+                "accuracy": self.accuracy, "gap_fraction": self.gap_fraction, "pairs": self.pairs}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "Confusion":
+        return cls(body=str(data["body"]), true_labels=tuple(data["true_labels"]),
+                   recognised_labels=tuple(data["recognised_labels"]),
+                   counts=tuple(tuple(int(c) for c in row) for row in data["counts"]),
+                   accuracy=None if data.get("accuracy") is None else float(data["accuracy"]),
+                   gap_fraction=None if data.get("gap_fraction") is None else float(data["gap_fraction"]),
+                   pairs=int(data.get("pairs", 0)))
+
+
+def confusion(body: str, pairs: Iterable[LabelPair], params: MetricsParams = MetricsParams()) -> Confusion:
+    """The confusion matrix, accuracy and gap fraction of one body's pairs (others are ignored)."""
+    mine = [p for p in pairs if p.body == body and p.true not in params.ignore_true_labels]
+    true_labels = tuple(sorted({p.true for p in mine}))
+    rec_labels = tuple(sorted({p.recognised for p in mine} | set(true_labels)))
+    ti = {lab: i for i, lab in enumerate(true_labels)}
+    ri = {lab: i for i, lab in enumerate(rec_labels)}
+    grid = [[0] * len(rec_labels) for _ in true_labels]
+    for p in mine:
+        grid[ti[p.true]][ri[p.recognised]] += 1
+    n = len(mine)
+    return Confusion(
+        body=body, true_labels=true_labels, recognised_labels=rec_labels,
+        counts=tuple(tuple(row) for row in grid),
+        accuracy=sum(p.recognised == p.true for p in mine) / n if n else None,
+        gap_fraction=gap_fraction([p.recognised for p in mine], params.gap_label) if n else None,
+        pairs=n,
+    )
+
+
+def confusion_by_body(pairs: Iterable[LabelPair], params: MetricsParams = MetricsParams()) -> dict[str, Confusion]:
+    """One :class:`Confusion` per body seen in `pairs`, bodies in order of first appearance."""
+    items = list(pairs)
+    bodies = list(dict.fromkeys(p.body for p in items))
+    return {b: confusion(b, items, params) for b in bodies}
+
+
+def gap_fraction(recognised: Sequence[str], gap_label: str = GAP_LABEL) -> float:
+    """Share of recognised labels (pieces or frames) that are gaps; 0.0 for none at all."""
+    return sum(lab == gap_label for lab in recognised) / len(recognised) if recognised else 0.0
+
+
+# ---------------------------------------------------------------- goals of the experiment
+
+
+@dataclass(frozen=True)
+class GoalCheck:
+    """One goal of the experiment with its measured value and target, and whether it was met."""
+
+    name: str
+    measured: float | None
+    target: float | None
+    met: bool
+    detail: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "measured": self.measured, "target": self.target, "met": bool(self.met),
+                "detail": self.detail}
+
+
+@dataclass(frozen=True)
+class Ranking:
+    """Final learning preference per demonstrator, highest first."""
+
+    lp: Mapping[str, float] = field(default_factory=dict)
+
+    def order(self) -> list[str]:
+        return sorted(self.lp, key=lambda k: (-self.lp[k], k))
+
+    def lowest(self, n: int) -> list[str]:
+        return self.order()[-n:] if n > 0 else []
+
+
+def best_agent(stats: Mapping[str, AgentStats], among: Iterable[str]) -> str | None:
+    """The agent with the highest success rate, ties broken by the shorter median time to goal."""
+    names = [a for a in among if a in stats]
+    if not names:
+        return None
+
+    def key(a: str) -> tuple[float, float, str]:
+        s = stats[a]
+        med = s.median_time_to_goal if s.median_time_to_goal is not None else math.inf
+        return (-s.success_rate, med, a)
+
+    return min(names, key=key)
+
+
+def experiment_goals(stats: Mapping[str, AgentStats], demonstrators: Sequence[str], lp: Mapping[str, float],
+                     *, imitator: str = "imitator", oracle: str = "oracle",
+                     weak_baselines: Sequence[str] = ("pooled", "bc", "primitives_only"),
+                     low_lp: Sequence[str] = ("saboteur", "clumsy")) -> list[GoalCheck]:
+    """The goals of issue #10 that the evaluation's figures decide, each measured, with its target.
+
+    Goals whose agents are missing are reported as missed with a detail saying so,
+    never silently dropped.
+    """
+    out: list[GoalCheck] = []
+    me = stats.get(imitator)
+    best = best_agent(stats, demonstrators)
+    b = stats.get(best) if best else None
+    if me is None or b is None:
+        out.append(GoalCheck("success rate >= best demonstrator's", None, None, False,
+                             f"missing {'imitator' if me is None else 'demonstrators'}"))
+    else:
+        out.append(GoalCheck("success rate >= best demonstrator's", me.success_rate, b.success_rate,
+                             me.success_rate >= b.success_rate, f"best demonstrator: {best}"))
+        mt, bt = me.median_time_to_goal, b.median_time_to_goal
+        out.append(GoalCheck("median time to goal <= best demonstrator's", mt, bt,
+                             mt is not None and (bt is None or mt <= bt), f"best demonstrator: {best}"))
+        aim = None if bt is None else 0.9 * bt
+        out.append(GoalCheck("median time to goal >= 10 % faster than best demonstrator (aim)", mt, aim,
+                             mt is not None and aim is not None and mt <= aim, f"best demonstrator: {best}"))
+    for base in weak_baselines:
+        s = stats.get(base)
+        if me is None or s is None:
+            out.append(GoalCheck(f"beats {base} on success rate or median time", None, None, False,
+                                 f"no results for {'the imitator' if me is None else base}"))
+            continue
+        better_rate = me.success_rate > s.success_rate
+        faster = (me.median_time_to_goal is not None
+                  and (s.median_time_to_goal is None or me.median_time_to_goal < s.median_time_to_goal))
+        out.append(GoalCheck(f"beats {base} on success rate or median time", me.success_rate, s.success_rate,
+                             better_rate or faster,
+                             f"median {_fmt(me.median_time_to_goal)} s vs {_fmt(s.median_time_to_goal)} s"))
+    o = stats.get(oracle)
+    if me is None or o is None or o.median_time_to_goal is None:
+        out.append(GoalCheck("median time to goal <= 1.5 x oracle's", None if me is None else me.median_time_to_goal,
+                             None, False, "no oracle median time"))
+    else:
+        target = 1.5 * o.median_time_to_goal
+        mt = me.median_time_to_goal
+        out.append(GoalCheck("median time to goal <= 1.5 x oracle's", mt, target, mt is not None and mt <= target))
+    present = [d for d in low_lp if d in lp]
+    if present and len(lp) > len(present):
+        lowest = set(Ranking(dict(lp)).lowest(len(present)))
+        out.append(GoalCheck(f"{' and '.join(present)} end with the lowest LPs", None, None,
+                             lowest == set(present), "lowest: " + ", ".join(sorted(lowest))))
+    return out
+
+
+def _fmt(v: float | None) -> str:
+    return "-" if v is None else f"{v:.1f}"
