@@ -1,9 +1,11 @@
 """The ``protege`` command line.
 
 Subcommands: launch, check, router, spy, hz, nodes, learn-self, calibrate.
-Tools that talk to a running team find its router from ``--router``, else the
-``PROTEGE_ROUTER`` environment variable, else ``runs/latest/endpoint`` written
-by the launcher, else ``tcp/127.0.0.1:7447``.
+Tools that talk to a running team find its router like every protege client
+(:func:`protege.runtime.zconfig.find_router`): ``--router``, else a zenoh config
+file (``--zenoh-config`` / ``ZENOH_CONFIG``), else ``PROTEGE_ROUTER``, else
+``runs/latest/endpoint`` written by the launcher, else ``tcp/127.0.0.1:7447``;
+they print which one they took.
 """
 
 from __future__ import annotations
@@ -14,17 +16,16 @@ import os
 import sys
 from pathlib import Path
 
+import zenoh
+
 from .config import ConfigError
-from .zconfig import CONFIG_ENV, ZenohConfigError, ZenohSettings, default_router_endpoint
-
-
-def _router_endpoint(arg: str | None) -> str:
-    return arg or default_router_endpoint()
+from .zconfig import CONFIG_ENV, ZenohConfigError, ZenohSettings, client_settings_for
 
 
 def _settings(args: argparse.Namespace) -> ZenohSettings:
-    config = getattr(args, "zenoh_config", None) or os.environ.get(CONFIG_ENV) or None
-    return ZenohSettings(mode="client", connect=[_router_endpoint(args.router)], config_file=config)
+    settings = client_settings_for(args.router, getattr(args, "zenoh_config", None))
+    print(f"protege {args.command}: connecting to {settings.where()}", file=sys.stderr, flush=True)
+    return settings
 
 
 def _add_zenoh_args(p: argparse.ArgumentParser) -> None:
@@ -180,6 +181,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ZenohConfigError) as exc:
         print(f"protege {args.command}: {exc}", file=sys.stderr)
         return 2
+    except zenoh.ZError as exc:  # the router is not there (the tool said where it looked)
+        print(f"protege {args.command}: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

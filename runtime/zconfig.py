@@ -5,6 +5,12 @@ Default topology on one machine: the launcher opens a router on
 scouting is always off unless a user's own config file turns it on. A user's
 config file (``--zenoh-config`` or the ``ZENOH_CONFIG`` environment variable)
 replaces the default entirely, for multi-host deployments.
+
+Every client (a node, a tool, a python-can bus, an adapter) finds its router
+with :func:`find_router`, in one documented order: an explicit argument, then
+``PROTEGE_ROUTER``, then the newest launched run's ``runs/latest/endpoint``,
+then ``tcp/127.0.0.1:7447``. It also says where the endpoint came from, so an
+error can tell the user which rule picked a router that is not there.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import os
 import socket
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal, Mapping
 
 import zenoh
 
@@ -30,6 +37,53 @@ LATEST_ENDPOINT_FILE = Path("runs") / "latest" / "endpoint"
 
 class ZenohConfigError(ValueError):
     """A zenoh configuration that cannot be used."""
+
+
+@dataclass(frozen=True)
+class RouterChoice:
+    """A router endpoint and the rule that picked it (so a tool can say why it connects there)."""
+
+    endpoint: str
+    source: Literal["argument", "environment", "latest-run", "default"]
+    detail: str = ""  # the variable or file it was read from
+
+    def describe(self) -> str:
+        """E.g. ``tcp/127.0.0.1:7447 (the default: no argument, PROTEGE_ROUTER unset, no runs/latest/endpoint)``."""
+        why = {
+            "argument": "given explicitly",
+            "environment": f"from ${ROUTER_ENV}",
+            "latest-run": f"the newest run's, from {self.detail}",
+            "default": f"the default: no argument, ${ROUTER_ENV} unset, no {self.detail}",
+        }[self.source]
+        return f"{self.endpoint} ({why})"
+
+
+def find_router(explicit: str | None = None, *, env: Mapping[str, str] | None = None,
+                latest_file: str | Path | None = None) -> RouterChoice:
+    """The router a client should reach, in the one order every part of protege uses.
+
+    1. `explicit` (``--router``, an adapter's ``router`` option, python-can's ``router=``);
+    2. ``$PROTEGE_ROUTER`` (the launcher sets it for every node it starts);
+    3. the endpoint the newest ``protege launch`` wrote to ``runs/latest/endpoint`` (relative to the
+       working directory), so tools started beside a running team find it;
+    4. ``tcp/127.0.0.1:7447``, zenoh's customary port.
+
+    A zenoh config file (``ZENOH_CONFIG``) is not a router choice: when one is given it replaces the
+    default configuration, connect endpoints included (see :func:`client_settings_for`).
+    """
+    if explicit:
+        return RouterChoice(explicit, "argument")
+    env = os.environ if env is None else env
+    if env.get(ROUTER_ENV):
+        return RouterChoice(env[ROUTER_ENV], "environment", ROUTER_ENV)
+    path = Path(LATEST_ENDPOINT_FILE if latest_file is None else latest_file)
+    try:
+        recorded = path.read_text().strip() if path.is_file() else ""
+    except OSError:
+        recorded = ""
+    if recorded:
+        return RouterChoice(recorded, "latest-run", str(path))
+    return RouterChoice(tcp_endpoint(DEFAULT_PORT), "default", str(path))
 
 
 def free_port(host: str = LOOPBACK) -> int:
@@ -51,25 +105,37 @@ class ZenohSettings:
     connect: list[str] = field(default_factory=list)
     listen: list[str] = field(default_factory=list)
     config_file: str | None = None  # replaces everything above when set
+    router: RouterChoice | None = None  # how `connect` was chosen (for error messages); None = set by hand
 
     @classmethod
     def from_env(cls, mode: str = "client") -> "ZenohSettings":
-        """Settings from the environment the launcher (or a user) prepared."""
-        cfg = os.environ.get(CONFIG_ENV) or None
-        router = os.environ.get(ROUTER_ENV)
-        return cls(mode=mode, connect=[router] if router else [], config_file=cfg)
+        """Settings from the environment the launcher (or a user) prepared: ``ZENOH_CONFIG`` if set,
+        else (for a client) the router :func:`find_router` picks."""
+        if mode != "client":
+            return cls(mode=mode, config_file=os.environ.get(CONFIG_ENV) or None)
+        return client_settings_for()
 
     def build(self) -> zenoh.Config:
         return build_config(self)
 
+    def where(self) -> str:
+        """Where these settings connect, and why: for error messages."""
+        if self.config_file:
+            return f"the endpoints of the zenoh config file {self.config_file}"
+        if self.router is not None and self.connect == [self.router.endpoint]:
+            return self.router.describe()
+        return ", ".join(self.connect) or "no endpoint"
 
-def default_router_endpoint() -> str:
-    """The router a tool should reach: $PROTEGE_ROUTER, else the newest launched run's, else loopback:7447."""
-    if os.environ.get(ROUTER_ENV):
-        return os.environ[ROUTER_ENV]
-    if LATEST_ENDPOINT_FILE.is_file():
-        return LATEST_ENDPOINT_FILE.read_text().strip()
-    return tcp_endpoint(DEFAULT_PORT)
+
+def client_settings_for(router: str | None = None, config_file: str | None = None) -> ZenohSettings:
+    """A client's settings: an explicit `router` wins; else a config file (`config_file`, else
+    ``$ZENOH_CONFIG``) replaces the defaults; else the router :func:`find_router` picks."""
+    if not router:
+        config_file = config_file or os.environ.get(CONFIG_ENV) or None
+        if config_file:
+            return ZenohSettings(mode="client", config_file=config_file)
+    choice = find_router(router)
+    return ZenohSettings(mode="client", connect=[choice.endpoint], router=choice)
 
 
 def build_config(settings: ZenohSettings) -> zenoh.Config:

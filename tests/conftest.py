@@ -76,3 +76,26 @@ def run_to_end(launcher, timeout: float):
             return result
         time.sleep(0.1)
     return None
+
+
+@pytest.fixture
+def unreachable_router(monkeypatch, tmp_path):
+    """Make every client find a router that is not there, whatever else runs on this machine.
+
+    A loopback port held bound (never listening) refuses connections and cannot be taken by another
+    process; a zenoh config file (ZENOH_CONFIG) points clients at it with a short connect timeout, so
+    "no router" fails fast instead of finding a team on 7447 or in runs/latest/endpoint.
+    """
+    import socket
+
+    hold = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    hold.bind((LOOPBACK, 0))
+    endpoint = tcp_endpoint(hold.getsockname()[1])
+    config = tmp_path / "unreachable.json5"
+    config.write_text('{ mode: "client", scouting: { multicast: { enabled: false } }, '
+                      f'connect: {{ endpoints: ["{endpoint}"], timeout_ms: 500, exit_on_failure: true }} }}')
+    monkeypatch.delenv("PROTEGE_ROUTER", raising=False)
+    monkeypatch.setenv("ZENOH_CONFIG", str(config))
+    monkeypatch.chdir(tmp_path)  # and no runs/latest/endpoint of a real run
+    yield endpoint
+    hold.close()

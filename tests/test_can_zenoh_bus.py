@@ -95,11 +95,9 @@ def test_malformed_samples_are_dropped_and_counted(router):
         session.close()
 
 
-def test_bad_channel_and_missing_router_are_init_errors(monkeypatch):
+def test_bad_channel_and_missing_router_are_init_errors(unreachable_router):
     with pytest.raises(can.CanInitializationError, match="team"):
-        ZenohCanBus("no-slash", router="tcp/127.0.0.1:1")
-    monkeypatch.delenv("PROTEGE_ROUTER", raising=False)
-    monkeypatch.delenv("ZENOH_CONFIG", raising=False)
+        ZenohCanBus("no-slash", router=unreachable_router)
     with pytest.raises(can.CanInitializationError, match="router"):
         ZenohCanBus("zc/gamma")
 

@@ -82,9 +82,7 @@ def test_unknown_option_lists_the_backend_options():
     assert "chanel" in str(err.value) and "channel" in str(err.value) and "keepalive_period" in str(err.value)
 
 
-def test_missing_wires_give_typed_errors(monkeypatch, tmp_path):
-    monkeypatch.delenv("PROTEGE_ROUTER", raising=False)
-    monkeypatch.delenv("ZENOH_CONFIG", raising=False)
+def test_missing_wires_give_typed_errors(unreachable_router, tmp_path):
     with pytest.raises(AdapterInitError, match="router"):
         make_adapter("sim-can", "r1", profile("wheeled"))
     with pytest.raises(AdapterInitError, match="router"):

@@ -28,7 +28,7 @@ class SimCANParams(CanAdapterParams):
     """sim-can adapter settings (plus the common CAN ones)."""
 
     team: str = "default"  # team whose key space carries the frames (protege/<team>/robot/<id>/can)
-    router: str = ""  # zenoh router endpoint; "" = take it from PROTEGE_ROUTER / ZENOH_CONFIG
+    router: str = ""  # zenoh router endpoint; "" = find it (ZENOH_CONFIG, PROTEGE_ROUTER, newest run, loopback:7447)
     root: str = DEFAULT_ROOT  # key root
 
 

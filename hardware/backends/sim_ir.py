@@ -21,7 +21,7 @@ import zenoh
 from ...runtime.keys import DEFAULT_ROOT, Keys
 from ...runtime.messages import Message, register
 from ...runtime.node import release_zenoh
-from ...runtime.zconfig import ZenohConfigError, ZenohSettings, client_settings, open_session
+from ...runtime.zconfig import ZenohConfigError, client_settings_for, open_session
 from ..adapter import AdapterInitError, AdapterOperationError, Clock, HardwareAdapter, split_options
 from ..ir_link import IRChannel, IRLinkParams, IRReceiver, IRTransmitter, stable_seed
 from ..profiles import Actuation, BodyProfile
@@ -54,7 +54,7 @@ class SimIRParams:
     """sim-ir adapter settings."""
 
     team: str = "default"  # team whose key space carries the packets
-    router: str = ""  # zenoh router endpoint; "" = take it from PROTEGE_ROUTER / ZENOH_CONFIG
+    router: str = ""  # zenoh router endpoint; "" = find it (ZENOH_CONFIG, PROTEGE_ROUTER, newest run, loopback:7447)
     root: str = DEFAULT_ROOT  # key root
     channel: int = 0  # IR channel 0..3; give robots in one room different channels
     seed: int = 0  # transmit-jitter seed (mixed with the robot id)
@@ -85,14 +85,17 @@ class SimIRAdapter(HardwareAdapter):
             raise AdapterInitError(f"sim-ir adapter of {robot_id}: {exc}") from exc
         self.sender = f"{robot_id}-{uuid.uuid4().hex[:6]}"
         self._owns_session = session is None
+        where = "the node's session"
         try:
             if session is None:
-                settings = client_settings(self.params.router) if self.params.router else ZenohSettings.from_env()
+                settings = client_settings_for(self.params.router or None)  # find_router's order
+                where = settings.where()
                 session = open_session(settings)
             self._session = session
             self._pub = session.declare_publisher(key, encoding=zenoh.Encoding(IRPacket.zenoh_encoding()))
         except (ZenohConfigError, zenoh.ZError) as exc:
-            raise AdapterInitError(f"sim-ir adapter of {robot_id} cannot reach zenoh: {exc}") from exc
+            raise AdapterInitError(f"sim-ir adapter of {robot_id} cannot reach the zenoh router at {where}: "
+                                   f"{exc}") from exc
         self.key = key
         self._open = True
 

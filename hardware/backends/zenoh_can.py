@@ -5,8 +5,9 @@ then watch the simulated CAN traffic exactly as they would a real bus::
 
     python -m can.logger -i protege -c <team>/<robot> --bus-kwargs router=tcp/127.0.0.1:7447
 
-(``PROTEGE_ROUTER`` in the environment works instead of ``router=``; with neither, the router of the
-newest ``protege launch`` run, from ``runs/latest/endpoint``, else ``tcp/127.0.0.1:7447``). The
+(without ``router=``, the router is found like every protege client finds it, see
+:func:`protege.runtime.zconfig.find_router`: ``$ZENOH_CONFIG``'s file, else ``$PROTEGE_ROUTER``, else the
+newest ``protege launch`` run's ``runs/latest/endpoint``, else ``tcp/127.0.0.1:7447``). The
 interface name ``protege`` comes from the ``can.interface`` entry point in
 pyproject.toml; in-process code can construct :class:`ZenohCanBus` directly,
 or call :func:`register_python_can_interface` to make ``can.Bus(interface=
@@ -34,8 +35,7 @@ import zenoh
 from ...runtime.keys import DEFAULT_ROOT, KeyNameError, Keys, check_chunk
 from ...runtime.messages import DecodeError, Message, register
 from ...runtime.node import release_zenoh
-from ...runtime.zconfig import (ZenohConfigError, ZenohSettings, client_settings, default_router_endpoint,
-                                open_session)
+from ...runtime.zconfig import ZenohConfigError, client_settings_for, open_session
 
 log = logging.getLogger("protege.hardware.zenoh_can")
 
@@ -117,14 +117,12 @@ class ZenohCanBus(can.BusABC):
         self._queue: queue.Queue[can.Message] = queue.Queue(max(1, rx_queue_size))
         self._owns_session = session is None
         if session is None:
+            settings = client_settings_for(router)  # like `protege spy` and every node: find_router's order
             try:
-                # like `protege spy`: router=, else $PROTEGE_ROUTER / $ZENOH_CONFIG, else the newest launched run
-                settings = ZenohSettings.from_env()
-                if router or (not settings.connect and not settings.config_file):
-                    settings = client_settings(router or default_router_endpoint())
                 session = open_session(settings)
             except (ZenohConfigError, zenoh.ZError) as exc:
-                raise can.CanInitializationError(f"cannot reach the zenoh router for {channel}: {exc}") from None
+                raise can.CanInitializationError(
+                    f"cannot reach the zenoh router for {channel} at {settings.where()}: {exc}") from None
         self._session = session
         try:
             self._sub = session.declare_subscriber(self.key, self._on_sample)
