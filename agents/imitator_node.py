@@ -4,7 +4,7 @@ A thin node (role "imitator") around the pure cores in agents/:
 
 * mode ``self-observe``: on each episode ``start`` about this robot it
   executes one random primitive (balanced) through its own hardware adapter,
-  records its own vision poses (:class:`~protege.agents.self_observation.SelfObserver`),
+  records its own vision poses (:class:`~protege.agents.recognition.self_observation.SelfObserver`),
   and after the ``end`` event (or once every primitive has enough usable
   executions) trains the recogniser, prints the held-out report, saves the
   model to ``imitator.model_path`` and exits 0.
@@ -43,9 +43,12 @@ from ..runtime.keys import Keys, check_chunk
 from ..runtime.messages import DetectionFrame, EpisodeEvent, Recognized, RobotPose
 from ..runtime.node import Node, configure_logging, run_node_cli
 from ..runtime.zconfig import ZenohSettings
-from .recognizer import ModelFileError, PrimitiveRecognizer, RecognizerParams
-from .segmenter import MultiSegmenter, Segment, SegmenterParams
-from .self_observation import SelfObservationParams, SelfObserver, format_report, observe_in_process, train
+from ..runtime.modelfile import ModelFileError
+from .experiment.self_observe import observe_in_process
+from .recognition.recognizer import PrimitiveRecognizer, RecognizerParams
+from .recognition.segmenter import MultiSegmenter, Segment, SegmenterParams
+from .recognition.self_observation import SelfObservationParams, SelfObserver
+from .recognition.training import format_report, train
 
 log = logging.getLogger("protege.imitator")
 
@@ -169,7 +172,7 @@ class ImitatorNode(Node):
         keys, p = self.keys, self.params
         if p.mode == "observe":
             if self.recognizer is None:
-                raise ModelFileError("observe mode needs a recogniser")
+                raise ModelFileError(None, "observe mode needs a recogniser")
             self.multi = MultiSegmenter(self.recognizer, p.segmenter)
             self._recognized = self.publisher(keys.recognized(self.config.robot), Recognized)
         else:
@@ -407,8 +410,9 @@ def load_or_learn(config: ImitatorConfig) -> PrimitiveRecognizer:
         missing = not path.exists()
         learn = p.if_missing == "learn-in-process" or (p.if_missing == "auto" and config.adapter in SIM_ADAPTERS)
         if not missing or not learn:
-            raise ModelFileError(f"{exc}. Train one first: `protege learn-self --out {path}` (or --in-process), "
-                                 "or set imitator.if_missing = \"learn-in-process\" for a simulated imitator") from None
+            raise ModelFileError(path, f"{exc.reason}. Train one first: `protege learn-self --out {path}` (or "
+                                 "--in-process), or set imitator.if_missing = \"learn-in-process\" for a simulated "
+                                 "imitator") from None
     log.warning("no model at %s: learning in-process (the imitator's adapter %s is simulated)", path, config.adapter)
     obs = observe_in_process(p.self_observation, body=config.body, robot=config.robot,
                              progress=lambda s: log.info("%s", s))

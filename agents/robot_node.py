@@ -39,7 +39,7 @@ from ..runtime.keys import Keys, check_chunk
 from ..runtime.messages import CommandRecord, DetectionFrame, EpisodeEvent, Message, RobotPose, register
 from ..runtime.node import Node, configure_logging, run_node_cli
 from ..runtime.zconfig import ZenohSettings
-from .skills import Skill, SkillError, known_skills, make_skill
+from .demonstrators.skills import Skill, SkillError, known_skills, make_skill
 from .worldview import WorldView
 
 log = logging.getLogger("protege.robot")

@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/bench_pipeline.py [--quick] [--seed N] [--link ir|direct]
 
-1. Self-observation in-process (agents/self_observation.py): the wheeled
+1. Self-observation in-process (agents/experiment/self_observe.py): the wheeled
    imitator executes balanced random primitives from seeded random starts;
    the sim renders each frame, the vision server's pipeline calibrates from
    the field markers and detects the hat; the recogniser is trained on that.
@@ -27,21 +27,22 @@ import dataclasses
 import json
 import math
 import time
-from collections import defaultdict
 
 import numpy as np
 
-from protege.agents.evaluation import frame_labels, segment_metrics, segment_streams
-from protege.agents.recognizer import RecognizerParams
+from protege.agents.demonstrators.skills import make_skill
+from protege.agents.experiment.self_observe import observe_in_process
+from protege.agents.recognition.evaluation import score_against_logs
+from protege.agents.recognition.recognizer import RecognizerParams
+from protege.agents.recognition.segmenter import SegmenterParams
+from protege.agents.recognition.self_observation import SelfObservationParams
+from protege.agents.recognition.training import train
 from protege.agents.robot_node import RobotBrain, RobotNodeParams
-from protege.agents.segmenter import GAP, IDLE, SegmenterParams
-from protege.agents.self_observation import SelfObservationParams, observe_in_process, train
-from protege.agents.skills import make_skill
 from protege.hardware.profiles import profile
 from protege.runtime.messages import EpisodeEvent
 from protege.sim.config import SimConfig
 from protege.sim.harness import DirectLink, Harness, IRLossLink
-from protege.vision_server.node import HatSpec, VisionConfig, VisionParams, VisionPipeline
+from protege.vision_server.pipeline import HatSpec, VisionConfig, VisionParams, VisionPipeline
 from protege.vision_server.sources import Frame
 
 #: the segmenter's previous acceptance rule, for comparison: a piece needs its HMM score above the primitive's
@@ -50,11 +51,6 @@ PREVIOUS_RULE = SegmenterParams(acceptance="hmm", max_outlier_frames=0, change_w
 #: demonstrator id -> (body, skill, hat)
 DEMONSTRATORS = {"twin": ("wheeled", "looping", 1), "tank": ("tank", "expert", 2),
                  "humanoid": ("humanoid", "humanoid", 3), "clumsy": ("wheeled", "clumsy", 4)}
-#: a demonstrator primitive -> the imitator primitive that explains it (absent: a gap)
-TRUTH_MAP = {"forward": "forward", "backward": "backward", "turn_left": "turn_left", "turn_right": "turn_right",
-             "step_forward": "forward", "step_backward": "backward"}
-
-
 def demonstrate(robot: str, body: str, skill: str, hat: int, episodes: int, time_limit: float, seed: int,
                 link: str) -> list[dict]:
     """Seeded episodes of one demonstrator; per episode its vision poses and its command log."""
@@ -92,94 +88,6 @@ def demonstrate(robot: str, body: str, skill: str, hat: int, episodes: int, time
     return out
 
 
-def truth_labels(poses: np.ndarray, log: list[tuple[str, float, float]]) -> tuple[list[str], list[str]]:
-    """(imitator-vocabulary label, demonstrator's own primitive or "idle") of every change-frame."""
-    mapped, raw = [], []
-    starts = np.array([c[1] for c in log]) if log else np.zeros(0)
-    for t in poses[:-1, 0]:
-        k = int(np.searchsorted(starts, t + 1e-9, side="right")) - 1
-        if k >= 0 and t < log[k][1] + log[k][2] - 1e-9:
-            name = log[k][0]
-            raw.append(name)
-            mapped.append(TRUTH_MAP.get(name, GAP))
-        else:
-            raw.append(IDLE)
-            mapped.append(IDLE)
-    return mapped, raw
-
-
-def _bounds(labels: list[str]) -> list[int]:
-    return [i for i in range(len(labels)) if i == 0 or labels[i] != labels[i - 1]]
-
-
-def _bounds_from_log(poses: np.ndarray, log) -> list[int]:
-    """True boundaries: every command start (back-to-back repeats of one primitive are separate pieces)."""
-    t = poses[:-1, 0]
-    b = {0}
-    for _, t0, dur in log:
-        for edge in (t0, t0 + dur):
-            i = int(np.searchsorted(t, edge - 1e-9, side="left"))
-            if 0 < i < len(t):
-                b.add(i)
-    return sorted(b)
-
-
-def score(rec, demos: dict[str, list[dict]], seg_params: SegmenterParams = SegmenterParams()) -> dict:
-    """Segment every demonstrator's episodes (all demonstrators interleaved), score against the command logs."""
-    per: dict[str, dict] = {}
-    seconds = 0.0
-    frames = 0
-    preds: dict[str, list[str]] = defaultdict(list)
-    truths: dict[str, list[str]] = defaultdict(list)
-    raws: dict[str, list[str]] = defaultdict(list)
-    metrics: dict[str, list[dict]] = defaultdict(list)
-    n_eps = max(len(v) for v in demos.values())
-    for e in range(n_eps):
-        streams = {d: eps[e]["poses"] for d, eps in demos.items() if e < len(eps) and len(eps[e]["poses"]) > 2}
-        segs, s = segment_streams(rec, streams, seg_params)
-        seconds += s
-        frames += sum(len(p) for p in streams.values())
-        for d, poses in streams.items():
-            log = demos[d][e]["log"]
-            true, raw = truth_labels(poses, log)
-            pred = frame_labels(segs[d], poses)
-            pb = sorted({i for i, lab in enumerate(pred) if i == 0 or lab != pred[i - 1]} |
-                        {int(np.searchsorted(poses[:-1, 0], sg.start_t - 1e-9)) for sg in segs[d]})
-            m = segment_metrics(true, pred, _bounds_from_log(poses, log), pb)
-            metrics[d].append(m)
-            preds[d] += pred
-            truths[d] += true
-            raws[d] += raw
-    for d in demos:
-        ms = metrics[d]
-        w = np.array([m["frames"] for m in ms])
-        seg_n = np.array([m["segments_true"] for m in ms])
-
-        def avg(key, weights):
-            vals = np.array([m[key] for m in ms])
-            ok = np.isfinite(vals) & (weights > 0)
-            return float(np.sum(vals[ok] * weights[ok]) / np.sum(weights[ok])) if ok.any() else float("nan")
-
-        gap_by_raw, recognised_by_raw = {}, {}
-        for name in sorted(set(raws[d])):
-            idx = [i for i, r in enumerate(raws[d]) if r == name]
-            gap_by_raw[name] = float(np.mean([preds[d][i] == GAP for i in idx]))
-            # share of its frames labelled as what the imitator's vocabulary calls it (gap for side steps ...)
-            recognised_by_raw[name] = {"frames": len(idx),
-                                       "as_true": float(np.mean([preds[d][i] == truths[d][i] for i in idx])),
-                                       "gap": gap_by_raw[name],
-                                       "idle": float(np.mean([preds[d][i] == IDLE for i in idx]))}
-        per[d] = {"frames": int(w.sum()), "segments_true": int(seg_n.sum()),
-                  "segment_accuracy": avg("segment_accuracy", seg_n), "frame_accuracy": avg("frame_accuracy", w),
-                  "boundary_error_frames": avg("boundary_error_frames", w), "gap_fraction": avg("gap_fraction", w),
-                  "idle_recall": avg("idle_recall", w), "gap_fraction_by_true_primitive": gap_by_raw,
-                  "recognition_by_true_primitive": recognised_by_raw,
-                  "labels_true": dict(zip(*np.unique(truths[d], return_counts=True))) if truths[d] else {}}
-        per[d]["labels_true"] = {str(k): int(v) for k, v in per[d]["labels_true"].items()}
-    return {"per_demonstrator": per, "segment_seconds": seconds, "frames_total": frames,
-            "us_per_frame_per_demo": seconds / max(frames, 1) * 1e6, "frames_per_s_all": frames / max(seconds, 1e-9)}
-
-
 def _pct(v) -> str:
     return "n/a" if v is None or not math.isfinite(v) else f"{100 * v:.1f} %"
 
@@ -201,9 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     demos = {d: demonstrate(d, b, s, hat, episodes, limit, args.seed + i, args.link)
              for i, (d, (b, s, hat)) in enumerate(DEMONSTRATORS.items())}
     t_demo = time.perf_counter() - t1
-    robot = score(rec, demos)
-    world = score(rec_world, demos)
-    previous = score(rec, demos, PREVIOUS_RULE)
+    robot = score_against_logs(rec, demos)
+    world = score_against_logs(rec_world, demos)
+    previous = score_against_logs(rec, demos, PREVIOUS_RULE)
 
     print(f"pipeline recognition bench: rendered frames -> vision -> segmentation; seed {args.seed}, "
           f"{executions} self executions per primitive, {episodes} episodes x {limit:.0f} s per demonstrator, "

@@ -5,7 +5,7 @@
 Data is synthetic for now (agents/synthetic.py: the wheeled profile's
 primitives as per-frame nominal change + gaussian noise at 30 fps; gaps are
 sideways motion the wheeled robot cannot make). The pipeline entry point is
-``protege.agents.evaluation.evaluate(self_data, demo_streams)``; to run it on
+``protege.agents.recognition.evaluation.evaluate(self_data, demo_streams)``; to run it on
 the rendered-frames pipeline, pass self-observation pose streams and
 demonstrator pose streams with their true labels instead (see ``run``).
 
@@ -21,11 +21,11 @@ import time
 
 import numpy as np
 
-from protege.agents import synthetic as syn
-from protege.agents.evaluation import TruthStream, evaluate
-from protege.agents.features import pose_changes
-from protege.agents.recognizer import PrimitiveRecognizer, RecognizerParams
-from protege.agents.segmenter import SegmenterParams
+from protege.agents.recognition import synthetic as syn
+from protege.agents.recognition.evaluation import TruthStream, evaluate
+from protege.agents.recognition.features import pose_changes
+from protege.agents.recognition.recognizer import PrimitiveRecognizer, RecognizerParams
+from protege.agents.recognition.segmenter import SegmenterParams
 from protege.hardware.profiles import profile
 
 

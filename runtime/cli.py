@@ -105,7 +105,7 @@ def cmd_nodes(args: argparse.Namespace) -> int:
 
 
 def cmd_learn_self(args: argparse.Namespace) -> int:
-    from protege.agents.self_observation import learn_self_command
+    from protege.agents.learn_self_cli import learn_self_command  # lazy: runtime/ never imports agents/ at import time
 
     return learn_self_command(args)
 

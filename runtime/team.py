@@ -120,7 +120,7 @@ def _known_adapters() -> list[str]:
 
 def _known_skills() -> list[str] | None:
     try:
-        from protege.agents.skills import known_skills  # type: ignore[attr-defined]
+        from protege.agents.demonstrators.skills import known_skills  # type: ignore[attr-defined]
 
         return sorted(known_skills())
     except ImportError:
@@ -304,7 +304,7 @@ def _vision_config(team: Team, camera: str, lockstep: bool) -> dict[str, Any]:
     try:
         from protege.vision_server.calibration import CalibrationParams
         from protege.vision_server.detect import DetectorParams
-        from protege.vision_server.node import VisionParams
+        from protege.vision_server.pipeline import VisionParams
     except ImportError:  # vision extras missing: the node itself will say so
         pass
     else:

@@ -5,7 +5,7 @@ import itertools
 import numpy as np
 import pytest
 
-from protege.agents.hmm import (DiscreteHMM, HMMBank, HMMParams, apply_emission_floor, baum_welch,
+from protege.agents.recognition.hmm import (DiscreteHMM, HMMBank, HMMParams, apply_emission_floor, baum_welch,
                                 initial_model, total_log_likelihood)
 
 

@@ -14,13 +14,15 @@ import numpy as np
 import pytest
 import zenoh
 
-from protege.agents import synthetic as syn
 from protege.agents.imitator_node import ImitatorConfig, ImitatorNode, load_or_learn
-from protege.agents.recognizer import ModelFileError, PrimitiveRecognizer
+from protege.agents.recognition import synthetic as syn
+from protege.agents.recognition.evaluation import matches_command
+from protege.agents.recognition.recognizer import PrimitiveRecognizer
 from protege.hardware.profiles import profile
 from protege.runtime.config import ConfigError
 from protege.runtime.keys import Keys
 from protege.runtime.messages import DetectionFrame, EpisodeEvent, Recognized, RobotDetection
+from protege.runtime.modelfile import ModelFileError
 from protege.runtime.team import load_team, parse_team
 from protege.runtime.zconfig import client_settings, open_session
 
@@ -224,14 +226,6 @@ def read_samples(path) -> list[dict]:
     return [json.loads(line) for line in text.split("\n")[:-1] if line.startswith("{")]
 
 
-def command_matching(segment: dict, commands: list[dict], frame: float) -> bool:
-    """Did the demonstrator run the segment's primitive when the segment happened? The segment's midpoint
-    must fall inside a command of the same name: [t_start, t_start + duration + one frame of latency]."""
-    mid = 0.5 * (segment["start_t"] + segment["end_t"])
-    return any(c["primitive"] == segment["label"] and c["t_start"] <= mid <= c["t_start"] + c["duration"] + frame
-               for c in commands)
-
-
 #: Share of primitive-labelled segments that must agree with the twin's own command log. The seeded
 #: lockstep episode below gave 16/16 on every run; relabelling the same segments with any other mapping of
 #: the four primitives agrees at most 10/16 (swapped turns: 9/16), and any one constant label at most 6/16.
@@ -240,7 +234,9 @@ MIN_RECOGNITION_AGREEMENT = 0.75
 
 @pytest.fixture(scope="module")
 def self_model(tmp_path_factory):
-    from protege.agents.self_observation import SelfObservationParams, observe_in_process, train
+    from protege.agents.experiment.self_observe import observe_in_process
+    from protege.agents.recognition.self_observation import SelfObservationParams
+    from protege.agents.recognition.training import train
 
     params = SelfObservationParams(executions=10, seed=2)
     path = tmp_path_factory.mktemp("model") / "self-model.npz"
@@ -329,7 +325,8 @@ def test_a_launched_team_publishes_recognized_segments_seen_by_plain_zenoh(tmp_p
     labelled = [s["msg"] for s in samples if s["msg"]["label"] in prims]
     assert len(labelled) >= 5, [s["msg"]["label"] for s in samples]
     frame = team.clock.dt
-    agreeing = [m for m in labelled if command_matching(m, commands, frame)]
+    log = [(c["primitive"], c["t_start"], c["duration"]) for c in commands]
+    agreeing = [m for m in labelled if matches_command(m["label"], m["start_t"], m["end_t"], log, latency=frame)]
     agreement = len(agreeing) / len(labelled)
     print(f"recognition agreement with the twin's command log: {len(agreeing)}/{len(labelled)} = {agreement:.2f}")
     assert agreement >= MIN_RECOGNITION_AGREEMENT, [

@@ -7,11 +7,12 @@ import zipfile
 import numpy as np
 import pytest
 
-from protege.agents import synthetic as syn
-from protege.agents.features import compose_changes, frame_change, moved, net_change, pose_changes
-from protege.agents.hmm import HMMParams
-from protege.agents.recognizer import (MODEL_VERSION, ModelFileError, PrimitiveRecognizer, RecognizerParams)
-from protege.agents.vq import VQParams
+from protege.agents.recognition import synthetic as syn
+from protege.agents.recognition.features import compose_changes, frame_change, moved, net_change, pose_changes
+from protege.agents.recognition.hmm import HMMParams
+from protege.agents.recognition.recognizer import MODEL_VERSION, PrimitiveRecognizer, RecognizerParams
+from protege.runtime.modelfile import ModelFileError
+from protege.agents.recognition.vq import VQParams
 from protege.hardware.profiles import profile
 from protege.runtime.geometry import body_frame_delta
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from protege.agents.robot_node import RobotBrain, RobotConfig, RobotNodeParams, RobotStatus, _cli, main
-from protege.agents.skills import SkillError, make_skill
+from protege.agents.demonstrators.skills import SkillError, make_skill
 from protege.hardware.profiles import profile
 from protege.runtime.config import ConfigError
 from protege.runtime.messages import DetectionFrame, EpisodeEvent, RobotDetection, BallDetection

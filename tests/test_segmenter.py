@@ -5,10 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from protege.agents import synthetic as syn
-from protege.agents.evaluation import (TruthStream, evaluate, frame_labels, segment_metrics, segment_streams)
-from protege.agents.recognizer import PrimitiveRecognizer
-from protege.agents.segmenter import GAP, IDLE, MultiSegmenter, OnlineSegmenter, Segment, SegmenterParams
+from protege.agents.recognition import synthetic as syn
+from protege.agents.recognition.evaluation import (TruthStream, evaluate, frame_labels, segment_bounds, segment_metrics,
+                                                   segment_streams)
+from protege.agents.recognition.recognizer import PrimitiveRecognizer
+from protege.agents.recognition.segmenter import GAP, IDLE, MultiSegmenter, OnlineSegmenter, Segment, SegmenterParams
 from protege.hardware.profiles import profile
 from protege.runtime.geometry import body_frame_delta
 from protege.runtime.messages import Recognized
@@ -36,15 +37,10 @@ def _run(recognizer, poses, params=SegmenterParams()):
     return out + seg.flush(), seg
 
 
-def _bounds(segments, poses):
-    t = poses[:-1, 0]
-    return sorted({int(np.searchsorted(t, s.start_t - 1e-9)) for s in segments})
-
-
 def test_segments_match_known_boundaries_gaps_and_idle(recognizer, stream):
     segs, _ = _run(recognizer, stream.poses)
     pred = frame_labels(segs, stream.poses)
-    m = segment_metrics(stream.labels, pred, stream.boundaries, _bounds(segs, stream.poses))
+    m = segment_metrics(stream.labels, pred, stream.boundaries, segment_bounds(segs, stream.poses))
     assert m["frame_accuracy"] >= 0.95
     assert m["segment_accuracy"] == 1.0
     assert m["boundary_error_frames"] <= 1.0
@@ -89,7 +85,7 @@ def test_work_per_frame_is_bounded(recognizer):
 def test_greedy_mode_also_segments(recognizer, stream):
     segs, _ = _run(recognizer, stream.poses, SegmenterParams(lookahead_frames=0))
     pred = frame_labels(segs, stream.poses)
-    m = segment_metrics(stream.labels, pred, stream.boundaries, _bounds(segs, stream.poses))
+    m = segment_metrics(stream.labels, pred, stream.boundaries, segment_bounds(segs, stream.poses))
     assert m["segment_accuracy"] >= 0.9
     assert sum(s.frames for s in segs) == len(stream.labels)
 
@@ -111,7 +107,7 @@ def test_missing_frames_are_interpolated_and_long_losses_restart(recognizer, str
     segs, seg = _run(recognizer, stream.poses[keep])
     assert seg.stats.filled == int((~keep).sum())
     pred = frame_labels(segs, stream.poses)
-    m = segment_metrics(stream.labels, pred, stream.boundaries, _bounds(segs, stream.poses))
+    m = segment_metrics(stream.labels, pred, stream.boundaries, segment_bounds(segs, stream.poses))
     assert m["segment_accuracy"] >= 0.9
 
     lost = np.concatenate([stream.poses[:60], stream.poses[90:]])
@@ -270,7 +266,7 @@ def test_change_cost_keeps_primitives_from_swallowing_a_neighbouring_gap(recogni
     def gap_recall(params):
         segs, _ = _run(recognizer, stream.poses, params)
         pred = frame_labels(segs, stream.poses)
-        return segment_metrics(stream.labels, pred, stream.boundaries, _bounds(segs, stream.poses))["gap_recall"]
+        return segment_metrics(stream.labels, pred, stream.boundaries, segment_bounds(segs, stream.poses))["gap_recall"]
 
     assert gap_recall(SegmenterParams()) >= 0.9
     assert gap_recall(SegmenterParams(change_weight=0.0)) < gap_recall(SegmenterParams())

@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from protege.agents.features import MIN_TRANSLATION
-from protege.agents.self_observation import (SelfObservationParams, SelfObserver, format_report, near_wall,
-                                             observe_in_process, train)
+from protege.agents.recognition.features import MIN_TRANSLATION
+from protege.agents.experiment.self_observe import observe_in_process
+from protege.agents.recognition.self_observation import SelfObservationParams, SelfObserver, near_wall
+from protege.agents.recognition.training import format_report, train
 
 DT = 1.0 / 30.0
 PRIMS = {"forward": 0.3, "turn_left": 0.3}
@@ -139,8 +140,8 @@ def _cli_args(tmp_path, **kw):
 
 
 def test_learn_self_in_process_saves_a_model_and_prints_the_report(tmp_path, capsys):
-    from protege.agents.recognizer import PrimitiveRecognizer
-    from protege.agents.self_observation import learn_self_command
+    from protege.agents.recognition.recognizer import PrimitiveRecognizer
+    from protege.agents.learn_self_cli import learn_self_command
 
     assert learn_self_command(_cli_args(tmp_path, executions=4, in_process=True)) == 0
     out = capsys.readouterr().out
@@ -163,8 +164,8 @@ def test_the_learn_self_team_makes_the_imitator_its_main_node():
 
 @pytest.mark.integration
 def test_learn_self_trains_and_saves_from_a_launched_team(tmp_path, capsys, monkeypatch):
-    from protege.agents.recognizer import PrimitiveRecognizer
-    from protege.agents.self_observation import learn_self_command
+    from protege.agents.recognition.recognizer import PrimitiveRecognizer
+    from protege.agents.learn_self_cli import learn_self_command
     from protege.runtime.team import load_team
     from protege.vision_server.node import config_from_dict
 

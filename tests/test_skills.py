@@ -8,7 +8,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from protege.agents import skills as sk
+from protege.agents.demonstrators import skills as sk
 from protege.agents.worldview import (
     Observation,
     WorldView,
@@ -344,11 +344,11 @@ def test_registry_errors_name_the_bad_field_and_the_allowed_values():
 
 
 def test_custom_skill_by_module_and_class():
-    s = sk.make_skill("protege.agents.skills:SaboteurSkill", {"approach_gap": 0.05})
+    s = sk.make_skill("protege.agents.demonstrators.skills:SaboteurSkill", {"approach_gap": 0.05})
     assert isinstance(s, sk.SaboteurSkill) and s.params.approach_gap == 0.05
     with pytest.raises(sk.SkillError, match="cannot import module"):
         sk.make_skill("no_such_module_xyz:Thing")
     with pytest.raises(sk.SkillError, match="has no class"):
-        sk.make_skill("protege.agents.skills:Nope")
+        sk.make_skill("protege.agents.demonstrators.skills:Nope")
     with pytest.raises(sk.SkillError, match="no decide"):
-        sk.make_skill("protege.agents.skills:Moves")
+        sk.make_skill("protege.agents.demonstrators.skills:Moves")

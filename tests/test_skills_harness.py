@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from protege.agents.skills import make_skill
+from protege.agents.demonstrators.skills import make_skill
 from protege.agents.worldview import WorldView
 from protege.hardware.profiles import profile
 

@@ -15,7 +15,8 @@ from protege.vision_server.calibration import (Calibration, CalibrationError, Ca
                                                CalibrationMonitor, calibrate_from_frames)
 from protege.vision_server.detect import Detector, diagonal_intersection
 from protege.vision_server.markers import FrameError
-from protege.vision_server.node import VisionConfig, VisionPipeline, parse_hats
+from protege.vision_server.node import parse_hats
+from protege.vision_server.pipeline import VisionConfig, VisionPipeline
 from protege.vision_server.sources import (ArraySource, Frame, VideoCaptureSource, ZenohFrameSource,
                                            decode_camera_frame, encode_camera_frame, write_video)
 

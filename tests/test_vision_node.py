@@ -16,7 +16,8 @@ from protege.runtime.keys import Keys
 from protege.runtime.messages import DetectionFrame, NodeStatus, RobotPose
 from protege.runtime.node import Node
 from protege.sim.render import Scene, SceneRobot, render
-from protege.vision_server.node import VisionConfig, VisionParams, parse_hats, run
+from protege.vision_server.node import parse_hats, run
+from protege.vision_server.pipeline import VisionConfig, VisionParams
 from protege.vision_server.sources import encode_camera_frame
 
 from conftest import node_env, wait_until

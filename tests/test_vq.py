@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from protege.agents.vq import Codebook, VQParams, _lloyd, train_codebook
+from protege.agents.recognition.vq import Codebook, VQParams, _lloyd, train_codebook
 
 
 def _symmetric_clusters(rng, n=200):

@@ -1,7 +1,7 @@
 """The vision node: camera source -> detector -> DetectionFrame (per frame) and RobotPose (per robot).
 
-Thin by design: :class:`VisionPipeline` (no zenoh) turns frames into messages
-and owns calibration (load a file, or calibrate from the first frames, then
+Thin by design: :class:`~protege.vision_server.pipeline.VisionPipeline`
+(vision_server/pipeline.py, no zenoh) turns frames into messages and owns calibration (load a file, or calibrate from the first frames, then
 watch for drift); :func:`run` wires it to zenoh. Camera frames are taken
 newest-first: the source keeps one pending frame and counts the ones it had to
 skip, so a slow frame never delays the next.
@@ -22,73 +22,20 @@ import logging
 import sys
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-import numpy as np
-
 from ..runtime.config import ConfigError, build_params, read_config_file
 from ..runtime.keys import Keys
-from ..runtime.messages import BallDetection, DetectionFrame, RobotDetection, RobotPose
+from ..runtime.messages import DetectionFrame, RobotPose
 from ..runtime.zconfig import ZenohSettings
-from .calibration import (Calibration, CalibrationError, CalibrationMonitor, CalibrationParams, calibrate_from_frames)
-from .detect import Detector, DetectorParams
-from .markers import FrameError
-from .sources import Frame, open_source
+from .calibration import CalibrationParams
+from .detect import DetectorParams
+from .pipeline import HatSpec, VisionConfig, VisionParams, VisionPipeline
+from .sources import open_source
 
 log = logging.getLogger("protege.vision")
-
-
-@dataclass(frozen=True)
-class HatSpec:
-    """Which robot wears which hat, and how high it is."""
-
-    robot: str
-    hat_id: int
-    hat_height: float  # m
-    hat_size: float = 0.0  # m, side of the black square; 0 = unknown (not used to grade confidence)
-
-
-@dataclass(frozen=True)
-class VisionParams:
-    """How the vision node runs; a team file's [vision] table overrides fields by name."""
-
-    camera: str = "main"  # camera name: keys camera/<camera>/frame and vision/<camera>/detections
-    source: str = "zenoh"  # "zenoh", a device index, a URL or a video file
-    calibration: str = ""  # calibration JSON to load; "" = calibrate from the first frames
-    save_calibration: str = ""  # where to write a calibration made at start-up ("" = do not)
-    hfov_deg: float = 0.0  # known horizontal field of view for start-up calibration; 0 = estimate focal length
-    calibration_frames: int = 5  # frames whose marker corners are combined for start-up calibration
-    recalibrate: bool = True  # re-estimate the pose when the field markers drift
-    publish_poses: bool = True  # fan out RobotPose per robot
-    min_confidence: float = 0.0  # detections below this are not published
-    lockstep: bool = False  # ack each clock tick after the frame of that tick is published
-    lockstep_frame_wait: float = 0.5  # s of wall time to wait for a tick's frame before acking anyway
-    read_timeout: float = 0.02  # s the loop waits for a frame before serving zenoh/timers
-    cv_threads: int = 1  # OpenCV worker threads (0 = OpenCV's default); 1 keeps latency steady on shared cores
-
-
-@dataclass
-class VisionConfig:
-    team: str = "default"
-    name: str = ""  # node name; "" = vision-<camera>
-    hats: tuple[HatSpec, ...] = ()
-    vision: VisionParams = VisionParams()
-    detector: DetectorParams = DetectorParams()
-    calibration: CalibrationParams = CalibrationParams()
-
-    @property
-    def node_name(self) -> str:
-        return self.name or f"vision-{self.vision.camera}"
-
-    def hat_table(self) -> dict[int, tuple]:
-        table: dict[int, tuple] = {}
-        for h in self.hats:
-            if h.hat_id in table:
-                raise ConfigError("hats", f"hat id {h.hat_id} is worn by both {table[h.hat_id][0]} and {h.robot}")
-            table[h.hat_id] = (h.robot, h.hat_height, h.hat_size) if h.hat_size > 0 else (h.robot, h.hat_height)
-        return table
 
 
 def parse_hats(text: str) -> tuple[HatSpec, ...]:
@@ -128,99 +75,6 @@ def config_from_dict(data: dict[str, Any], where: str = "vision") -> VisionConfi
         detector=build_params(DetectorParams, data.get("detector"), f"{where}.detector"),
         calibration=build_params(CalibrationParams, data.get("calibration"), f"{where}.calibration"),
     )
-
-
-# ------------------------------------------------------------------ the pure core
-
-
-class VisionPipeline:
-    """Frames in, (DetectionFrame, [RobotPose]) out; calibrates itself when it has no calibration."""
-
-    def __init__(self, config: VisionConfig, calibration: Calibration | None = None,
-                 clock: Callable[[], float] = time.time) -> None:
-        self.config = config
-        self.hats = config.hat_table()
-        self.clock = clock
-        self.detector: Detector | None = None
-        self.monitor: CalibrationMonitor | None = None
-        self.counters: dict[str, int] = {"frames": 0, "bad_frames": 0, "published": 0, "recalibrations": 0,
-                                         "calibration_waiting": 0}
-        self._pending: list[np.ndarray] = []
-        if calibration is None and config.vision.calibration:
-            calibration = Calibration.load(config.vision.calibration)
-        if calibration is not None:
-            self._use(calibration)
-
-    @property
-    def calibration(self) -> Calibration | None:
-        return self.monitor.calibration if self.monitor else None
-
-    def _use(self, calibration: Calibration) -> None:
-        self.monitor = CalibrationMonitor(calibration, self.config.calibration)
-        if self.detector is None:
-            self.detector = Detector(calibration, self.hats, self.config.detector)
-        else:
-            self.detector.calibration = calibration
-
-    def _bootstrap(self, frame: Frame) -> bool:
-        """Collect frames until a calibration can be made from them; True once calibrated."""
-        if self._pending and self._pending[-1].shape != frame.image.shape:
-            # the camera changed size (or an odd frame came first): start collecting again
-            self.counters["bad_frames"] += len(self._pending)
-            self._pending = []
-        self._pending.append(frame.image)
-        v = self.config.vision
-        if len(self._pending) < v.calibration_frames:
-            return False
-        try:
-            cal = calibrate_from_frames(self._pending, v.camera, hfov_deg=v.hfov_deg or None,
-                                        params=self.config.calibration, marker_params=self.config.detector.markers)
-        except (CalibrationError, FrameError) as exc:
-            self.counters["calibration_waiting"] += 1
-            if self.counters["calibration_waiting"] in (1, 10, 100):
-                log.warning("cannot calibrate yet from %d frames: %s", len(self._pending), exc)
-            self._pending = self._pending[-v.calibration_frames + 1:] if v.calibration_frames > 1 else []
-            return False
-        self._pending = []
-        log.info("calibrated from field markers %s: reprojection error %.3f px", list(cal.markers),
-                 cal.reprojection_error_px)
-        if v.save_calibration:
-            cal.save(v.save_calibration)
-        self._use(cal)
-        return True
-
-    def process(self, frame: Frame) -> tuple[DetectionFrame, list[RobotPose]] | None:
-        """One frame to its messages; None while not yet calibrated or when the frame is unusable."""
-        self.counters["frames"] += 1
-        if self.detector is None and not self._bootstrap(frame):
-            return None
-        try:
-            found = self.detector.detect_all(frame.image)
-        except FrameError as exc:
-            self.counters["bad_frames"] += 1
-            if self.counters["bad_frames"] == 1:
-                log.warning("dropping unusable frame %d (logged once): %s", frame.seq, exc)
-            return None
-        if self.config.vision.recalibrate and found.field_markers:
-            new = self.monitor.update(found.field_markers)
-            if new is not None:
-                self.detector.calibration = new
-                self.counters["recalibrations"] += 1
-                log.warning("camera moved: recalibrated (error now %.3f px)", new.reprojection_error_px)
-        cam = self.config.vision.camera
-        min_c = self.config.vision.min_confidence
-        robots = [RobotDetection(id=r.robot, hat=r.hat_id, x=r.x, y=r.y, theta=r.theta, confidence=r.confidence,
-                                 px=r.px, py=r.py) for r in found.robots if r.confidence >= min_c]
-        balls = [BallDetection(x=b.x, y=b.y, confidence=b.confidence, px=b.px, py=b.py)
-                 for b in found.balls if b.confidence >= min_c]
-        det = DetectionFrame(seq=frame.seq, t_capture=frame.t_capture, t_sent=self.clock(), camera=cam,
-                             robots=robots, balls=balls)
-        poses = []
-        if self.config.vision.publish_poses:
-            poses = [RobotPose(robot=r.id, seq=frame.seq, t_capture=frame.t_capture, x=r.x, y=r.y, theta=r.theta,
-                               confidence=r.confidence, camera=cam) for r in robots if r.id]
-        self.counters["published"] += 1
-        return det, poses
 
 
 # ------------------------------------------------------------------ the node

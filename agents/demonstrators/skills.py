@@ -30,10 +30,10 @@ import math
 from dataclasses import dataclass
 from typing import Any, Mapping, Protocol, runtime_checkable
 
-from ..hardware.profiles import BodyProfile
-from ..runtime.config import build_params
-from ..runtime.geometry import FieldSpec, Pose2D, wrap_angle
-from .worldview import (
+from ...hardware.profiles import BodyProfile
+from ...runtime.config import build_params
+from ...runtime.geometry import FieldSpec, Pose2D, wrap_angle
+from ..worldview import (
     Observation,
     WorldView,
     attacked_goal,

@@ -1,22 +1,33 @@
-"""Scoring recognition against ground truth, and the end-to-end evaluation entry point.
+"""Scoring recognition against ground truth: per-frame labels, and demonstrators' own command logs.
 
-``evaluate(self_data, demo_streams)`` is the one call the bench makes, and the
-one the lead points at real vision output: self-observation pose streams in,
-demonstrator pose streams with their true per-frame labels in, a dict of
-figures out. Truth is only ever used here, never by the recogniser.
+Two kinds of truth, one module:
+
+* ``evaluate(self_data, demo_streams)``: self-observation pose streams in,
+  demonstrator pose streams with their true per-frame labels in (synthetic
+  data, bench_recognition), a dict of figures out;
+* command logs: what a demonstrator really executed (``truth/commands``, or
+  the in-process runner's log). :data:`PRIMITIVE_MAP` says which imitator
+  primitive explains each demonstrator primitive (absent: a gap, a motion the
+  imitator's body cannot make); :func:`truth_labels` turns a log into per-frame
+  labels, :func:`score_against_logs` scores segmentations of many episodes
+  (bench_pipeline), :func:`matches_command` checks one published segment
+  (the launched-team test).
+
+Truth is only ever used here, never by the recogniser.
 """
 
 from __future__ import annotations
 
 import time
+from collections import defaultdict
 from dataclasses import dataclass
-from typing import Mapping, Sequence
+from typing import Any, Iterable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
-from protege.agents.features import as_pose_array
-from protege.agents.recognizer import PrimitiveRecognizer, RecognizerParams
-from protege.agents.segmenter import GAP, IDLE, MultiSegmenter, Segment, SegmenterParams
+from protege.agents.recognition.features import as_pose_array
+from protege.agents.recognition.recognizer import PrimitiveRecognizer, RecognizerParams
+from protege.agents.recognition.segmenter import GAP, IDLE, MultiSegmenter, Segment, SegmenterParams
 
 
 @dataclass(frozen=True)
@@ -132,7 +143,7 @@ def evaluate(self_data: Mapping[str, Sequence[np.ndarray]], demo_streams: Mappin
         if len(labels) != as_pose_array(truth.poses).shape[0] - 1:
             raise ValueError(f"{k}: need one true label per change-frame (poses - 1)")
         pred = frame_labels(segs[k], truth.poses)
-        per_demo[k] = segment_metrics(labels, pred, _bounds_of(labels), _bounds_of_segments(segs[k], truth.poses))
+        per_demo[k] = segment_metrics(labels, pred, _bounds_of(labels), segment_bounds(segs[k], truth.poses))
         total_frames += len(labels) + 1
     keys = ("frame_accuracy", "segment_accuracy", "boundary_error_frames", "gap_fraction", "gap_recall",
             "gap_precision", "idle_recall")
@@ -158,6 +169,137 @@ def evaluate(self_data: Mapping[str, Sequence[np.ndarray]], demo_streams: Mappin
     }
 
 
-def _bounds_of_segments(segments: Sequence[Segment], poses: np.ndarray) -> list[int]:
+def segment_bounds(segments: Sequence[Segment], poses: np.ndarray) -> list[int]:
+    """Change-frame index at which each segment starts (sorted, unique): predicted boundaries."""
     t = np.asarray(poses)[:-1, 0]
     return sorted({int(np.searchsorted(t, s.start_t - 1e-9, side="left")) for s in segments})
+
+
+# ------------------------------------------------------------------ command logs
+
+#: A demonstrator primitive -> the imitator primitive that explains it (absent: a gap). The humanoid's
+#: steps look like the wheeled imitator's drives and turns; its side steps and step-over have no equivalent.
+PRIMITIVE_MAP: dict[str, str] = {"forward": "forward", "backward": "backward", "turn_left": "turn_left",
+                                 "turn_right": "turn_right", "step_forward": "forward",
+                                 "step_backward": "backward"}
+
+
+class LoggedCommand(NamedTuple):
+    """One entry of a demonstrator's command log (a plain (primitive, t_start, duration) tuple also works)."""
+
+    primitive: str
+    t_start: float  # s, when the adapter sent it
+    duration: float  # s, nominal
+
+
+def imitator_label(primitive: str, mapping: Mapping[str, str] = PRIMITIVE_MAP) -> str:
+    """What the imitator should call a demonstrator's primitive: its equivalent, or gap."""
+    return mapping.get(primitive, GAP)
+
+
+def truth_labels(poses: np.ndarray, log: Sequence[tuple[str, float, float]],
+                 mapping: Mapping[str, str] = PRIMITIVE_MAP) -> tuple[list[str], list[str]]:
+    """(imitator-vocabulary label, demonstrator's own primitive or "idle") of every change-frame of `poses`.
+
+    A change-frame is labelled with the command running at its start; "idle" when none runs.
+    """
+    mapped, raw = [], []
+    starts = np.array([c[1] for c in log]) if log else np.zeros(0)
+    for t in np.asarray(poses)[:-1, 0]:
+        k = int(np.searchsorted(starts, t + 1e-9, side="right")) - 1
+        if k >= 0 and t < log[k][1] + log[k][2] - 1e-9:
+            name = log[k][0]
+            raw.append(name)
+            mapped.append(imitator_label(name, mapping))
+        else:
+            raw.append(IDLE)
+            mapped.append(IDLE)
+    return mapped, raw
+
+
+def bounds_from_log(poses: np.ndarray, log: Iterable[tuple[str, float, float]]) -> list[int]:
+    """True boundaries: every command's start and end (back-to-back repeats of one primitive are separate)."""
+    t = np.asarray(poses)[:-1, 0]
+    b = {0}
+    for _, t0, dur in log:
+        for edge in (t0, t0 + dur):
+            i = int(np.searchsorted(t, edge - 1e-9, side="left"))
+            if 0 < i < len(t):
+                b.add(i)
+    return sorted(b)
+
+
+def matches_command(label: str, start_t: float, end_t: float, commands: Iterable[tuple[str, float, float]],
+                    latency: float, mapping: Mapping[str, str] | None = None) -> bool:
+    """Did the demonstrator run `label` when the segment happened? Its midpoint must fall inside a command
+    whose (mapped, if `mapping`) name is `label`: [t_start, t_start + duration + latency]."""
+    mid = 0.5 * (start_t + end_t)
+    for name, t0, dur in commands:
+        name = imitator_label(name, mapping) if mapping is not None else name
+        if name == label and t0 <= mid <= t0 + dur + latency:
+            return True
+    return False
+
+
+def score_against_logs(recognizer: PrimitiveRecognizer, demos: Mapping[str, Sequence[Mapping[str, Any]]],
+                       params: SegmenterParams = SegmenterParams(),
+                       mapping: Mapping[str, str] = PRIMITIVE_MAP) -> dict:
+    """Segment every demonstrator's episodes (all demonstrators interleaved, episode by episode), score each
+    against its command log.
+
+    ``demos``: demonstrator -> episodes, each ``{"poses": (n, 4) vision poses, "log": [(primitive, t_start,
+    duration)]}``. Returns per-demonstrator figures (weighted over episodes; by the demonstrator's own
+    primitive too) and the online cost.
+    """
+    per: dict[str, dict] = {}
+    seconds = 0.0
+    frames = 0
+    preds: dict[str, list[str]] = defaultdict(list)
+    truths: dict[str, list[str]] = defaultdict(list)
+    raws: dict[str, list[str]] = defaultdict(list)
+    metrics: dict[str, list[dict]] = defaultdict(list)
+    n_eps = max(len(v) for v in demos.values())
+    for e in range(n_eps):
+        streams = {d: eps[e]["poses"] for d, eps in demos.items() if e < len(eps) and len(eps[e]["poses"]) > 2}
+        segs, s = segment_streams(recognizer, streams, params)
+        seconds += s
+        frames += sum(len(p) for p in streams.values())
+        for d, poses in streams.items():
+            log = demos[d][e]["log"]
+            true, raw = truth_labels(poses, log, mapping)
+            pred = frame_labels(segs[d], poses)
+            pb = sorted({i for i, lab in enumerate(pred) if i == 0 or lab != pred[i - 1]} |
+                        {int(np.searchsorted(poses[:-1, 0], sg.start_t - 1e-9)) for sg in segs[d]})
+            m = segment_metrics(true, pred, bounds_from_log(poses, log), pb)
+            metrics[d].append(m)
+            preds[d] += pred
+            truths[d] += true
+            raws[d] += raw
+    for d in demos:
+        ms = metrics[d]
+        w = np.array([m["frames"] for m in ms])
+        seg_n = np.array([m["segments_true"] for m in ms])
+
+        def avg(key: str, weights: np.ndarray) -> float:
+            vals = np.array([m[key] for m in ms])
+            ok = np.isfinite(vals) & (weights > 0)
+            return float(np.sum(vals[ok] * weights[ok]) / np.sum(weights[ok])) if ok.any() else float("nan")
+
+        gap_by_raw, recognised_by_raw = {}, {}
+        for name in sorted(set(raws[d])):
+            idx = [i for i, r in enumerate(raws[d]) if r == name]
+            gap_by_raw[name] = float(np.mean([preds[d][i] == GAP for i in idx]))
+            # share of its frames labelled as what the imitator's vocabulary calls it (gap for side steps ...)
+            recognised_by_raw[name] = {"frames": len(idx),
+                                       "as_true": float(np.mean([preds[d][i] == truths[d][i] for i in idx])),
+                                       "gap": gap_by_raw[name],
+                                       "idle": float(np.mean([preds[d][i] == IDLE for i in idx]))}
+        labels_true = dict(zip(*np.unique(truths[d], return_counts=True))) if truths[d] else {}
+        per[d] = {"frames": int(w.sum()), "segments_true": int(seg_n.sum()),
+                  "segment_accuracy": avg("segment_accuracy", seg_n), "frame_accuracy": avg("frame_accuracy", w),
+                  "boundary_error_frames": avg("boundary_error_frames", w), "gap_fraction": avg("gap_fraction", w),
+                  "idle_recall": avg("idle_recall", w), "gap_fraction_by_true_primitive": gap_by_raw,
+                  "recognition_by_true_primitive": recognised_by_raw,
+                  "labels_true": {str(k): int(v) for k, v in labels_true.items()}}
+    return {"per_demonstrator": per, "segment_seconds": seconds, "frames_total": frames,
+            "us_per_frame_per_demo": seconds / max(frames, 1) * 1e6, "frames_per_s_all": frames / max(seconds, 1e-9)}

@@ -7,38 +7,33 @@ online segmenter: how well does each primitive explain a run of frames
 threshold calibrated on held-out self data), and is the robot just standing
 still (idle, decided from net motion, not by an HMM).
 
-Model files are ``.npz`` archives of plain arrays plus a JSON header, loaded
-with ``allow_pickle=False``: a model file can never execute code. Layout in
-docs/protocol-recognition.md.
+Model files use the project's one file format (runtime/modelfile.py: ``.npz``
+archives of plain arrays plus a JSON header, loaded with ``allow_pickle=False``,
+so a model file can never execute code). The header holds the params, the
+primitive names, the idle model, the per-primitive summaries and the held-out
+report; the arrays are the codebook, the HMM bank and the thresholds.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import io
-import json
 import math
 import os
-import zipfile
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from protege.agents.features import (MIN_ROTATION, MIN_TRANSLATION, Frame, as_pose_array, check_frame,
+from protege.agents.recognition.features import (MIN_ROTATION, MIN_TRANSLATION, Frame, as_pose_array, check_frame,
                                      compose_changes, moved, net_change, pose_changes)
-from protege.agents.hmm import DiscreteHMM, HMMBank, HMMParams, baum_welch, initial_model
-from protege.agents.vq import Codebook, VQParams, train_codebook
+from protege.agents.recognition.hmm import DiscreteHMM, HMMBank, HMMParams, baum_welch, initial_model
+from protege.agents.recognition.vq import Codebook, VQParams, train_codebook
+from protege.runtime import modelfile
+from protege.runtime.modelfile import ModelFileError
 
 MODEL_FORMAT = "protege-recognizer"
 MODEL_VERSION = 1
 _ARRAYS = ("codebook_mean", "codebook_std", "codebook_centroids", "hmm_pi", "hmm_A", "hmm_B", "thresholds")
-
-
-class ModelFileError(Exception):
-    """A recogniser model file that is missing, corrupt, of another format or of an unknown version."""
 
 
 @dataclass(frozen=True)
@@ -352,15 +347,13 @@ class PrimitiveRecognizer:
     # ------------------------------------------------------------ files
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the model atomically as .npz (arrays + JSON header, no pickle)."""
+        """Write the model atomically (runtime/modelfile.py: arrays + JSON header, no pickle)."""
         arrays = {
             "codebook_mean": self.codebook.mean, "codebook_std": self.codebook.std,
             "codebook_centroids": self.codebook.centroids, "hmm_pi": self.bank.pi, "hmm_A": self.bank.A,
             "hmm_B": self.bank.B, "thresholds": self.thresholds,
         }
         header = {
-            "format": MODEL_FORMAT,
-            "version": MODEL_VERSION,
             "params": self.params.to_dict(),
             "primitives": list(self.primitives),
             "frame_period": self.frame_period,
@@ -369,56 +362,25 @@ class PrimitiveRecognizer:
             "summaries": [dataclasses.asdict(self.summaries[n]) for n in self.primitives],
             "heldout": {"confusion": self.report.confusion.tolist(),
                         "correct_scores": [list(c) for c in self.report.correct_scores]},
-            "sha256": {k: _digest(v) for k, v in arrays.items()},
         }
-        blob = np.frombuffer(json.dumps(header, sort_keys=True).encode("utf-8"), dtype=np.uint8)
-        buf = io.BytesIO()
-        np.savez_compressed(buf, header=blob, **arrays)
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_bytes(buf.getvalue())
-        os.replace(tmp, path)
+        modelfile.save(path, MODEL_FORMAT, MODEL_VERSION, header, arrays)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "PrimitiveRecognizer":
-        """Read a model written by :meth:`save`; anything else raises :class:`ModelFileError`."""
-        path = Path(path)
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                files = set(z.files)
-                missing = sorted({"header", *_ARRAYS} - files)
-                if missing:
-                    raise ModelFileError(f"{path}: not a recogniser model (missing {missing})")
-                raw = {k: z[k] for k in ("header", *_ARRAYS)}
-        except ModelFileError:
-            raise
-        except FileNotFoundError:
-            raise ModelFileError(f"{path}: no such model file") from None
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
-            raise ModelFileError(f"{path}: unreadable or corrupt model file ({type(exc).__name__}: {exc})") from None
-        try:
-            header = json.loads(raw["header"].tobytes().decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ModelFileError(f"{path}: corrupt header ({exc})") from None
-        if not isinstance(header, dict) or header.get("format") != MODEL_FORMAT:
-            raise ModelFileError(f"{path}: not a {MODEL_FORMAT} file")
-        if header.get("version") != MODEL_VERSION:
-            raise ModelFileError(f"{path}: model file version {header.get('version')!r}; "
-                                 f"this reader knows version {MODEL_VERSION}")
+        """Read a model written by :meth:`save`; anything else raises :class:`ModelFileError` naming the file."""
+        header, raw = modelfile.load(path, MODEL_FORMAT, MODEL_VERSION, required=_ARRAYS)
         try:
             return cls._from_parts(header, raw)
         except ModelFileError as exc:
-            raise ModelFileError(f"{path}: {exc}") from None
+            raise ModelFileError(path, exc.reason) from None
         except (KeyError, TypeError, ValueError, IndexError) as exc:
-            raise ModelFileError(f"{path}: inconsistent model file ({type(exc).__name__}: {exc})") from None
+            raise ModelFileError(path, f"inconsistent model file ({type(exc).__name__}: {exc})") from None
 
     @classmethod
     def _from_parts(cls, header: dict, raw: dict[str, np.ndarray]) -> "PrimitiveRecognizer":
         for k in _ARRAYS:
-            if header["sha256"].get(k) != _digest(raw[k]):
-                raise ModelFileError(f"array {k!r} does not match its checksum")
             if raw[k].dtype.kind != "f" or not np.all(np.isfinite(raw[k])):
-                raise ModelFileError(f"array {k!r} is not finite floating point")
+                raise ModelFileError(None, f"array {k!r} is not finite floating point")
         params = RecognizerParams.from_dict(header["params"])
         names = tuple(str(n) for n in header["primitives"])
         P = len(names)
@@ -426,7 +388,7 @@ class PrimitiveRecognizer:
         models = [DiscreteHMM(raw["hmm_pi"][i], raw["hmm_A"][i], raw["hmm_B"][i]) for i in range(P)]
         bank = HMMBank.from_models(models)
         if raw["hmm_pi"].shape[0] != P or raw["thresholds"].shape != (P,) or bank.n_symbols != codebook.size + 1:
-            raise ModelFileError("array shapes do not match the header")
+            raise ModelFileError(None, "array shapes do not match the header")
         idle = IdleModel(**header["idle"])
         summaries = {}
         for s in header["summaries"]:
@@ -435,7 +397,7 @@ class PrimitiveRecognizer:
             s["std_change"] = tuple(s["std_change"])
             summaries[s["name"]] = PrimitiveSummary(**s)
         if set(summaries) != set(names):
-            raise ModelFileError("summaries do not match the primitives")
+            raise ModelFileError(None, "summaries do not match the primitives")
         ho = header["heldout"]
         report = HeldOutReport(names, np.asarray(ho["confusion"], dtype=np.int64).reshape(P, P),
                                tuple(tuple(float(v) for v in c) for c in ho["correct_scores"]))
@@ -443,15 +405,6 @@ class PrimitiveRecognizer:
         return cls(params=params, primitives=names, codebook=codebook, bank=bank, thresholds=raw["thresholds"],
                    outlier_d2=math.inf if od2 is None else float(od2), idle=idle, summaries=summaries,
                    report=report, frame_period=float(header["frame_period"]))
-
-
-def _digest(a: np.ndarray) -> str:
-    a = np.ascontiguousarray(a)
-    h = hashlib.sha256()
-    h.update(str(a.dtype).encode())
-    h.update(str(a.shape).encode())
-    h.update(a.tobytes())
-    return h.hexdigest()
 
 
 def _window_poses(changes: np.ndarray, frame: str) -> np.ndarray:

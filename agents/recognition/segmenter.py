@@ -55,8 +55,8 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
-from protege.agents.features import frame_change
-from protege.agents.recognizer import PrimitiveRecognizer, table_to_params
+from protege.agents.recognition.features import frame_change
+from protege.agents.recognition.recognizer import PrimitiveRecognizer, table_to_params
 from protege.runtime.geometry import body_frame_delta, wrap_angle
 from protege.runtime.messages import Recognized
 
