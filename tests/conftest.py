@@ -10,10 +10,17 @@ from pathlib import Path
 
 import pytest
 
+import protege
 from protege.runtime.launcher import wait_for_port
 from protege.runtime.zconfig import LOOPBACK, client_settings, free_port, open_session, router_settings, tcp_endpoint
 
+#: The directory above tests/: the source tree, or the scratch directory `make test-wheel` copies tests/ to.
 ROOT = Path(__file__).resolve().parents[1]
+#: The protege package under test (the source tree when installed with -e, site-packages for the wheel):
+#: shipped data (team files, zenoh configs) is read from here, so the wheel run checks what the wheel ships.
+PACKAGE = Path(protege.__file__).resolve().parent
+TEAMS = PACKAGE / "deploy" / "teams"
+ZENOH_CONFIGS = PACKAGE / "deploy" / "zenoh"
 
 
 def start_router(port: int | None = None) -> tuple[subprocess.Popen, str]:

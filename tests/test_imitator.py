@@ -26,10 +26,10 @@ from protege.runtime.modelfile import ModelFileError
 from protege.runtime.team import load_team, parse_team
 from protege.runtime.zconfig import client_settings, open_session
 
-from conftest import ROOT, run_to_end, start_router, wait_until
+from conftest import TEAMS, run_to_end, start_router, wait_until
 
-SOCCER = ROOT / "deploy" / "teams" / "soccer.toml"
-LEARN_SELF = ROOT / "deploy" / "teams" / "learn-self.toml"
+SOCCER = TEAMS / "soccer.toml"
+LEARN_SELF = TEAMS / "learn-self.toml"
 DEMO_KEYS = ("ir", "can", "status")
 
 

@@ -69,10 +69,9 @@ def test_settings_from_env(monkeypatch):
 
 
 def test_shipped_zenoh_configs_keep_multicast_off():
-    from pathlib import Path
+    from conftest import ZENOH_CONFIGS
 
-    root = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
-    files = sorted(root.glob("*.json5"))
+    files = sorted(ZENOH_CONFIGS.glob("*.json5"))
     assert files, "deploy/zenoh/ should ship configs"
     for path in files:
         conf = build_config(ZenohSettings(config_file=str(path)))

@@ -12,7 +12,7 @@ import threading
 
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, ZENOH_CONFIGS
 
 pytestmark = pytest.mark.integration
 
@@ -64,7 +64,7 @@ def three_hosts():
 
 def test_nodes_on_two_hosts_talk_through_the_router(three_hosts, tmp_path):
     ns = three_hosts
-    node_template = (ROOT / "deploy" / "zenoh" / "node-multihost.json5").read_text()
+    node_template = (ZENOH_CONFIGS / "node-multihost.json5").read_text()
     configs = {}
     for i, host in enumerate(("a", "b"), start=1):
         path = tmp_path / f"node-{host}.json5"
@@ -76,7 +76,7 @@ def test_nodes_on_two_hosts_talk_through_the_router(three_hosts, tmp_path):
     try:
         router = subprocess.Popen(
             ["ip", "netns", "exec", ns["router"], sys.executable, "-m", "protege.runtime.router",
-             "--zenoh-config", str(ROOT / "deploy" / "zenoh" / "router-multihost.json5")],
+             "--zenoh-config", str(ZENOH_CONFIGS / "router-multihost.json5")],
             env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         procs.append(router)
         guard = threading.Timer(20.0, router.kill)  # a router that never says "ready" must not hang the suite

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 
@@ -13,7 +12,8 @@ from protege.hardware.profiles import profile
 from protege.runtime.config import ConfigError
 from protege.runtime.messages import DetectionFrame, EpisodeEvent, RobotDetection, BallDetection
 
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import TEAMS
+
 WHEELED = profile("wheeled")
 
 
@@ -178,7 +178,7 @@ def launcher_configs() -> dict[str, dict]:
     """The robot configs the launcher writes for the default team file."""
     from protege.runtime.team import load_team
 
-    team = load_team(ROOT / "deploy" / "teams" / "soccer.toml")
+    team = load_team(TEAMS / "soccer.toml")
     return {s.name: s.config for s in team.node_specs() if s.module == "protege.agents.robot_node"}
 
 

@@ -12,6 +12,8 @@ from protege.agents.experiment.self_observe import observe_in_process
 from protege.agents.recognition.self_observation import SelfObservationParams, SelfObserver, near_wall
 from protege.agents.recognition.training import format_report, train
 
+from conftest import TEAMS
+
 DT = 1.0 / 30.0
 PRIMS = {"forward": 0.3, "turn_left": 0.3}
 
@@ -151,11 +153,9 @@ def test_learn_self_in_process_saves_a_model_and_prints_the_report(tmp_path, cap
 
 
 def test_the_learn_self_team_makes_the_imitator_its_main_node():
-    from pathlib import Path
-
     from protege.runtime.team import load_team
 
-    team = load_team(Path(__file__).resolve().parents[1] / "deploy" / "teams" / "learn-self.toml")
+    team = load_team(TEAMS / "learn-self.toml")
     specs = {s.name: s for s in team.node_specs()}
     assert set(specs) == {"sim", "vision-main", "imitator"}
     assert specs["imitator"].main and not specs["sim"].main
@@ -180,6 +180,4 @@ def test_learn_self_trains_and_saves_from_a_launched_team(tmp_path, capsys, monk
 
 
 def _learn_self_team():
-    from pathlib import Path
-
-    return Path(__file__).resolve().parents[1] / "deploy" / "teams" / "learn-self.toml"
+    return TEAMS / "learn-self.toml"

@@ -1,12 +1,11 @@
-from pathlib import Path
-
 import pytest
 
 from protege.runtime.config import ConfigError, parse_override
 from protege.runtime.team import load_team, parse_team
 
-ROOT = Path(__file__).resolve().parents[1]
-SOCCER = ROOT / "deploy" / "teams" / "soccer.toml"
+from conftest import TEAMS
+
+SOCCER = TEAMS / "soccer.toml"
 
 
 def minimal(**robot):
@@ -22,7 +21,7 @@ def test_default_team_loads_and_lists_nodes():
 
 
 def test_every_shipped_team_file_is_valid():
-    files = sorted((ROOT / "deploy" / "teams").glob("*.toml"))
+    files = sorted(TEAMS.glob("*.toml"))
     assert files
     for path in files:
         assert load_team(path).robots, path.name

@@ -9,7 +9,7 @@ import pytest
 from protege.runtime.cli import main as cli_main
 from protege.runtime.tools import describe, hz, nodes, spy
 
-from conftest import ROOT, node_env, wait_until
+from conftest import TEAMS, node_env, wait_until
 
 
 @pytest.fixture
@@ -49,11 +49,11 @@ def test_describe_never_raises_on_junk():
 
 
 def test_check_lists_nodes_and_bad_fields_exit_2(capsys):
-    soccer = str(ROOT / "deploy" / "teams" / "soccer.toml")
+    soccer = str(TEAMS / "soccer.toml")
     assert cli_main(["check", soccer]) == 0
     out = capsys.readouterr().out
     assert "vision-main" in out and "imitator" in out and "OK" in out
     assert cli_main(["check", soccer, "--set", "robots.tank.adapter=sim-irr"]) == 2
     err = capsys.readouterr().err
     assert "robots.tank.adapter" in err and "sim-can" in err
-    assert cli_main(["check", str(ROOT / "missing.toml")]) == 2
+    assert cli_main(["check", str(TEAMS / "missing.toml")]) == 2
