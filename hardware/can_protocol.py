@@ -9,7 +9,7 @@ A differential robot has two axes: node ``2k`` drives the left wheel and
 has one body controller at node ``2k``, which takes :data:`ACTION` frames.
 Payloads are little-endian; speeds are wheel *surface* speeds in m/s and
 positions are wheel surface travel in m (not turns: the body profile is in
-metres, so the wire is too). See docs/protocol-hardware.md for the table.
+metres, so the wire is too). See docs/protocol.md, "CAN (ODrive "CAN simple"-like)", for the table.
 
 Deviation from ODrive, on purpose: the watchdog is armed only while a
 non-zero velocity is commanded, and a fresh Set_Input_Vel clears its error,

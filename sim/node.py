@@ -11,7 +11,7 @@ A thin process around :class:`~protege.sim.world.World`. Per clock tick it
    camera whose frame is due, ``truth/world``, and last the ``clock`` tick.
 
 Run by the launcher as ``python -m protege.sim.node --config sim.json`` (see
-sim/config.py and docs/protocol-sim.md for the JSON).
+sim/config.py and docs/protocol.md, "Simulator node", for the JSON).
 """
 
 from __future__ import annotations

@@ -1,49 +1,134 @@
-"""docs/protocol.md documents every key and every field of every message kind."""
+"""docs/protocol.md documents every key, every registered message kind, and each field in its own message's table.
+
+The kinds come from the message registry after importing every module of the package, so a message
+registered anywhere (a node, a backend, the learning) cannot go unchecked. A field counts as documented
+only as the first cell of a table row under a heading that names its kind (e.g. ``### `clock` `` or
+``### DetectionFrame (`detection_frame`, v1)``); a nested record's fields may instead be listed, in
+backticks, in the row of the field that holds them.
+"""
+
+from __future__ import annotations
 
 import dataclasses
+import functools
+import importlib
 import inspect
+import pkgutil
 import re
+import typing
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
-import protege.agents.robot_node  # noqa: F401  registers robot_status
-import protege.hardware.backends.sim_ir  # noqa: F401  registers ir_packet
-import protege.hardware.backends.zenoh_can  # noqa: F401  registers can_frame
+import protege
 from protege.runtime.keys import Keys
-from protege.runtime.messages import BY_KIND
+from protege.runtime.messages import BY_KIND, Message
 
-DOC = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+pytestmark = pytest.mark.source_tree  # docs/ is not in the wheel
+
+DOC_PATH = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
+CODE_FOLDERS = ("runtime", "agents", "vision_server", "hardware", "sim")
 
 
-def _records(cls):
-    """The message class and every record type nested in its fields."""
-    out, todo = [], [cls]
-    while todo:
-        c = todo.pop()
-        out.append(c)
-        for f in dataclasses.fields(c):
-            for t in re.findall(r"[A-Z][A-Za-z]+", str(f.type)):
-                nested = getattr(inspect.getmodule(c), t, None)
-                if dataclasses.is_dataclass(nested) and nested not in out:
-                    todo.append(nested)
+def _import_every_module() -> None:
+    for info in pkgutil.walk_packages(protege.__path__, "protege."):
+        if info.name.split(".")[1] in CODE_FOLDERS:
+            importlib.import_module(info.name)
+
+
+_import_every_module()  # registers every message kind, wherever it is defined
+
+
+@functools.cache
+def _doc() -> str:
+    return DOC_PATH.read_text()
+
+
+@dataclass
+class Row:
+    names: tuple[str, ...]  # the first cell's names (`a`, `b` or bare a, b)
+    text: str  # the whole row
+
+
+@functools.cache
+def _sections() -> list[tuple[str, list[Row]]]:
+    """(heading, table rows) for every heading of the doc; a section ends at the next heading."""
+    out: list[tuple[str, list[Row]]] = []
+    for line in _doc().splitlines():
+        if line.startswith("#"):
+            out.append((line, []))
+        elif line.startswith("|") and out:
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if not cells or set(cells[0]) <= set("-: "):
+                continue  # the separator row
+            names = re.findall(r"`([^`]+)`", cells[0]) or re.findall(r"[A-Za-z_][A-Za-z0-9_]*", cells[0])
+            out[-1][1].append(Row(tuple(names), line))
     return out
 
 
-def _sections_about(kind: str) -> str:
-    """The text near every place the doc names the kind (its tables follow the name)."""
-    spans = [DOC[m.start(): m.start() + 4000] for m in re.finditer(rf"`{re.escape(kind)}`", DOC)]
-    return "\n".join(spans)
+def _rows_of(kind: str) -> list[Row]:
+    return [row for heading, rows in _sections() if f"`{kind}`" in heading for row in rows]
+
+
+def _nested_records(hint: typing.Any) -> list[type]:
+    """Record dataclasses inside a field's type (list[RobotDetection] -> [RobotDetection])."""
+    found, todo = [], [hint]
+    while todo:
+        h = todo.pop()
+        if dataclasses.is_dataclass(h) and not issubclass(h, Message):
+            found.append(h)
+        todo.extend(typing.get_args(h))
+    return found
+
+
+def _undocumented(cls: type, rows: list[Row]) -> list[str]:
+    by_name = {name: row for row in rows for name in row.names}
+    missing = []
+    for f in dataclasses.fields(cls):
+        row = by_name.get(f.name)
+        if row is None:
+            missing.append(f.name)
+            continue
+        for record in _nested_records(typing.get_type_hints(cls)[f.name]):
+            inline = set(re.findall(r"`([^`]+)`", row.text))
+            missing += [f"{f.name}.{g.name}" for g in dataclasses.fields(record)
+                        if g.name not in inline and g.name not in by_name]
+    return missing
+
+
+def test_the_registry_holds_the_kinds_registered_outside_runtime():
+    assert {"robot_status", "ir_packet", "can_frame"} <= set(BY_KIND)
 
 
 @pytest.mark.parametrize("kind", sorted(BY_KIND))
-def test_every_message_kind_and_field_is_documented(kind):
-    near = _sections_about(kind)
-    assert near, f"docs/protocol.md does not document message kind {kind}"
-    missing = [f.name for rec in _records(BY_KIND[kind]) for f in dataclasses.fields(rec)
-               if not re.search(rf"`{re.escape(f.name)}`|\| *{re.escape(f.name)} *\||\b{re.escape(f.name)}\b(?=[^|]*\|)",
-                                near)]
-    assert not missing, f"{kind}: fields not documented next to it in docs/protocol.md: {missing}"
+def test_every_message_kind_and_field_is_documented_in_its_table(kind):
+    rows = _rows_of(kind)
+    assert rows, f"docs/protocol.md has no table under a heading naming `{kind}`"
+    missing = _undocumented(BY_KIND[kind], rows)
+    assert not missing, f"{kind}: fields not in its table in docs/protocol.md: {missing}"
+
+
+@dataclass
+class _Inner:
+    a: int
+    b: int
+
+
+@dataclass
+class _Probe(Message):
+    KIND: typing.ClassVar[str] = "probe"  # never registered
+    seq: int
+    inner: list[_Inner]
+
+
+def test_the_check_can_fail():
+    rows = [Row(("seq",), "| `seq` | int | |"), Row(("inner",), "| `inner` | list | `a` only |")]
+    assert _undocumented(_Probe, rows) == ["inner.b"]
+    assert _undocumented(_Probe, rows[1:]) == ["seq", "inner.b"]
+    # a field named only in another row's prose (not a table's first cell) is not documented
+    assert _undocumented(_Probe, [Row(("inner",), "| `inner` | list | `a`, `b`; see also `seq` |")]) == ["seq"]
+    assert "probe" not in BY_KIND
 
 
 def _key_methods():
@@ -63,4 +148,17 @@ def test_every_key_is_documented(method, suffix):
     if suffix == "**":
         return
     pattern = re.escape(suffix).replace("zzname", r"<[a-z]+>").replace(r"\*", r"(\*|<[a-z]+>)")
-    assert re.search(pattern, DOC), f"Keys.{method}() -> {suffix!r} is not in docs/protocol.md"
+    assert re.search(pattern, _doc()), f"Keys.{method}() -> {suffix!r} is not in docs/protocol.md"
+
+
+def test_every_doc_that_is_referenced_exists():
+    root = DOC_PATH.parents[1]
+    texts = [root / "README.md", *sorted((root / "docs").glob("*.md"))]
+    for folder in CODE_FOLDERS:
+        texts += sorted((root / folder).rglob("*.py"))
+    missing = {}
+    for path in texts:
+        for ref in re.findall(r"\bdocs/[A-Za-z0-9_.-]+\.md\b", path.read_text()):
+            if not (root / ref).is_file():
+                missing.setdefault(ref, []).append(str(path.relative_to(root)))
+    assert not missing, f"referenced but not in docs/: {missing}"
