@@ -1,17 +1,20 @@
 """The imitator process: self-observation, then online recognition of every demonstrator.
 
-A thin node (role "imitator") around the pure cores in agents/:
+A thin node (role "imitator") around :class:`~protege.agents.imitator_brain.ImitatorBrain`,
+which decides everything (agents/imitator_brain.py); the node subscribes, feeds
+it, publishes what it outputs, executes its primitives through the adapter and
+writes files:
 
-* mode ``self-observe``: on each episode ``start`` about this robot it
-  executes one random primitive (balanced) through its own hardware adapter,
-  records its own vision poses (:class:`~protege.agents.recognition.self_observation.SelfObserver`),
-  and after the ``end`` event (or once every primitive has enough usable
-  executions) trains the recogniser, prints the held-out report, saves the
-  model to ``imitator.model_path`` and exits 0.
-* mode ``observe`` (default): loads the model and runs one online segmenter
-  per demonstrator on what vision reports of it, publishing each recognised
-  piece as a :class:`~protege.runtime.messages.Recognized` on
-  ``imitator/<me>/recognized``.
+* mode ``self-observe``: on each episode ``start`` about this robot the brain
+  picks one random primitive (balanced), the node executes it through its own
+  hardware adapter, the brain records its own vision poses; after the ``end``
+  event (or once every primitive has enough usable executions) the node has
+  the brain train the recogniser, prints the held-out report, saves the model
+  to ``imitator.model_path`` and exits 0.
+* mode ``observe`` (default): loads the model; the brain runs one online
+  segmenter per demonstrator on what vision reports of it, and the node
+  publishes each recognised piece as a
+  :class:`~protege.runtime.messages.Recognized` on ``imitator/<me>/recognized``.
 
 What it subscribes to, and nothing else: ``vision/*/detections`` (or
 ``robot/*/pose``), ``episode`` and, under a sim clock, ``clock``. Never
@@ -30,51 +33,26 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Mapping
-
-import numpy as np
+from typing import Any, Mapping
 
 from ..hardware.adapter import AdapterError, HardwareAdapter, known_backends, make_node_adapter
 from ..hardware.profiles import PROFILES, profile as body_profile
 from ..runtime.clock import ClockParams, LockstepParticipant, clock_params
 from ..runtime.config import ConfigError, build_params, check_fields, read_config_file
-from ..runtime.geometry import DEFAULT_FIELD
 from ..runtime.keys import Keys, check_chunk
 from ..runtime.messages import DetectionFrame, EpisodeEvent, Recognized, RobotPose
 from ..runtime.node import Node, configure_logging, run_node_cli
-from ..runtime.zconfig import ZenohSettings
 from ..runtime.modelfile import ModelFileError
+from ..runtime.zconfig import ZenohSettings
 from .experiment.self_observe import observe_in_process
-from .recognition.recognizer import PrimitiveRecognizer, RecognizerParams
-from .recognition.segmenter import MultiSegmenter, Segment, SegmenterParams
-from .recognition.self_observation import SelfObservationParams, SelfObserver
+from .imitator_brain import ImitatorBrain, ImitatorParams
+from .recognition.recognizer import PrimitiveRecognizer
 from .recognition.training import format_report, train
 
 log = logging.getLogger("protege.imitator")
 
-#: Episode events that end an episode (a demonstrator's stream is flushed on them).
-END_EVENTS = ("goal", "own_goal", "timeout", "end")
 #: Adapters whose far end is the simulator: self-observation in-process is faithful for them.
 SIM_ADAPTERS = ("sim-ir", "sim-can")
-
-
-@dataclass(frozen=True)
-class ImitatorParams:
-    """The team file's [imitator] table."""
-
-    mode: Literal["observe", "self-observe"] = "observe"  # what the process does
-    model_path: str = "runs/self-model.npz"  # recogniser model: read in observe, written in self-observe
-    if_missing: Literal["auto", "fail", "learn-in-process"] = "auto"  # observe without a model file:
-    # auto = learn in-process when the adapter is simulated (the sim IS the body), else fail with a message
-    vision: Literal["detections", "poses"] = "detections"  # vision/*/detections or robot/*/pose
-    camera: str = ""  # only this camera's detections/poses ("" = any: one camera per team)
-    demonstrators: tuple[str, ...] = ()  # robots to observe; empty = every other robot of the team
-    min_confidence: float = 0.0  # vision detections below this are ignored
-    control_period: float = 0.01  # s of wall time between control passes in real-time mode
-    lockstep_frame_wait: float = 0.5  # s of wall time a tick waits for its camera frame before going on
-    recognizer: RecognizerParams = field(default_factory=RecognizerParams)  # training (self-observe)
-    segmenter: SegmenterParams = field(default_factory=SegmenterParams)  # online segmentation (observe)
-    self_observation: SelfObservationParams = field(default_factory=SelfObservationParams)
 
 
 _IGNORED = ("hat", "role", "skill", "skill_params", "start", "restart", "seed")
@@ -140,7 +118,13 @@ class ImitatorConfig:
 
 
 class ImitatorNode(Node):
-    """The imitator as a zenoh node. Use as a context manager, then :meth:`spin`."""
+    """The imitator as a zenoh node around an :class:`ImitatorBrain`. Use as a context manager, then :meth:`spin`.
+
+    The node subscribes, feeds the brain, publishes what it outputs, executes
+    the primitives it asks for through the adapter, holds lockstep ticks until
+    their camera frame is in (a matter of the clock, not of the brain) and, in
+    self-observe mode, trains and saves the model when the brain says enough.
+    """
 
     role = "imitator"
 
@@ -152,33 +136,26 @@ class ImitatorNode(Node):
         self.params = config.imitator
         self.profile = body_profile(config.body)
         self.mode = config.clock.mode
-        self.recognizer = recognizer
         self.adapter = adapter  # None: opened (and closed) by the node in self-observe mode
         self.exit_code = 0
-        self.frames: dict[str, int] = {}  # demonstrator -> poses segmented
-        self.segments: dict[str, dict[str, int]] = {}  # demonstrator -> label -> segments
-        self._since: dict[str, float] = {}  # demonstrator -> poses before this time belong to an old placement
+        if self.params.mode == "observe" and recognizer is None:
+            raise ModelFileError(None, "observe mode needs a recogniser")
+        self.brain = ImitatorBrain(config.robot, self.profile, self.params, demonstrators=config.demonstrators,
+                                   recognizer=recognizer, frame_period=config.clock.dt, counters=self.counters)
         self._held: list[tuple[int, float, float]] = []  # lockstep ticks waiting for their frame
         self._last_frame_t = -math.inf
-        self._demos = set(config.demonstrators)
-        # self-observation state
-        self.observer: SelfObserver | None = None
-        self._rng = np.random.default_rng([self.params.self_observation.seed, 0x1A1])
-        self._start_t: float | None = None  # an episode about me started then; act at the first fresh pose
-        self._episode_done = True
+
+    @property
+    def recognizer(self) -> PrimitiveRecognizer | None:
+        return self.brain.recognizer
 
     # ------------------------------------------------------------ lifecycle
     def open(self) -> None:
         keys, p = self.keys, self.params
+        self._publishers: dict[type, Any] = {}
         if p.mode == "observe":
-            if self.recognizer is None:
-                raise ModelFileError(None, "observe mode needs a recogniser")
-            self.multi = MultiSegmenter(self.recognizer, p.segmenter)
             self._recognized = self.publisher(keys.recognized(self.config.robot), Recognized)
-        else:
-            self.observer = SelfObserver({n: q.duration for n, q in self.profile.primitives.items()},
-                                         p.self_observation, robot_radius=self.profile.radius,
-                                         frame_period=self.config.clock.dt)
+            self._publishers[Recognized] = self._recognized
         # episode first: the node dispatches subscriptions in this order, so a reset is seen before
         # the poses of the new placement that arrived with it
         self.subscribe(keys.episode(), EpisodeEvent, self._on_episode)
@@ -200,91 +177,33 @@ class ImitatorNode(Node):
             self.close_on_exit(self.adapter.close, "the adapter")
         self.log.info("imitator %s (%s, %s mode, adapter %s, clock %s) ready; demonstrators: %s",
                       self.config.robot, self.profile.kind, p.mode, self.config.adapter, self.mode,
-                      ", ".join(sorted(self._demos)) or "none")
+                      ", ".join(sorted(self.brain.demonstrators)) or "none")
 
-    # ------------------------------------------------------------ vision in
+    # ------------------------------------------------------------ in: vision and episodes
     def _on_detections(self, frame: DetectionFrame, _key: str) -> None:
-        p = self.params
-        t = frame.t_capture
-        for r in frame.robots:
-            if r.id and r.confidence >= p.min_confidence:
-                self._pose(r.id, t, r.x, r.y, r.theta)
-        if self.observer is not None:
-            ball_r = DEFAULT_FIELD.ball_radius
-            for b in frame.balls:
-                self.observer.add_obstacle(t, b.x, b.y, ball_r)
-        self._frame_done(t)
+        self.brain.on_detections(frame)
+        self._publish()
+        self._frame_done(frame.t_capture)
 
     def _on_pose(self, pose: RobotPose, _key: str) -> None:
-        if self.params.camera and pose.camera != self.params.camera:
-            return
-        if pose.confidence >= self.params.min_confidence:
-            self._pose(pose.robot, pose.t_capture, pose.x, pose.y, pose.theta)
-        self._frame_done(pose.t_capture)
+        self.brain.on_pose(pose)
+        self._publish()
+        if not self.params.camera or pose.camera == self.params.camera:
+            self._frame_done(pose.t_capture)
 
-    def _pose(self, robot: str, t: float, x: float, y: float, theta: float) -> None:
-        if robot == self.config.robot:
-            if self.observer is not None:
-                self.observer.add_pose(t, x, y, theta)
-            return
-        if self.observer is not None:
-            self.observer.add_obstacle(t, x, y, self.params.self_observation.other_robot_radius)
-            return
-        if robot not in self._demos:
-            self.counters.add("ignored_poses")
-            return
-        if t < self._since.get(robot, -math.inf) - 1e-9:
-            self.counters.add("stale_poses")  # from before the placement changed
-            return
-        self.frames[robot] = self.frames.get(robot, 0) + 1
-        self.counters.add(f"frames/{robot}")
-        try:
-            segments = self.multi.push(robot, t, x, y, theta)
-        except ValueError:
-            self.counters.add("bad_poses")
-            return
-        self._publish(robot, segments)
-
-    def _publish(self, robot: str, segments: list[Segment]) -> None:
-        counts = self.segments.setdefault(robot, {})
-        for seg in segments:
-            counts[seg.label] = counts.get(seg.label, 0) + 1
-            self.counters.add(f"segments/{robot}/{seg.label}")
-            self._recognized.put(seg.to_recognized(self.config.robot, robot, t=self.now()))
-
-    # ------------------------------------------------------------ episodes
     def _on_episode(self, event: EpisodeEvent, _key: str) -> None:
-        if self.params.mode == "observe":
-            affected = [event.robot] if event.robot in self._demos else sorted(self._demos)
-            if event.event in END_EVENTS or event.event == "reset":
-                for robot in affected:
-                    self._flush(robot)
-            if event.event in ("reset", "start"):
-                for robot in affected:
-                    self._since[robot] = event.t
-            return
-        assert self.observer is not None
-        mine = event.robot in ("", self.config.robot)
-        if event.event in ("reset", "start") and mine:
-            self.observer.reset_stream()
-            if event.event == "start":
-                self._start_t = event.t
-                self._episode_done = False
-        elif event.event in END_EVENTS:
-            self._start_t = None
-            self._episode_done = True
-            self.observer.collect(final=True)
-            if event.event == "end":
-                self._finish_self_observation("the sim's episodes ended")
+        self.brain.on_episode(event)
+        self._publish()
+        self._check_finished()
 
-    def _flush(self, robot: str) -> None:
-        seg = self.multi.segmenters.get(robot)
-        if seg is None:
-            return
-        self._publish(robot, seg.flush())
-        stats = seg.stats
-        seg.reset()
-        seg.stats = stats
+    # ------------------------------------------------------------ out: messages
+    def _publish(self) -> None:
+        for msg in self.brain.take_outputs():
+            pub = self._publishers.get(type(msg))
+            if pub is None:
+                self.counters.add(f"unpublished/{type(msg).__name__}")
+                continue
+            pub.put(msg)
 
     # ------------------------------------------------------------ time and control
     def _on_tick(self, tick: int, t: float) -> None:
@@ -317,9 +236,7 @@ class ImitatorNode(Node):
         return n
 
     def control(self, now: float) -> None:
-        """Self-observe: execute one primitive per episode start, collect finished executions."""
-        if self.observer is None:
-            return
+        """One control pass: poll the adapter, execute what the brain asks for, finish when it says so."""
         adapter = self.adapter
         if adapter is not None:
             try:
@@ -327,52 +244,29 @@ class ImitatorNode(Node):
             except AdapterError as exc:
                 self.counters.add("adapter_errors")
                 self.log.warning("adapter poll failed: %s", exc)
-        obs = self.observer
-        for cmd, outcome in obs.collect():
-            self.counters.add(f"self/{outcome}")
-            self._progress()
-        if obs.done():
-            self._finish_self_observation("every primitive has its usable executions")
-            return
-        if self._start_t is None:
-            return
-        pose = obs.latest_pose()
-        if pose is None or obs.poses_since(self._start_t) < self.params.self_observation.lead_frames + 1:
-            return  # not seen long enough since the (re)placement: wait for vision (the lead frames)
-        self._start_t = None
-        if not obs.start_ok(pose[1], pose[2]):
-            obs.skip("near_wall")
-            self.counters.add("self/skipped_near_wall")
-            return
-        name = obs.next_primitive(self._rng)
-        try:
-            receipt = adapter.execute(name)
-        except AdapterError as exc:
-            self.counters.add("adapter_errors")
-            self.log.warning("could not execute %s: %s", name, exc)
-            return
-        obs.commanded(name, receipt.t_sent)
-        self.counters.add(f"executed/{name}")
+        for name in self.brain.control(now):
+            if adapter is None:
+                self.counters.add("adapter_errors")
+                self.log.warning("no adapter to execute %s", name)
+                continue
+            try:
+                receipt = adapter.execute(name)
+            except AdapterError as exc:
+                self.counters.add("adapter_errors")
+                self.log.warning("could not execute %s: %s", name, exc)
+                continue
+            self.brain.executed(name, receipt.t_sent, receipt.t_end)
+        self._publish()
+        self._check_finished()
 
-    def _progress(self) -> None:
-        obs = self.observer
-        every = self.params.self_observation.progress_every
-        n = sum(obs.result.executed.values())
-        if every and n and n % every == 0 and self.counters.get(f"progress/{n}") == 0:
-            self.counters.add(f"progress/{n}")
-            kept = sum(len(v) for v in obs.result.kept.values())
-            self.log.info("self-observation: %d executions, %d/%d usable", n, kept,
-                          self.params.self_observation.executions * len(obs.durations))
-
-    def _finish_self_observation(self, why: str) -> None:
-        if self.stopping:
+    # ------------------------------------------------------------ self-observation's end
+    def _check_finished(self) -> None:
+        why = self.brain.finished
+        if not why or self.stopping:
             return
-        obs = self.observer
-        obs.collect(final=True)
-        result = obs.result
-        self.log.info("self-observation over (%s): %s", why, result.summary())
+        self.log.info("self-observation over (%s): %s", why, self.brain.mode.result.summary())
         try:
-            rec = train(result, self.params.recognizer, self.params.self_observation)
+            rec, result = self.brain.train()
         except ValueError as exc:
             self.log.error("cannot train: %s", exc)
             self.exit_code = 1
@@ -383,21 +277,16 @@ class ImitatorNode(Node):
         rec.save(path)
         print(format_report(rec, result), flush=True)
         self.log.info("model saved to %s", path)
-        self.recognizer = rec
         self.exit_code = 0
         self.stop()
 
     def finish(self) -> None:
-        """Flush every demonstrator (end of the run) and say what was recognised of each."""
+        """End of the run: flush every demonstrator, publish the last pieces, say what was recognised."""
         if self.params.mode == "observe":
-            for robot in sorted(self.multi.segmenters):
-                self._flush(robot)
-            for robot in sorted(self.segments):
-                counts = self.segments[robot]
-                total = sum(counts.values())
-                parts = ", ".join(f"{label} {n}" for label, n in sorted(counts.items(), key=lambda kv: -kv[1]))
-                self.log.info("recognised of %s: %d frames, %d pieces (%s)", robot, self.frames.get(robot, 0),
-                              total, parts)
+            self.brain.finish()
+            self._publish()
+            for line in self.brain.summary():
+                self.log.info("%s", line)
 
 
 def load_or_learn(config: ImitatorConfig) -> PrimitiveRecognizer:

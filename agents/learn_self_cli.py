@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from protege.agents.experiment.self_observe import observe_in_process
-from protege.agents.imitator_node import ImitatorParams
+from protege.agents.imitator_brain import ImitatorParams
 from protege.agents.recognition.recognizer import PrimitiveRecognizer
 from protege.agents.recognition.self_observation import SelfObservationParams
 from protege.agents.recognition.training import format_report, train
