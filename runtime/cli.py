@@ -15,11 +15,15 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import zenoh
 
 from .config import ConfigError
 from .zconfig import CONFIG_ENV, ZenohConfigError, ZenohSettings, client_settings_for
+
+if TYPE_CHECKING:
+    from .team import Team
 
 
 def _settings(args: argparse.Namespace) -> ZenohSettings:
@@ -46,6 +50,8 @@ def cmd_launch(args: argparse.Namespace) -> int:
     if config:
         overrides.append(f"zenoh.config={json.dumps(config)}")
     team = load_team(args.team_file, overrides)
+    if not _report_problems(team, "launch"):
+        return 2
     launcher = Launcher(team, Path(args.run_dir) if args.run_dir else None)
     try:
         result = launcher.run(duration=args.duration)
@@ -55,10 +61,23 @@ def cmd_launch(args: argparse.Namespace) -> int:
     return result.exit_code
 
 
+def _report_problems(team: "Team", command: str) -> bool:
+    """Print every problem the nodes' loaders find (each at its team-file field); True when there are none."""
+    problems = team.check()
+    for problem in problems:
+        print(f"protege {command}: {problem}", file=sys.stderr)
+    if problems:
+        print(f"protege {command}: {len(problems)} problem(s) in {team.source or 'the team'}; nothing started",
+              file=sys.stderr)
+    return not problems
+
+
 def cmd_check(args: argparse.Namespace) -> int:
     from .team import load_team
 
     team = load_team(args.team_file, args.set or [])
+    if not _report_problems(team, "check"):
+        return 2
     for spec in team.node_specs():
         flags = " ".join(f for f, on in (("lockstep", spec.lockstep), ("main", spec.main)) if on)
         print(f"{spec.name:16s} python -m {spec.module:34s} restart={spec.policy.restart} "

@@ -9,6 +9,7 @@ what it got and what is allowed.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import json
 import tomllib
 import types
@@ -22,14 +23,30 @@ T = TypeVar("T")
 class ConfigError(ValueError):
     """A configuration value that cannot be used. The message names the field and the fix."""
 
-    def __init__(self, path: str, problem: str, allowed: str | None = None) -> None:
+    def __init__(self, path: str, problem: str, allowed: str | None = None, hint: str | None = None) -> None:
         self.path = path
         self.problem = problem
         self.allowed = allowed
+        self.hint = hint
         text = f"{path}: {problem}"
         if allowed:
             text += f" (allowed: {allowed})"
+        if hint:
+            text += f"; {hint}"
         super().__init__(text)
+
+    def moved(self, path: str) -> "ConfigError":
+        """The same error about the field at `path` (e.g. where the team file set what a node was given)."""
+        return ConfigError(path, self.problem, self.allowed, self.hint)
+
+
+def typo_hint(name: str, value: Any, allowed: Iterable[str]) -> str | None:
+    """"did you mean x = value?" for a misspelt field name, when one allowed name is close enough."""
+    close = difflib.get_close_matches(name, list(allowed), n=1, cutoff=0.75)
+    if not close:
+        return None
+    shown = json.dumps(value) if isinstance(value, (int, float, str, bool, list)) else "..."
+    return f"did you mean {close[0]} = {shown}?"
 
 
 def read_config_file(path: str | Path) -> dict[str, Any]:
@@ -66,7 +83,8 @@ def check_fields(data: Any, cls: type, *, ignored: Iterable[str] = (), required:
     unknown = sorted(set(data) - names - set(ignored))
     if unknown:
         of = f" of the {what} config" if what else ""
-        raise ConfigError(unknown[0], f"unknown field{of}", ", ".join(sorted(names)))
+        raise ConfigError(unknown[0], f"unknown field{of}", ", ".join(sorted(names)),
+                          typo_hint(unknown[0], data[unknown[0]], names))
     for name in required:
         if name not in data:
             raise ConfigError(name, "missing (required)")
@@ -82,7 +100,8 @@ def build_params(cls: type[T], table: Mapping[str, Any] | None, path: str) -> T:
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(table) - set(fields))
     if unknown:
-        raise ConfigError(f"{path}.{unknown[0]}", "unknown field", ", ".join(sorted(fields)))
+        raise ConfigError(f"{path}.{unknown[0]}", "unknown field", ", ".join(sorted(fields)),
+                          typo_hint(unknown[0], table[unknown[0]], fields))
     values = {}
     for name, value in table.items():
         values[name] = coerce(value, hints[name], f"{path}.{name}")

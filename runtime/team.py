@@ -2,10 +2,14 @@
 
 A team file names the robots (body, adapter, skill, hat), the clock, the
 camera(s), the episodes and the per-component parameters. :func:`load_team`
-reads and validates it and turns it into the list of nodes the launcher runs;
-every error names the field, the bad value and what is allowed, e.g.::
+reads and validates its structure and turns it into the list of nodes the
+launcher runs; :func:`check_node_specs` then runs each node's own config loader
+(found through the node-kind registry, runtime/nodekinds.py) on exactly what
+the node will be handed, so a typo anywhere is caught before anything starts.
+Every error names the team-file field, the bad value and what is allowed, e.g.::
 
     robots.tank.adapter: 'sim-irr' is not a known adapter (allowed: serial-ir, sim-can, sim-ir, socketcan)
+    sim.reset_pausee: unknown field (allowed: ..., reset_pause, ...); did you mean reset_pause = 1?
 
 Swapping a robot from the simulated IR link to CAN is one line:
 ``adapter = "sim-can"``.
@@ -23,6 +27,7 @@ from .clock import ClockParams, clock_params
 from .config import ConfigError, apply_override, build_params, parse_override, params_to_dict
 from .geometry import FIELD_MARKER_ID_BASE, CameraSpec
 from .keys import check_chunk
+from .nodekinds import check_module, check_node_config, node_kind
 from .zconfig import DEFAULT_PORT
 
 
@@ -41,7 +46,8 @@ class NodeEntry:
     restart: Literal["never", "on-failure"] = RestartPolicy.restart
     max_restarts: int = RestartPolicy.max_restarts
     required: bool = RestartPolicy.required
-    module: str | None = None  # extra node: run as `python -m <module> --config <file>`
+    module: str | None = None  # extra node: run as `python -m <module> --config <file>` (its config is not checked)
+    kind: str | None = None  # extra node of a registered kind (runtime/nodekinds.py): module and config check from it
     config: dict[str, Any] = field(default_factory=dict)  # extra node: its config (team and node are added)
     lockstep: bool = False  # extra node: the clock master waits for its acks
     main: bool = False  # this node ending cleanly ends the run (then it, not the sim, is the main node)
@@ -87,6 +93,8 @@ class NodeSpec:
     policy: RestartPolicy = RestartPolicy()
     lockstep: bool = False  # the clock master waits for this node's acks
     main: bool = False  # when this node exits cleanly, the run is over
+    kind: str = ""  # registered node kind whose loader checks `config`; "" = unchecked (an extra node's module)
+    origins: tuple[tuple[str, str], ...] = ()  # config prefix -> team-file prefix, for error paths (nodekinds.team_path)
 
 
 @dataclass
@@ -105,6 +113,10 @@ class Team:
     def node_specs(self) -> list[NodeSpec]:
         return _node_specs(self)
 
+    def check(self) -> list[ConfigError]:
+        """Every problem the nodes' own config loaders find in what the launcher would hand them."""
+        return check_node_specs(self.node_specs())
+
 
 _TOP_LEVEL = ("team", "zenoh", "clock", "episodes", "camera", "robots", "sim", "vision", "imitator", "nodes")
 
@@ -116,15 +128,6 @@ def _known_adapters() -> list[str]:
         return sorted(known_backends())
     except ImportError:
         return ["serial-ir", "sim-can", "sim-ir", "socketcan"]
-
-
-def _known_skills() -> list[str] | None:
-    try:
-        from protege.agents.demonstrators.skills import known_skills  # type: ignore[attr-defined]
-
-        return sorted(known_skills())
-    except ImportError:
-        return None
 
 
 def _known_bodies() -> list[str]:
@@ -158,7 +161,7 @@ def parse_robots(table: Any, where: str = "robots") -> dict[str, RobotEntry]:
     """
     if not isinstance(table, dict) or not table:
         raise ConfigError(where, "at least one robot is needed: a [robots.<id>] table with body and hat")
-    bodies, adapters, skills = _known_bodies(), _known_adapters(), _known_skills()
+    bodies, adapters = _known_bodies(), _known_adapters()
     robots: dict[str, RobotEntry] = {}
     hats: dict[int, str] = {}
     for rid, entry_table in table.items():
@@ -177,9 +180,7 @@ def parse_robots(table: Any, where: str = "robots") -> dict[str, RobotEntry]:
             raise ConfigError(f"{at}.body", f"{entry.body!r} is not a known body", ", ".join(bodies))
         if entry.adapter not in adapters:
             raise ConfigError(f"{at}.adapter", f"{entry.adapter!r} is not a known adapter", ", ".join(adapters))
-        if entry.role == "demonstrator" and skills is not None and ":" not in entry.skill and entry.skill not in skills:
-            raise ConfigError(f"{at}.skill", f"{entry.skill!r} is not a known skill",
-                              ", ".join(skills) + ", or 'package.module:Class'")
+        # the skill and its skill_params are the robot node's to check (check_node_specs runs its loader)
         _check_adapter_options(entry, at)
         if not 0 <= entry.hat < FIELD_MARKER_ID_BASE:
             raise ConfigError(f"{at}.hat", f"{entry.hat} is outside the hat ids", f"0..{FIELD_MARKER_ID_BASE - 1}")
@@ -230,7 +231,13 @@ def parse_team(data: dict[str, Any], source: Path | None = None) -> Team:
             check_chunk("node", node)
         except ValueError as exc:
             raise ConfigError(f"nodes.{node}", str(exc)) from None
-        nodes[node] = build_params(NodeEntry, table, f"nodes.{node}")
+        entry = build_params(NodeEntry, table, f"nodes.{node}")
+        if entry.kind is not None:
+            if entry.module is not None:
+                raise ConfigError(f"nodes.{node}.module", "set kind or module, not both",
+                                  "kind = a registered node kind, or module = 'package.module'")
+            node_kind(entry.kind, f"nodes.{node}.kind")
+        nodes[node] = entry
     sections = {}
     for section in ("sim", "vision", "imitator"):
         table = data.get(section) or {}
@@ -293,7 +300,7 @@ def _vision_config(team: Team, camera: str, lockstep: bool) -> dict[str, Any]:
 
     ``[vision]`` fields are the vision node's VisionParams; its sub-tables
     ``[vision.detector]`` and ``[vision.calibration]`` go to the detector and
-    the calibration monitor. They are checked here so a bad field is named at load time.
+    the calibration monitor. The vision node's loader checks them (check_node_specs).
     """
     from protege.hardware.profiles import profile
 
@@ -301,20 +308,23 @@ def _vision_config(team: Team, camera: str, lockstep: bool) -> dict[str, Any]:
     detector = section.pop("detector", {})
     calibration = section.pop("calibration", {})
     vision = {"camera": camera, "lockstep": lockstep, "hfov_deg": team.cameras[camera].hfov_deg, **section}
-    try:
-        from protege.vision_server.calibration import CalibrationParams
-        from protege.vision_server.detect import DetectorParams
-        from protege.vision_server.pipeline import VisionParams
-    except ImportError:  # vision extras missing: the node itself will say so
-        pass
-    else:
-        build_params(VisionParams, vision, "vision")
-        build_params(DetectorParams, detector, "vision.detector")
-        build_params(CalibrationParams, calibration, "vision.calibration")
     hats = [{"robot": rid, "hat_id": e.hat, "hat_height": profile(e.body).hat_height,
              "hat_size": profile(e.body).hat_size} for rid, e in team.robots.items()]
     return {"team": team.name, "name": f"vision-{camera}", "hats": hats, "vision": vision,
             "detector": detector, "calibration": calibration}
+
+
+#: Where the vision node's config fields come from in the team file (its loader reports "vision.<table>.<field>").
+_VISION_ORIGINS = (("vision.vision", "vision"), ("vision.detector", "vision.detector"),
+                   ("vision.calibration", "vision.calibration"), ("vision.hats", "robots"), ("vision", "vision"))
+#: The sim's config is the team file's tables under the same names, but for the cameras.
+_SIM_ORIGINS = (("cameras", "camera"),)
+
+
+def _robot_origins(rid: str) -> tuple[tuple[str, str], ...]:
+    """A robot's config is its [robots.<id>] entry plus the team-wide tables it is handed."""
+    return (("team", "team"), ("clock", "clock"), ("robots", "robots"), ("imitator", "imitator"),
+            ("", f"robots.{rid}"))
 
 
 def _node_specs(team: Team) -> list[NodeSpec]:
@@ -327,43 +337,54 @@ def _node_specs(team: Team) -> list[NodeSpec]:
     for cam in team.cameras:
         specs.append(NodeSpec(
             name=f"vision-{cam}",
-            module="protege.vision_server.node",
+            module=node_kind("vision").module,
             config=_vision_config(team, cam, lockstep),
             lockstep=lockstep,
+            kind="vision",
+            origins=_VISION_ORIGINS,
         ))
     for rid, entry in team.robots.items():
-        module = "protege.agents.imitator_node" if entry.role == "imitator" else "protege.agents.robot_node"
+        kind = "imitator" if entry.role == "imitator" else "robot"
         specs.append(NodeSpec(
             name=rid,
-            module=module,
+            module=node_kind(kind).module,
             # a robot knows its own wire settings and its teammates only as names and hats (what a camera shows)
             config={**common, "node": rid, "robot": rid, **robots[rid], "robots": roster,
                     "imitator": team.sections["imitator"] if entry.role == "imitator" else {}},
             policy=entry.restart,
             lockstep=lockstep,
+            kind=kind,
+            origins=_robot_origins(rid),
         ))
     sim = NodeSpec(
         name="sim",
-        module="protege.sim.node",
+        module=node_kind("sim").module,
         config={**common, "node": "sim", "robots": robots,
                 "cameras": {c: params_to_dict(s) for c, s in team.cameras.items()},
                 "episodes": params_to_dict(team.episodes), "sim": team.sections["sim"],
                 "expect_lockstep": [s.name for s in specs if s.lockstep]},
         main=True,
+        kind="sim",
+        origins=_SIM_ORIGINS,
     )
     specs.insert(0, sim)
     builtin = {s.name: s for s in specs}
     for name, entry in team.nodes.items():
         if name in builtin:
-            if entry.module is not None:
-                raise ConfigError(f"nodes.{name}.module", f"{name} is a built-in node; its module cannot change")
+            if entry.module is not None or entry.kind is not None:
+                field_name = "module" if entry.module is not None else "kind"
+                raise ConfigError(f"nodes.{name}.{field_name}", f"{name} is a built-in node; its {field_name} cannot change")
             builtin[name].policy = entry.policy()
-        elif entry.module is None:
-            raise ConfigError(f"nodes.{name}", "no such node in this team; an extra node needs a module",
-                              ", ".join(builtin) + ", or a new name with module = 'package.module'")
+        elif entry.module is None and entry.kind is None:
+            raise ConfigError(f"nodes.{name}", "no such node in this team; an extra node needs a module or a kind",
+                              ", ".join(builtin) + ", or a new name with module = 'package.module' or kind = '<kind>'")
         else:
-            specs.append(NodeSpec(name, entry.module, {**common, "node": name, **entry.config},
-                                  entry.policy(), lockstep=entry.lockstep and lockstep))
+            kind = entry.kind or ""
+            module = node_kind(kind, f"nodes.{name}.kind").module if kind else entry.module
+            assert module is not None
+            origins = (("team", "team"), ("clock", "clock"), ("node", f"nodes.{name}"), ("", f"nodes.{name}.config"))
+            specs.append(NodeSpec(name, module, {**common, "node": name, **entry.config},
+                                  entry.policy(), lockstep=entry.lockstep and lockstep, kind=kind, origins=origins))
     mains = {name for name, entry in team.nodes.items() if entry.main}
     if mains:  # an explicit main node replaces the sim as the one whose clean exit ends the run
         for spec in specs:
@@ -371,3 +392,22 @@ def _node_specs(team: Team) -> list[NodeSpec]:
     sim.config["expect_lockstep"] = [s.name for s in specs if s.lockstep]
     sim.config["expect_nodes"] = [s.name for s in specs if s is not sim]
     return specs
+
+
+def check_node_specs(specs: list[NodeSpec]) -> list[ConfigError]:
+    """Every problem in the nodes' configs, each at its team-file path: run each node's own loader on
+    exactly the JSON the launcher writes for it; for an extra node given by module, check that it exists.
+
+    Empty when the team can start. The same problem reported by several nodes (a bad [clock] field) is
+    reported once.
+    """
+    problems: dict[str, ConfigError] = {}
+    for spec in specs:
+        try:
+            if spec.kind:
+                check_node_config(spec.kind, spec.config, spec.origins)
+            else:
+                check_module(spec.module, f"nodes.{spec.name}.module")
+        except ConfigError as exc:
+            problems.setdefault(str(exc), exc)
+    return list(problems.values())
