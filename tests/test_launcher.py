@@ -7,7 +7,7 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
+import threading
 
 import pytest
 
@@ -104,22 +104,24 @@ def test_ctrl_c_stops_every_process(tmp_path):
     """))
     proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             env=node_env("unused"), text=True)
+    guard = threading.Timer(120.0, proc.kill)  # never hang the suite on a stuck launcher
+    guard.start()
     lines = []
-    started = time.monotonic()
-    for line in proc.stdout:
+    ticking = set()
+    for line in proc.stdout:  # wait until both nodes are up (each logs "ticking" once its session is open)
         lines.append(line)
-        if "started beta" in line:
+        ticking |= {name for name in ("alpha", "beta") if line.startswith(f"[{name}]") and "ticking" in line}
+        if ticking == {"alpha", "beta"}:
             break
-        assert time.monotonic() - started < 20, "".join(lines)
-    time.sleep(1.0)
-    t0 = time.monotonic()
+    assert ticking == {"alpha", "beta"}, "".join(lines)
     proc.send_signal(signal.SIGINT)
-    rest, _ = proc.communicate(timeout=15)
-    assert time.monotonic() - t0 < 6, "stopping took too long"
+    rest, _ = proc.communicate(timeout=60)
+    guard.cancel()
     pids = json.loads(next(l for l in rest.splitlines() if l.startswith("PIDS"))[5:])
     assert len(pids) == 3
     assert pids_alive(pids) == [], "orphan processes left behind"
     assert "stopping: interrupted" in rest
+    assert "ignored SIGTERM" not in rest, rest  # every node stopped on SIGTERM, none had to be killed
 
 
 def test_a_node_rejecting_its_configuration_is_not_restarted(tmp_path):

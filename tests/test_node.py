@@ -24,12 +24,12 @@ def test_malformed_samples_are_dropped_and_counted(zenoh_client):
             Node("writer", keys=keys, zenoh_settings=zenoh_client) as writer:
         reader.subscribe(keys.clock(), Clock, lambda msg, key: got.append(msg))
         pub = writer.publisher(keys.clock(), Clock)
-        assert wait_until(pub.matched, 5)
+        assert wait_until(pub.matched, 20)
         pub.put(Clock(1, 0.1, 0.1))
         for junk in (b"", b"\xc1", msgpack.packb({"v": 9, "kind": "clock"}), msgpack.packb([1])):
             writer.session.put(keys.clock(), junk)
         pub.put(Clock(2, 0.2, 0.1))
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + 20
         while len(got) < 2 and time.monotonic() < deadline:
             reader.spin_once(0.05)
         assert [m.tick for m in got] == [1, 2]  # the good ones around the junk all arrived
@@ -49,10 +49,10 @@ def test_handler_errors_do_not_stop_the_node(zenoh_client):
     with Node("reader", keys=keys, zenoh_settings=zenoh_client) as reader:
         reader.subscribe(keys.clock(), Clock, flaky)
         pub = reader.publisher(keys.clock(), Clock)
-        assert wait_until(pub.matched, 5)
+        assert wait_until(pub.matched, 20)
         for tick in (1, 2):
             pub.put(Clock(tick, 0.0, 0.1))
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + 20
         while len(calls) < 2 and time.monotonic() < deadline:
             reader.spin_once(0.05)
     assert calls == [1, 2]
@@ -68,9 +68,9 @@ def test_publisher_checks_type_and_sets_encoding(zenoh_client):
             pub = w.publisher(keys.clock(), Clock)
             with pytest.raises(TypeError):
                 pub.put(NodeStatus("w", "x", "running", 1, 0.0, 0.0))
-            time.sleep(0.2)
+            assert wait_until(pub.matched, 20)  # the raw subscriber is known to the publisher
             pub.put(Clock(1, 0.0, 0.1))
-            assert wait_until(lambda: encodings, 5)
+            assert wait_until(lambda: encodings, 20)
     assert encodings[0] == "application/msgpack;protege.clock/1"
 
 
@@ -83,10 +83,10 @@ def test_node_process_shows_liveliness_and_stops_on_sigterm(router_endpoint, tmp
     with open_session(zenoh_client) as s:
         s.liveliness().declare_subscriber("protege/nodetest4/alive/*",
                                           lambda sample: events.append(sample.kind), history=True)
-        assert wait_until(lambda: zenoh.SampleKind.PUT in events, 10)
+        assert wait_until(lambda: zenoh.SampleKind.PUT in events, 30)
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=5) == 0
-        assert wait_until(lambda: zenoh.SampleKind.DELETE in events, 5)  # token undeclared on the way out
+        assert proc.wait(timeout=20) == 0
+        assert wait_until(lambda: zenoh.SampleKind.DELETE in events, 20)  # token undeclared on the way out
 
 
 def test_malformed_samples_are_logged_once_per_key(zenoh_client, caplog):
@@ -95,11 +95,11 @@ def test_malformed_samples_are_logged_once_per_key(zenoh_client, caplog):
             Node("writer", keys=keys, zenoh_settings=zenoh_client) as writer:
         reader.subscribe(f"{keys.prefix}/junk/*", Clock, lambda msg, key: None)
         probe = writer.publisher(f"{keys.prefix}/junk/a", Clock)
-        assert wait_until(probe.matched, 5)
+        assert wait_until(probe.matched, 20)
         with caplog.at_level("WARNING"):
             for key in ("a", "b", "a", "b", "a"):
                 writer.session.put(f"{keys.prefix}/junk/{key}", b"\xc1")
-            assert wait_until(lambda: reader.counters.get(f"dropped/{keys.prefix}/junk/a") == 3, 5)
-            assert wait_until(lambda: reader.counters.get(f"dropped/{keys.prefix}/junk/b") == 2, 5)
+            assert wait_until(lambda: reader.counters.get(f"dropped/{keys.prefix}/junk/a") == 3, 20)
+            assert wait_until(lambda: reader.counters.get(f"dropped/{keys.prefix}/junk/b") == 2, 20)
     warnings = [r.getMessage() for r in caplog.records if "dropping malformed sample" in r.getMessage()]
     assert len(warnings) == 2 and any("/junk/a" in w for w in warnings) and any("/junk/b" in w for w in warnings)

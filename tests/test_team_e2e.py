@@ -25,9 +25,11 @@ pytestmark = pytest.mark.integration
 
 # A subscriber written with zenoh-python and msgpack only, from docs/protocol.md: no protege import.
 PLAIN_SUBSCRIBER = textwrap.dedent("""
-    import json, sys, time
+    import json, signal, sys, threading
     import msgpack, zenoh
     endpoint, keyexprs, seconds, out_path = sys.argv[1], sys.argv[2].split(","), float(sys.argv[3]), sys.argv[4]
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
     out = open(out_path, "w", buffering=1)
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
@@ -41,7 +43,7 @@ PLAIN_SUBSCRIBER = textwrap.dedent("""
             print(json.dumps({"key": str(sample.key_expr), "encoding": str(sample.encoding), "msg": msg}), file=out)
         subscribers = [session.declare_subscriber(k, on_sample) for k in keyexprs]
         print("ready", flush=True)
-        time.sleep(seconds)
+        stop.wait(seconds)  # until the test says stop (SIGINT); `seconds` only bounds a forgotten subscriber
 """)
 
 
@@ -86,7 +88,8 @@ def test_launched_team_moves_robots_over_ir_and_can_and_is_readable_with_plain_t
         launcher.start()
         result = run_to_end(launcher, 75)
         assert result is not None and result.exit_code == 0, out.getvalue()[-3000:]
-        time.sleep(0.3)
+        # the sim's last episode event has reached the plain subscriber: so has everything published before it
+        assert wait_until(lambda: '"event": "end"' in received.read_text(), 20)
     finally:
         if launcher.children:
             launcher.stop()
@@ -151,12 +154,13 @@ def test_launched_team_in_real_time_mode(tmp_path):
                              stdout=subprocess.PIPE, text=True)
     out = StringIO()
     launcher = Launcher(team, tmp_path / "run", echo=out)
-    t0 = time.time()
+    t_before = time.time()
     try:
         assert plain.stdout.readline().strip() == "ready"
         launcher.start()
         result = run_to_end(launcher, 45)
         assert result is not None and result.exit_code == 0, out.getvalue()[-3000:]
+        t_after = time.time()
     finally:
         if launcher.children:
             launcher.stop()
@@ -167,7 +171,9 @@ def test_launched_team_in_real_time_mode(tmp_path):
     samples = [json.loads(line)["msg"] for line in received.read_text().splitlines() if line.endswith("}")]
     frames = [m for m in samples if m["kind"] == "detection_frame"]
     truths = [m for m in samples if m["kind"] == "truth"]
-    assert len(frames) > 30 and all(abs(f["t_capture"] - t0) < 120 for f in frames)  # epoch seconds, not sim time
+    # epoch seconds taken during the run (not sim time), in order
+    assert len(frames) > 30 and all(t_before <= f["t_capture"] <= t_after for f in frames)
+    assert [f["t_capture"] for f in frames] == sorted(f["t_capture"] for f in frames)
     assert any(r["id"] == "twin" for f in frames for r in f["robots"])
     a = next(r for r in truths[0]["robots"] if r["id"] == "twin")
     b = next(r for r in truths[-1]["robots"] if r["id"] == "twin")
