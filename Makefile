@@ -8,8 +8,12 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-# which tests run against the wheel (pytest -m): all but those that read files the wheel does not ship
-WHEEL_TESTS ?= not source_tree
+# Which tests run against the wheel (pytest -m). What the install changes is what the processes
+# (`python -m protege...`), entry points, console script and shipped data see: the integration tests
+# and the `installed` ones (every module imports, data files, node kinds, CLI). Pure unit tests behave
+# the same once every module imports, so they run only in `make test`. The whole suite (but for tests
+# that read docs/ or bench/):  make test-wheel WHEEL_TESTS="not source_tree"
+WHEEL_TESTS ?= (integration or installed) and not source_tree
 
 .PHONY: demo test test-wheel bench clean
 

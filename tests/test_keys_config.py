@@ -68,6 +68,7 @@ def test_settings_from_env(monkeypatch):
     assert s.connect == ["tcp/127.0.0.1:9999"] and s.config_file is None
 
 
+@pytest.mark.installed  # the configs the wheel ships
 def test_shipped_zenoh_configs_keep_multicast_off():
     from conftest import ZENOH_CONFIGS
 

@@ -16,6 +16,8 @@ from protege.runtime.team import check_node_specs, load_team, parse_team
 
 from conftest import TEAMS
 
+pytestmark = pytest.mark.installed  # also run against the wheel (make test-wheel)
+
 SOCCER = str(TEAMS / "soccer.toml")
 
 

@@ -15,6 +15,8 @@ import protege
 
 from conftest import PACKAGE, ROOT, TEAMS, ZENOH_CONFIGS
 
+pytestmark = pytest.mark.installed  # also run against the wheel (make test-wheel)
+
 #: The design card's code folders (the repository root is the `protege` package).
 CODE_FOLDERS = ("runtime", "agents", "vision_server", "hardware", "sim")
 

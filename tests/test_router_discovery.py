@@ -7,6 +7,8 @@ import pytest
 from protege.runtime.cli import main as cli_main
 from protege.runtime.zconfig import ZenohSettings, client_settings_for, find_router
 
+pytestmark = pytest.mark.installed  # also run against the wheel (make test-wheel)
+
 
 def test_the_order_and_what_each_rule_says(tmp_path):
     latest = tmp_path / "runs" / "latest" / "endpoint"

@@ -5,6 +5,8 @@ from protege.runtime.team import load_team, parse_team
 
 from conftest import TEAMS
 
+pytestmark = pytest.mark.installed  # also run against the wheel (make test-wheel)
+
 SOCCER = TEAMS / "soccer.toml"
 
 

@@ -11,6 +11,8 @@ from protege.runtime.tools import describe, hz, nodes, spy
 
 from conftest import TEAMS, node_env, wait_until
 
+pytestmark = pytest.mark.installed  # also run against the wheel (make test-wheel)
+
 
 @pytest.fixture
 def ticker(router_endpoint, tmp_path):
