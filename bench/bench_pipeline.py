@@ -3,13 +3,15 @@
     .venv/bin/python bench/bench_pipeline.py [--quick] [--seed N] [--link ir|direct]
 
 1. Self-observation in-process (agents/experiment/self_observe.py): the wheeled
-   imitator executes balanced random primitives from seeded random starts;
-   the sim renders each frame, the vision server's pipeline calibrates from
-   the field markers and detects the hat; the recogniser is trained on that.
+   imitator's brain executes balanced random primitives from seeded random
+   starts; the sim renders each frame, the vision server's pipeline
+   calibrates from the field markers and detects the hat; the recogniser is
+   trained on that.
 2. Demonstrations: each demonstrator (twin: wheeled "looping", tank
    "expert", humanoid "humanoid", clumsy: wheeled "clumsy") plays seeded
-   episodes alone in the harness, its skill deciding from what *vision*
-   reports (the robot node's RobotBrain), through the lossy IR link. Its
+   episodes alone in the in-process runner (agents/experiment/runner.py),
+   its skill deciding from what *vision* reports (the robot node's
+   RobotBrain), through the lossy IR link. Its
    command log is the ground truth, as the evaluator sees it: each
    change-frame is labelled with the primitive running at its start (the
    humanoid's side steps and step-over are "gap", its steps map to the
@@ -28,9 +30,9 @@ import json
 import math
 import time
 
-import numpy as np
 
 from protege.agents.demonstrators.skills import make_skill
+from protege.agents.experiment.runner import RunnerParams, run_episodes
 from protege.agents.experiment.self_observe import observe_in_process
 from protege.agents.recognition.evaluation import score_against_logs
 from protege.agents.recognition.recognizer import RecognizerParams
@@ -39,11 +41,7 @@ from protege.agents.recognition.self_observation import SelfObservationParams
 from protege.agents.recognition.training import train
 from protege.agents.robot_node import RobotBrain, RobotNodeParams
 from protege.hardware.profiles import profile
-from protege.runtime.messages import EpisodeEvent
 from protege.sim.config import SimConfig
-from protege.sim.harness import DirectLink, Harness, IRLossLink
-from protege.vision_server.pipeline import HatSpec, VisionConfig, VisionParams, VisionPipeline
-from protege.vision_server.sources import Frame
 
 #: the segmenter's previous acceptance rule, for comparison: a piece needs its HMM score above the primitive's
 #: self-calibrated threshold and may hold no frame no codeword explains; no state-change cost in the decoder
@@ -53,39 +51,13 @@ DEMONSTRATORS = {"twin": ("wheeled", "looping", 1), "tank": ("tank", "expert", 2
                  "humanoid": ("humanoid", "humanoid", 3), "clumsy": ("wheeled", "clumsy", 4)}
 def demonstrate(robot: str, body: str, skill: str, hat: int, episodes: int, time_limit: float, seed: int,
                 link: str) -> list[dict]:
-    """Seeded episodes of one demonstrator; per episode its vision poses and its command log."""
-    prof = profile(body)
-    cfg = SimConfig.from_dict({"robots": {robot: {"body": body, "hat": hat}},
-                               "episodes": {"time_limit": time_limit}})
-    wire = IRLossLink.from_config(cfg, seed=seed) if link == "ir" else DirectLink()
-    h = Harness(cfg, seed=seed, link=wire)
-    vision = VisionPipeline(VisionConfig(team="bench", hats=(HatSpec(robot, hat, prof.hat_height, prof.hat_size),),
-                                         vision=VisionParams(calibration_frames=3, recalibrate=False)))
-    brain = RobotBrain(robot, prof, make_skill(skill), RobotNodeParams(), seed=seed)
-    seq = 0
-    out = []
-    for ep in range(episodes):
-        h.reset(seed * 1000 + ep)
-        brain.on_episode(EpisodeEvent(ep, "start", h.t, seed=seed * 1000 + ep, robot=robot), h.t)
-        poses, log = [], []
-        while True:
-            image = h.frame()
-            res = vision.process(Frame(seq, h.t, image, "main"))
-            seq += 1
-            if res is not None:
-                det, rposes = res
-                brain.on_detections(det)
-                poses += [(p.t_capture, p.x, p.y, p.theta) for p in rposes if p.robot == robot]
-            choice = brain.decide(h.t)
-            if choice is not None:
-                ex = h.execute(robot, choice)
-                brain.executed_primitive(choice, ex.t_end)
-                log.append((choice, ex.t_start, prof.primitive(choice).duration))
-            if h.step():
-                break
-        brain.on_episode(EpisodeEvent(ep, "timeout", h.t, robot=robot), h.t)
-        out.append({"poses": np.asarray(poses, dtype=float), "log": log})
-    return out
+    """Seeded episodes of one demonstrator in the in-process runner; per episode its vision poses and command log."""
+    cfg = SimConfig.from_dict({"robots": {robot: {"body": body, "hat": hat,
+                                                  "adapter": "sim-ir" if link == "ir" else "sim-can"}},
+                               "episodes": {"count": episodes, "time_limit": time_limit, "seed": seed * 1000}})
+    brain = RobotBrain(robot, profile(body), make_skill(skill), RobotNodeParams(), seed=seed)
+    result = run_episodes(cfg, {robot: brain}, RunnerParams(seed=seed))
+    return [{"poses": ep.seen[robot], "log": ep.commands[robot]} for ep in result.episodes]
 
 
 def _pct(v) -> str:

@@ -38,8 +38,9 @@ from ..runtime.zconfig import ZenohSettings
 from .bodies import DifferentialBody
 from ..runtime.config import build_params
 from .config import SimConfig
+from .referee import Referee
 from .render import Renderer
-from .world import World, WorldEvent
+from .world import Placement, Scenario, World, WorldEvent
 
 __all__ = ["SimConfig", "SimNode", "ActuationHost", "encode_frame", "main"]
 
@@ -92,7 +93,7 @@ class SimNode:
         self.params = config.clock
         self.mode = config.clock.mode
         self.world = World(config.robot_specs(), config.sim.field, config.world_params)
-        self.scenario = config.scenario()
+        self.referee = Referee(config, self._place, stamp=self.stamp)
         self.master = ClockMaster(node, config.clock)
         self.hosts: list[ActuationHost] = hosts if hosts is not None else self._default_hosts()
         for host in self.hosts:
@@ -118,12 +119,6 @@ class SimNode:
         self.episode_pub = node.publisher(keys.episode(), EpisodeEvent, express=True, block=True)
         self.renderer = Renderer()
         self.render_rng = np.random.default_rng([config.episodes.seed, config.sim.render_seed])
-        self.episode = -1
-        self.episode_seed = 0
-        self.episode_robot = ""
-        self.done = False
-        self.outcomes: list[tuple[int, str, str, float]] = []  # (episode, robot, goal|own_goal|timeout, episode time)
-        self._reset_at: float | None = None  # sim time of the next reset (after reset_pause)
         self._t_wall0 = time.time()
         self._mono0 = time.monotonic()
         self.render_seconds = 0.0
@@ -187,11 +182,15 @@ class SimNode:
                     host.report_wheels(robot, lp, lv, rp, rv)
 
     # ------------------------------------------------------------ episodes
+    @property
+    def done(self) -> bool:
+        return self.referee.done
+
     def log_outcomes(self) -> None:
         """One line per robot the episodes were about: goals, own goals, timeouts, median time to goal."""
         by_robot: dict[str, list[tuple[str, float]]] = {}
-        for _episode, robot, kind, t in self.outcomes:
-            by_robot.setdefault(robot or "everyone", []).append((kind, t))
+        for o in self.referee.outcomes:
+            by_robot.setdefault(o.robot or "everyone", []).append((o.kind, o.episode_t))
         for robot, results in sorted(by_robot.items()):
             goals = sorted(t for kind, t in results if kind == "goal")
             own = sum(kind == "own_goal" for kind, _ in results)
@@ -199,40 +198,25 @@ class SimNode:
             log.info("episodes about %s: %d, goals %d, own goals %d, timeouts %d, median time to goal %s",
                      robot, len(results), len(goals), own, sum(kind == "timeout" for kind, _ in results), median)
 
-    def _event(self, event: str, detail: dict | None = None) -> None:
-        msg = EpisodeEvent(episode=self.episode, event=event, t=self.stamp(self.world.t), seed=self.episode_seed,
-                           robot=self.episode_robot, detail=detail or {})
-        self.episode_pub.put(msg)
-        log.info("episode %d: %s %s", self.episode, event, detail or "")
-
-    def start_episode(self) -> None:
-        self.episode += 1
-        self.episode_seed, self.episode_robot = self.config.episode_plan(self.episode)
-        self.scenario = self.config.scenario(self.episode_robot)
-        placement = self.world.reset(self.episode_seed, self.scenario)
+    def _place(self, seed: int, scenario: Scenario) -> Placement:
+        placement = self.world.reset(seed, scenario)
         # the robots' receivers still hold their last command; the teleported bodies carry on with it
         for host in self.hosts:
             for robot, actuation in getattr(host, "actuations", {}).items():
                 if actuation is not None and isinstance(self.world.bodies.get(robot), DifferentialBody):
                     self._actuate(robot, actuation)
-        poses = {rid: [p.x, p.y, p.theta] for rid, p in placement.robots.items()}
-        self._event("reset", {"robots": poses, "ball": list(placement.ball)})
-        self._event("start", {"robots": poses, "ball": list(placement.ball),
-                              "time_limit": self.scenario.time_limit})
+        return placement
+
+    def _send(self, events: list[EpisodeEvent]) -> None:
+        for msg in events:
+            self.episode_pub.put(msg)
+            log.info("episode %d: %s %s", msg.episode, msg.event, msg.detail or "")
+
+    def start_episode(self) -> None:
+        self._send(self.referee.start(self.world.t))
 
     def _handle(self, events: list[WorldEvent]) -> None:
-        for ev in events:
-            self._event(ev.kind, {**ev.detail, "episode_t": ev.episode_t})
-            self.outcomes.append((self.episode, self.episode_robot, ev.kind, ev.episode_t))
-            self._reset_at = self.world.t + self.config.sim.reset_pause
-        if self._reset_at is not None and self.world.t >= self._reset_at - 1e-9:
-            self._reset_at = None
-            count = self.config.episodes.count
-            if count and self.episode + 1 >= count:
-                self._event("end", {"episodes": self.episode + 1})
-                self.done = True
-            else:
-                self.start_episode()
+        self._send(self.referee.step(self.world.t, events))
 
     # ------------------------------------------------------------ output
     def publish_state(self) -> None:

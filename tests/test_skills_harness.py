@@ -1,9 +1,9 @@
-"""Closed-loop checks of the skills in the in-process sim harness.
+"""Closed-loop checks of the skills in the in-process episode runner.
 
-STAND-IN VIEW: these tests feed each skill a WorldView built from the harness's
-ground truth (``Harness.truth()``), in place of the vision server, so they test
-the controllers and the physics, not the detector. Robot processes never do
-this: the robot node only ever reads vision keys.
+STAND-IN VIEW: these run the robot node's brain with the runner's
+``vision=False`` mode, in which the truth poses stand in for the vision
+server, so they test the controllers and the physics, not the detector.
+Robot processes never do this: the robot node only ever reads vision keys.
 """
 
 from __future__ import annotations
@@ -14,41 +14,27 @@ import numpy as np
 import pytest
 
 from protege.agents.demonstrators.skills import make_skill
-from protege.agents.worldview import WorldView
+from protege.agents.experiment.runner import RunnerParams, run_episodes
+from protege.agents.robot_node import RobotBrain, RobotNodeParams
 from protege.hardware.profiles import profile
-
-harness_mod = pytest.importorskip("protege.sim.harness")
-config_mod = pytest.importorskip("protege.sim.config")
+from protege.sim.config import SimConfig
 
 
 def play(body: str, skill: str, seed: int, time_limit: float = 60.0, params: dict | None = None):
-    """One episode of one robot; returns (event kind, episode time, [(primitive, t, ball before, ball after)])."""
-    cfg = config_mod.SimConfig.from_dict({"robots": {"me": {"body": body, "hat": 1}},
-                                          "episodes": {"time_limit": time_limit}})
-    h = harness_mod.Harness(cfg, seed=seed)
-    prof = profile(body)
-    s = make_skill(skill, params)
-    rng = np.random.default_rng(seed)
-    view = WorldView()
-    log: list[tuple[str, float, tuple[float, float], tuple[float, float]]] = []
-    current: list | None = None
-    while True:
-        if not h.busy("me"):
-            truth = h.truth()  # the stand-in for vision (see the module docstring)
-            if current is not None:
-                current[3] = (truth.ball_x, truth.ball_y)
-                log.append(tuple(current))
-                current = None
-            me = next(r for r in truth.robots if r.id == "me")
-            view.observe_robot("me", me.x, me.y, me.theta, truth.t)
-            view.observe_ball(truth.ball_x, truth.ball_y, truth.t)
-            name = s.decide(view, "me", prof, rng)
-            if name is not None:
-                h.execute("me", name)
-                current = [name, truth.t, (truth.ball_x, truth.ball_y), None]
-        events = h.step()
-        if events:
-            return events[0].kind, events[0].episode_t, log
+    """One episode of one robot; returns (outcome, episode time, [(primitive, t, ball before, ball after)])."""
+    cfg = SimConfig.from_dict({"robots": {"me": {"body": body, "hat": 1, "adapter": "sim-can"}},  # a perfect wire
+                               "episodes": {"count": 1, "time_limit": time_limit, "seed": seed}})
+    brain = RobotBrain("me", profile(body), make_skill(skill, params), RobotNodeParams(), seed=seed)
+    result = run_episodes(cfg, {"me": brain}, RunnerParams(vision=False, seed=seed, trajectory_every=1))
+    (ep,) = result.episodes
+    t, ball = ep.ball[:, 0], ep.ball[:, 1:]
+
+    def ball_at(when: float) -> tuple[float, float]:
+        i = min(int(np.searchsorted(t, when - 1e-9)), len(t) - 1)  # the first frame at or after `when`
+        return float(ball[i, 0]), float(ball[i, 1])
+
+    log = [(c.primitive, c.t_start, ball_at(c.t_start), ball_at(c.t_start + c.duration)) for c in ep.commands["me"]]
+    return ep.outcome, ep.episode_t, log
 
 
 @pytest.mark.parametrize("body", ["wheeled", "tank"])

@@ -1,8 +1,11 @@
-"""Self-observation in one process: the sim harness, its camera renderer and the vision pipeline, no zenoh.
+"""Self-observation in one process: the imitator's brain in self-observe mode, driven by the episode runner.
 
 The imitator's body is simulated here exactly as in a launched team (same
-physics, renderer, detector and calibration from the rendered field markers),
-so the model it trains is the one a sim-adapter team would train, in seconds.
+physics, renderer, detector, calibration from the rendered field markers,
+episode schedule and referee, same brain), so the model it trains is the one
+a sim-adapter team would train, in seconds. Each episode is about the
+imitator and lasts just long enough for one execution: the brain acts on the
+first frame that shows it after the start, and the timeout ends the episode.
 """
 
 from __future__ import annotations
@@ -11,90 +14,62 @@ import math
 import time
 from typing import Any, Callable, Mapping
 
-import numpy as np
+from ...hardware.profiles import profile as body_profile
+from ...sim.config import SimConfig
+from ..imitator_brain import ImitatorBrain, ImitatorParams, SelfObserveMode
+from ..recognition.self_observation import SelfObservation, SelfObservationParams
+from .runner import EpisodeResult, RunnerParams, run_episodes
 
-from protege.agents.recognition.self_observation import SelfObservation, SelfObservationParams, SelfObserver
+
+def self_observation_config(params: SelfObservationParams, *, body: str = "wheeled", robot: str = "imitator",
+                            hat: int = 0, camera: Mapping[str, Any] | None = None,
+                            ir: Mapping[str, Any] | bool | None = None,
+                            sim: Mapping[str, Any] | None = None) -> SimConfig:
+    """The SimConfig of in-process self-observation: the imitator alone, one short episode per attempt."""
+    prof = body_profile(body)
+    base = SimConfig.from_dict({"robots": {robot: {"body": body, "hat": hat}}})
+    dt = base.clock.dt
+    longest = max(q.duration for q in prof.primitives.values())
+    attempts = int(math.ceil(params.executions * len(prof.primitives) * params.attempts_factor))
+    sim_table = dict(sim or {})
+    if isinstance(ir, Mapping):
+        sim_table["ir"] = {**dict(sim_table.get("ir", {})), **dict(ir)}
+    return SimConfig.from_dict({
+        "robots": {robot: {"body": body, "hat": hat, "adapter": "sim-ir" if ir else "sim-can"}},
+        "cameras": {"main": dict(camera or {})},
+        "sim": {"episode_robot": robot, **sim_table},
+        # the lead frames and the command's own frame, the motion, the settle, one frame to spare
+        "episodes": {"count": attempts, "time_limit": (params.lead_frames + 2) * dt + longest + params.settle,
+                     "seed": params.seed * 7919 + 1},
+    })
 
 
 def observe_in_process(params: SelfObservationParams = SelfObservationParams(), *, body: str = "wheeled",
                        camera: Mapping[str, Any] | None = None, ir: Mapping[str, Any] | bool | None = None,
                        robot: str = "imitator", hat: int = 0, sim: Mapping[str, Any] | None = None,
                        progress: Callable[[str], None] | None = None) -> SelfObservation:
-    """Self-observation in the in-process sim: rendered frames -> the vision pipeline -> SelfObserver.
+    """Self-observation in the in-process sim: rendered frames -> the vision pipeline -> the imitator's brain.
 
     ``camera``: CameraSpec fields (default: the default oblique camera);
     ``ir``: IRLinkParams fields for a lossy IR link (True = its defaults;
     None/False = a perfect wire); ``sim``: extra [sim] table fields.
     """
-    from protege.hardware.ir_link import IRLinkParams
-    from protege.hardware.profiles import profile as body_profile
-    from protege.runtime.config import build_params
-    from protege.sim.config import SimConfig
-    from protege.sim.harness import DirectLink, Harness, IRLossLink
-    from protege.vision_server.pipeline import HatSpec, VisionConfig, VisionParams, VisionPipeline
-    from protege.vision_server.sources import Frame
-
+    cfg = self_observation_config(params, body=body, robot=robot, hat=hat, camera=camera, ir=ir, sim=sim)
     prof = body_profile(body)
-    cfg = SimConfig.from_dict({"robots": {robot: {"body": body, "hat": hat}},
-                               "cameras": {"main": dict(camera or {})}, "sim": dict(sim or {})})
-    if ir:
-        link_params = build_params(IRLinkParams, {} if ir is True else dict(ir), "ir")
-        link = IRLossLink({robot: prof}, link_params, seed=params.seed)
-    else:
-        link = DirectLink()
-    rng = np.random.default_rng([params.seed, 0x5E1F])
-    seeds = np.random.default_rng([params.seed, 0x57A7])
-    harness = Harness(cfg, seed=int(seeds.integers(1 << 31)), link=link)
-    pipeline = VisionPipeline(VisionConfig(team="self", hats=(HatSpec(robot, hat, prof.hat_height, prof.hat_size),),
-                                           vision=VisionParams(calibration_frames=3, recalibrate=False)))
-    observer = SelfObserver({n: p.duration for n, p in prof.primitives.items()}, params, robot_radius=prof.radius,
-                            frame_period=cfg.clock.dt, field_spec=cfg.sim.field)
-    ball_r = cfg.sim.field.ball_radius
-    seq = [0]
-
-    def look() -> None:
-        harness.step()
-        out = pipeline.process(Frame(seq[0], harness.t, harness.frame(), "main"))
-        seq[0] += 1
-        if out is None:
-            return
-        det, poses = out
-        for pose in poses:
-            if pose.robot == robot:
-                observer.add_pose(pose.t_capture, pose.x, pose.y, pose.theta)
-        for b in det.balls:
-            observer.add_obstacle(det.t_capture, b.x, b.y, ball_r)
-
-    while pipeline.detector is None and seq[0] < 50:  # calibrate the camera from the field markers first
-        look()
-    if pipeline.detector is None:
-        raise RuntimeError("could not calibrate the in-process camera from the field markers")
-    attempts = 0
-    limit = int(math.ceil(params.executions * len(prof.primitives) * params.attempts_factor))
+    brain = ImitatorBrain(robot, prof, ImitatorParams(mode="self-observe", self_observation=params),
+                          frame_period=cfg.clock.dt, field_spec=cfg.sim.field)
+    mode = brain.mode
+    assert isinstance(mode, SelfObserveMode)
+    wanted = params.executions * len(prof.primitives)
     t0 = time.monotonic()
-    while not observer.done() and attempts < limit:
-        harness.reset(int(seeds.integers(1 << 31)))
-        observer.reset_stream()
-        for _ in range(params.lead_frames + 1):
-            look()
-        start = observer.latest_pose()
-        if start is None or start[0] < harness.t - 1e-6:
-            observer.skip("unobserved")
-            attempts += 1
-            continue
-        if not observer.start_ok(start[1], start[2]):
-            observer.skip("near_wall")  # a new random start; this one costs nothing
-            continue
-        name = observer.next_primitive(rng)
-        harness.execute(robot, name)
-        observer.commanded(name, harness.t)
-        end = harness.t + prof.primitive(name).duration + params.settle
-        while harness.t < end + 0.5 * cfg.clock.dt:
-            look()
-        observer.collect(final=True)
-        attempts += 1
-        if progress is not None and params.progress_every and attempts % params.progress_every == 0:
-            kept = sum(len(v) for v in observer.result.kept.values())
-            progress(f"self-observation: {attempts} executions, {kept}/{params.executions * len(prof.primitives)} "
-                     f"usable, {time.monotonic() - t0:.1f} s")
-    return observer.result
+
+    def after(result: EpisodeResult) -> bool:
+        n = result.episode + 1
+        if progress is not None and params.progress_every and n % params.progress_every == 0:
+            kept = sum(len(v) for v in mode.result.kept.values())
+            progress(f"self-observation: {n} episodes, {kept}/{wanted} usable, {time.monotonic() - t0:.1f} s")
+        return not mode.observer.done()
+
+    run_episodes(cfg, {robot: brain}, RunnerParams(seed=params.seed), on_episode=after)
+    mode.finish()
+    return mode.result

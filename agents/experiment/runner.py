@@ -1,0 +1,377 @@
+"""One in-process episode runner: sim harness -> rendered frame -> vision pipeline -> brains -> harness.
+
+Why one: self-observation, bench_pipeline, the tests and the experiment's
+``--in-process`` mode must all run the same loop, with the same episode
+schedule and referee as a launched team (:class:`~protege.sim.referee.Referee`,
+which the sim node uses too), so a figure measured in one process means what
+it means in a team. No zenoh, no threads: every step is deterministic given
+the seeds.
+
+Per camera frame (one world step):
+
+1. the frame of the current instant is rendered and goes through the vision
+   server's own pipeline (or, with ``vision=False``, the truth poses stand in
+   for vision: a fast mode for tests and sweeps);
+2. every agent gets the :class:`~protege.runtime.messages.DetectionFrame`;
+3. every agent is asked what to execute now; each primitive is executed
+   through the harness, i.e. the robot's link (lossy IR for ``sim-ir``
+   robots, a perfect wire otherwise) and logged;
+4. the world steps; the referee turns its events into episode events, which
+   every agent gets; a finished episode becomes an :class:`EpisodeResult`.
+
+Agents: a :class:`~protege.agents.robot_node.RobotBrain` (``decide``),
+an :class:`~protege.agents.imitator_brain.ImitatorBrain` (``control``), or
+anything with the same methods (see :class:`Agent`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Protocol
+
+import numpy as np
+
+from ...hardware.profiles import profile as body_profile
+from ...runtime.messages import BallDetection, DetectionFrame, EpisodeEvent, Message, RobotDetection, RobotPose
+from ...sim.config import SimConfig
+from ...sim.harness import ActuationLink, DirectLink, Harness, IRLossLink
+from ...sim.referee import Referee
+from ...sim.world import Placement
+from ...vision_server.pipeline import HatSpec, VisionConfig, VisionParams, VisionPipeline
+from ...vision_server.sources import Frame
+from ..recognition.evaluation import LoggedCommand
+from ..robot_node import RobotBrain
+
+
+@dataclass(frozen=True)
+class RunnerParams:
+    """How the in-process runner runs (the episodes themselves: the SimConfig's [episodes] and [sim] tables)."""
+
+    vision: bool = True  # rendered frames through the vision pipeline; False: truth poses stand in for vision
+    seed: int = 0  # seed of the harness (render noise) and of the IR link's losses
+    time_limit: float = 0.0  # s per episode; > 0 overrides the config's episodes.time_limit
+    max_seconds: float = 0.0  # s of sim time for the whole run (0 = until the schedule ends)
+    calibration_frames: int = 3  # frames the vision pipeline calibrates from (field markers) before episode 0
+    max_calibration_frames: int = 50  # give up (RuntimeError) when calibration has not succeeded by then
+    trajectory_every: int = 3  # keep every n-th frame of the truth trajectory in the results (1 = all)
+    confidence: float = 1.0  # confidence of a truth stand-in detection (vision=False)
+
+    def __post_init__(self) -> None:
+        if self.trajectory_every < 1 or self.calibration_frames < 1:
+            raise ValueError("runner: trajectory_every and calibration_frames must be >= 1")
+        if self.time_limit < 0 or self.max_seconds < 0:
+            raise ValueError("runner: time_limit and max_seconds must not be negative")
+
+
+class Agent(Protocol):
+    """What the runner drives: one robot's brain, as the runner sees it."""
+
+    robot: str
+
+    def on_detections(self, frame: DetectionFrame) -> None: ...
+
+    def on_episode(self, event: EpisodeEvent) -> None: ...
+
+    def act(self, now: float) -> list[str]: ...
+
+    def executed(self, name: str, t_sent: float, t_end: float) -> None: ...
+
+    def take_outputs(self) -> list[Message]: ...
+
+
+class RobotAgent:
+    """A demonstrator's :class:`RobotBrain` as an :class:`Agent`."""
+
+    def __init__(self, brain: RobotBrain) -> None:
+        self.brain = brain
+        self.robot = brain.robot
+        self._now = 0.0
+
+    def on_detections(self, frame: DetectionFrame) -> None:
+        self.brain.on_detections(frame)
+
+    def on_episode(self, event: EpisodeEvent) -> None:
+        self.brain.on_episode(event, event.t)
+
+    def act(self, now: float) -> list[str]:
+        choice = self.brain.decide(now)
+        return [] if choice is None else [choice]
+
+    def executed(self, name: str, t_sent: float, t_end: float) -> None:
+        self.brain.executed_primitive(name, t_end)
+
+    def take_outputs(self) -> list[Message]:
+        return []
+
+
+class BrainAgent:
+    """Anything with ``on_detections``, ``on_episode(event)``, ``control(now) -> list[str]``, ``executed`` and
+    optionally ``take_outputs`` (the :class:`~protege.agents.imitator_brain.ImitatorBrain`) as an :class:`Agent`."""
+
+    def __init__(self, brain: Any) -> None:
+        self.brain = brain
+        self.robot = brain.robot
+
+    def on_detections(self, frame: DetectionFrame) -> None:
+        self.brain.on_detections(frame)
+
+    def on_episode(self, event: EpisodeEvent) -> None:
+        self.brain.on_episode(event)
+
+    def act(self, now: float) -> list[str]:
+        return list(self.brain.control(now))
+
+    def executed(self, name: str, t_sent: float, t_end: float) -> None:
+        self.brain.executed(name, t_sent, t_end)
+
+    def take_outputs(self) -> list[Message]:
+        take = getattr(self.brain, "take_outputs", None)
+        return list(take()) if callable(take) else []
+
+
+def as_agent(brain: Any) -> Agent:
+    """Wrap a brain for the runner: RobotBrain-like (``decide``), brain-like (``control``), or already an Agent."""
+    if isinstance(brain, (RobotAgent, BrainAgent)) or hasattr(brain, "act"):
+        return brain
+    if isinstance(brain, RobotBrain) or hasattr(brain, "decide"):
+        return RobotAgent(brain)
+    if hasattr(brain, "control"):
+        return BrainAgent(brain)
+    raise TypeError(f"{type(brain).__name__} is not a brain the runner can drive (needs decide or control)")
+
+
+@dataclass
+class EpisodeResult:
+    """One episode as the runner saw it (truth included: this is for evaluation, never for the brains)."""
+
+    episode: int
+    robot: str  # who it was about ("" = everyone played)
+    seed: int  # the placement's seed
+    start: Placement  # where everything started
+    outcome: str  # goal | own_goal | timeout | stopped (the run's max_seconds cut it)
+    episode_t: float  # s from its start to its end
+    trajectory: dict[str, np.ndarray]  # playing robot(s) -> (n, 4) truth [t, x, y, theta], every n-th frame
+    ball: np.ndarray  # (n, 3) truth [t, x, y] on the same frames
+    commands: dict[str, list[LoggedCommand]]  # every robot's command log (primitive, t_start, duration)
+    seen: dict[str, np.ndarray]  # robot -> (m, 4) its vision poses [t_capture, x, y, theta]
+    outputs: dict[str, list[Message]] = field(default_factory=dict)  # agent -> messages it output (Recognized ...)
+
+
+@dataclass
+class RunResult:
+    """Every episode, and what the run cost."""
+
+    episodes: list[EpisodeResult]
+    frames: int  # camera frames processed
+    vision_seconds: float  # wall time in the vision pipeline
+    wall_seconds: float  # wall time of the whole run
+    stopped: str = ""  # why the run ended before the schedule did ("" = it completed)
+    unattributed: dict[str, list[Message]] = field(default_factory=dict)  # outputs outside any episode
+
+
+def mixed_link(config: SimConfig, seed: int) -> ActuationLink:
+    """Each robot's wire as its adapter says: the lossy IR link for ``sim-ir`` robots, a perfect one otherwise."""
+    ir = [rid for rid, r in config.robots.items() if r.adapter == "sim-ir"]
+    if not ir:
+        return DirectLink()
+    if len(ir) == len(config.robots):
+        return IRLossLink.from_config(config, seed=seed)
+    sub = dataclasses.replace(config, robots={rid: config.robots[rid] for rid in ir})
+    return _PerRobotLink(IRLossLink.from_config(sub, seed=seed), set(ir))
+
+
+class _PerRobotLink:
+    """IR for some robots, a perfect wire for the others."""
+
+    def __init__(self, ir: IRLossLink, ir_robots: set[str]) -> None:
+        self.ir = ir
+        self.direct = DirectLink()
+        self.ir_robots = ir_robots
+
+    def reset(self, episode_seed: int) -> None:
+        self.ir.reset(episode_seed)
+        self.direct.reset(episode_seed)
+
+    def send(self, robot: str, actuation: Any, t: float) -> None:
+        (self.ir if robot in self.ir_robots else self.direct).send(robot, actuation, t)
+
+    def poll(self, t: float) -> list:
+        return self.direct.poll(t) + self.ir.poll(t)
+
+
+class EpisodeRunner:
+    """Runs a SimConfig's episode schedule in one process with the given agents (robot id -> brain)."""
+
+    def __init__(self, config: SimConfig, agents: Mapping[str, Any], params: RunnerParams = RunnerParams(), *,
+                 link: ActuationLink | None = None) -> None:
+        if params.time_limit > 0:
+            config = dataclasses.replace(config, episodes=dataclasses.replace(config.episodes,
+                                                                              time_limit=params.time_limit))
+        unknown = sorted(set(agents) - set(config.robots))
+        if unknown:
+            raise ValueError(f"runner: agents for robots not in the config: {unknown}; robots: {list(config.robots)}")
+        self.config = config
+        self.params = params
+        self.agents: dict[str, Agent] = {rid: as_agent(b) for rid, b in agents.items()}
+        self.profiles = {rid: body_profile(r.body) for rid, r in config.robots.items()}
+        self.harness = Harness(config, seed=params.seed, link=link if link is not None else mixed_link(config,
+                                                                                                        params.seed))
+        self.referee = Referee(config, lambda seed, scenario: self.harness.reset(seed, scenario))
+        self.pipeline: VisionPipeline | None = None
+        if params.vision:
+            hats = tuple(HatSpec(rid, r.hat, self.profiles[rid].hat_height, self.profiles[rid].hat_size)
+                         for rid, r in config.robots.items())
+            self.pipeline = VisionPipeline(VisionConfig(
+                team=config.team, hats=hats,
+                vision=VisionParams(calibration_frames=params.calibration_frames, recalibrate=False)))
+        self.camera = self.harness.camera.name
+        self.seq = 0
+        self.frames = 0
+        self.vision_seconds = 0.0
+        self.unattributed: dict[str, list[Message]] = {}
+        self._ep: dict[str, Any] | None = None
+
+    # ------------------------------------------------------------ one frame
+    def look(self) -> tuple[DetectionFrame, list[RobotPose]] | None:
+        """The current instant through vision (or the truth stand-in); None while vision is not calibrated."""
+        h = self.harness
+        seq = self.seq
+        self.seq += 1
+        self.frames += 1
+        if self.pipeline is None:
+            truth = h.truth()
+            c = self.params.confidence
+            dets = [RobotDetection(r.id, self.config.robots[r.id].hat, r.x, r.y, r.theta, c, 0.0, 0.0)
+                    for r in truth.robots]
+            det = DetectionFrame(seq, h.t, h.t, self.camera, dets, [BallDetection(truth.ball_x, truth.ball_y, c)])
+            return det, [RobotPose(r.id, seq, h.t, r.x, r.y, r.theta, c, self.camera) for r in dets]
+        t0 = time.perf_counter()
+        out = self.pipeline.process(Frame(seq, h.t, h.frame(), self.camera))
+        self.vision_seconds += time.perf_counter() - t0
+        return out
+
+    def calibrate(self) -> None:
+        """Let the vision pipeline calibrate from the field markers (stepping the world) before episode 0."""
+        if self.pipeline is None:
+            return
+        while self.pipeline.detector is None:
+            if self.seq >= self.params.max_calibration_frames:
+                raise RuntimeError("could not calibrate the in-process camera from the field markers in "
+                                   f"{self.params.max_calibration_frames} frames")
+            self.look()
+            self.harness.step()
+
+    # ------------------------------------------------------------ the loop
+    def run(self, on_episode: Callable[[EpisodeResult], bool | None] | None = None) -> RunResult:
+        """Run until the schedule ends, `on_episode` returns False, or ``max_seconds`` of sim time passed."""
+        wall0 = time.perf_counter()
+        self.calibrate()
+        h, p = self.harness, self.params
+        episodes: list[EpisodeResult] = []
+        stopped = ""
+        t_end = h.t + p.max_seconds if p.max_seconds > 0 else math.inf
+        self._deliver(self.referee.start(h.t))
+        while not self.referee.done:
+            out = self.look()
+            self._record_frame(out[1] if out is not None else [])
+            if out is not None:
+                for agent in self.agents.values():
+                    agent.on_detections(out[0])
+            now = h.t
+            for rid, agent in self.agents.items():
+                for name in agent.act(now):
+                    ex = h.execute(rid, name)
+                    agent.executed(name, ex.t_start, ex.t_end)
+                    if self._ep is not None:
+                        self._ep["commands"][rid].append(LoggedCommand(name, ex.t_start, ex.t_end - ex.t_start))
+            self._collect_outputs()
+            world_events = h.step()
+            for done in self._deliver(self.referee.step(h.t, world_events)):
+                episodes.append(done)
+                if on_episode is not None and on_episode(done) is False:
+                    stopped = "the per-episode callback stopped the run"
+            if stopped:
+                break
+            if h.t >= t_end - 1e-9:
+                stopped = f"max_seconds ({p.max_seconds:g} s of sim time) reached"
+                if self._ep is not None:
+                    episodes.append(self._close("stopped", h.t - self.referee.started_t))
+                break
+        for agent in self.agents.values():
+            finish = getattr(getattr(agent, "brain", agent), "finish", None)
+            if callable(finish):
+                finish()  # the last pieces a brain still holds
+        self._collect_outputs()
+        return RunResult(episodes, self.frames, self.vision_seconds, time.perf_counter() - wall0, stopped,
+                         self.unattributed)
+
+    # ------------------------------------------------------------ bookkeeping
+    def _deliver(self, events: list[EpisodeEvent]) -> list[EpisodeResult]:
+        """Hand referee events to every agent; the episodes they finished."""
+        finished = []
+        for ev in events:
+            if ev.event in ("goal", "own_goal", "timeout") and self._ep is not None:
+                for agent in self.agents.values():
+                    agent.on_episode(ev)
+                self._collect_outputs()
+                finished.append(self._close(ev.event, float(ev.detail.get("episode_t", 0.0))))
+                continue
+            for agent in self.agents.values():
+                agent.on_episode(ev)
+            if ev.event == "start":
+                self._open(ev)
+        return finished
+
+    def _open(self, ev: EpisodeEvent) -> None:
+        # the referee placed this episode just now (its events of one step end with this start)
+        playing = [ev.robot] if ev.robot else list(self.config.robots)
+        self._ep = {"event": ev, "placement": self.referee.placement, "playing": playing, "traj": {r: [] for r in playing}, "ball": [],
+                    "commands": {r: [] for r in self.config.robots}, "seen": {r: [] for r in self.config.robots},
+                    "outputs": {r: [] for r in self.agents}, "frame": 0}
+
+    def _close(self, outcome: str, episode_t: float) -> EpisodeResult:
+        ep, self._ep = self._ep, None
+        assert ep is not None
+        ev: EpisodeEvent = ep["event"]
+        return EpisodeResult(
+            episode=ev.episode, robot=ev.robot, seed=ev.seed, start=ep["placement"], outcome=outcome,
+            episode_t=episode_t,
+            trajectory={r: np.asarray(v, dtype=float).reshape(-1, 4) for r, v in ep["traj"].items()},
+            ball=np.asarray(ep["ball"], dtype=float).reshape(-1, 3), commands=ep["commands"],
+            seen={r: np.asarray(v, dtype=float).reshape(-1, 4) for r, v in ep["seen"].items()},
+            outputs=ep["outputs"])
+
+    def _record_frame(self, poses: list[RobotPose]) -> None:
+        ep = self._ep
+        if ep is None:
+            return  # between episodes (the reset pause) or before the first
+        for pose in poses:
+            if pose.robot in ep["seen"]:
+                ep["seen"][pose.robot].append((pose.t_capture, pose.x, pose.y, pose.theta))
+        if ep["frame"] % self.params.trajectory_every == 0:
+            truth = self.harness.truth()
+            for r in truth.robots:
+                if r.id in ep["traj"]:
+                    ep["traj"][r.id].append((truth.t, r.x, r.y, r.theta))
+            ep["ball"].append((truth.t, truth.ball_x, truth.ball_y))
+        ep["frame"] += 1
+
+    def _collect_outputs(self) -> None:
+        for rid, agent in self.agents.items():
+            msgs = agent.take_outputs()
+            if not msgs:
+                continue
+            if self._ep is not None:
+                self._ep["outputs"][rid].extend(msgs)
+            else:
+                self.unattributed.setdefault(rid, []).extend(msgs)
+
+
+def run_episodes(config: SimConfig, agents: Mapping[str, Any], params: RunnerParams = RunnerParams(), *,
+                 on_episode: Callable[[EpisodeResult], bool | None] | None = None,
+                 link: ActuationLink | None = None) -> RunResult:
+    """Run `config`'s episodes in one process with `agents` (robot id -> brain); see :class:`EpisodeRunner`."""
+    return EpisodeRunner(config, agents, params, link=link).run(on_episode)
