@@ -2,12 +2,14 @@
 
     .venv/bin/python bench/bench_recognition.py [--quick] [--seed N]
 
-Data is synthetic for now (agents/synthetic.py: the wheeled profile's
+Data is synthetic (agents/recognition/synthetic.py: the wheeled profile's
 primitives as per-frame nominal change + gaussian noise at 30 fps; gaps are
-sideways motion the wheeled robot cannot make). The pipeline entry point is
-``protege.agents.recognition.evaluation.evaluate(self_data, demo_streams)``; to run it on
-the rendered-frames pipeline, pass self-observation pose streams and
-demonstrator pose streams with their true labels instead (see ``run``).
+sideways motion the wheeled robot cannot make), so the recogniser is measured
+apart from vision; bench/bench_pipeline.py measures it on rendered frames
+through the vision pipeline. The entry point is
+``protege.agents.recognition.evaluation.evaluate(self_data, demo_streams)``:
+any self-observation pose streams and labelled demonstrator streams can be
+passed instead (see ``run``).
 
 Prints a table, then one JSON line with every figure.
 """

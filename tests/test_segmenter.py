@@ -1,6 +1,7 @@
 """Online segmentation of synthetic demonstrator streams with known boundaries, gaps and idle runs."""
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -140,9 +141,11 @@ def test_multi_segmenter_keeps_demonstrators_apart(recognizer):
     b = syn.demo_stream(WHEELED, ["turn_right", (IDLE, 12), "forward", "forward"], rng)
     alone_a, _ = _run(recognizer, a.poses)
     alone_b, _ = _run(recognizer, b.poses)
+    t0 = time.perf_counter()
     got, elapsed = segment_streams(recognizer, {"a": a.poses, "b": b.poses})
+    around = time.perf_counter() - t0
     assert got["a"] == alone_a and got["b"] == alone_b
-    assert elapsed > 0
+    assert 0 < elapsed <= around  # the time reported is the segmenting itself, inside the call
     multi = MultiSegmenter(recognizer)
     multi.push("x", 0.0, 0.0, 0.0, 0.0)
     assert set(multi.segmenters) == {"x"} and multi.flush("y") == {}
@@ -174,7 +177,10 @@ def test_evaluate_entry_point_reports_figures(recognizer):
     res = evaluate({}, {"twin": TruthStream(st.poses, st.labels)}, recognizer=recognizer)
     assert res["overall"]["frame_accuracy"] >= 0.9
     assert res["heldout_accuracy"] >= 0.98
-    assert res["us_per_frame_per_demo"] > 0
+    assert res["frames_total"] == st.poses.shape[0] and res["demonstrators"] == 1
+    assert res["segment_seconds"] > 0
+    assert res["us_per_frame_per_demo"] == pytest.approx(res["segment_seconds"] / st.poses.shape[0] * 1e6)
+    assert res["segments"]["twin"] >= 20  # 20 pieces went in; a split one or idle runs only add to them
     with pytest.raises(ValueError):
         evaluate({}, {"twin": TruthStream(st.poses, st.labels[:-1])}, recognizer=recognizer)
     assert math.isfinite(res["overall"]["boundary_error_frames"])

@@ -4,8 +4,10 @@ Per-frame change = the primitive's nominal change / its frame count + gaussian
 noise (in the robot frame), integrated into field poses from a random start,
 optionally with per-pose measurement noise. A *gap* is a run of frames of a
 sideways motion the wheeled robot cannot make; *idle* is standing still.
-These stand in for vision output until the rendered-frames pipeline exists;
-``bench/bench_recognition.py`` feeds either through the same ``evaluate``.
+They isolate the recogniser from vision: ``bench/bench_recognition.py``
+scores on them through ``evaluation.evaluate``, and the tests train and
+segment on them in milliseconds; the rendered-frames pipeline
+(bench_pipeline.py, the episode runner) measures the same code on vision's output.
 """
 
 from __future__ import annotations
