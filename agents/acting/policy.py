@@ -1,0 +1,509 @@
+"""The imitator's acting policy: choose the next item of the repertoire from what was learned.
+
+The policy knows three things, all learned, none written by hand:
+
+* **what an item does to the robot** — its predicted state change, composed
+  from the self-observed mean effect of each of the imitator's primitives;
+* **what followed when demonstrators used an item** — every item the learner
+  parsed out of a demonstrator's stream is an :class:`Experience`: the
+  situation it started in (ball relative to the robot and to the attacked
+  goal, from vision) and the discounted usefulness of that item and of
+  everything after it in the episode (the paper's criteria: a goal, the ball
+  closer to the goal, the robot closer to the ball, their opposites);
+* **how much to trust whom** — each experience is weighted by its
+  demonstrator's learning preference.
+
+From the experiences it estimates, by kernel regression over situations, the
+value ``V(s)`` of being in a situation (what usually followed there) and
+``Q(s, item)`` of starting an item there. Where an item was not seen near the
+situation, ``Q`` falls back on the model: the item's predicted change moves the
+robot, the criteria score that move, and ``V`` scores where it ends. The item
+chosen maximises the gain over ``V(s)`` per second of its duration.
+
+With nothing learned (no experiences, primitives only) the same code only
+knows the immediate criteria of its own moves: that is the ``primitives_only``
+ablation, a setting of this policy, not another policy.
+
+Pure: no zenoh, no clock, no files. :class:`Executor` runs a chosen item
+primitive by primitive and says when to decide again.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from ...runtime.geometry import DEFAULT_FIELD, FieldSpec, wrap_angle
+
+Change = tuple[float, float, float]  # (dx, dy, dtheta) in the robot frame at the start
+
+
+@dataclass(frozen=True)
+class ActingParams:
+    """How the imitator chooses and executes items; the team file's [imitator.acting] table."""
+
+    repertoire: str = "learned"  # "learned" (main model + experiences) | "primitives_only" (the ablation)
+    discount_half_life: float = 4.0  # s; what followed an item counts half after this long
+    range_scale: float = 0.075  # m; kernel width on the ball's distance from the robot
+    bearing_scale: float = 0.135  # rad; kernel width on the ball's bearing in the robot frame
+    alignment_scale: float = 0.15  # rad; kernel width on robot->ball vs ball->goal direction
+    goal_distance_scale: float = 0.15  # m; kernel width on the ball's distance to the attacked goal
+    prior_weight: float = 0.5  # kernel mass of "nothing known" (value 0) mixed into every estimate
+    experience_weight: float = 2.0  # kernel mass at which an item's own experiences and the model count equally
+    max_repeat: int = 8  # parameterized behaviours are considered for k = 1 .. this
+    min_gain: float = -math.inf  # below this gain rate the policy still acts (it always returns an item)
+    depart_distance: float = 0.06  # m; the robot this far from its predicted path -> decide again
+    depart_angle: float = 0.35  # rad; likewise for heading
+    ball_moved: float = 0.05  # m; the ball moved this far since the decision -> decide again
+    failure_penalty: float = 0.5  # gain per second subtracted from an item that departed from its prediction ...
+    failure_memory: int = 3  # ... for this many following decisions
+    max_experiences: int = 20000  # oldest experiences are forgotten beyond this
+    lookahead: int = 2  # options looked ahead (1 or 2)
+    min_evidence: float = 0.3  # kernel mass of experiences near a situation for the demonstrators' choices to count
+    advantage_temperature: float = 0.2  # usefulness; a choice that went this much better than usual weighs e times more
+    beam: int = 4  # first options expanded for the second step
+
+    def __post_init__(self) -> None:
+        if self.repertoire not in ("learned", "primitives_only"):
+            raise ValueError("acting.repertoire must be 'learned' or 'primitives_only'")
+        for name in ("discount_half_life", "range_scale", "bearing_scale", "alignment_scale", "goal_distance_scale",
+                     "depart_distance", "depart_angle", "ball_moved"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"acting.{name} must be > 0")
+        if self.prior_weight < 0 or self.experience_weight <= 0 or self.failure_penalty < 0:
+            raise ValueError("acting.prior_weight and failure_penalty must be >= 0, experience_weight > 0")
+        if self.max_repeat < 1 or self.failure_memory < 0 or self.max_experiences < 1:
+            raise ValueError("acting.max_repeat and max_experiences must be >= 1, failure_memory >= 0")
+
+
+# ---------------------------------------------------------------- situations
+
+
+@dataclass(frozen=True)
+class View:
+    """The robot's pose and the ball as vision saw them (field frame)."""
+
+    x: float
+    y: float
+    theta: float
+    ball: tuple[float, float] | None
+
+
+def situation_features(x: float, y: float, theta: float, ball: tuple[float, float] | None,
+                       field_spec: FieldSpec = DEFAULT_FIELD) -> np.ndarray | None:
+    """Where the ball is relative to the robot and to the attacked goal: [range, bearing, alignment, ball-goal].
+
+    ``alignment`` is the angle between the robot->ball and the ball->goal directions. These describe a
+    situation the same way for every body, anywhere on the field; None without a ball.
+    """
+    if ball is None:
+        return None
+    rx, ry = ball[0] - x, ball[1] - y
+    gx, gy = field_spec.half_length - ball[0], -ball[1]
+    to_ball = math.atan2(ry, rx)
+    return np.array([math.hypot(rx, ry), wrap_angle(to_ball - theta),
+                     wrap_angle(math.atan2(gy, gx) - to_ball), math.hypot(gx, gy)])
+
+
+def compose(x: float, y: float, theta: float, change: Change) -> tuple[float, float, float]:
+    """The pose after a robot-frame change."""
+    c, s = math.cos(theta), math.sin(theta)
+    return x + c * change[0] - s * change[1], y + s * change[0] + c * change[1], wrap_angle(theta + change[2])
+
+
+def compose_changes(changes: Iterable[Change]) -> Change:
+    """Chain robot-frame changes (SE(2)), as executing them one after the other does."""
+    x = y = th = 0.0
+    for ch in changes:
+        x, y, th = compose(x, y, th, ch)
+    return x, y, th
+
+
+# ---------------------------------------------------------------- options and experiences
+
+
+@dataclass(frozen=True)
+class Option:
+    """One thing the imitator can do: an item of its repertoire at one repeat count."""
+
+    name: str  # the item's name (with "x<k>" for a parameterized one)
+    primitives: tuple[str, ...]  # what to execute, in order
+    change: Change  # predicted net change (robot frame), from self-observation
+    duration: float  # s, predicted
+    steps: tuple[Change, ...] = ()  # predicted change after each primitive (cumulative), for departure checks
+
+
+def make_option(name: str, primitives: Sequence[str], effects: dict[str, tuple[Change, float]]) -> Option:
+    """An option from primitive effects: name -> (mean change, duration)."""
+    cum: list[Change] = []
+    total: Change = (0.0, 0.0, 0.0)
+    duration = 0.0
+    for p in primitives:
+        change, dur = effects[p]
+        total = compose_changes((total, change))
+        cum.append(total)
+        duration += dur
+    return Option(name, tuple(primitives), total, duration, tuple(cum))
+
+
+@dataclass(frozen=True)
+class Experience:
+    """A demonstrator was seen starting an item in a situation; this much usefulness followed."""
+
+    demonstrator: str
+    primitives: tuple[str, ...]  # the item as the imitator would execute it
+    features: np.ndarray  # situation_features at the item's start
+    ret: float  # discounted usefulness of the item and of all that followed in the episode
+    duration: float  # s, as observed
+    ball_shift: tuple[float, float] = (0.0, 0.0)  # how the ball moved over the item, robot frame at its start
+
+
+@dataclass(frozen=True)
+class EpisodeItem:
+    """One item a demonstrator was seen doing, as the memory takes it."""
+
+    primitives: tuple[str, ...]
+    features: np.ndarray | None  # situation_features at its start (None: no ball seen)
+    start_t: float
+    duration: float
+    usefulness: float  # of its own outcome
+    ball_shift: tuple[float, float] = (0.0, 0.0)  # ball motion over it, robot frame at its start
+
+
+@dataclass
+class ExperienceMemory:
+    """Experiences of every demonstrator, with the kernel regressions the policy needs."""
+
+    params: ActingParams = field(default_factory=ActingParams)
+    experiences: list[Experience] = field(default_factory=list)
+    _cache: tuple | None = field(default=None, repr=False)
+    _adv: tuple | None = field(default=None, repr=False)
+
+    def add(self, experience: Experience) -> None:
+        if not (np.all(np.isfinite(experience.features)) and math.isfinite(experience.ret)):
+            raise ValueError("an experience must be finite")
+        self.experiences.append(experience)
+        if len(self.experiences) > self.params.max_experiences:
+            del self.experiences[: len(self.experiences) - self.params.max_experiences]
+        self._cache = None
+        self._adv = None
+
+    def add_episode(self, demonstrator: str, items: Sequence[EpisodeItem]) -> int:
+        """One episode of a demonstrator, its items in order.
+
+        Each item's return is its own usefulness plus the discounted usefulness of every later item
+        (discounted by the time from this item's start). Items without a situation (no ball seen) add none.
+        """
+        lam = math.log(2.0) / self.params.discount_half_life
+        ret = 0.0
+        t_next: float | None = None
+        added = 0
+        for item in reversed(items):
+            ret = item.usefulness + (ret * math.exp(-lam * (t_next - item.start_t)) if t_next is not None else 0.0)
+            t_next = item.start_t
+            if item.features is not None and item.primitives:
+                self.add(Experience(demonstrator, tuple(item.primitives), np.asarray(item.features, dtype=float), ret,
+                                    item.duration, item.ball_shift))
+                added += 1
+        return added
+
+    def __len__(self) -> int:
+        return len(self.experiences)
+
+    def _arrays(self, weights: dict[str, float]):
+        key = tuple(sorted(weights.items()))
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1]
+        if not self.experiences:
+            arrays = (np.zeros((0, 4)), np.zeros(0), np.zeros(0), {}, np.zeros((0, 2)))
+        else:
+            order = sorted(self.experiences, key=lambda e: float(e.features[0]))  # by range: see kernel()
+            feats = np.stack([e.features for e in order])
+            rets = np.array([e.ret for e in order])
+            w = np.array([weights.get(e.demonstrator, 1.0) for e in order])
+            lists: dict[tuple[str, ...], list[int]] = {}
+            for j, e in enumerate(order):
+                lists.setdefault(e.primitives, []).append(j)
+            by_item = {k: np.asarray(v) for k, v in lists.items()}
+            shifts = np.array([e.ball_shift for e in order], dtype=float)
+            arrays = (feats, rets, w, by_item, shifts)
+        self._cache = (key, arrays)
+        return arrays
+
+    def advantages(self, weights: dict[str, float], prior_weight: float) -> np.ndarray:
+        """Each experience's return minus the value of its own situation: how much better than usual it went."""
+        key = ("adv", tuple(sorted(weights.items())), prior_weight, len(self.experiences))
+        if self._adv is not None and self._adv[0] == key:
+            return self._adv[1]
+        feats, rets, w, _, _ = self._arrays(weights)
+        adv = np.zeros(len(rets))
+        for a in range(0, len(rets), 256):  # blocks: bounded memory, narrow range windows
+            k = self.kernel(feats, feats[a:a + 256]) * w[None, :]
+            adv[a:a + 256] = rets[a:a + 256] - (k @ rets) / (k.sum(axis=1) + prior_weight)
+        self._adv = (key, adv)
+        return adv
+
+    def kernel(self, feats: np.ndarray, query: np.ndarray) -> np.ndarray:
+        """Gaussian kernel between each query row and every stored situation: (n_query, n).
+
+        ``feats`` must be sorted by range (as :meth:`_arrays` keeps them): only the rows within four
+        kernel widths of the queries' ranges are computed, the rest are zero.
+        """
+        p = self.params
+        scale = np.array([p.range_scale, p.bearing_scale, p.alignment_scale, p.goal_distance_scale])
+        out = np.zeros((query.shape[0], feats.shape[0]))
+        lo = int(np.searchsorted(feats[:, 0], query[:, 0].min() - 4.0 * p.range_scale, side="left"))
+        hi = int(np.searchsorted(feats[:, 0], query[:, 0].max() + 4.0 * p.range_scale, side="right"))
+        if hi <= lo:
+            return out
+        d = (query[:, None, :] - feats[None, lo:hi, :])
+        d[..., 1:3] = (d[..., 1:3] + math.pi) % (2.0 * math.pi) - math.pi
+        d /= scale
+        d *= d
+        out[:, lo:hi] = np.exp(-0.5 * d.sum(axis=-1))
+        return out
+
+
+# ---------------------------------------------------------------- the policy
+
+
+@dataclass(frozen=True)
+class Choice:
+    """What the policy chose and why."""
+
+    option: Option
+    gain: float  # estimated usefulness gained per second over staying in the situation
+    value: float  # V of the situation at the decision
+    candidates: int  # options compared
+
+
+Usefulness = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (d_ball_goal, d_robot_ball) arrays -> usefulness
+
+
+class Policy:
+    """Chooses, in each situation, the option of the repertoire with the best estimated gain per second.
+
+    An option's value is its predicted usefulness (the robot moves by the option's self-observed change; the
+    ball by what demonstrators were seen to do to it with that item in similar situations) plus the discounted
+    value of the situation it leads to. The policy looks ``lookahead`` options ahead (a beam of the best first
+    options) so that it does not dither between two moves that each look best from where the other ends.
+    """
+
+    def __init__(self, options: Sequence[Option], usefulness: Usefulness, *, memory: ExperienceMemory | None = None,
+                 weights: dict[str, float] | None = None, params: ActingParams = ActingParams(),
+                 field_spec: FieldSpec = DEFAULT_FIELD, rng: np.random.Generator | None = None) -> None:
+        if not options:
+            raise ValueError("the policy needs at least one option")
+        self.params = params
+        self.options = list(options)
+        self.usefulness = usefulness
+        self.memory = memory if memory is not None else ExperienceMemory(params)
+        self.weights = dict(weights or {})
+        self.field = field_spec
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self._penalties: dict[str, int] = {}
+        self._lam = math.log(2.0) / params.discount_half_life
+
+    @property
+    def learned(self) -> bool:
+        return self.params.repertoire == "learned" and len(self.memory) > 0
+
+    def failed(self, option: Option) -> None:
+        """The option departed from its prediction: hold it back for a few decisions."""
+        if self.params.failure_memory:
+            self._penalties[option.name] = self.params.failure_memory
+
+    def value(self, view: View) -> float:
+        """What usually followed in this situation (0 where nothing was learned)."""
+        feats = situation_features(view.x, view.y, view.theta, view.ball, self.field)
+        if feats is None or not self.learned:
+            return 0.0
+        return float(self._values(feats[None, :])[0])
+
+    def _values(self, query: np.ndarray) -> np.ndarray:
+        feats, rets, w, _, _ = self.memory._arrays(self.weights)
+        out = np.zeros(query.shape[0])
+        ok = np.all(np.isfinite(query), axis=1)
+        if feats.shape[0] == 0 or not ok.any():
+            return out
+        k = self.memory.kernel(feats, query[ok]) * w[None, :]
+        out[ok] = (k @ rets) / (k.sum(axis=1) + self.params.prior_weight)
+        return out
+
+    def _vote(self, here: np.ndarray) -> Choice | None:
+        """What demonstrators did near here, each weighted by how much better than usual it went for them.
+
+        None where too little was seen near here (the model then decides).
+        """
+        p = self.params
+        feats, rets, w, by_item, _ = self.memory._arrays(self.weights)
+        k = self.memory.kernel(feats, here[None, :])[0] * w
+        if k.sum() < p.min_evidence:
+            return None
+        adv = self.memory.advantages(self.weights, p.prior_weight)
+        votes = k * np.exp(np.clip(adv / p.advantage_temperature, -20.0, 20.0))
+        scores = np.full(len(self.options), -np.inf)
+        for i, o in enumerate(self.options):
+            idx = by_item.get(o.primitives)
+            if idx is not None:
+                scores[i] = float(votes[idx].sum())
+            if o.name in self._penalties:
+                scores[i] *= 0.5
+        self._tick_penalties()
+        if not np.isfinite(scores).any() or scores.max() <= 0:
+            return None
+        i = int(np.argmax(scores))
+        return Choice(self.options[i], float(scores[i] / votes.sum()), 0.0, len(self.options))
+
+    def _tick_penalties(self) -> None:
+        for name in list(self._penalties):
+            self._penalties[name] -= 1
+            if self._penalties[name] <= 0:
+                del self._penalties[name]
+
+    def _ball_shifts(self, here: np.ndarray) -> dict[tuple[str, ...], np.ndarray]:
+        """Per item: the ball's expected motion (robot frame) when started here, shrunk toward none."""
+        feats, _, w, by_item, shifts = self.memory._arrays(self.weights)
+        if feats.shape[0] == 0:
+            return {}
+        k = self.memory.kernel(feats, here[None, :])[0] * w
+        out = {}
+        for prims, idx in by_item.items():
+            kk = k[idx]
+            out[prims] = (kk @ shifts[idx]) / (kk.sum() + self.params.prior_weight)
+        return out
+
+    def _expand(self, states: np.ndarray, shifts: dict[tuple[str, ...], np.ndarray]):
+        """Every option from every state (x, y, theta, bx, by; bx nan = no ball): usefulness, next states."""
+        opts = self.options
+        n, m = states.shape[0], len(opts)
+        ch = np.array([o.change for o in opts])  # (m, 3)
+        x, y, th = states[:, 0:1], states[:, 1:2], states[:, 2:3]
+        c, s_ = np.cos(th), np.sin(th)
+        x1 = x + c * ch[None, :, 0] - s_ * ch[None, :, 1]
+        y1 = y + s_ * ch[None, :, 0] + c * ch[None, :, 1]
+        th1 = (th + ch[None, :, 2] + math.pi) % (2.0 * math.pi) - math.pi
+        sh = np.array([shifts.get(o.primitives, (0.0, 0.0)) for o in opts]) if shifts else np.zeros((m, 2))
+        bx, by = states[:, 3:4], states[:, 4:5]
+        bx1 = bx + c * sh[None, :, 0] - s_ * sh[None, :, 1]
+        by1 = by + s_ * sh[None, :, 0] + c * sh[None, :, 1]
+        hl = self.field.half_length
+        d_rb = np.hypot(bx1 - x1, by1 - y1) - np.hypot(bx - x, by - y)
+        d_bg = np.hypot(hl - bx1, by1) - np.hypot(hl - bx, by)
+        useful = np.asarray(self.usefulness(np.nan_to_num(d_bg), np.nan_to_num(d_rb)), dtype=float)
+        nxt = np.stack([x1, y1, th1, bx1, by1], axis=-1).reshape(n * m, 5)
+        return useful.reshape(n, m), nxt
+
+    def _features(self, states: np.ndarray) -> np.ndarray:
+        rx, ry = states[:, 3] - states[:, 0], states[:, 4] - states[:, 1]
+        gx, gy = self.field.half_length - states[:, 3], -states[:, 4]
+        to_ball = np.arctan2(ry, rx)
+        wrap = lambda a: (a + math.pi) % (2.0 * math.pi) - math.pi  # noqa: E731
+        return np.stack([np.hypot(rx, ry), wrap(to_ball - states[:, 2]), wrap(np.arctan2(gy, gx) - to_ball),
+                         np.hypot(gx, gy)], axis=1)
+
+    def choose(self, view: View) -> Choice:
+        """The option to execute now (always one: with no ball in view, the one predicted to help most anyway)."""
+        p = self.params
+        opts = self.options
+        m = len(opts)
+        ball = view.ball if view.ball is not None else (math.nan, math.nan)
+        start = np.array([[view.x, view.y, view.theta, ball[0], ball[1]]])
+        learned = self.learned and view.ball is not None
+        here = self._features(start)
+        shifts = self._ball_shifts(here[0]) if learned else {}
+        durations = np.array([max(o.duration, 1e-3) for o in opts])
+        if learned:
+            voted = self._vote(here[0])
+            if voted is not None:
+                return voted
+        u1, s1 = self._expand(start, shifts)
+        u1 = u1[0]
+        v_here = float(self._values(here)[0]) if learned else 0.0
+        if learned:
+            v1 = self._values(self._features(s1))
+            q1 = u1 + np.exp(-self._lam * durations) * v1
+        else:
+            q1 = u1
+        gain = (q1 - v_here) / durations
+        if learned and p.lookahead > 1:
+            beam = np.argsort(-gain)[: p.beam]
+            u2, s2 = self._expand(s1[beam], shifts)
+            v2 = self._values(self._features(s2)).reshape(len(beam), m)
+            q2 = u1[beam, None] + np.exp(-self._lam * durations[beam, None]) * (
+                u2 + np.exp(-self._lam * durations[None, :]) * v2)
+            rate2 = (q2 - v_here) / (durations[beam, None] + durations[None, :])
+            gain[beam] = np.maximum(gain[beam], rate2.max(axis=1))
+        for i, o in enumerate(opts):
+            if o.name in self._penalties:
+                gain[i] -= p.failure_penalty
+        self._tick_penalties()
+        best = np.flatnonzero(gain >= gain.max() - 1e-12)
+        # ties: the shorter option (re-decide sooner), then a seeded random pick
+        shortest = best[durations[best] <= durations[best].min() + 1e-9]
+        i = int(shortest[int(self.rng.integers(len(shortest)))])
+        return Choice(opts[i], float(gain[i]), v_here, m)
+
+
+# ---------------------------------------------------------------- execution
+
+
+@dataclass
+class Executor:
+    """Runs a chosen option primitive by primitive; says when the policy must decide again."""
+
+    params: ActingParams = field(default_factory=ActingParams)
+    choice: Choice | None = None
+    start: View | None = None
+    index: int = 0  # primitives of the option already sent
+    departed: int = 0  # options abandoned because the situation left the prediction
+    completed: int = 0
+
+    def begin(self, choice: Choice, view: View) -> None:
+        self.choice, self.start, self.index = choice, view, 0
+
+    @property
+    def active(self) -> bool:
+        return self.choice is not None and self.index < len(self.choice.option.primitives)
+
+    def next_primitive(self, view: View) -> tuple[str | None, str]:
+        """The next primitive of the running option (or None: decide again), and why it stopped.
+
+        The reason is "" while it runs, "done" at its end, "robot" when the robot left its predicted path
+        (the option failed: the policy holds it back), "ball" when the ball moved or appeared/vanished.
+        """
+        if self.choice is None or self.start is None:
+            return None, "done"
+        option = self.choice.option
+        if self.index > 0:
+            why = self._departed(view, option.steps[self.index - 1])
+            if why:
+                self.departed += 1
+                self.choice = None
+                return None, why
+        if self.index >= len(option.primitives):
+            self.completed += 1
+            self.choice = None
+            return None, "done"
+        name = option.primitives[self.index]
+        self.index += 1
+        return name, ""
+
+    def _departed(self, view: View, expected: Change) -> str:
+        s, p = self.start, self.params
+        assert s is not None
+        ex, ey, eth = compose(s.x, s.y, s.theta, expected)
+        if math.hypot(view.x - ex, view.y - ey) > p.depart_distance or abs(wrap_angle(view.theta - eth)) > p.depart_angle:
+            return "robot"
+        if (s.ball is None) != (view.ball is None):
+            return "ball"
+        if s.ball is not None and view.ball is not None and \
+                math.hypot(view.ball[0] - s.ball[0], view.ball[1] - s.ball[1]) > p.ball_moved:
+            return "ball"
+        return ""
+
+    def abandon(self) -> None:
+        self.choice = None
