@@ -39,6 +39,7 @@ from ..hardware.adapter import AdapterError, HardwareAdapter, known_backends, ma
 from ..hardware.profiles import PROFILES, profile as body_profile
 from ..runtime.clock import ClockParams, LockstepParticipant, clock_params
 from ..runtime.config import ConfigError, build_params, check_fields, read_config_file
+from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
 from ..runtime.keys import Keys, check_chunk
 from ..runtime.messages import DetectionFrame, EpisodeEvent, Recognized, RobotPose
 from ..runtime.node import Node, configure_logging, run_node_cli
@@ -71,6 +72,8 @@ class ImitatorConfig:
     clock: ClockParams = ClockParams()
     robots: dict[str, Any] = field(default_factory=dict)  # the team roster: robot id -> {"hat": id}, nothing more
     imitator: ImitatorParams = ImitatorParams()
+    # last: the name `field` shadows dataclasses.field in the class body
+    field: FieldSpec = DEFAULT_FIELD  # the team's [field] (the learning computes goals from it)
 
     @property
     def node_name(self) -> str:
@@ -108,9 +111,10 @@ class ImitatorConfig:
         options = data.get("adapter_options") or {}
         if not isinstance(options, Mapping):
             raise ConfigError("adapter_options", "expected a table")
+        field_spec = build_params(FieldSpec, data.get("field") or {}, "field")
         return cls(team=data["team"], robot=data["robot"], body=data["body"], node=str(data.get("node", "")),
                    adapter=adapter, adapter_options=dict(options), clock=clock, robots=dict(robots),
-                   imitator=params)
+                   imitator=params, field=field_spec)
 
     @classmethod
     def load(cls, path: str | Path) -> "ImitatorConfig":
@@ -141,7 +145,8 @@ class ImitatorNode(Node):
         if self.params.mode == "observe" and recognizer is None:
             raise ModelFileError(None, "observe mode needs a recogniser")
         self.brain = ImitatorBrain(config.robot, self.profile, self.params, demonstrators=config.demonstrators,
-                                   recognizer=recognizer, frame_period=config.clock.dt, counters=self.counters)
+                                   recognizer=recognizer, frame_period=config.clock.dt, field_spec=config.field,
+                                   counters=self.counters)
         self._held: list[tuple[int, float, float]] = []  # lockstep ticks waiting for their frame
         self._last_frame_t = -math.inf
 

@@ -35,6 +35,7 @@ from ..hardware.adapter import AdapterError, CommandReceipt, HardwareAdapter, kn
 from ..hardware.profiles import PROFILES, BodyProfile, profile as body_profile
 from ..runtime.clock import ClockParams, LockstepParticipant, clock_params
 from ..runtime.config import ConfigError, build_params, check_fields, read_config_file
+from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
 from ..runtime.keys import Keys, check_chunk
 from ..runtime.messages import CommandRecord, DetectionFrame, EpisodeEvent, Message, RobotPose, register
 from ..runtime.node import Node, configure_logging, run_node_cli
@@ -112,6 +113,8 @@ class RobotConfig:
     node: str = ""  # zenoh node name (liveliness, lockstep ack); "" = the robot id
     seed: int = 0  # mixed with each episode's seed and the robot id into the skill's random generator
     node_params: RobotNodeParams = RobotNodeParams()
+    # last: the name `field` shadows dataclasses.field in the class body
+    field: FieldSpec = DEFAULT_FIELD  # the team's [field]: the world view's walls and goals
 
     @property
     def node_name(self) -> str:
@@ -165,9 +168,10 @@ class RobotConfig:
             raise
         except SkillError as exc:
             raise ConfigError("skill", str(exc)) from None
+        field_spec = build_params(FieldSpec, _table(data, "field"), "field")
         return cls(team=team, robot=robot, body=body, adapter=adapter, adapter_options=adapter_options,
                    skill=skill, skill_params=skill_params, clock=clock, node=node, seed=seed,
-                   node_params=node_params)
+                   node_params=node_params, field=field_spec)
 
     @classmethod
     def load(cls, path: str | Path) -> "RobotConfig":
@@ -320,7 +324,8 @@ class RobotNode(Node):
         self.config = config
         self.profile = body_profile(config.body)
         self.skill = make_skill(config.skill, config.skill_params)
-        self.brain = RobotBrain(config.robot, self.profile, self.skill, config.node_params, seed=config.seed)
+        self.brain = RobotBrain(config.robot, self.profile, self.skill, config.node_params, seed=config.seed,
+                                view=WorldView(field_spec=config.field))
         self.mode = config.clock.mode
         self.adapter: HardwareAdapter | None = adapter  # None: opened (and closed) by the node
 

@@ -31,6 +31,16 @@ class FieldSpec:
     centre_circle_radius: float = 0.25
     ball_radius: float = 0.021  # a golf-ball-sized orange ball
 
+    def __post_init__(self) -> None:
+        # a team file's [field] table builds one: refuse a field nobody could play on, by name
+        for name in ("length", "width", "goal_width", "ball_radius"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} = {getattr(self, name)!r} must be > 0")
+        if self.goal_width > self.width:
+            raise ValueError(f"goal_width = {self.goal_width} is wider than the field (width = {self.width})")
+        if self.goal_depth < 0:
+            raise ValueError(f"goal_depth = {self.goal_depth} must be >= 0")
+
     @property
     def half_length(self) -> float:
         return self.length / 2.0

@@ -25,7 +25,7 @@ from typing import Any, Literal
 
 from .clock import ClockParams, clock_params
 from .config import ConfigError, apply_override, build_params, parse_override, params_to_dict
-from .geometry import FIELD_MARKER_ID_BASE, CameraSpec
+from .geometry import DEFAULT_FIELD, FIELD_MARKER_ID_BASE, CameraSpec, FieldSpec
 from .keys import check_chunk
 from .nodekinds import check_module, check_node_config, node_kind
 from .zconfig import DEFAULT_PORT
@@ -109,6 +109,7 @@ class Team:
     sections: dict[str, dict[str, Any]]  # raw [sim], [vision], [imitator] tables for their components
     nodes: dict[str, NodeEntry]  # per-node restart policy overrides and extra nodes
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
+    field_spec: FieldSpec = DEFAULT_FIELD  # the [field] table: handed to every node (sim, vision, robots, extras)
 
     def node_specs(self) -> list[NodeSpec]:
         return _node_specs(self)
@@ -118,7 +119,7 @@ class Team:
         return check_node_specs(self.node_specs())
 
 
-_TOP_LEVEL = ("team", "zenoh", "clock", "episodes", "camera", "robots", "sim", "vision", "imitator", "nodes")
+_TOP_LEVEL = ("team", "field", "zenoh", "clock", "episodes", "camera", "robots", "sim", "vision", "imitator", "nodes")
 
 
 def _known_adapters() -> list[str]:
@@ -244,7 +245,13 @@ def parse_team(data: dict[str, Any], source: Path | None = None) -> Team:
         if not isinstance(table, dict):
             raise ConfigError(section, "expected a table")
         sections[section] = table
-    return Team(name, source, zenoh_section, clock, episodes, cameras, robots, sections, nodes, raw=data)
+    if "field" in sections["sim"]:  # its place before every node needed it
+        raise ConfigError("sim.field", "the field is a team-level setting now, not the sim's",
+                          hint="move this table to a [field] table at the top of the team file: the launcher "
+                               "hands it to every node (sim, vision, robots, imitator)")
+    field_spec = build_params(FieldSpec, data.get("field"), "field")
+    return Team(name, source, zenoh_section, clock, episodes, cameras, robots, sections, nodes, raw=data,
+                field_spec=field_spec)
 
 
 def load_team(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Team:
@@ -311,25 +318,28 @@ def _vision_config(team: Team, camera: str, lockstep: bool) -> dict[str, Any]:
     hats = [{"robot": rid, "hat_id": e.hat, "hat_height": profile(e.body).hat_height,
              "hat_size": profile(e.body).hat_size} for rid, e in team.robots.items()]
     return {"team": team.name, "name": f"vision-{camera}", "hats": hats, "vision": vision,
-            "detector": detector, "calibration": calibration}
+            "detector": detector, "calibration": calibration, "field": params_to_dict(team.field_spec)}
 
 
 #: Where the vision node's config fields come from in the team file (its loader reports "vision.<table>.<field>").
 _VISION_ORIGINS = (("vision.vision", "vision"), ("vision.detector", "vision.detector"),
-                   ("vision.calibration", "vision.calibration"), ("vision.hats", "robots"), ("vision", "vision"))
+                   ("vision.calibration", "vision.calibration"), ("vision.hats", "robots"), ("vision.field", "field"),
+                   ("vision", "vision"))
 #: The sim's config is the team file's tables under the same names, but for the cameras.
-_SIM_ORIGINS = (("cameras", "camera"),)
+_SIM_ORIGINS = (("cameras", "camera"), ("sim.field", "field"))
 
 
 def _robot_origins(rid: str) -> tuple[tuple[str, str], ...]:
     """A robot's config is its [robots.<id>] entry plus the team-wide tables it is handed."""
-    return (("team", "team"), ("clock", "clock"), ("robots", "robots"), ("imitator", "imitator"),
+    return (("team", "team"), ("clock", "clock"), ("field", "field"), ("robots", "robots"), ("imitator", "imitator"),
             ("", f"robots.{rid}"))
 
 
 def _node_specs(team: Team) -> list[NodeSpec]:
     """The processes of a team run, in start order: sim, vision (one per camera), robots."""
-    common = {"team": team.name, "clock": params_to_dict(team.clock)}
+    field_table = params_to_dict(team.field_spec)
+    # every node gets the team, the clock and the one field (the sim in its [sim] table, where it always read it)
+    common = {"team": team.name, "clock": params_to_dict(team.clock), "field": field_table}
     robots = _wire_settings(team)
     roster = {rid: {"hat": entry.hat} for rid, entry in team.robots.items()}
     lockstep = team.clock.mode == "lockstep"
@@ -356,12 +366,13 @@ def _node_specs(team: Team) -> list[NodeSpec]:
             kind=kind,
             origins=_robot_origins(rid),
         ))
+    sim_common = {k: v for k, v in common.items() if k != "field"}
     sim = NodeSpec(
         name="sim",
         module=node_kind("sim").module,
-        config={**common, "node": "sim", "robots": robots,
+        config={**sim_common, "node": "sim", "robots": robots,
                 "cameras": {c: params_to_dict(s) for c, s in team.cameras.items()},
-                "episodes": params_to_dict(team.episodes), "sim": team.sections["sim"],
+                "episodes": params_to_dict(team.episodes), "sim": {**team.sections["sim"], "field": field_table},
                 "expect_lockstep": [s.name for s in specs if s.lockstep]},
         main=True,
         kind="sim",
@@ -382,7 +393,8 @@ def _node_specs(team: Team) -> list[NodeSpec]:
             kind = entry.kind or ""
             module = node_kind(kind, f"nodes.{name}.kind").module if kind else entry.module
             assert module is not None
-            origins = (("team", "team"), ("clock", "clock"), ("node", f"nodes.{name}"), ("", f"nodes.{name}.config"))
+            origins = (("team", "team"), ("clock", "clock"), ("field", "field"), ("node", f"nodes.{name}"),
+                       ("", f"nodes.{name}.config"))
             specs.append(NodeSpec(name, module, {**common, "node": name, **entry.config},
                                   entry.policy(), lockstep=entry.lockstep and lockstep, kind=kind, origins=origins))
     mains = {name for name, entry in team.nodes.items() if entry.main}

@@ -106,6 +106,7 @@ def test_an_entry_point_node_kind_is_found_and_its_loader_checks_the_extra_node(
             team: str = ""
             node: str = ""
             clock: dict = None
+            field: dict = None  # the team's [field], handed to every node
             dive_speed: float = 1.0
 
             @classmethod

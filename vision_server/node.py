@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from ..runtime.config import ConfigError, build_params, read_config_file
+from ..runtime.geometry import FieldSpec
 from ..runtime.keys import Keys
 from ..runtime.messages import DetectionFrame, RobotPose
 from ..runtime.zconfig import ZenohSettings
@@ -55,12 +56,12 @@ def parse_hats(text: str) -> tuple[HatSpec, ...]:
 
 def load_config(path: str | Path) -> VisionConfig:
     """A VisionConfig from a TOML or JSON file: team, name, hats = [{robot, hat_id, hat_height, hat_size}],
-    and optional [vision], [detector] (with [detector.markers]) and [calibration] tables."""
+    and optional [vision], [detector] (with [detector.markers]), [calibration] and [field] tables."""
     return config_from_dict(read_config_file(path), str(path))
 
 
 def config_from_dict(data: dict[str, Any], where: str = "vision") -> VisionConfig:
-    known = {"team", "name", "hats", "vision", "detector", "calibration"}
+    known = {"team", "name", "hats", "vision", "detector", "calibration", "field"}
     unknown = sorted(set(data) - known)
     if unknown:
         raise ConfigError(f"{where}.{unknown[0]}", "unknown key", ", ".join(sorted(known)))
@@ -69,11 +70,17 @@ def config_from_dict(data: dict[str, Any], where: str = "vision") -> VisionConfi
         hats = parse_hats(hats_raw)
     else:
         hats = tuple(build_params(HatSpec, h, f"{where}.hats[{i}]") for i, h in enumerate(hats_raw))
+    field_spec = build_params(FieldSpec, data.get("field"), f"{where}.field")
+    detector = data.get("detector") or {}
+    if not isinstance(detector, dict):
+        raise ConfigError(f"{where}.detector", f"expected a table, got {type(detector).__name__}")
+    detector = {"ball_radius": field_spec.ball_radius, **detector}  # the field's ball unless the table says otherwise
     return VisionConfig(
         team=str(data.get("team", "default")), name=str(data.get("name", "")), hats=hats,
         vision=build_params(VisionParams, data.get("vision"), f"{where}.vision"),
-        detector=build_params(DetectorParams, data.get("detector"), f"{where}.detector"),
+        detector=build_params(DetectorParams, detector, f"{where}.detector"),
         calibration=build_params(CalibrationParams, data.get("calibration"), f"{where}.calibration"),
+        field=field_spec,
     )
 
 

@@ -18,6 +18,7 @@ from typing import Callable
 import numpy as np
 
 from ..runtime.config import ConfigError
+from ..runtime.geometry import DEFAULT_FIELD, FieldMarker, FieldSpec, default_field_markers
 from ..runtime.messages import BallDetection, DetectionFrame, RobotDetection, RobotPose
 from .calibration import Calibration, CalibrationError, CalibrationMonitor, CalibrationParams, calibrate_from_frames
 from .detect import Detector, DetectorParams
@@ -64,6 +65,12 @@ class VisionConfig:
     vision: VisionParams = VisionParams()
     detector: DetectorParams = DetectorParams()
     calibration: CalibrationParams = CalibrationParams()
+    field: FieldSpec = DEFAULT_FIELD  # the team's [field]: where the calibration markers lie
+
+    @property
+    def field_markers(self) -> tuple[FieldMarker, ...]:
+        """The calibration markers of this field (the sim draws the same ones)."""
+        return default_field_markers(self.field)
 
     @property
     def node_name(self) -> str:
@@ -101,7 +108,7 @@ class VisionPipeline:
         return self.monitor.calibration if self.monitor else None
 
     def _use(self, calibration: Calibration) -> None:
-        self.monitor = CalibrationMonitor(calibration, self.config.calibration)
+        self.monitor = CalibrationMonitor(calibration, self.config.calibration, markers=self.config.field_markers)
         if self.detector is None:
             self.detector = Detector(calibration, self.hats, self.config.detector)
         else:
@@ -119,7 +126,8 @@ class VisionPipeline:
             return False
         try:
             cal = calibrate_from_frames(self._pending, v.camera, hfov_deg=v.hfov_deg or None,
-                                        params=self.config.calibration, marker_params=self.config.detector.markers)
+                                        markers=self.config.field_markers, params=self.config.calibration,
+                                        marker_params=self.config.detector.markers)
         except (CalibrationError, FrameError) as exc:
             self.counters["calibration_waiting"] += 1
             if self.counters["calibration_waiting"] in (1, 10, 100):
