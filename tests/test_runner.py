@@ -107,6 +107,20 @@ def test_with_vision_the_brains_see_what_the_camera_saw():
     assert len(ep.commands["me"]) >= 3
 
 
+def test_vision_in_process_calibrates_on_a_non_default_field():
+    field = {"length": 2.4, "width": 1.6}
+    cfg = SimConfig.from_dict({"robots": {"me": {"body": "wheeled", "hat": 1, "adapter": "sim-can"}},
+                               "cameras": {"main": SMALL_CAMERA}, "sim": {"field": field},
+                               "episodes": {"count": 1, "seed": 4, "time_limit": 1.0}})
+    assert cfg.sim.field.length == 2.4
+    runner = EpisodeRunner(cfg, {"me": _demonstrator("me", "wheeled", "random")}, RunnerParams(trajectory_every=1))
+    (ep,) = runner.run().episodes
+    assert runner.pipeline.config.field == cfg.sim.field
+    truth = {round(t, 6): (x, y) for t, x, y, _ in ep.trajectory["me"]}
+    errors = [math.dist((x, y), truth[round(t, 6)]) for t, x, y, _ in ep.seen["me"]]
+    assert len(errors) >= 0.9 * len(truth) and float(np.median(errors)) < 0.03  # poses in this field's frame
+
+
 def test_a_callback_or_max_seconds_stops_the_run():
     cfg = _two(episodes={"count": 0, "time_limit": 1.0})  # count 0: episodes until stopped
     agents = {"me": _demonstrator("me", "wheeled", "random")}

@@ -225,7 +225,7 @@ class EpisodeRunner:
             hats = tuple(HatSpec(rid, r.hat, self.profiles[rid].hat_height, self.profiles[rid].hat_size)
                          for rid, r in config.robots.items())
             self.pipeline = VisionPipeline(VisionConfig(
-                team=config.team, hats=hats,
+                team=config.team, hats=hats, field=config.sim.field,  # the markers the sim draws on this field
                 vision=VisionParams(calibration_frames=params.calibration_frames, recalibrate=False)))
         self.camera = self.harness.camera.name
         self.seq = 0
