@@ -38,7 +38,7 @@ from typing import Any, Mapping
 from ..hardware.adapter import AdapterError, HardwareAdapter, known_backends, make_node_adapter
 from ..hardware.profiles import PROFILES, profile as body_profile
 from ..runtime.clock import ClockParams, LockstepParticipant, clock_params
-from ..runtime.config import ConfigError, build_params, check_fields, read_config_file
+from ..runtime.config import ConfigError, build_params, check_fields, params_to_dict, read_config_file
 from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
 from ..runtime.keys import Keys, check_chunk
 from ..runtime.messages import DetectionFrame, EpisodeEvent, Recognized, RobotPose
@@ -309,6 +309,7 @@ def load_or_learn(config: ImitatorConfig) -> PrimitiveRecognizer:
                                  "imitator") from None
     log.warning("no model at %s: learning in-process (the imitator's adapter %s is simulated)", path, config.adapter)
     obs = observe_in_process(p.self_observation, body=config.body, robot=config.robot,
+                             sim={"field": params_to_dict(config.field)},  # on the team's field
                              progress=lambda s: log.info("%s", s))
     rec = train(obs, p.recognizer, p.self_observation)
     print(format_report(rec, obs), flush=True)
