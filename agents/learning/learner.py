@@ -9,7 +9,7 @@ die. docs/learning.md explains the mechanisms and every choice the paper leaves 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Iterable, Mapping
 
 import numpy as np
@@ -20,7 +20,7 @@ from .items import GAP, IDENTITY, IDLE, Behaviour, Change, PrimitiveEffect, chan
     compose_all, repeated_unit, within
 from .matching import StreamMatcher
 from .params import LearningParams
-from .situation import Outcome, Situation, outcome, usefulness
+from .situation import Outcome, Situation, _finite, outcome, usefulness
 
 STATE_VERSION = 1
 REFEREE_EVENTS = ("goal", "own_goal", "timeout", "reset", "start")
@@ -42,10 +42,12 @@ class Piece:
     def __post_init__(self) -> None:
         if not isinstance(self.label, str) or not self.label:
             raise ValueError(f"a piece needs a label, got {self.label!r}")
-        if not (math.isfinite(self.start_t) and math.isfinite(self.end_t)) or self.end_t < self.start_t:
+        if not _finite(self.start_t, self.end_t) or self.end_t < self.start_t:
             raise ValueError(f"piece {self.label!r}: bad times {self.start_t!r} .. {self.end_t!r}")
-        if len(self.change) != 3 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in self.change):
+        if len(self.change) != 3 or not _finite(*self.change):
             raise ValueError(f"piece {self.label!r}: non-finite change {self.change!r}")
+        object.__setattr__(self, "start_t", float(self.start_t))
+        object.__setattr__(self, "end_t", float(self.end_t))
         object.__setattr__(self, "change", tuple(float(v) for v in self.change))
         for s in (self.before, self.after):
             if s is not None and not isinstance(s, Situation):
@@ -365,7 +367,7 @@ class Learner:
         names, ks, ch, dur = st.bridge_table
         g = piece.change
         dth = (ch[:, 2] - g[2] + math.pi) % (2 * math.pi) - math.pi
-        dist = np.sqrt((ch[:, 0] - g[0]) ** 2 + (ch[:, 1] - g[1]) ** 2 + (p.gap_angle_length * dth) ** 2)
+        dist = np.sqrt((ch[:, 0] - g[0]) ** 2 + (ch[:, 1] - g[1]) ** 2 + (p.angle_length * dth) ** 2)
         best = float(dist.min())
         if best > p.gap_max_distance:
             self.gaps["unbridged"] += 1
@@ -374,7 +376,10 @@ class Learner:
         j = min((int(t) for t in tied), key=lambda t: (dur[t], dist[t], names[t], ks[t]))
         name, k = names[j], ks[j]
         self.gaps["bridged"] += 1
-        self.gaps["by"][name] = self.gaps["by"].get(name, 0) + 1
+        by = self.gaps["by"]
+        by[name] = by.get(name, 0) + 1
+        if len(by) > 4 * p.max_behaviours:  # bounded: forget the rarest bridge
+            del by[min((n for n in by if n != name), key=lambda n: (by[n], n))]
         return _Item(name, k, self._expand(name, k), piece.change, piece.start_t, piece.end_t, piece.before,
                      piece.after, bridged=True)
 
@@ -511,7 +516,7 @@ class Learner:
                 if ni == nj:
                     continue
                 (ci, ti), (cj, tj) = self._compare_geometry(ni, bi, nj, bj)
-                if change_distance(ci, cj, p.gap_angle_length) > p.same_outcome_tol or abs(ti - tj) <= 1e-9:
+                if change_distance(ci, cj, p.angle_length) > p.same_outcome_tol or abs(ti - tj) <= 1e-9:
                     continue
                 self.counts["comparisons"] += 1
                 fast, slow = ((mi, bi), (mj, bj)) if ti < tj else ((mj, bj), (mi, bi))
@@ -541,7 +546,7 @@ class Learner:
     def _best_k(self, name: str, target: Change) -> int:
         kc, _ = self._kchanges(name)
         dth = (kc[:, 2] - target[2] + math.pi) % (2 * math.pi) - math.pi
-        dist = (kc[:, 0] - target[0]) ** 2 + (kc[:, 1] - target[1]) ** 2 + (self.params.gap_angle_length * dth) ** 2
+        dist = (kc[:, 0] - target[0]) ** 2 + (kc[:, 1] - target[1]) ** 2 + (self.params.angle_length * dth) ** 2
         return int(dist.argmin()) + 2
 
     # ================================================================ repertoire changes

@@ -47,7 +47,7 @@ class LearningParams:
     useful_min: float = 0.002  # an item whose mean usefulness is above this is "useful"
     usefulness_memory: int = 20  # items in an item's running mean of usefulness (older ones fade)
     # ---- gaps
-    gap_angle_length: float = 0.1  # m per rad: heading error in the weighted change distance
+    angle_length: float = 0.1  # m per rad: heading error in the weighted change distance (gaps, comparisons)
     gap_max_distance: float = 0.05  # m: a gap no item comes this close to stays unbridged (breaks the context)
     gap_tie_tol: float = 0.01  # m: items this close to the best distance tie; the shortest duration wins
     # ---- bounds
@@ -59,7 +59,7 @@ class LearningParams:
             if isinstance(v, float) and not math.isfinite(v):
                 raise ValueError(f"{f.name} must be finite, got {v!r}")
         positive = ("confidence_step", "main_rate", "right_tol_xy", "right_tol_theta", "perm_max", "perm_step",
-                    "gap_angle_length", "goal_value")
+                    "angle_length", "goal_value")
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")

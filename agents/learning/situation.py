@@ -13,8 +13,11 @@ from ...runtime.geometry import DEFAULT_FIELD, FieldSpec
 from .params import LearningParams
 
 
-def _finite(*values: float) -> bool:
-    return all(isinstance(v, (int, float)) and math.isfinite(v) for v in values)
+def _finite(*values: object) -> bool:
+    try:
+        return all(not isinstance(v, bool) and math.isfinite(float(v)) for v in values)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return False
 
 
 @dataclass(frozen=True)
@@ -29,6 +32,8 @@ class Situation:
     def __post_init__(self) -> None:
         if not _finite(self.x, self.y, self.theta):
             raise ValueError(f"non-finite robot pose in a situation: {(self.x, self.y, self.theta)!r}")
+        for name in ("x", "y", "theta"):
+            object.__setattr__(self, name, float(getattr(self, name)))
         if self.ball is not None:
             if len(self.ball) != 2 or not _finite(*self.ball):
                 raise ValueError(f"the ball must be a finite (x, y) pair or None, got {self.ball!r}")
@@ -69,6 +74,8 @@ class Outcome:
     def __post_init__(self) -> None:
         if not _finite(self.d_ball_goal, self.d_robot_ball):
             raise ValueError(f"non-finite outcome {self!r}")
+        object.__setattr__(self, "d_ball_goal", float(self.d_ball_goal))
+        object.__setattr__(self, "d_robot_ball", float(self.d_robot_ball))
 
 
 def outcome(before: Situation | None, after: Situation | None, *, goal: bool = False, own_goal: bool = False,
