@@ -477,7 +477,7 @@ def test_the_matrix_shape_follows_the_items_and_memory_stays_bounded():
     lr = Learner(EFFECTS, [], p)
     _mixed_stream(lr, np.random.default_rng(5), 30, check=True)
     assert all(len(m.behaviours) <= 3 for m in lr.models().values())
-    assert all(len(st.pending) <= p.lookahead for st in lr._streams.values())
+    assert all(lr.pending(d) <= p.lookahead for d in lr.demonstrators())
     assert lr.counts["created"] > 3 and lr.counts["removed_evicted"] + lr.counts["removed_decay"] > 0
 
 
@@ -501,6 +501,7 @@ def test_state_round_trips_exactly():
     saved = lr.state()
     restored = Learner.from_state(json.loads(json.dumps(_plain(saved))), EFFECTS)
     assert restored.summary() == lr.summary()
+    assert json.loads(json.dumps(lr.summary())) == lr.summary()  # the summary is json-able as it is
     state_rng = rng.bit_generator.state
     a = _mixed_stream(lr, rng, 10)
     rng.bit_generator.state = state_rng

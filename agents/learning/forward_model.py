@@ -8,7 +8,7 @@ that each item follows item i; a new row or column starts at 1/n (the paper's de
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Iterable, Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -140,6 +140,7 @@ class ForwardModel:
     # ---------------------------------------------------------------- confidences
 
     def confidence(self, a: str, b: str) -> float:
+        """How confident the model is that `b` follows `a`."""
         return float(self._m[self._index[a], self._index[b]])
 
     def adjust(self, a: str, b: str, delta: float) -> float:
@@ -192,6 +193,3 @@ class ForwardModel:
         m.stats = {str(n): ItemStats.from_list(v) for n, v in d["stats"].items()}
         m.version = int(d["version"])
         return m
-
-    def behaviour_list(self) -> Iterable[Behaviour]:
-        return self.behaviours.values()

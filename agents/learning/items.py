@@ -130,6 +130,7 @@ class Behaviour:
         return compose_all(effects[p].change for p in self.primitives(k))
 
     def duration(self, effects: Mapping[str, PrimitiveEffect], k: int = 1) -> float:
+        """Self-observed time to execute it (s): the faster of two same-outcome behaviours is preferred."""
         return sum(effects[p].duration for p in self.primitives(k))
 
     def mode_k(self) -> int:
@@ -139,6 +140,7 @@ class Behaviour:
         return min(self.ks, key=lambda k: (-self.ks[k], k))
 
     def copy(self) -> "Behaviour":
+        """An independent copy (models never share a behaviour object: each evaluates its own)."""
         return Behaviour(self.name, self.sequence, self.repeat, self.permanency, self.permanent, self.source,
                          dict(self.ks), self.candidate, self.absorbed)
 

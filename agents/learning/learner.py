@@ -239,16 +239,24 @@ class Learner:
         return out
 
     def demonstrators(self) -> list[str]:
+        """Every demonstrator with a model, in the order first seen."""
         return list(self._models)
+
+    def pending(self, demonstrator: str) -> int:
+        """Pieces of that stream still waiting for the parse (bounded by `lookahead`)."""
+        st = self._streams.get(demonstrator)
+        return 0 if st is None else len(st.pending)
 
     def item_change(self, name: str, k: int = 1) -> Change:
         """Predicted robot-frame change of an item (primitive or known behaviour), from self-observation."""
         return self._geom(name, k)[0]
 
     def item_duration(self, name: str, k: int = 1) -> float:
+        """Self-observed duration of an item (s): what the comparisons and the gap tie-break favour less of."""
         return self._geom(name, k)[1]
 
     def item_primitives(self, name: str, k: int = 1) -> tuple[str, ...]:
+        """What executing the item means, primitive by primitive."""
         return self._expand(name, k)
 
     def summary(self) -> dict:
