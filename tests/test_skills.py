@@ -163,16 +163,17 @@ def test_expert_idles_without_a_fresh_pose_of_itself_or_the_ball():
 def test_expert_backs_off_and_turns_when_the_ball_is_out_of_sight_but_it_is_not():
     s = sk.make_skill("expert")
     v = view_of((-0.2, 0.0, 0.0), (0.0, 0.0), t=1.0)
-    v.observe_robot("me", -0.2, 0.0, 0.0, t=3.0)  # I am seen; the ball was last seen 2 s ago (hidden by me?)
+    # I am seen; the ball was last seen 9 s ago, longer than the view predicts a hidden ball (ball_hold_time)
+    v.observe_robot("me", -0.2, 0.0, 0.0, t=10.0)
     picks = [s.decide(v, "me", WHEELED, rng()) for _ in range(7)]
     assert picks == ["backward"] * 3 + ["turn_left"] * 2 + ["backward"] * 2 and s.phase == "search"
-    v.observe_ball(0.1, 0.0, t=3.0)  # seen again: back to the plan
+    v.observe_ball(0.1, 0.0, t=10.0)  # seen again: back to the plan
     assert s.decide(v, "me", WHEELED, rng()) != "backward" or s.phase != "search"
     assert s.phase != "search"
     off = sk.make_skill("expert", {"search_cycle": 0})
     assert off.decide(view_of((-0.2, 0, 0), (0, 0), t=1.0), "me", WHEELED, rng()) is not None
     v2 = view_of((-0.2, 0.0, 0.0), (0.0, 0.0), t=1.0)
-    v2.observe_robot("me", -0.2, 0.0, 0.0, t=3.0)
+    v2.observe_robot("me", -0.2, 0.0, 0.0, t=10.0)
     assert off.decide(v2, "me", WHEELED, rng()) is None
 
 
