@@ -51,6 +51,9 @@ from .recognition.recognizer import PrimitiveRecognizer, RecognizerParams
 from .recognition.segmenter import MultiSegmenter, Segment, SegmenterParams
 from .recognition.self_observation import SelfObservation, SelfObservationParams, SelfObserver
 from .recognition.training import train
+from .acting.policy import ActingParams
+from .imitator_parts import ActingPart, LearningPart, effects_from
+from .learning.params import LearningParams
 
 log = logging.getLogger("protege.imitator")
 
@@ -62,7 +65,14 @@ END_EVENTS = ("goal", "own_goal", "timeout", "end")
 class ImitatorParams:
     """The team file's [imitator] table."""
 
-    mode: Literal["observe", "self-observe"] = "observe"  # what the process does
+    mode: Literal["observe", "play", "self-observe"] = "observe"  # observe: learn from every demonstrator and
+    # play the episodes about the imitator; play: also play the episodes about everyone; self-observe: train
+    # the recogniser
+    repertoire: Literal["learned", "pooled", "primitives_only"] = "learned"  # what acting chooses from (the
+    # others are baselines: every demonstrator's behaviours trusted alike; nothing learned)
+    learn: bool = True  # learn from the demonstrators (off: play with what the state file holds)
+    state_path: str = "runs/imitator-state.npz"  # what was learned: written at every episode end and on
+    # shutdown, read at start ("" = neither)
     model_path: str = "runs/self-model.npz"  # recogniser model: read in observe, written in self-observe
     if_missing: Literal["auto", "fail", "learn-in-process"] = "auto"  # observe without a model file:
     # auto = learn in-process when the adapter is simulated (the sim IS the body), else fail with a message
@@ -77,6 +87,8 @@ class ImitatorParams:
     recognizer: RecognizerParams = field(default_factory=RecognizerParams)  # training (self-observe)
     segmenter: SegmenterParams = field(default_factory=SegmenterParams)  # online segmentation (observe)
     self_observation: SelfObservationParams = field(default_factory=SelfObservationParams)
+    learning: LearningParams = field(default_factory=LearningParams)  # forward models, LP, candidate buffer
+    acting: ActingParams = field(default_factory=ActingParams)  # the policy and how items are executed
 
     def __post_init__(self) -> None:
         if self.history_seconds <= 0:
@@ -139,6 +151,10 @@ class History:
                 if best is None or abs(times[j] - t) < abs(times[best] - t):
                     best = j
         return None if best is None else self._v[best]
+
+    def latest(self) -> tuple[float, ...] | None:
+        """(t, *values) of the newest sample, or None."""
+        return (self._t[-1], *self._v[-1]) if self._t else None
 
     def forget(self, before: float) -> None:
         """Drop samples older than `before` (a new placement: they describe another situation)."""
@@ -363,7 +379,7 @@ class ImitatorBrain:
     def __init__(self, robot: str, profile: BodyProfile, params: ImitatorParams = ImitatorParams(), *,
                  demonstrators: Iterable[str] = (), recognizer: PrimitiveRecognizer | None = None,
                  frame_period: float = 1.0 / 30.0, field_spec: FieldSpec = DEFAULT_FIELD,
-                 counters: Tally | None = None) -> None:
+                 counters: Tally | None = None, learning: LearningPart | None = None) -> None:
         self.robot = robot
         self.profile = profile
         self.params = params
@@ -377,10 +393,19 @@ class ImitatorBrain:
         self.ball = History(params.history_seconds)
         self.listeners: list[PieceListener] = []
         self._outputs: list[Message] = []
-        if params.mode == "observe":
+        self.learning: LearningPart | None = None
+        self.acting: ActingPart | None = None
+        if params.mode in ("observe", "play"):
             if recognizer is None:
-                raise ValueError("observe mode needs a recogniser")
+                raise ValueError(f"{params.mode} mode needs a recogniser")
             self.mode: ObserveMode | SelfObserveMode = ObserveMode(self, recognizer)
+            effects = effects_from(recognizer)
+            if params.learn or learning is not None:
+                self.learning = learning if learning is not None else LearningPart(
+                    effects, self.demonstrators, params.learning, params.acting, field_spec)
+                if params.learn:
+                    self.add_listener(self.learning)
+            self.acting = ActingPart(effects, params.acting, params.repertoire, self.learning)
         else:
             self.mode = SelfObserveMode(self, frame_period)
         self.recognizer = recognizer
@@ -418,19 +443,47 @@ class ImitatorBrain:
                 self.histories[robot].forget(before=event.t)
             self.ball.forget(before=event.t)  # every reset re-places the ball
         self.mode.on_episode(event)
+        if self.learning is not None and self.params.learn:
+            self.learning.on_episode(event, self)
+        if self.acting is not None:
+            mine = event.robot == self.robot or (event.robot == "" and self.params.mode == "play")
+            if event.event == "start" and mine:
+                self.acting.start(event)
+                self.counters.add("episodes_played")
+            elif event.event in END_EVENTS or event.event in ("reset", "start"):
+                self.acting.stop()
 
     def control(self, now: float) -> list[str]:
-        """Primitives to execute now (self-observe: one per episode start; observe: none)."""
+        """Primitives to execute now (self-observe: one per episode start; playing: the policy's next one)."""
         self._saw(now)
+        if self.acting is not None:
+            return self.acting.control(now, self.latest_ball(now))
         return self.mode.control(now)
 
     def executed(self, name: str, t_sent: float, t_end: float) -> None:
         """The adapter sent `name` at `t_sent`; it runs until `t_end` (the adapter's clock)."""
+        if self.acting is not None:
+            self.acting.executed_primitive(t_end)
+            self.counters.add(f"played/{name}")
+            return
         self.mode.executed(name, t_sent, t_end)
 
     def finish(self) -> None:
         """End of the run: flush every stream (the last pieces come out through :meth:`take_outputs`)."""
         self.mode.finish()
+        if self.learning is not None and self.params.learn:
+            self.learning.finish(self)
+
+    @property
+    def playing(self) -> bool:
+        return self.acting is not None and self.acting.playing
+
+    def latest_ball(self, now: float, max_age: float = 0.5) -> tuple[float, float] | None:
+        """The newest ball vision saw, if it is fresh enough to act on."""
+        b = self.ball.latest()
+        if b is None or now - b[0] > max_age:
+            return None
+        return (b[1], b[2])
 
     # ------------------------------------------------------------ outputs
     def take_outputs(self) -> list[Message]:
@@ -492,6 +545,8 @@ class ImitatorBrain:
             self.now = t
 
     def _robot(self, robot: str, t: float, x: float, y: float, theta: float) -> None:
+        if robot == self.robot and self.acting is not None:
+            self.acting.on_own_pose(t, x, y, theta)
         hist = self.histories.get(robot)
         if hist is not None:
             if t < self.since.get(robot, -math.inf) - 1e-9:

@@ -13,7 +13,8 @@ from protege.agents.recognition import synthetic as syn
 from protege.agents.recognition.recognizer import PrimitiveRecognizer
 from protege.agents.recognition.self_observation import SelfObservationParams
 from protege.hardware.profiles import profile
-from protege.runtime.messages import BallDetection, DetectionFrame, EpisodeEvent, Recognized, RobotDetection, RobotPose
+from protege.runtime.messages import (BallDetection, DetectionFrame, EpisodeEvent, LearningPreference, Prediction, Recognized,
+                                     RobotDetection, RobotPose)
 
 WHEELED = profile("wheeled")
 DT = 1.0 / 30.0
@@ -60,7 +61,9 @@ def test_observe_mode_recognises_a_demonstrator_and_hands_every_piece_with_its_s
     brain.on_episode(EpisodeEvent(0, "timeout", float(stream.poses[-1, 0]) + 0.01, robot="twin"))
     out += brain.take_outputs()
     assert brain.take_outputs() == []  # drained
-    assert out and all(isinstance(m, Recognized) for m in out)
+    learned = [m for m in out if isinstance(m, (Prediction, LearningPreference))]
+    out = [m for m in out if isinstance(m, Recognized)]
+    assert out and len(learned) >= len([m for m in out if m.label not in ("idle",)]) // 2  # the learning speaks too
     assert {m.demonstrator for m in out} == {"twin"} and {m.imitator for m in out} == {"imitator"}
     assert sum(m.frames for m in out) == len(stream.labels)  # the flush at the episode's end explains the rest
     labels = [m.label for m in out if m.label not in ("idle", "gap")]
@@ -80,16 +83,20 @@ def test_observe_mode_recognises_a_demonstrator_and_hands_every_piece_with_its_s
         assert piece.start.t == piece.segment.start_t and piece.end.t == piece.segment.end_t
 
 
+def _recognized(messages):
+    return [m for m in messages if isinstance(m, Recognized)]
+
+
 def test_poses_from_before_a_reset_are_stale_and_an_end_flushes_the_stream(recognizer):
     brain = ImitatorBrain("imitator", WHEELED, ImitatorParams(), demonstrators=["twin", "tank"],
                           recognizer=recognizer)
     stream = syn.demo_stream(WHEELED, ["forward"] * 3, np.random.default_rng(2), start=(0.0, 0.0, 0.0), t0=0.0)
     for i, (t, x, y, th) in enumerate(stream.poses):
         brain.on_pose(RobotPose("twin", i, t, x, y, th, 1.0, "main"))
-    before = brain.take_outputs()
+    before = _recognized(brain.take_outputs())
     t_reset = float(stream.poses[-1, 0]) + 0.5
     brain.on_episode(EpisodeEvent(1, "reset", t_reset))  # about everyone: both streams flushed
-    flushed = brain.take_outputs()
+    flushed = _recognized(brain.take_outputs())
     assert sum(m.frames for m in before + flushed) == len(stream.labels)
     assert flushed, "the reset flushed what the segmenter still held"
     late = [(t_reset - 0.2, 0.3, 0.0, 0.0), (t_reset - 0.1, 0.31, 0.0, 0.0)]  # delivered late, old placement

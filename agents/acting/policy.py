@@ -47,10 +47,10 @@ class ActingParams:
 
     repertoire: str = "learned"  # "learned" (main model + experiences) | "primitives_only" (the ablation)
     discount_half_life: float = 4.0  # s; what followed an item counts half after this long
-    range_scale: float = 0.075  # m; kernel width on the ball's distance from the robot
-    bearing_scale: float = 0.135  # rad; kernel width on the ball's bearing in the robot frame
-    alignment_scale: float = 0.15  # rad; kernel width on robot->ball vs ball->goal direction
-    goal_distance_scale: float = 0.15  # m; kernel width on the ball's distance to the attacked goal
+    range_scale: float = 0.075  # m; one scaled unit of the ball's distance from the robot
+    bearing_scale: float = 0.135  # rad; one scaled unit of the ball's bearing in the robot frame
+    alignment_scale: float = 0.15  # rad; one scaled unit of robot->ball vs ball->goal direction
+    goal_distance_scale: float = 0.6  # m; one scaled unit of the ball's distance to the attacked goal
     prior_weight: float = 0.5  # kernel mass of "nothing known" (value 0) mixed into every estimate
     experience_weight: float = 2.0  # kernel mass at which an item's own experiences and the model count equally
     max_repeat: int = 8  # parameterized behaviours are considered for k = 1 .. this
@@ -63,6 +63,9 @@ class ActingParams:
     max_experiences: int = 20000  # oldest experiences are forgotten beyond this
     lookahead: int = 2  # options looked ahead (1 or 2)
     min_evidence: float = 0.3  # kernel mass of experiences near a situation for the demonstrators' choices to count
+    mirror: bool = True  # also learn every experience mirrored about the robot's heading (the field's symmetry)
+    neighbours: int = 12  # the kernel's width is the distance to this many nearest experiences ...
+    max_distance: float = 3.0  # ... and experiences farther than this (scaled units) do not count
     advantage_temperature: float = 0.2  # usefulness; a choice that went this much better than usual weighs e times more
     beam: int = 4  # first options expanded for the second step
 
@@ -75,8 +78,8 @@ class ActingParams:
                 raise ValueError(f"acting.{name} must be > 0")
         if self.prior_weight < 0 or self.experience_weight <= 0 or self.failure_penalty < 0:
             raise ValueError("acting.prior_weight and failure_penalty must be >= 0, experience_weight > 0")
-        if self.max_repeat < 1 or self.failure_memory < 0 or self.max_experiences < 1:
-            raise ValueError("acting.max_repeat and max_experiences must be >= 1, failure_memory >= 0")
+        if self.max_repeat < 1 or self.failure_memory < 0 or self.max_experiences < 1 or self.neighbours < 1:
+            raise ValueError("acting.max_repeat, max_experiences and neighbours must be >= 1, failure_memory >= 0")
 
 
 # ---------------------------------------------------------------- situations
@@ -173,11 +176,37 @@ class EpisodeItem:
     ball_shift: tuple[float, float] = (0.0, 0.0)  # ball motion over it, robot frame at its start
 
 
+def mirror_map(effects: dict[str, tuple[Change, float]], tolerance: float = 0.3) -> dict[str, str]:
+    """Each primitive's mirror image about the robot's heading, found from the self-observed effects.
+
+    The field is symmetric about its long axis: a situation seen mirrored (ball bearing and alignment
+    negated) calls for the mirrored move. A primitive's mirror is the one whose mean change is closest to
+    its own reflected (dx, -dy, -dtheta), when it is within `tolerance` of the change's size.
+    """
+    out = {}
+    for p, (ch, _) in effects.items():
+        target = (ch[0], -ch[1], -ch[2])
+        size = math.sqrt(ch[0] ** 2 + ch[1] ** 2 + (0.1 * ch[2]) ** 2)
+        best, best_d = None, math.inf
+        for q, (cq, _) in effects.items():
+            d = math.sqrt((cq[0] - target[0]) ** 2 + (cq[1] - target[1]) ** 2 + (0.1 * (cq[2] - target[2])) ** 2)
+            if d < best_d:
+                best, best_d = q, d
+        if best is not None and best_d <= tolerance * size + 1e-6:
+            out[p] = best
+    return out
+
+
 @dataclass
 class ExperienceMemory:
-    """Experiences of every demonstrator, with the kernel regressions the policy needs."""
+    """Experiences of every demonstrator, with the kernel regressions the policy needs.
+
+    With a ``mirror`` map (primitive -> its mirror image, see :func:`mirror_map`) every experience is also
+    stored mirrored about the robot's heading: the field is symmetric about its long axis.
+    """
 
     params: ActingParams = field(default_factory=ActingParams)
+    mirror: dict[str, str] | None = None
     experiences: list[Experience] = field(default_factory=list)
     _cache: tuple | None = field(default=None, repr=False)
     _adv: tuple | None = field(default=None, repr=False)
@@ -205,10 +234,22 @@ class ExperienceMemory:
             ret = item.usefulness + (ret * math.exp(-lam * (t_next - item.start_t)) if t_next is not None else 0.0)
             t_next = item.start_t
             if item.features is not None and item.primitives:
-                self.add(Experience(demonstrator, tuple(item.primitives), np.asarray(item.features, dtype=float), ret,
-                                    item.duration, item.ball_shift))
+                feats = np.asarray(item.features, dtype=float)
+                self.add(Experience(demonstrator, tuple(item.primitives), feats, ret, item.duration, item.ball_shift))
                 added += 1
+                mirrored = self._mirrored(item.primitives)
+                if mirrored is not None:
+                    self.add(Experience(demonstrator, mirrored, feats * np.array([1.0, -1.0, -1.0, 1.0]), ret,
+                                        item.duration, (item.ball_shift[0], -item.ball_shift[1])))
         return added
+
+    def _mirrored(self, primitives: Sequence[str]) -> tuple[str, ...] | None:
+        if not self.mirror:
+            return None
+        try:
+            return tuple(self.mirror[p] for p in primitives)
+        except KeyError:
+            return None
 
     def __len__(self) -> int:
         return len(self.experiences)
@@ -220,7 +261,7 @@ class ExperienceMemory:
         if not self.experiences:
             arrays = (np.zeros((0, 4)), np.zeros(0), np.zeros(0), {}, np.zeros((0, 2)))
         else:
-            order = sorted(self.experiences, key=lambda e: float(e.features[0]))  # by range: see kernel()
+            order = self.experiences
             feats = np.stack([e.features for e in order])
             rets = np.array([e.ret for e in order])
             w = np.array([weights.get(e.demonstrator, 1.0) for e in order])
@@ -246,25 +287,34 @@ class ExperienceMemory:
         self._adv = (key, adv)
         return adv
 
-    def kernel(self, feats: np.ndarray, query: np.ndarray) -> np.ndarray:
-        """Gaussian kernel between each query row and every stored situation: (n_query, n).
-
-        ``feats`` must be sorted by range (as :meth:`_arrays` keeps them): only the rows within four
-        kernel widths of the queries' ranges are computed, the rest are zero.
-        """
+    def distances(self, feats: np.ndarray, query: np.ndarray) -> np.ndarray:
+        """Scaled distance between each query row and every stored situation: (n_query, n)."""
         p = self.params
         scale = np.array([p.range_scale, p.bearing_scale, p.alignment_scale, p.goal_distance_scale])
-        out = np.zeros((query.shape[0], feats.shape[0]))
-        lo = int(np.searchsorted(feats[:, 0], query[:, 0].min() - 4.0 * p.range_scale, side="left"))
-        hi = int(np.searchsorted(feats[:, 0], query[:, 0].max() + 4.0 * p.range_scale, side="right"))
-        if hi <= lo:
-            return out
-        d = (query[:, None, :] - feats[None, lo:hi, :])
+        d = query[:, None, :] - feats[None, :, :]
         d[..., 1:3] = (d[..., 1:3] + math.pi) % (2.0 * math.pi) - math.pi
         d /= scale
         d *= d
-        out[:, lo:hi] = np.exp(-0.5 * d.sum(axis=-1))
-        return out
+        return np.sqrt(d.sum(axis=-1))
+
+    def kernel(self, feats: np.ndarray, query: np.ndarray) -> np.ndarray:
+        """Neighbourhood weights of every stored situation for each query row: (n_query, n).
+
+        The kernel's width adapts to how densely demonstrators covered the query's neighbourhood: it is the
+        distance to the ``neighbours``-th nearest experience (at least 1 scaled unit), so a sparse region
+        still gets an estimate from its nearest experiences and a dense one a sharp one. Beyond
+        ``max_distance`` scaled units nothing counts.
+        """
+        p = self.params
+        d = self.distances(feats, query)
+        n = d.shape[1]
+        if n == 0:
+            return d
+        k = min(p.neighbours, n) - 1
+        h = np.maximum(np.partition(d, k, axis=1)[:, k:k + 1], 1.0)
+        w = np.exp(-0.5 * (d / h) ** 2)
+        w[d > p.max_distance] = 0.0
+        return w
 
 
 # ---------------------------------------------------------------- the policy
@@ -305,6 +355,7 @@ class Policy:
         self.field = field_spec
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self._penalties: dict[str, int] = {}
+        self._prefix: dict[tuple[str, ...], int | None] = {}
         self._lam = math.log(2.0) / params.discount_half_life
 
     @property
@@ -346,10 +397,11 @@ class Policy:
         adv = self.memory.advantages(self.weights, p.prior_weight)
         votes = k * np.exp(np.clip(adv / p.advantage_temperature, -20.0, 20.0))
         scores = np.full(len(self.options), -np.inf)
+        for item, idx in by_item.items():
+            i = self._option_for(item)
+            if i is not None:
+                scores[i] = max(scores[i], 0.0) + float(votes[idx].sum())
         for i, o in enumerate(self.options):
-            idx = by_item.get(o.primitives)
-            if idx is not None:
-                scores[i] = float(votes[idx].sum())
             if o.name in self._penalties:
                 scores[i] *= 0.5
         self._tick_penalties()
@@ -357,6 +409,21 @@ class Policy:
             return None
         i = int(np.argmax(scores))
         return Choice(self.options[i], float(scores[i] / votes.sum()), 0.0, len(self.options))
+
+    def _option_for(self, item: tuple[str, ...]) -> int | None:
+        """The option an experience of `item` votes for: the item itself, else its longest prefix that is one
+        (a demonstrator's item the repertoire does not hold still says how it began)."""
+        cached = self._prefix.get(item, -2)
+        if cached != -2:
+            return cached
+        index = {o.primitives: i for i, o in enumerate(self.options)}
+        found = None
+        for n in range(len(item), 0, -1):
+            if item[:n] in index:
+                found = index[item[:n]]
+                break
+        self._prefix[item] = found
+        return found
 
     def _tick_penalties(self) -> None:
         for name in list(self._penalties):

@@ -1,0 +1,110 @@
+"""From what the learner holds to what the policy can choose: options, experiences, weights.
+
+The learner (agents/learning/) parses each demonstrator's stream into items
+and ranks the demonstrators; the policy (agents/acting/policy.py) needs
+executable options with predicted effects, experiences of those options in
+situations, and a trust weight per demonstrator. This module is the one place
+that translates, so the imitator node, the in-process runner and the
+baselines build their policies the same way.
+
+Repertoires:
+
+* ``learned``: the primitives, plus the main model's behaviours (the
+  imitator's own, and with ``use_candidates`` those in the candidate buffer);
+  experiences weighted by each demonstrator's learning preference;
+* ``pooled``: every behaviour of every demonstrator's model, every
+  demonstrator trusted alike (combining without comparing: a baseline);
+* ``primitives_only``: the primitives and nothing learned (the ablation).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal, Mapping, Sequence
+
+import numpy as np
+
+from ...runtime.geometry import DEFAULT_FIELD, FieldSpec
+from ..learning.items import PrimitiveEffect
+from ..learning.learner import ItemSeen, Learner
+from ..learning.params import LearningParams
+from ..learning.situation import usefulness
+from .policy import ActingParams, EpisodeItem, ExperienceMemory, Option, Policy, make_option, situation_features
+
+Repertoire = Literal["learned", "pooled", "primitives_only"]
+REPERTOIRES: tuple[str, ...] = ("learned", "pooled", "primitives_only")
+
+
+def effects_table(effects: Mapping[str, PrimitiveEffect]) -> dict[str, tuple[tuple[float, float, float], float]]:
+    return {n: (e.change, e.duration) for n, e in effects.items()}
+
+
+def options_for(learner: Learner | None, effects: Mapping[str, PrimitiveEffect], repertoire: Repertoire,
+                params: ActingParams = ActingParams(), *, use_candidates: bool = True) -> list[Option]:
+    """The options of a repertoire: every primitive, then behaviours (parameterized ones at k = 2..max_repeat)."""
+    table = effects_table(effects)
+    opts = [make_option(n, (n,), table) for n in effects]
+    if learner is None or repertoire == "primitives_only":
+        return opts
+    if repertoire == "learned":
+        behaviours = [b for b in learner.main_repertoire() if use_candidates or not b.candidate]
+    else:
+        behaviours = []
+        seen: set[str] = set()
+        for model in learner.models().values():
+            for b in model.behaviours.values():
+                if b.name not in seen:
+                    seen.add(b.name)
+                    behaviours.append(b)
+    names = {o.primitives for o in opts}
+    for b in behaviours:
+        ks = range(2, params.max_repeat + 1) if b.repeat else (1,)
+        for k in ks:
+            prims = b.primitives(k)
+            if prims in names or any(p not in table for p in prims):
+                continue
+            names.add(prims)
+            opts.append(make_option(b.name if not b.repeat else b.name.replace(" x k", f" x{k}"), prims, table))
+    return opts
+
+
+def episode_items(seen: Sequence[ItemSeen], learning: LearningParams,
+                  field_spec: FieldSpec = DEFAULT_FIELD) -> list[EpisodeItem]:
+    """One demonstrator's items of one episode as the experience memory takes them."""
+    out = []
+    for s in seen:
+        b = s.before
+        feats = None if b is None else situation_features(b.x, b.y, b.theta, b.ball, field_spec)
+        shift = (0.0, 0.0)
+        if b is not None and s.after is not None and b.ball is not None and s.after.ball is not None:
+            dx, dy = s.after.ball[0] - b.ball[0], s.after.ball[1] - b.ball[1]
+            c, sn = math.cos(b.theta), math.sin(b.theta)
+            shift = (c * dx + sn * dy, -sn * dx + c * dy)
+        out.append(EpisodeItem(tuple(s.primitives), feats, s.start_t, max(s.end_t - s.start_t, 1e-3),
+                               usefulness(s.outcome, learning), shift))
+    return out
+
+
+def usefulness_of_moves(learning: LearningParams):
+    """The paper's criteria as the policy scores a predicted move (arrays of distance changes, no referee)."""
+    def score(d_ball_goal: np.ndarray, d_robot_ball: np.ndarray) -> np.ndarray:
+        return -learning.ball_weight * np.asarray(d_ball_goal) - learning.robot_weight * np.asarray(d_robot_ball)
+    return score
+
+
+def build_policy(learner: Learner | None, memory: ExperienceMemory, effects: Mapping[str, PrimitiveEffect],
+                 repertoire: Repertoire, acting: ActingParams, learning: LearningParams, *,
+                 field_spec: FieldSpec = DEFAULT_FIELD, seed: int = 0, use_candidates: bool = True) -> Policy:
+    """The policy for a repertoire, from the learner and the experiences gathered so far."""
+    if repertoire not in REPERTOIRES:
+        raise ValueError(f"unknown repertoire {repertoire!r}; use one of {', '.join(REPERTOIRES)}")
+    opts = options_for(learner, effects, repertoire, acting, use_candidates=use_candidates)
+    if repertoire == "primitives_only":
+        params = ActingParams(**{**acting.__dict__, "repertoire": "primitives_only"})
+        return Policy(opts, usefulness_of_moves(learning), params=params, field_spec=field_spec,
+                      rng=np.random.default_rng(seed))
+    weights = {d: 1.0 for d in (learner.lp if learner is not None else {})} if repertoire == "pooled" \
+        else dict(learner.lp if learner is not None else {})
+    params = ActingParams(**{**acting.__dict__, "repertoire": "learned"})
+    return Policy(opts, usefulness_of_moves(learning), memory=memory, weights=weights, params=params,
+                  field_spec=field_spec, rng=np.random.default_rng(seed))
