@@ -1,6 +1,6 @@
 """The ``protege`` command line.
 
-Subcommands: launch, check, router, spy, hz, nodes, learn-self, calibrate.
+Subcommands: launch, check, router, spy, hz, nodes, learn-self, model, calibrate.
 Tools that talk to a running team find its router like every protege client
 (:func:`protege.runtime.zconfig.find_router`): ``--router``, else a zenoh config
 file (``--zenoh-config`` / ``ZENOH_CONFIG``), else ``PROTEGE_ROUTER``, else
@@ -129,6 +129,12 @@ def cmd_learn_self(args: argparse.Namespace) -> int:
     return learn_self_command(args)
 
 
+def cmd_model(args: argparse.Namespace) -> int:
+    from protege.agents.imitator_node import model_command  # lazy, like learn-self
+
+    return model_command(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="protege", description="A robot team that learns soccer by watching.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -181,6 +187,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", default="imitator")
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_learn_self)
+
+    p = sub.add_parser("model", help="print an imitator's repertoire, LPs and accuracies (its model queryable)")
+    p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "*"), help="team (default: any)")
+    p.add_argument("--imitator", default="*", help="imitator robot id (default: any)")
+    p.add_argument("--timeout", type=float, default=3.0, help="s to wait for replies")
+    p.add_argument("--json", action="store_true", help="one JSON line per imitator instead of the table")
+    _add_zenoh_args(p)
+    p.set_defaults(fn=cmd_model)
 
     # handled before parsing (see main); listed here so `protege --help` shows it
     sub.add_parser("calibrate", add_help=False,
