@@ -12,9 +12,19 @@ writes files:
   the brain train the recogniser, prints the held-out report, saves the model
   to ``imitator.model_path`` and exits 0.
 * mode ``observe`` (default): loads the model; the brain runs one online
-  segmenter per demonstrator on what vision reports of it, and the node
-  publishes each recognised piece as a
-  :class:`~protege.runtime.messages.Recognized` on ``imitator/<me>/recognized``.
+  segmenter per demonstrator on what vision reports of it and learns from
+  every demonstrator at once; the node publishes each recognised piece as a
+  :class:`~protege.runtime.messages.Recognized` on ``imitator/<me>/recognized``,
+  every :class:`~protege.runtime.messages.Prediction` on ``imitator/<me>/prediction``
+  and every :class:`~protege.runtime.messages.LearningPreference` on
+  ``imitator/<me>/lp``. In an episode about the imitator the brain plays: the
+  node executes what it asks for through the imitator's own adapter (the only
+  way its body moves). Mode ``play`` plays every episode about nobody in
+  particular as well.
+* both answer the queryable ``imitator/<me>/model`` with an
+  :class:`~protege.runtime.messages.ImitatorModel` (``protege model`` prints it),
+  and save what was learned (agents/learning_store.py) to ``imitator.state_path``
+  at every episode end and on shutdown; :func:`main` resumes from that file.
 
 What it subscribes to, and nothing else: ``vision/*/detections`` (or
 ``robot/*/pose``), ``episode`` and, under a sim clock, ``clock``. Never
@@ -35,18 +45,25 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+import zenoh
+
 from ..hardware.adapter import AdapterError, HardwareAdapter, known_backends, make_node_adapter
 from ..hardware.profiles import PROFILES, profile as body_profile
 from ..runtime.clock import ClockParams, LockstepParticipant, clock_params
 from ..runtime.config import ConfigError, build_params, check_fields, params_to_dict, read_config_file
 from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
 from ..runtime.keys import Keys, check_chunk
-from ..runtime.messages import DetectionFrame, EpisodeEvent, Recognized, RobotPose
+from ..runtime.messages import (
+    DecodeError, DetectionFrame, EpisodeEvent, GapBridges, ImitatorModel, LearningPreference, ModelAccuracy,
+    ModelItem, ModelTable, Prediction, Recognized, RobotPose,
+)
 from ..runtime.node import Node, configure_logging, run_node_cli
 from ..runtime.modelfile import ModelFileError
 from ..runtime.zconfig import ZenohSettings
 from .experiment.self_observe import observe_in_process
-from .imitator_brain import ImitatorBrain, ImitatorParams
+from .imitator_brain import END_EVENTS, ImitatorBrain, ImitatorParams
+from .imitator_parts import LearningPart, effects_from
+from .learning_store import StateInfo, learning_part, save_learning
 from .recognition.recognizer import PrimitiveRecognizer
 from .recognition.training import format_report, train
 
@@ -54,6 +71,8 @@ log = logging.getLogger("protege.imitator")
 
 #: Adapters whose far end is the simulator: self-observation in-process is faithful for them.
 SIM_ADAPTERS = ("sim-ir", "sim-can")
+#: Modes that recognise and learn from the demonstrators (and play the episodes about the imitator).
+LEARNING_MODES = ("observe", "play")
 
 
 _IGNORED = ("hat", "role", "skill", "skill_params", "start", "restart", "seed")
@@ -134,19 +153,22 @@ class ImitatorNode(Node):
 
     def __init__(self, config: ImitatorConfig, *, zenoh_settings: ZenohSettings | None = None,
                  recognizer: PrimitiveRecognizer | None = None, adapter: HardwareAdapter | None = None,
-                 session: Any = None) -> None:
+                 session: Any = None, learning: LearningPart | None = None, resumed_from: str = "") -> None:
         super().__init__(config.node_name, keys=Keys(config.team), zenoh_settings=zenoh_settings, session=session)
         self.config = config
         self.params = config.imitator
         self.profile = body_profile(config.body)
         self.mode = config.clock.mode
-        self.adapter = adapter  # None: opened (and closed) by the node in self-observe mode
+        self.adapter = adapter  # None: opened (and closed) by the node
         self.exit_code = 0
-        if self.params.mode == "observe" and recognizer is None:
-            raise ModelFileError(None, "observe mode needs a recogniser")
+        if self.params.mode in LEARNING_MODES and recognizer is None:
+            raise ModelFileError(None, f"{self.params.mode} mode needs a recogniser")
         self.brain = ImitatorBrain(config.robot, self.profile, self.params, demonstrators=config.demonstrators,
                                    recognizer=recognizer, frame_period=config.clock.dt, field_spec=config.field,
-                                   counters=self.counters)
+                                   counters=self.counters, learning=learning)
+        self.resumed_from = resumed_from  # the state file the learning started from ("" = from scratch)
+        self.saves = 0  # state files written
+        self._queryable: Any = None
         self._held: list[tuple[int, float, float]] = []  # lockstep ticks waiting for their frame
         self._last_frame_t = -math.inf
 
@@ -158,9 +180,15 @@ class ImitatorNode(Node):
     def open(self) -> None:
         keys, p = self.keys, self.params
         self._publishers: dict[type, Any] = {}
-        if p.mode == "observe":
-            self._recognized = self.publisher(keys.recognized(self.config.robot), Recognized)
+        me = self.config.robot
+        if p.mode in LEARNING_MODES:
+            self._recognized = self.publisher(keys.recognized(me), Recognized)
             self._publishers[Recognized] = self._recognized
+            self._publishers[Prediction] = self.publisher(keys.prediction(me), Prediction)
+            self._publishers[LearningPreference] = self.publisher(keys.lp(me), LearningPreference)
+            # answered on the node's thread (spin_once), never on zenoh's: the brain is not thread-safe
+            self._queryable = self.session.declare_queryable(keys.model(me))
+            self.close_on_exit(self._queryable.undeclare, "the model queryable")
         # episode first: the node dispatches subscriptions in this order, so a reset is seen before
         # the poses of the new placement that arrived with it
         self.subscribe(keys.episode(), EpisodeEvent, self._on_episode)
@@ -175,7 +203,7 @@ class ImitatorNode(Node):
             self.participant.on_tick(self._on_tick)
         else:
             self.every(p.control_period, lambda: self.control(self.now()))
-        if p.mode == "self-observe" and self.adapter is None:
+        if self.adapter is None:  # every mode acts through the imitator's own adapter, and only through it
             cfg = self.config
             self.adapter = make_node_adapter(cfg.adapter, cfg.robot, self.profile, cfg.adapter_options,
                                              clock=self.now, session=self.session, team=cfg.team)
@@ -199,6 +227,8 @@ class ImitatorNode(Node):
     def _on_episode(self, event: EpisodeEvent, _key: str) -> None:
         self.brain.on_episode(event)
         self._publish()
+        if event.event in END_EVENTS:
+            self.save_state(f"episode {event.episode} {event.event}")
         self._check_finished()
 
     # ------------------------------------------------------------ out: messages
@@ -238,6 +268,8 @@ class ImitatorNode(Node):
         if self._held:
             now = time.monotonic()
             self._release(lambda tick, tt, since: now - since > self.params.lockstep_frame_wait)
+        if self._queryable is not None:
+            n += self._answer_queries()
         return n
 
     def control(self, now: float) -> None:
@@ -260,6 +292,7 @@ class ImitatorNode(Node):
                 self.counters.add("adapter_errors")
                 self.log.warning("could not execute %s: %s", name, exc)
                 continue
+            self.counters.add("adapter/executed")
             self.brain.executed(name, receipt.t_sent, receipt.t_end)
         self._publish()
         self._check_finished()
@@ -286,12 +319,90 @@ class ImitatorNode(Node):
         self.stop()
 
     def finish(self) -> None:
-        """End of the run: flush every demonstrator, publish the last pieces, say what was recognised."""
-        if self.params.mode == "observe":
+        """End of the run: flush every demonstrator, publish the last pieces, save, say what was recognised."""
+        if self.params.mode in LEARNING_MODES:
             self.brain.finish()
             self._publish()
+            self.save_state("shutdown")
             for line in self.brain.summary():
                 self.log.info("%s", line)
+
+    # ------------------------------------------------------------ learned state and the model query
+    def save_state(self, why: str) -> bool:
+        """Write what was learned to ``state_path`` (atomically); a failure is logged and counted, not fatal."""
+        learning, p = self.brain.learning, self.params
+        if learning is None or not p.learn or not p.state_path:
+            return False
+        try:
+            save_learning(p.state_path, learning, robot=self.config.robot, body=self.config.body,
+                          t=self.brain.now if math.isfinite(self.brain.now) else 0.0)
+        except (OSError, ValueError) as exc:
+            self.counters.add("state/save_errors")
+            self.log.error("could not save the learned state to %s (%s): %s", p.state_path, why, exc)
+            return False
+        self.saves += 1
+        self.counters.add("state/saves")
+        self.log.debug("learned state saved to %s (%s)", p.state_path, why)
+        return True
+
+    def model(self) -> ImitatorModel:
+        """The repertoire as the ``imitator/<me>/model`` queryable serves it."""
+        return model_message(self.brain, state_path=self.params.state_path if self.params.learn else "",
+                             saves=self.saves, resumed_from=self.resumed_from)
+
+    def _answer_queries(self) -> int:
+        answered = 0
+        key = self.keys.model(self.config.robot)
+        encoding = zenoh.Encoding(ImitatorModel.zenoh_encoding())
+        while (query := self._queryable.try_recv()) is not None:
+            try:
+                query.reply(key, self.model().encode(), encoding=encoding)
+                self.counters.add("model/queries")
+            except Exception as exc:  # a query whose asker left, or a reply the network refused
+                self.counters.add("model/query_errors")
+                self.log.warning("could not answer a model query: %s", exc)
+            finally:
+                query.drop()
+            answered += 1
+        return answered
+
+
+def model_message(brain: ImitatorBrain, *, state_path: str = "", saves: int = 0,
+                  resumed_from: str = "") -> ImitatorModel:
+    """The brain's repertoire and learning state, from the learner's summary (plus each behaviour's sequence)."""
+    t = brain.now if math.isfinite(brain.now) else 0.0
+    learning = brain.learning
+    episodes = brain.counters.get("episodes_played")
+    if learning is None:
+        primitives = list(effects_from(brain.recognizer)) if brain.recognizer is not None else []
+        return ImitatorModel(t=t, imitator=brain.robot, mode=brain.params.mode, repertoire=brain.params.repertoire,
+                             learning=False, primitives=primitives, episodes_played=episodes,
+                             state_path=state_path, saves=saves, resumed_from=resumed_from)
+    learner = learning.learner
+    summary = learner.summary()
+    live = learner.models()
+    tables = []
+    for name in ["main", *sorted(k for k in summary["models"] if k != "main")]:
+        entry = summary["models"][name]
+        model = live[name]
+        items = [ModelItem(name=b["name"], primitives=list(model.behaviours[b["name"]].sequence),
+                           repeat=bool(b["repeat"]), permanency=float(b["permanency"]), permanent=bool(b["permanent"]),
+                           candidate=bool(b["candidate"]), source=str(b["source"]), uses=int(b["uses"]),
+                           usefulness=float(b["usefulness"]), ks={str(k): int(v) for k, v in b.get("ks", {}).items()})
+                 for b in entry["behaviours"]]
+        tables.append(ModelTable(name=name, matrix_size=int(entry["matrix_size"]), items=items))
+    accuracy = [ModelAccuracy(demonstrator=d, right=int(a["right"]), total=int(a["total"]),
+                              main_right=int(a["main_right"]), main_total=int(a["main_total"]))
+                for d, a in sorted(summary["accuracy"].items())]
+    g = summary["gaps"]
+    return ImitatorModel(
+        t=t, imitator=brain.robot, mode=brain.params.mode, repertoire=brain.params.repertoire, learning=True,
+        primitives=list(learning.effects), lp={d: float(v) for d, v in sorted(summary["lp"].items())},
+        models=tables, accuracy=accuracy, counts={k: int(v) for k, v in summary["counts"].items()},
+        gaps=GapBridges(int(g["seen"]), int(g["bridged"]), int(g["unbridged"]),
+                        {str(k): int(v) for k, v in g["by"].items()}),
+        experiences=len(learning.memory), episodes_played=episodes, state_path=state_path, saves=saves,
+        resumed_from=resumed_from)
 
 
 def load_or_learn(config: ImitatorConfig) -> PrimitiveRecognizer:
@@ -318,6 +429,31 @@ def load_or_learn(config: ImitatorConfig) -> PrimitiveRecognizer:
     return rec
 
 
+def resume_learning(config: ImitatorConfig,
+                    recognizer: PrimitiveRecognizer) -> tuple[LearningPart | None, StateInfo | None]:
+    """The learning saved at ``state_path``, if that file exists (None: the brain starts from scratch).
+
+    A file that exists but cannot be used (corrupt, foreign, another body or self-model) is a
+    :class:`ModelFileError` naming it: never a silent restart that would overwrite what was learned.
+    """
+    p = config.imitator
+    if not p.state_path:
+        return None, None
+    path = Path(p.state_path)
+    if not path.exists():
+        if not p.learn:
+            log.warning("no learned state at %s: playing with primitives only", path)
+        else:
+            log.info("no learned state at %s yet: learning from scratch", path)
+        return None, None
+    try:
+        return learning_part(path, effects_from(recognizer), config.demonstrators, p.learning, p.acting,
+                             config.field, body=config.body)
+    except ModelFileError as exc:
+        raise ModelFileError(path, f"{exc.reason}. The imitator will not start over silently: fix or move the "
+                                   "file, or point imitator.state_path elsewhere") from None
+
+
 def main(config: ImitatorConfig | Mapping[str, Any]) -> int:
     """Run the imitator. Exit 0 when done (self-observe: model saved), 1 on failure, 2 for a bad config."""
     if not isinstance(config, ImitatorConfig):
@@ -328,14 +464,21 @@ def main(config: ImitatorConfig | Mapping[str, Any]) -> int:
             return 2
     configure_logging(config.node_name)
     recognizer = None
-    if config.imitator.mode == "observe":
+    learning, resumed_from = None, ""
+    if config.imitator.mode in LEARNING_MODES:
         try:
             recognizer = load_or_learn(config)
+            learning, info = resume_learning(config, recognizer)
         except ModelFileError as exc:
             log.error("%s", exc)
             return 2
+        if info is not None:
+            resumed_from = str(info.path)
+            log.info("resumed the learning from %s (saved at t=%.1f s): %d behaviours, %d experiences, LP %s",
+                     info.path, info.t, info.behaviours, info.experiences,
+                     {d: round(v, 3) for d, v in sorted(info.lp.items())})
     try:
-        with ImitatorNode(config, recognizer=recognizer) as node:
+        with ImitatorNode(config, recognizer=recognizer, learning=learning, resumed_from=resumed_from) as node:
             node.install_signal_handlers()
             node.spin()
             node.finish()
@@ -345,6 +488,95 @@ def main(config: ImitatorConfig | Mapping[str, Any]) -> int:
     except AdapterError as exc:
         log.error("imitator %s: cannot open its %s adapter: %s", config.robot, config.adapter, exc)
         return 1
+
+
+# ------------------------------------------------------------------ `protege model`: the queryable's reader
+
+
+def query_models(settings: ZenohSettings, selector: str, timeout: float) -> list[tuple[str, ImitatorModel | str]]:
+    """Ask every imitator matching `selector`: (key, its model, or why its reply could not be read)."""
+    from ..runtime.zconfig import open_session
+
+    out: list[tuple[str, ImitatorModel | str]] = []
+    with open_session(settings) as session:
+        for reply in session.get(selector, timeout=timeout):
+            if reply.ok is None:
+                out.append(("", f"error reply: {reply.err.payload.to_string()}"))
+                continue
+            key = str(reply.ok.key_expr)
+            try:
+                out.append((key, ImitatorModel.decode(reply.ok.payload.to_bytes())))
+            except DecodeError as exc:
+                out.append((key, f"unreadable reply: {exc}"))
+    return out
+
+
+def _rate(right: int, total: int) -> str:
+    return f"{right}/{total} ({100.0 * right / total:.0f}%)" if total else "-"
+
+
+def format_model(m: ImitatorModel, key: str = "") -> str:
+    """A short readable dump of one imitator's repertoire (like ``ros2 param dump``)."""
+    lines = [f"{key or m.imitator}:",
+             f"  mode {m.mode}, repertoire {m.repertoire}, t {m.t:.1f} s, {m.episodes_played} episodes played",
+             f"  primitives: {', '.join(m.primitives) or '-'}"]
+    state = m.state_path or "not saved"
+    if m.state_path:
+        state += f" ({m.saves} saves this run{', resumed from ' + m.resumed_from if m.resumed_from else ''})"
+    lines.append(f"  state: {state}")
+    if not m.learning:
+        lines.append("  learning: off (nothing learned: acting uses the primitives only)")
+        return "\n".join(lines)
+    lines.append("  lp: " + ("  ".join(f"{d} {v:.3f}" for d, v in sorted(m.lp.items(), key=lambda kv: -kv[1]))
+                             or "-"))
+    lines.append("  accuracy (own model | main model): " + ("; ".join(
+        f"{a.demonstrator} {_rate(a.right, a.total)} | {_rate(a.main_right, a.main_total)}" for a in m.accuracy)
+        or "-"))
+    lines.append("  counts: " + " ".join(f"{k} {v}" for k, v in m.counts.items()))
+    by = ", ".join(f"{k} {v}" for k, v in sorted(m.gaps.by.items(), key=lambda kv: -kv[1]))
+    lines.append(f"  gaps: {m.gaps.seen} seen, {m.gaps.bridged} bridged{' (' + by + ')' if by else ''}, "
+                 f"{m.gaps.unbridged} unbridged; {m.experiences} experiences")
+    for table in m.models:
+        lines.append(f"  model {table.name}: {table.matrix_size}x{table.matrix_size} matrix, "
+                     f"{len(table.items)} behaviours")
+        if not table.items:
+            continue
+        width = max(len(i.name) for i in table.items)
+        lines.append(f"    {'behaviour':{width}s}  perm   flag  source      uses  useful  primitives")
+        for i in table.items:
+            flag = "P" if i.permanent else ("C" if i.candidate else "-")
+            seq = " ".join(i.primitives) + (" (x k: " + ", ".join(f"{k}:{n}" for k, n in i.ks.items()) + ")"
+                                            if i.repeat else "")
+            lines.append(f"    {i.name:{width}s}  {i.permanency:5.3f}  {flag:4s}  {i.source or '-':10s}  "
+                         f"{i.uses:4d}  {i.usefulness:6.3f}  {seq}")
+    lines.append("  (flag P = permanent, C = candidate buffer, - = learning)")
+    return "\n".join(lines)
+
+
+def model_command(args: Any) -> int:
+    """``protege model``: query ``imitator/<id>/model`` and print the replies (a table, or ``--json``)."""
+    import json
+
+    from ..runtime.zconfig import client_settings_for
+
+    selector = f"protege/{args.team}/imitator/{args.imitator}/model"
+    settings = client_settings_for(args.router, getattr(args, "zenoh_config", None))
+    print(f"protege model: asking {selector} via {settings.where()}", file=sys.stderr, flush=True)
+    replies = query_models(settings, selector, args.timeout)
+    if not replies:
+        print(f"protege model: no imitator answered on {selector} within {args.timeout:g} s "
+              f"(is a team running there? --team, --imitator, --router choose another)", file=sys.stderr)
+        return 1
+    bad = [(k, r) for k, r in replies if isinstance(r, str)]
+    good = [(k, r) for k, r in replies if not isinstance(r, str)]
+    for key, why in bad:
+        print(f"protege model: {key or selector}: {why}", file=sys.stderr)
+    if args.json:
+        for key, m in good:
+            print(json.dumps({"key": key, **m.to_dict()}, sort_keys=True))
+    else:
+        print("\n\n".join(format_model(m, key) for key, m in good))
+    return 0 if good else 1
 
 
 def _cli(argv: list[str] | None = None) -> int:

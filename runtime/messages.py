@@ -236,6 +236,7 @@ class Clock(Message):
     t: float  # sim time, s
     dt: float  # tick length, s
     lockstep: bool = False
+    run: str = ""  # id of the sim run (epoch): a new id means time restarted, so every follower resets
 
 
 @dataclass
@@ -243,8 +244,9 @@ class Ack(Message):
     """A lockstep node has finished its work for `tick`."""
 
     KIND: ClassVar[str] = "ack"
-    node: str
+    node: str  # informative: the master takes the sender from the key (ack/<node>), never from here
     tick: int
+    run: str = ""  # the run (Clock.run) the acked tick belongs to; an ack of another run is refused
 
 
 @dataclass
@@ -397,6 +399,73 @@ class LearningPreference(Message):
 
 
 @dataclass
+class ModelItem:
+    """One behaviour of one forward model, as the imitator's repertoire query shows it."""
+
+    name: str
+    primitives: list[str]  # flattened sequence; a parameterized behaviour: its repeated unit
+    repeat: bool  # parameterized: stands for the unit k >= 2 times
+    permanency: float
+    permanent: bool
+    candidate: bool  # in the main model's candidate buffer (not yet the imitator's)
+    source: str  # the demonstrator whose model created it
+    uses: int
+    usefulness: float
+    ks: dict[str, int] = field(default_factory=dict)  # parameterized: how often each k was matched
+
+
+@dataclass
+class ModelTable:
+    """One forward model: "main" (the imitator's) or a demonstrator's."""
+
+    name: str
+    matrix_size: int  # n of its n x n prediction matrix (primitives + behaviours)
+    items: list[ModelItem] = field(default_factory=list)
+
+
+@dataclass
+class ModelAccuracy:
+    """Next-item predictions evaluated on one demonstrator's stream."""
+
+    demonstrator: str
+    right: int  # its own model's right predictions ...
+    total: int  # ... out of this many
+    main_right: int  # the main model's, on the same stream
+    main_total: int
+
+
+@dataclass
+class GapBridges:
+    seen: int
+    bridged: int
+    unbridged: int
+    by: dict[str, int] = field(default_factory=dict)  # bridging item -> gaps it bridged
+
+
+@dataclass
+class ImitatorModel(Message):
+    """The imitator's repertoire and learning state: the reply of the ``imitator/<id>/model`` queryable."""
+
+    KIND: ClassVar[str] = "imitator_model"
+    t: float
+    imitator: str
+    mode: str  # "observe" | "play"
+    repertoire: str  # what acting chooses from: "learned" | "pooled" | "primitives_only"
+    learning: bool  # a learner exists (False: nothing below but the primitives)
+    primitives: list[str] = field(default_factory=list)
+    lp: dict[str, float] = field(default_factory=dict)
+    models: list[ModelTable] = field(default_factory=list)
+    accuracy: list[ModelAccuracy] = field(default_factory=list)
+    counts: dict[str, int] = field(default_factory=dict)  # created, promoted, killed, ...
+    gaps: GapBridges = field(default_factory=lambda: GapBridges(0, 0, 0))
+    experiences: int = 0  # situations with outcomes acting draws on
+    episodes_played: int = 0
+    state_path: str = ""  # where the learned state is saved ("" = nowhere)
+    saves: int = 0  # state files written by this run
+    resumed_from: str = ""  # the state file this run started from ("" = from scratch)
+
+
+@dataclass
 class NodeStatus(Message):
     """Heartbeat of a node: state, uptime, and its counters (drops per key and more)."""
 
@@ -422,6 +491,7 @@ CATALOGUE: tuple[type[Message], ...] = (
     Prediction,
     Recognized,
     LearningPreference,
+    ImitatorModel,
     NodeStatus,
 )
 BY_KIND: dict[str, type[Message]] = {m.KIND: m for m in CATALOGUE}
