@@ -266,6 +266,11 @@ class RobotBrain:
             self.ignored_events += 1
         return self.state != before
 
+    def clock_reset(self) -> None:
+        """Time went back (a new run): forget what was seen and any wait stamped with the old clock."""
+        self.view = WorldView(field_spec=self.view.field_spec, params=self.view.params, radii=dict(self.view.radii))
+        self.busy_until = -math.inf
+
     # -------------------------------------------------- decisions
     def due(self, now: float) -> bool:
         return self.playing and now >= self.busy_until - 1e-9
@@ -341,8 +346,9 @@ class RobotNode(Node):
         self.subscribe(keys.episode(), EpisodeEvent, self._on_episode)
         if self.mode in ("lockstep", "sim"):
             # before the adapter, so the adapter's clock is sim time from the start
-            self.participant = LockstepParticipant(self, lockstep=self.mode == "lockstep")
+            self.participant = LockstepParticipant(self, lockstep=self.mode == "lockstep", params=self.config.clock)
             self.participant.on_tick(self._on_tick)
+            self.participant.on_reset(self._on_clock_reset)
         else:
             self.every(params.control_period, self._on_control)
         if self.adapter is None:
@@ -369,6 +375,11 @@ class RobotNode(Node):
             if was_playing and not self.brain.playing:
                 self._stop_motors()
             self.publish_robot_status()
+
+    def _on_clock_reset(self, run: str) -> None:
+        """A new run (a restarted sim): time restarts, so every pose and wait stamped with the old time is stale."""
+        self.brain.clock_reset()
+        self.log.info("clock restarted (run %s): world view and timers cleared", run)
 
     def _on_tick(self, _tick: int, t: float) -> None:
         self.control(t)

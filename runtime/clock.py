@@ -8,17 +8,34 @@ results do not depend on machine load (as CARLA's synchronous mode or Gazebo's
 lockstep). A node that stops acking is reported and, after a timeout, dropped
 from the set instead of being waited on forever; it rejoins with its next ack.
 
+Anything on the network can publish, so neither side believes a message just
+because it decodes:
+
+* the master takes an ack's sender from its key (``ack/<node>``; under the
+  secure config the router's ACL lets only that identity publish there), refuses
+  acks of another run or ahead of the current tick, and counts only the nodes
+  the team file expects (``expected``); in lockstep it *waits* while the
+  expected nodes are gone (a router outage, a crashed node being restarted)
+  instead of free-running through episodes nobody sees, and says so;
+* a follower (:class:`LockstepParticipant`) refuses a tick that jumps ahead or
+  belongs to another run until the next clock message confirms it (a forged
+  tick 10^12 is one message; the real clock is a stream), and on a confirmed
+  new run (a restarted sim) resets and tells its node (:meth:`on_reset`).
+
 :class:`LockstepBarrier` is the pure bookkeeping (tested without zenoh);
-:class:`LockstepParticipant` wires a node to it over the ``clock``/``ack`` keys.
+:class:`LockstepParticipant` and :class:`ClockMaster` wire nodes to it over the
+``clock``/``ack`` keys.
 """
 
 from __future__ import annotations
 
 import logging
+import math
+import os
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from typing import Callable, Iterable, Protocol
 
 from .config import ConfigError, build_params
 from .messages import Ack, Clock
@@ -36,6 +53,10 @@ class ClockParams:
     resend_interval: float = 0.25  # s of wall time before an un-acked tick is published again (lost/raced sample)
     join_timeout: float = 60.0  # s of wall time to wait for the expected nodes at start (an imitator may train first)
     real_time_factor: float = 0.0  # 0 = as fast as possible; 1 = pace sim time to wall time
+    max_tick_jump: int = 150  # ticks a follower takes in one step; a bigger jump (or a new run) waits for confirmation
+    rejoin_wait: float = 20.0  # s of wall time the master waits for an expected member whose token vanished (restart)
+    wait_report: float = 5.0  # s of wall time between "waiting for the team" warnings while the clock waits
+    gap_report: float = 2.0  # s of wall time without a tick after which a follower reports the gap when ticks resume
 
 
 CLOCK_MODES = ("lockstep", "sim", "real")
@@ -53,7 +74,22 @@ def clock_params(table: object, where: str = "clock") -> ClockParams:
         raise ConfigError(f"{where}.mode", f"{clock.mode!r} is not a clock mode", ", ".join(CLOCK_MODES))
     if clock.dt <= 0:
         raise ConfigError(f"{where}.dt", f"{clock.dt} must be positive")
+    if clock.max_tick_jump < 1:
+        raise ConfigError(f"{where}.max_tick_jump", f"{clock.max_tick_jump} must be at least 1")
     return clock
+
+
+def new_run_id() -> str:
+    """A fresh run id (epoch) for a sim that starts: random, so a restarted sim never reuses one."""
+    return os.urandom(6).hex()
+
+
+def consistent(message: Clock) -> bool:
+    """A clock message that could be real: finite, positive dt, tick >= 0 and t = tick * dt."""
+    if message.tick < 0 or not (math.isfinite(message.t) and math.isfinite(message.dt)) or message.dt <= 0:
+        return False
+    expected = message.tick * message.dt
+    return abs(message.t - expected) <= 1e-6 * max(1.0, abs(expected))
 
 
 class TimeSource(Protocol):
@@ -68,38 +104,74 @@ class WallClock:
 
 
 class SimClock:
-    """Sim time: the time of the latest ``clock`` tick seen."""
+    """Sim time: the time of the latest ``clock`` tick followed."""
 
     def __init__(self) -> None:
         self.tick = -1
         self.t = 0.0
+        self.run = ""
 
     def update(self, message: Clock) -> None:
-        if message.tick > self.tick:
+        if message.run != self.run:
+            self.tick, self.t, self.run = message.tick, message.t, message.run
+        elif message.tick > self.tick:
             self.tick, self.t = message.tick, message.t
+
+    def reset(self) -> None:
+        self.tick, self.t, self.run = -1, 0.0, ""
 
     def now(self) -> float:
         return self.t
 
 
+#: Why the master refused an ack (counted as rejected/<ack key>/<reason>).
+ACK_REFUSALS = ("sender", "unexpected", "run", "ahead")
+
+
 @dataclass
 class LockstepBarrier:
-    """Which lockstep nodes have acked which tick; who is late; who is dropped."""
+    """Which lockstep nodes have acked which tick; who is late, dropped, gone; whether to wait.
+
+    ``expected`` (the team file's lockstep nodes; None = whoever announces itself)
+    limits who counts. With it, the barrier also waits while none of the expected
+    nodes is an acking member (they are all gone: a router outage) and, for up to
+    ``rejoin_wait`` s, for an acking member whose token vanished (a crash being
+    restarted); :attr:`waiting_for` says why it waits.
+    """
 
     ack_timeout: float = ClockParams.ack_timeout
+    expected: set[str] | None = None
+    rejoin_wait: float = ClockParams.rejoin_wait
     members: set[str] = field(default_factory=set)
     dropped: set[str] = field(default_factory=set)
+    absent: dict[str, float] = field(default_factory=dict)  # expected member whose token vanished -> since (wall)
+    waiting_for: str = ""  # why the last ready() said no beyond pending acks ("" = it did not)
     _acked: dict[str, int] = field(default_factory=dict)
+    _joined: dict[str, float] = field(default_factory=dict)  # when a member joined (wall), for its first timeout
     _waiting_since: float = 0.0
     _tick: int = -1
 
-    def join(self, node: str) -> None:
+    def allowed(self, node: str) -> bool:
+        return self.expected is None or node in self.expected
+
+    def join(self, node: str, now_wall: float | None = None) -> bool:
+        """A node announced itself; False (ignored) when the team does not expect it. A node joining while
+        a tick waits gets its own ack_timeout from `now_wall` (it has only just heard of the tick)."""
+        if not self.allowed(node):
+            return False
+        self.absent.pop(node, None)
         if node not in self.members:
             self.members.add(node)
             self.dropped.discard(node)
+            if now_wall is not None:
+                self._joined[node] = now_wall
             log.info("lockstep: %s joined", node)
+        return True
 
-    def leave(self, node: str) -> None:
+    def leave(self, node: str, now_wall: float = 0.0) -> None:
+        """A node's token vanished. An expected member that was acking is waited for (rejoin_wait)."""
+        if node in self.members and self.expected is not None and node in self.expected:
+            self.absent[node] = now_wall
         self.members.discard(node)
         self._acked.pop(node, None)
 
@@ -108,16 +180,23 @@ class LockstepBarrier:
         self._tick = tick
         self._waiting_since = now_wall
 
-    def ack(self, node: str, tick: int) -> None:
+    def ack(self, node: str, tick: int) -> str | None:
+        """Count an ack; returns why it was refused (``unexpected``, ``ahead``), or None."""
+        if not self.allowed(node):
+            return "unexpected"
+        if tick > self._tick:
+            return "ahead"  # nobody can have finished a tick that was not published
         self._acked[node] = max(tick, self._acked.get(node, -1))
         if node in self.dropped:
             # a dropped node rejoins only once it has caught up with the current tick; a late ack for an
             # old tick would make it pending again and stall the team for another ack_timeout
             if tick < self._tick:
-                return
+                return None
             self.dropped.discard(node)
             log.warning("lockstep: %s is back (acked tick %d) and rejoins", node, tick)
+        self.absent.pop(node, None)
         self.members.add(node)
+        return None
 
     def pending(self) -> set[str]:
         """Members that have not yet acked the current tick."""
@@ -125,17 +204,31 @@ class LockstepBarrier:
 
     def ready(self, now_wall: float) -> bool:
         """True when the next tick may be published; drops members silent past the timeout."""
+        self.waiting_for = ""
         late = self.pending()
-        if not late:
-            return True
-        if now_wall - self._waiting_since >= self.ack_timeout:
+        if late:
+            overdue = {n for n in late if now_wall - max(self._waiting_since, self._joined.get(n, -math.inf))
+                       >= self.ack_timeout}
+            if overdue != late:
+                return False
             for node in sorted(late):
                 log.warning("lockstep: %s did not ack tick %d within %.1f s; dropped from the lockstep set",
                             node, self._tick, self.ack_timeout)
                 self.members.discard(node)
                 self.dropped.add(node)
+        if self.expected is None:
             return True
-        return False
+        for node, since in list(self.absent.items()):
+            if now_wall - since >= self.rejoin_wait:
+                log.warning("lockstep: %s has been gone %.0f s; the clock goes on without it", node, now_wall - since)
+                del self.absent[node]
+        if self.absent:
+            self.waiting_for = f"{', '.join(sorted(self.absent))} to come back (gone, not dropped)"
+            return False
+        if self.expected and not (self.members & self.expected):
+            self.waiting_for = f"the team: none of {', '.join(sorted(self.expected))} is acking"
+            return False
+        return True
 
 
 class LockstepParticipant:
@@ -145,22 +238,34 @@ class LockstepParticipant:
     ``clock`` message arrives; the ack is published after the last handler
     returns. A node that needs more time for a tick (e.g. waiting for the frame
     of that tick) calls :meth:`hold` in the handler and :meth:`release` later.
+    Handlers registered with :meth:`on_reset` run when the clock restarts (a
+    new run: time goes back to 0), before the first tick of the new run.
     """
 
-    def __init__(self, node, *, lockstep: bool = True) -> None:  # node: protege.runtime.node.Node
-        self.node = node
+    def __init__(self, node, *, lockstep: bool = True, params: ClockParams = ClockParams()) -> None:
+        self.node = node  # protege.runtime.node.Node
         self.clock = SimClock()
         self.lockstep = lockstep
+        self.params = params
         self._handlers: list[Callable[[int, float], None]] = []
+        self._reset_handlers: list[Callable[[str], None]] = []
         self._held: set[int] = set()
         self._lock = threading.Lock()
+        self._candidate: Clock | None = None  # a jump or a new run, waiting for the next message to confirm it
+        self._last_wall: float | None = None
+        self._last_refusal_log = -math.inf
+        self._clock_key = node.keys.clock()
         self._ack_pub = node.publisher(node.keys.ack(node.name), Ack, express=True)
-        node.subscribe(node.keys.clock(), Clock, self._on_clock, depth=4096)
+        node.subscribe(self._clock_key, Clock, self._on_clock, depth=4096)
         if lockstep:
             node._declared.append(node.session.liveliness().declare_token(node.keys.lockstep(node.name)))
 
     def on_tick(self, handler: Callable[[int, float], None]) -> None:
         self._handlers.append(handler)
+
+    def on_reset(self, handler: Callable[[str], None]) -> None:
+        """Call ``handler(new_run)`` when a new run is followed: everything stamped with the old time is stale."""
+        self._reset_handlers.append(handler)
 
     def hold(self, tick: int) -> None:
         with self._lock:
@@ -171,13 +276,66 @@ class LockstepParticipant:
             self._held.discard(tick)
         self._ack(tick)
 
+    def _refuse(self, reason: str, message: Clock, detail: str) -> None:
+        self.node.counters.add(f"rejected/{self._clock_key}/{reason}")
+        now = time.monotonic()
+        if now - self._last_refusal_log >= self.params.wait_report:
+            self._last_refusal_log = now
+            self.node.log.warning("clock: refused tick %d of run %r (%s); following tick %d of run %r",
+                                  message.tick, message.run, detail, self.clock.tick, self.clock.run)
+
+    def _judge(self, message: Clock) -> str:
+        """'follow', 'resend' or 'refuse' for a consistent clock message."""
+        following = self.clock.tick >= 0
+        if following and message.run == self.clock.run:
+            if message.tick <= self.clock.tick:
+                return "resend"
+            if message.tick - self.clock.tick <= self.params.max_tick_jump:
+                return "follow"
+        elif not following and message.tick <= self.params.max_tick_jump:
+            return "follow"  # a fresh start near tick 0
+        c = self._candidate
+        if c is not None and c.run == message.run and c.tick <= message.tick <= c.tick + self.params.max_tick_jump:
+            return "follow"  # the next message of the same stream confirms the jump (or the new run)
+        self._candidate = message
+        return "refuse"
+
     def _on_clock(self, message: Clock, _key: str) -> None:
-        if message.tick <= self.clock.tick:  # a re-sent tick: we did it already, just ack again
+        if not consistent(message):
+            self._refuse("inconsistent", message, f"t={message.t!r} dt={message.dt!r} is not tick * dt")
+            return
+        verdict = self._judge(message)
+        if verdict == "refuse":
+            new_run = message.run != self.clock.run and self.clock.tick >= 0
+            self._refuse("run" if new_run else "jump", message,
+                         "a new run, until its next tick confirms it" if new_run else
+                         f"a jump of more than {self.params.max_tick_jump} ticks, until the next tick confirms it")
+            return
+        if verdict == "resend":  # a re-sent tick: we did it already, just ack again
             with self._lock:
                 held = message.tick in self._held
             if not held:
                 self._ack(message.tick)
             return
+        self._candidate = None
+        now_wall = time.monotonic()
+        if self._last_wall is not None and now_wall - self._last_wall >= self.params.gap_report:
+            self.node.counters.add("clock/gaps")
+            self.node.log.warning("clock: ticks resumed after %.1f s without one (tick %d -> %d)",
+                                  now_wall - self._last_wall, self.clock.tick, message.tick)
+        self._last_wall = now_wall
+        if self.clock.tick >= 0 and message.run != self.clock.run:
+            self.node.log.warning("clock: a new run %r (was %r at tick %d): time restarts at tick %d; resetting",
+                                  message.run, self.clock.run, self.clock.tick, message.tick)
+            self.node.counters.add("clock/resets")
+            with self._lock:
+                self._held.clear()
+            self.clock.reset()
+            self.clock.update(message)
+            for reset in self._reset_handlers:
+                self.node._call(reset, message.run)
+        elif self.clock.tick >= 0 and message.tick > self.clock.tick + 1:
+            self.node.counters.add("clock/skipped", message.tick - self.clock.tick - 1)
         self.clock.update(message)
         for handler in self._handlers:
             self.node._call(handler, message.tick, message.t)
@@ -188,7 +346,7 @@ class LockstepParticipant:
 
     def _ack(self, tick: int) -> None:
         if self.lockstep:
-            self._ack_pub.put(Ack(node=self.node.name, tick=tick))
+            self._ack_pub.put(Ack(node=self.node.name, tick=tick, run=self.clock.run))
 
 
 class ClockMaster:
@@ -197,16 +355,21 @@ class ClockMaster:
     Lockstep members announce themselves with a liveliness token on
     ``lockstep/<node>``; the master learns the set from those tokens (a token
     that disappears, i.e. a crashed node, leaves the set at once) and from the
-    acks themselves.
+    acks themselves. ``expected`` (the team's lockstep nodes) limits who counts:
+    anyone else's token or ack is logged, counted and ignored.
     """
 
-    def __init__(self, node, params: ClockParams = ClockParams()) -> None:
+    def __init__(self, node, params: ClockParams = ClockParams(), *, expected: Iterable[str] | None = None,
+                 run: str | None = None) -> None:
         import zenoh  # local: keep this module importable for pure tests
 
         self.node = node
         self.params = params
         self.lockstep = params.mode == "lockstep"
-        self.barrier = LockstepBarrier(ack_timeout=params.ack_timeout)
+        self.run = run or new_run_id()
+        self.expected = set(expected) if expected is not None else None
+        self.barrier = LockstepBarrier(ack_timeout=params.ack_timeout, expected=self.expected,
+                                       rejoin_wait=params.rejoin_wait)
         self.tick = -1
         self.t = 0.0
         self._pub = node.publisher(node.keys.clock(), Clock, express=True)
@@ -214,23 +377,49 @@ class ClockMaster:
         self._lock = threading.Lock()
         self._last: Clock | None = None
         self._last_sent = 0.0
+        self._warned: set[tuple[str, str]] = set()
+        self._waiting_since: float | None = None
+        self._last_wait_report = -math.inf
 
         def on_token(sample: "zenoh.Sample") -> None:
-            member = node.keys.node_of(str(sample.key_expr))
+            key = str(sample.key_expr)
+            member = node.keys.node_of(key)
             with self._lock:
                 if sample.kind == zenoh.SampleKind.PUT:
-                    self.barrier.join(member)
+                    joined = self.barrier.join(member, time.monotonic())
                 else:
-                    log.warning("lockstep: %s went away; no longer waited for", member)
-                    self.barrier.leave(member)
+                    joined = True
+                    if member in self.barrier.members:
+                        log.warning("lockstep: %s went away", member)
+                    self.barrier.leave(member, time.monotonic())
+            if not joined:
+                self._reject(key, "unexpected", f"{member} is not a lockstep node of this team; its token is ignored")
             node._wake.set()
 
         node._declared.append(node.session.liveliness().declare_subscriber(
             node.keys.all_lockstep(), on_token, history=True))
 
-    def _on_ack(self, message: Ack, _key: str) -> None:
+    def _reject(self, key: str, reason: str, text: str) -> None:
+        self.node.counters.add(f"rejected/{key}/{reason}")
+        if (key, reason) not in self._warned:  # logged once per key and reason: a flood must not flood the log
+            self._warned.add((key, reason))
+            log.warning("lockstep: %s (%s)", text, key)
+
+    def _on_ack(self, message: Ack, key: str) -> None:
+        sender = self.node.keys.node_of(key)
+        if message.node != sender:
+            self._reject(key, "sender", f"an ack on {sender}'s key names {message.node!r}")
+            return
+        if message.run != self.run:
+            self._reject(key, "run", f"{sender} acked tick {message.tick} of run {message.run!r}, not {self.run!r}")
+            return
         with self._lock:
-            self.barrier.ack(message.node, message.tick)
+            refused = self.barrier.ack(sender, message.tick)
+            current = self.tick
+        if refused == "ahead":
+            self._reject(key, refused, f"{sender} acked tick {message.tick}, ahead of the current tick {current}")
+        elif refused:
+            self._reject(key, refused, f"{sender} is not a lockstep node of this team; its ack is ignored")
 
     def members(self) -> set[str]:
         with self._lock:
@@ -246,14 +435,34 @@ class ClockMaster:
             self.node.spin_once(0.05)
         return expected - self.members()
 
+    @property
+    def waiting(self) -> str:
+        """Why the clock is waiting beyond a tick's acks ("" = it is not)."""
+        with self._lock:
+            return self.barrier.waiting_for
+
     def ready(self) -> bool:
         """May the next tick be published? (Always, outside lockstep.)"""
         if not self.lockstep or self.tick < 0:
             return True
         now = time.monotonic()
         with self._lock:
-            if self.barrier.ready(now):
-                return True
+            ok = self.barrier.ready(now)
+            why = self.barrier.waiting_for
+        if ok:
+            if self._waiting_since is not None:
+                log.warning("lockstep: the team is back after %.1f s; the clock goes on from tick %d",
+                            now - self._waiting_since, self.tick)
+                self._waiting_since = None
+            return True
+        if why:
+            if self._waiting_since is None:
+                self._waiting_since = now
+                self.node.counters.add("clock/waits")
+            if now - self._last_wait_report >= self.params.wait_report:
+                self._last_wait_report = now
+                log.warning("lockstep: the clock waits at tick %d for %s (%.0f s so far)", self.tick, why,
+                            now - self._waiting_since)
         if now - self._last_sent >= self.params.resend_interval and self._last is not None:
             self._pub.put(self._last)  # a member may have joined after the tick went out
             self._last_sent = now
@@ -265,7 +474,7 @@ class ClockMaster:
         self.t = self.tick * self.params.dt
         with self._lock:
             self.barrier.begin(self.tick, time.monotonic())
-        message = Clock(tick=self.tick, t=self.t, dt=self.params.dt, lockstep=self.lockstep)
+        message = Clock(tick=self.tick, t=self.t, dt=self.params.dt, lockstep=self.lockstep, run=self.run)
         self._pub.put(message)
         self._last, self._last_sent = message, time.monotonic()
         return message

@@ -94,7 +94,8 @@ class SimNode:
         self.mode = config.clock.mode
         self.world = World(config.robot_specs(), config.sim.field, config.world_params)
         self.referee = Referee(config, self._place, stamp=self.stamp)
-        self.master = ClockMaster(node, config.clock)
+        # only the team's lockstep nodes count: anyone else's token or ack is logged, counted and ignored
+        self.master = ClockMaster(node, config.clock, expected=config.expect_lockstep or None)
         self.hosts: list[ActuationHost] = hosts if hosts is not None else self._default_hosts()
         for host in self.hosts:
             host.attach(node)
