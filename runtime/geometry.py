@@ -176,7 +176,7 @@ def look_at_rotation(position: Sequence[float], target: Sequence[float], up: Seq
 
 @dataclass(frozen=True)
 class CameraSpec:
-    """A pinhole camera without distortion, placed by position and look-at target."""
+    """A camera placed by position and look-at target: a pinhole, plus OpenCV lens distortion when `dist` is set."""
 
     name: str = "main"
     width: int = 1280
@@ -185,6 +185,18 @@ class CameraSpec:
     position: tuple[float, float, float] = (0.0, -1.4, 2.8)  # oblique: 27 deg from vertical, all 6 field markers in view
     target: tuple[float, float, float] = (0.0, 0.05, 0.0)
     fps: float = 30.0
+    # OpenCV distortion coefficients (k1, k2, p1, p2[, k3[, k4, k5, k6]]); () = none. The simulated camera
+    # renders with them, so a real lens (k1 = -0.25 is a typical wide webcam) can be tested.
+    dist: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        if len(self.dist) not in (0, 4, 5, 8) or not all(math.isfinite(float(v)) for v in self.dist):
+            raise ValueError(f"dist = {list(self.dist)!r}: give 4, 5 or 8 finite OpenCV coefficients "
+                             "(k1, k2, p1, p2[, k3[, k4, k5, k6]]), or none")
+
+    def distortion(self) -> np.ndarray:
+        """The distortion coefficients as OpenCV takes them (5 zeros when there are none)."""
+        return dist_coeffs(self.dist)
 
     @property
     def fx(self) -> float:
@@ -205,13 +217,20 @@ class CameraSpec:
 
 @dataclass
 class PinholeModel:
-    """Intrinsics K and pose (R, t) of a camera; projects and back-projects points."""
+    """Intrinsics K and pose (R, t) of a camera; projects and back-projects points.
+
+    `project` and `pixel_to_plane` work in *ideal* (undistorted) pixels. A
+    real lens is described by `dist` (OpenCV coefficients): `to_image` and
+    `to_ideal` move pixels between the ideal pinhole and the lens's image,
+    and `project_image` projects straight into the lens's image.
+    """
 
     K: np.ndarray
     R: np.ndarray
     t: np.ndarray
     width: int
     height: int
+    dist: np.ndarray | None = None  # OpenCV distortion coefficients; None (or all zero) = a perfect pinhole
     _K_inv: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -219,11 +238,30 @@ class PinholeModel:
         self.R = np.asarray(self.R, dtype=float)
         self.t = np.asarray(self.t, dtype=float).reshape(3)
         self._K_inv = np.linalg.inv(self.K)
+        if self.dist is not None:
+            d = dist_coeffs(self.dist)
+            self.dist = d if np.any(d != 0.0) else None
 
     @classmethod
     def from_spec(cls, spec: CameraSpec) -> "PinholeModel":
         r, t = spec.extrinsics()
-        return cls(spec.intrinsics(), r, t, spec.width, spec.height)
+        return cls(spec.intrinsics(), r, t, spec.width, spec.height, spec.distortion())
+
+    @property
+    def distorted(self) -> bool:
+        return self.dist is not None
+
+    def to_image(self, ideal_px: np.ndarray) -> np.ndarray:
+        """Ideal pinhole pixels (N, 2) to where the lens puts them in the image."""
+        return distort_pixels(ideal_px, self.K, self.dist)
+
+    def to_ideal(self, image_px: np.ndarray) -> np.ndarray:
+        """Image pixels (N, 2) to the ideal pinhole pixels they came from (the inverse of `to_image`)."""
+        return undistort_pixels(image_px, self.K, self.dist)
+
+    def project_image(self, points: np.ndarray) -> np.ndarray:
+        """World points (N, 3) to pixels of the lens's image (distortion applied)."""
+        return self.to_image(self.project(points))
 
     @property
     def centre(self) -> np.ndarray:
@@ -278,3 +316,131 @@ def sphere_outline(camera_centre: np.ndarray, centre: Sequence[float], radius: f
     v = np.cross(axis, u)
     a = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
     return ring_centre + ring_radius * (np.cos(a)[:, None] * u + np.sin(a)[:, None] * v)
+
+
+# ---------------------------------------------------------------- lens distortion
+#
+# OpenCV's model (the one cv2.calibrateCamera fits): for normalised ideal coordinates (x, y), r2 = x^2 + y^2,
+#   radial = (1 + k1 r2 + k2 r2^2 + k3 r2^3) / (1 + k4 r2 + k5 r2^2 + k6 r2^3)
+#   x_d = x radial + 2 p1 x y + p2 (r2 + 2 x^2),   y_d = y radial + p1 (r2 + 2 y^2) + 2 p2 x y
+# Written out here so the simulator and the vision server share one definition, and so the inverse can be
+# checked against it.
+
+
+def dist_coeffs(dist: Sequence[float] | np.ndarray | None) -> np.ndarray:
+    """Distortion coefficients as a float array of 5 (or 8, for the rational model); zeros for none."""
+    d = np.zeros(5) if dist is None else np.asarray(dist, dtype=float).ravel()
+    if len(d) == 0:
+        return np.zeros(5)
+    if len(d) not in (4, 5, 8, 12, 14):
+        raise ValueError(f"{len(d)} distortion coefficients: OpenCV takes 4, 5, 8, 12 or 14")
+    if len(d) == 4:
+        d = np.concatenate([d, [0.0]])
+    if len(d) > 8 and np.any(d[8:] != 0.0):
+        raise ValueError("thin-prism and tilted-sensor coefficients (beyond the 8th) are not supported")
+    return d[:8].copy() if len(d) > 8 else d
+
+
+def _padded(dist: np.ndarray) -> np.ndarray:
+    return np.concatenate([dist, np.zeros(8 - len(dist))]) if len(dist) < 8 else dist
+
+
+def distort_normalized(xy: np.ndarray, dist: Sequence[float] | np.ndarray | None) -> np.ndarray:
+    """Normalised ideal coordinates (N, 2) to normalised distorted ones (OpenCV's model)."""
+    xy = np.atleast_2d(np.asarray(xy, dtype=float))
+    if dist is None:
+        return xy.copy()
+    k1, k2, p1, p2, k3, k4, k5, k6 = _padded(dist_coeffs(dist))
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return np.stack([xd, yd], axis=1)
+
+
+def undistort_normalized(xy_d: np.ndarray, dist: Sequence[float] | np.ndarray | None, iterations: int = 40,
+                         tolerance: float = 1e-12) -> np.ndarray:
+    """The inverse of :func:`distort_normalized` by Gauss-Newton on each point (numeric Jacobian-free:
+    the 2x2 Jacobian is written out). Points where the lens folds over (no inverse) come back NaN."""
+    xy_d = np.atleast_2d(np.asarray(xy_d, dtype=float))
+    if dist is None or not np.any(dist_coeffs(dist) != 0.0):
+        return xy_d.copy()
+    k1, k2, p1, p2, k3, k4, k5, k6 = _padded(dist_coeffs(dist))
+    xy = xy_d.copy()  # start at the distorted point: good for the moderate distortion of real lenses
+    active = np.arange(len(xy))
+    for _ in range(iterations):
+        x, y = xy[active, 0], xy[active, 1]
+        r2 = x * x + y * y
+        num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        radial = num / den
+        dnum = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d num / d r2
+        dden = k4 + r2 * (2 * k5 + 3 * k6 * r2)
+        drad = (dnum * den - num * dden) / (den * den)  # d radial / d r2
+        fx = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xy_d[active, 0]
+        fy = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - xy_d[active, 1]
+        # Jacobian of (x_d, y_d) with respect to (x, y); d r2 / dx = 2x
+        jxx = radial + x * drad * 2 * x + 2 * p1 * y + p2 * 6 * x
+        jxy = x * drad * 2 * y + 2 * p1 * x + p2 * 2 * y
+        jyx = y * drad * 2 * x + p1 * 2 * x + 2 * p2 * y
+        jyy = radial + y * drad * 2 * y + p1 * 6 * y + 2 * p2 * x
+        det = jxx * jyy - jxy * jyx
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy[active, 0] = x - (jyy * fx - jxy * fy) / det
+            xy[active, 1] = y - (-jyx * fx + jxx * fy) / det
+        with np.errstate(invalid="ignore"):
+            # only points still moving (and not lost) take another step
+            keep = (np.maximum(np.abs(fx), np.abs(fy)) > tolerance) & np.all(np.isfinite(xy[active]), axis=1) \
+                & (np.abs(xy[active]).max(axis=1) < 1e3)
+        active = active[keep]
+        if len(active) == 0:
+            break
+    # a point whose residual did not vanish, or that sits where the lens folds over, has no inverse
+    back = distort_normalized(xy, dist)
+    bad = ~np.all(np.isfinite(xy), axis=1) | (np.abs(back - xy_d).max(axis=1) > 1e-7) | ~_monotonic(xy, dist)
+    xy[bad] = np.nan
+    return xy
+
+
+def _monotonic(xy: np.ndarray, dist: Sequence[float] | np.ndarray) -> np.ndarray:
+    """True where the radial part still grows with the radius (inside the fold of a strong barrel lens)."""
+    k1, k2, _p1, _p2, k3, k4, k5, k6 = _padded(dist_coeffs(dist))
+    r2 = (xy * xy).sum(axis=1)
+    num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+    dnum = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+    dden = k4 + r2 * (2 * k5 + 3 * k6 * r2)
+    # d (r * radial) / d r = radial + 2 r2 * d radial / d r2
+    return (num / den + 2 * r2 * (dnum * den - num * dden) / (den * den)) > 0
+
+
+def distort_pixels(ideal_px: np.ndarray, K: np.ndarray, dist: Sequence[float] | np.ndarray | None) -> np.ndarray:
+    """Ideal pinhole pixels (N, 2) under intrinsics K to the pixels a lens with `dist` records.
+    Points outside the lens's fold (a strong barrel lens maps them back inwards) come back NaN."""
+    uv = np.atleast_2d(np.asarray(ideal_px, dtype=float))
+    if dist is None or not np.any(dist_coeffs(dist) != 0.0):
+        return uv.copy()
+    K = np.asarray(K, dtype=float)
+    fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    y = (uv[:, 1] - cy) / fy
+    x = (uv[:, 0] - cx - skew * y) / fx
+    n = np.stack([x, y], axis=1)
+    d = distort_normalized(n, dist)
+    out = np.stack([fx * d[:, 0] + skew * d[:, 1] + cx, fy * d[:, 1] + cy], axis=1)
+    with np.errstate(invalid="ignore"):
+        out[~_monotonic(n, dist)] = np.nan
+    return out
+
+
+def undistort_pixels(image_px: np.ndarray, K: np.ndarray, dist: Sequence[float] | np.ndarray | None) -> np.ndarray:
+    """Image pixels (N, 2) of a lens with `dist` to ideal pinhole pixels under the same K."""
+    uv = np.atleast_2d(np.asarray(image_px, dtype=float))
+    if dist is None or not np.any(dist_coeffs(dist) != 0.0):
+        return uv.copy()
+    K = np.asarray(K, dtype=float)
+    fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    y = (uv[:, 1] - cy) / fy
+    x = (uv[:, 0] - cx - skew * y) / fx
+    n = undistort_normalized(np.stack([x, y], axis=1), dist)
+    return np.stack([fx * n[:, 0] + skew * n[:, 1] + cx, fy * n[:, 1] + cy], axis=1)

@@ -314,7 +314,9 @@ def _vision_config(team: Team, camera: str, lockstep: bool) -> dict[str, Any]:
     section = dict(team.sections["vision"])
     detector = section.pop("detector", {})
     calibration = section.pop("calibration", {})
-    vision = {"camera": camera, "lockstep": lockstep, "hfov_deg": team.cameras[camera].hfov_deg, **section}
+    spec = team.cameras[camera]
+    lens = {"dist": list(spec.dist)} if spec.dist else {}  # a simulated lens is known to its vision server
+    vision = {"camera": camera, "lockstep": lockstep, "hfov_deg": spec.hfov_deg, **lens, **section}
     hats = [{"robot": rid, "hat_id": e.hat, "hat_height": profile(e.body).hat_height,
              "hat_size": profile(e.body).hat_size} for rid, e in team.robots.items()]
     return {"team": team.name, "name": f"vision-{camera}", "hats": hats, "vision": vision,

@@ -21,10 +21,23 @@ signed add.
 
 Walls are not drawn: the calibration markers lie just outside them and a
 solid wall would hide their near edges from a low camera.
+
+Real optics are camera and render options, so the vision server can be
+tested against what a real camera records: lens distortion (the camera's
+``dist``: the scene is drawn on an ideal pinhole canvas large enough for the
+lens's view, then remapped through OpenCV's distortion model), motion blur
+from each body's own velocity during the exposure (``exposure_s``: the moving
+things are drawn at several instants of the exposure and averaged), camera
+shake (a linear blur of the whole frame), defocus (a disc), Gaussian blur,
+and sensor noise that grows with the signal (``shot_noise``) on top of the
+constant read noise. A printed calibration board (a ChArUco or chessboard
+bitmap at a 3-D pose) can be put in the scene, so intrinsics calibration is
+tested end to end on frames of known intrinsics.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import threading
@@ -78,6 +91,14 @@ class RenderParams:
     hat_top_bgr_delta: int = 25  # a body's top disc is this much lighter than its sides
     circle_segments: int = 48  # polygon segments for circles (centre circle, ball, bodies)
     noise_bank_pad: int = 64  # px of extra noise around the frame, for random offsets
+    # real-camera degradations (all off by default)
+    exposure_s: float = 0.0  # s the shutter is open: moving bodies and the ball smear along their velocity
+    motion_blur_step_px: float = 0.5  # sub-frames are drawn this many px of motion apart (more = cheaper, coarser)
+    motion_blur_max_steps: int = 24  # at most this many sub-frames per frame
+    shake_px: float = 0.0  # linear blur of the whole frame (camera shake), length in px (0 = none)
+    shake_angle_deg: float = 0.0  # direction of the shake in the image, deg from +x
+    defocus_radius_px: float = 0.0  # defocus: the frame is convolved with a disc of this radius (0 = in focus)
+    shot_noise: float = 0.0  # signal-dependent noise: variance grows by this many grey levels^2 per grey level
 
 
 @dataclass(frozen=True)
@@ -92,6 +113,21 @@ class SceneRobot:
     hat_height: float  # m above the floor
     body_radius: float  # m
     body_bgr: BGR = (45, 45, 50)
+    vx: float = 0.0  # m/s, field frame: with RenderParams.exposure_s the body smears along this
+    vy: float = 0.0
+    omega: float = 0.0  # rad/s
+
+
+@dataclass(frozen=True, eq=False)
+class SceneBoard:
+    """A flat printed board (a ChArUco or chessboard calibration target) somewhere in front of the camera.
+
+    `bitmap` is the printed sheet (gray or BGR uint8, margins included) and `corners` the world positions
+    (4, 3) of its top-left, top-right, bottom-right and bottom-left edges. It is drawn in front of everything.
+    """
+
+    bitmap: np.ndarray
+    corners: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -102,6 +138,8 @@ class Scene:
     robots: tuple[SceneRobot, ...] = ()
     field: FieldSpec = DEFAULT_FIELD
     markers: tuple[FieldMarker, ...] | None = None  # None: geometry.default_field_markers(field)
+    ball_velocity: tuple[float, float] = (0.0, 0.0)  # m/s: with RenderParams.exposure_s the ball smears
+    boards: tuple[SceneBoard, ...] = ()  # calibration boards held up in front of the camera
 
     def field_markers(self) -> tuple[FieldMarker, ...]:
         return _default_markers(self.field) if self.markers is None else self.markers
@@ -120,7 +158,8 @@ def _as_model(camera: CameraSpec | PinholeModel) -> PinholeModel:
 
 
 def _camera_key(model: PinholeModel) -> tuple:
-    return (model.width, model.height, model.K.tobytes(), model.R.tobytes(), model.t.tobytes())
+    dist = b"" if model.dist is None else model.dist.tobytes()
+    return (model.width, model.height, model.K.tobytes(), model.R.tobytes(), model.t.tobytes(), dist)
 
 
 def _clip_near(model: PinholeModel, pts: np.ndarray) -> np.ndarray:
@@ -247,12 +286,13 @@ class _MarkerBitmaps:
 _BITMAP_SRC: dict[int, np.ndarray] = {}
 
 
-def _bitmap_corners(side: int) -> np.ndarray:
-    """Outer pixel corners of a square bitmap (TL, TR, BR, BL), cached per side."""
-    src = _BITMAP_SRC.get(side)
+def _bitmap_corners(side: int, height: int | None = None) -> np.ndarray:
+    """Outer pixel corners of a bitmap (TL, TR, BR, BL), cached per size (square unless `height` differs)."""
+    key = side if height is None or height == side else (side, height)
+    src = _BITMAP_SRC.get(key)
     if src is None:
-        s = side - 0.5
-        src = _BITMAP_SRC[side] = np.array([[-0.5, -0.5], [s, -0.5], [s, s], [-0.5, s]], dtype=np.float32)
+        s, t = side - 0.5, (side if height is None else height) - 0.5
+        src = _BITMAP_SRC[key] = np.array([[-0.5, -0.5], [s, -0.5], [s, t], [-0.5, t]], dtype=np.float32)
     return src
 
 
@@ -275,7 +315,7 @@ def _warp_bitmap(img: np.ndarray, bitmap: np.ndarray, quad_px: np.ndarray) -> No
     if x1 <= x0 or y1 <= y0:
         return
     dst = (quad_px - np.array([x0, y0])).astype(np.float32)
-    hom = cv2.getPerspectiveTransform(_bitmap_corners(bitmap.shape[0]), dst)
+    hom = cv2.getPerspectiveTransform(_bitmap_corners(bitmap.shape[1], bitmap.shape[0]), dst)
     warped = cv2.warpPerspective(bitmap, hom, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR,
                                  borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
     alpha = cv2.extractChannel(warped, 3).astype(np.float32)
@@ -342,6 +382,137 @@ class _Canvas:
         return img
 
 
+@dataclass
+class _Optics:
+    """How a camera with lens distortion makes its frame from an ideal pinhole canvas."""
+
+    ideal: PinholeModel  # the canvas: the camera's focal length, big enough for everything the lens sees
+    offset: np.ndarray  # (2,) canvas pixel = ideal pixel of the camera - offset
+    map1: np.ndarray  # cv2.remap maps (fixed point): for each frame pixel, where on the canvas to read
+    map2: np.ndarray
+
+
+def _optics(model: PinholeModel, max_canvas_scale: float = 3.0) -> _Optics:
+    """The canvas and remap of a distorted camera: every frame pixel is traced back through the lens
+    (exact inverse of OpenCV's model); pixels with no inverse (beyond a strong barrel lens's fold) stay black."""
+    w, h = model.width, model.height
+    ideal = _ideal_map(model).reshape(-1, 2)
+    ok = np.all(np.isfinite(ideal), axis=1)
+    if not ok.any():
+        raise ValueError("the lens distortion maps no pixel of the frame back to the scene")
+    lo = np.floor(ideal[ok].min(axis=0)) - 2.0
+    hi = np.ceil(ideal[ok].max(axis=0)) + 2.0
+    # a lens so strong that the canvas would be huge only sees its centre sharply anyway: clamp
+    lo = np.maximum(lo, [-(max_canvas_scale - 1) / 2 * w, -(max_canvas_scale - 1) / 2 * h])
+    hi = np.minimum(hi, [(max_canvas_scale + 1) / 2 * w, (max_canvas_scale + 1) / 2 * h])
+    K = model.K.copy()
+    K[0, 2] -= lo[0]
+    K[1, 2] -= lo[1]
+    canvas = PinholeModel(K, model.R, model.t, int(hi[0] - lo[0]) + 1, int(hi[1] - lo[1]) + 1)
+    maps = np.where(ok[:, None], ideal - lo, -16.0).astype(np.float32).reshape(h, w, 2)
+    map1, map2 = cv2.convertMaps(maps[:, :, 0], maps[:, :, 1], cv2.CV_16SC2)
+    return _Optics(canvas, lo, map1, map2)
+
+
+def _ideal_map(model: PinholeModel, step: int = 8) -> np.ndarray:
+    """For every frame pixel (H, W, 2), the ideal pinhole pixel the lens took it from.
+
+    The lens's inverse is smooth, so it is solved exactly on a grid every `step` px and interpolated
+    bilinearly in between (error ~1e-3 px for real lenses, far below what a detector resolves); pixels
+    within two grid cells of where the lens has no inverse, or bends too fast for that, are solved exactly.
+    """
+    w, h = model.width, model.height
+    xs = np.append(np.arange(0, w - 1, step, dtype=float), w - 1.0)
+    ys = np.append(np.arange(0, h - 1, step, dtype=float), h - 1.0)
+    coarse = model.to_ideal(np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)).reshape(len(ys), len(xs), 2)
+    u, v = np.arange(w, dtype=float), np.arange(h, dtype=float)
+    iu = np.minimum(np.searchsorted(xs, u, side="right") - 1, len(xs) - 2)
+    iv = np.minimum(np.searchsorted(ys, v, side="right") - 1, len(ys) - 2)
+    fu = ((u - xs[iu]) / (xs[iu + 1] - xs[iu]))[None, :, None]
+    fv = ((v - ys[iv]) / (ys[iv + 1] - ys[iv]))[:, None, None]
+    c00 = coarse[iv][:, iu]
+    c01 = coarse[iv][:, iu + 1]
+    c10 = coarse[iv + 1][:, iu]
+    c11 = coarse[iv + 1][:, iu + 1]
+    out = (c00 * (1 - fu) + c01 * fu) * (1 - fv) + (c10 * (1 - fu) + c11 * fu) * fv
+    # near the fold of a strong barrel lens the inverse bends sharply: solve the cells around it exactly
+    # (and wherever the grid's second differences say bilinear interpolation would be off by > 0.01 px)
+    curvy = ~np.all(np.isfinite(coarse), axis=2)
+    with np.errstate(invalid="ignore"):
+        d2u = np.abs(coarse[:, 2:] - 2 * coarse[:, 1:-1] + coarse[:, :-2]).max(axis=2)
+        d2v = np.abs(coarse[2:] - 2 * coarse[1:-1] + coarse[:-2]).max(axis=2)
+    curvy[:, 1:-1] |= ~(d2u < 0.08)
+    curvy[1:-1] |= ~(d2v < 0.08)
+    fold = cv2.dilate(curvy.astype(np.uint8), np.ones((5, 5), np.uint8))
+    lost = fold[iv][:, iu].astype(bool) | ~np.all(np.isfinite(out), axis=2)
+    if lost.any():
+        vv, uu = np.nonzero(lost)
+        out[vv, uu] = model.to_ideal(np.stack([uu, vv], axis=1).astype(float))
+    return out
+
+
+def _disc_kernel(radius: float, samples: int = 8) -> np.ndarray:
+    """A normalised anti-aliased disc (defocus blur): each tap is the disc's coverage of that pixel."""
+    n = int(math.ceil(radius))
+    sub = (np.arange(samples) + 0.5) / samples - 0.5
+    offs = np.arange(-n, n + 1, dtype=float)
+    xs = (offs[:, None] + sub[None, :]).ravel()
+    inside = (xs[None, :] ** 2 + xs[:, None] ** 2) <= radius * radius
+    k = inside.reshape(2 * n + 1, samples, 2 * n + 1, samples).mean(axis=(1, 3)).astype(np.float32)
+    return k / k.sum()
+
+
+def _line_kernel(length: float, angle_deg: float) -> np.ndarray:
+    """A normalised linear blur of `length` px along `angle_deg` (camera shake), splatted bilinearly."""
+    n = int(math.ceil(length / 2.0)) + 1
+    k = np.zeros((2 * n + 1, 2 * n + 1), np.float64)
+    a = math.radians(angle_deg)
+    for s in np.linspace(-length / 2.0, length / 2.0, max(int(length * 16), 2)):
+        x, y = n + s * math.cos(a), n - s * math.sin(a)  # image y points down
+        x0, y0 = int(math.floor(x)), int(math.floor(y))
+        fx, fy = x - x0, y - y0
+        k[y0, x0] += (1 - fx) * (1 - fy)
+        k[y0, x0 + 1] += fx * (1 - fy)
+        k[y0 + 1, x0] += (1 - fx) * fy
+        k[y0 + 1, x0 + 1] += fx * fy
+    return (k / k.sum()).astype(np.float32)
+
+
+def _moved(scene: Scene, dt: float) -> Scene:
+    """The scene `dt` seconds later (or earlier), every body and the ball carried along its velocity."""
+    robots = tuple(r if (r.vx == 0.0 and r.vy == 0.0 and r.omega == 0.0) else
+                   dataclasses.replace(r, x=r.x + r.vx * dt, y=r.y + r.vy * dt, theta=r.theta + r.omega * dt)
+                   for r in scene.robots)
+    ball = scene.ball
+    if ball is not None:
+        ball = (ball[0] + scene.ball_velocity[0] * dt, ball[1] + scene.ball_velocity[1] * dt)
+    return dataclasses.replace(scene, robots=robots, ball=ball)
+
+
+def _merge_boxes(boxes: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
+    """Overlapping pixel boxes joined into their bounding boxes (so a pixel is in at most one)."""
+    out = list(boxes)
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(out)):
+            for j in range(i + 1, len(out)):
+                a, b = out[i], out[j]
+                if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
+                    out[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+                    del out[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return out
+
+
+def _degraded(params: RenderParams) -> bool:
+    """True when the frame goes through the slow path of real-camera effects."""
+    return (params.shake_px > 0.0 or params.defocus_radius_px > 0.0 or params.shot_noise > 0.0)
+
+
 class Renderer:
     """Draws frames; holds the per-camera background cache and the noise bank."""
 
@@ -352,6 +523,9 @@ class Renderer:
         self._max = max_cached_cameras
         self._bitmaps: dict[float, _MarkerBitmaps] = {}
         self._noise: _NoiseBank | None = None  # one bank: frames of one shape dominate
+        self._unit_noise: tuple[tuple, np.ndarray] | None = None  # (shape, pad) -> unit gaussian bank (shot noise)
+        self._optics: OrderedDict[tuple, _Optics] = OrderedDict()  # distorted cameras: canvas and remap
+        self._board_levels: OrderedDict[int, tuple[np.ndarray, list[np.ndarray]]] = OrderedDict()
         self._lock = threading.Lock()  # the canvases are shared working state: one frame at a time
 
     # ---------------------------------------------------------- public
@@ -364,9 +538,82 @@ class Renderer:
     def _render(self, camera: CameraSpec | PinholeModel, scene: Scene, rng: np.random.Generator,
                 params: RenderParams) -> np.ndarray:
         model = self._model(camera)
-        canvas = self._canvas(model, scene.field, scene.field_markers(), params)
+        optics = self.optics(model)
+        canvas_model = model if optics is None else optics.ideal
+        canvas = self._canvas(canvas_model, scene.field, scene.field_markers(), params)
         img = canvas.clean()
-        for item in self._drawables(model, scene, params):
+        self._draw_moving(img, canvas, canvas_model, scene, params)
+        adjust = params.gain != 1.0 or params.bias != 0.0
+        if optics is None and not adjust and params.blur_sigma <= 0.0 and not _degraded(params):
+            if params.noise_sigma > 0.0:
+                bank = self._noise_bank(img, params)
+                risky = canvas.risky_boxes(bank) if bank.wrapped is not None else None
+                fix = None if risky is None else risky + canvas.dirty
+                return self._add_noise(img, rng, params, out=np.empty_like(img), fix=fix)
+            return img.copy()
+        # the lens first (it bends what the scene looks like), then what happens on the sensor
+        out = img
+        if optics is not None:
+            out = cv2.remap(img, optics.map1, optics.map2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                            borderValue=(0, 0, 0))
+        if params.defocus_radius_px > 0.0:
+            out = cv2.filter2D(out, -1, _disc_kernel(params.defocus_radius_px), borderType=cv2.BORDER_REFLECT)
+        if params.shake_px > 0.0:
+            out = cv2.filter2D(out, -1, _line_kernel(params.shake_px, params.shake_angle_deg),
+                               borderType=cv2.BORDER_REFLECT)
+        if params.blur_sigma > 0.0:
+            out = cv2.GaussianBlur(out, (0, 0), params.blur_sigma)
+        if adjust:
+            out = cv2.convertScaleAbs(out, alpha=params.gain, beta=params.bias)
+        if out is img:
+            out = img.copy()  # the canvas is working state: never hand it out
+        if params.shot_noise > 0.0:
+            self._add_shot_noise(out, rng, params)
+        elif params.noise_sigma > 0.0:
+            self._add_noise(out, rng, params)
+        return out
+
+    def optics(self, camera: CameraSpec | PinholeModel) -> _Optics | None:
+        """The ideal canvas and remap of a camera with lens distortion (None for a pinhole camera); cached."""
+        model = self._model(camera)
+        if model.dist is None:
+            return None
+        key = _camera_key(model)
+        optics = self._optics.get(key)
+        if optics is None:
+            optics = self._optics[key] = _optics(model)
+            while len(self._optics) > self._max:
+                self._optics.popitem(last=False)
+        else:
+            self._optics.move_to_end(key)
+        return optics
+
+    def _draw_moving(self, img: np.ndarray, canvas: _Canvas, model: PinholeModel, scene: Scene,
+                     params: RenderParams) -> None:
+        """The robots and the ball (smeared over the exposure when they move), then any boards."""
+        steps = self._motion_steps(model, scene, params)
+        if steps <= 1:
+            self._draw_items(img, canvas, self._drawables(model, scene, params), params)
+        else:
+            e = params.exposure_s
+            instants = ((np.arange(steps) + 0.5) / steps - 0.5) * e  # centred on the capture time
+            frames = [self._drawables(model, _moved(scene, float(dt)), params) for dt in instants]
+            rects = _merge_boxes([it.box for items in frames for it in items if it.box is not None])
+            acc = [np.zeros((y1 - y0, x1 - x0, img.shape[2]), np.float32) for x0, y0, x1, y1 in rects]
+            for k, items in enumerate(frames):
+                if k:
+                    canvas.clean()
+                self._draw_items(img, canvas, items, params)
+                for a, (x0, y0, x1, y1) in zip(acc, rects):
+                    a += img[y0:y1, x0:x1]
+            canvas.dirty.extend(rects)  # the averaged pixels are restored next frame like any drawing
+            for a, (x0, y0, x1, y1) in zip(acc, rects):
+                img[y0:y1, x0:x1] = np.clip(a * np.float32(1.0 / steps) + np.float32(0.5), 0, 255).astype(np.uint8)
+        for board in scene.boards:
+            self._draw_board(img, canvas, model, board)
+
+    def _draw_items(self, img: np.ndarray, canvas: _Canvas, items: list[_Drawable], params: RenderParams) -> None:
+        for item in items:
             if item.box is None:
                 continue
             canvas.dirty.append(item.box)  # before drawing: a failed draw is still cleaned up next frame
@@ -374,20 +621,66 @@ class Renderer:
                 _fill(img, item.silhouette, params.ball_bgr)
             else:
                 self._draw_robot(img, item, params)
-        adjust = params.gain != 1.0 or params.bias != 0.0
-        if not adjust and params.blur_sigma <= 0.0:
-            if params.noise_sigma > 0.0:
-                bank = self._noise_bank(img, params)
-                risky = canvas.risky_boxes(bank) if bank.wrapped is not None else None
-                fix = None if risky is None else risky + canvas.dirty
-                return self._add_noise(img, rng, params, out=np.empty_like(img), fix=fix)
-            return img.copy()
-        out = cv2.convertScaleAbs(img, alpha=params.gain, beta=params.bias) if adjust else img
-        if params.blur_sigma > 0.0:
-            out = cv2.GaussianBlur(out, (0, 0), params.blur_sigma)
-        if params.noise_sigma > 0.0:
-            self._add_noise(out, rng, params)
-        return out
+
+    def _motion_steps(self, model: PinholeModel, scene: Scene, params: RenderParams) -> int:
+        """Sub-frames needed so that nothing moves more than `motion_blur_step_px` between two of them."""
+        e = params.exposure_s
+        if e <= 0.0:
+            return 1
+        pts0, pts1 = [], []
+        total_cells = self._bitmap_set(params).total_cells()
+        for r in scene.robots:
+            if r.vx == 0.0 and r.vy == 0.0 and r.omega == 0.0:
+                continue
+            reach = max(r.hat_size * total_cells / MARKER_CELLS / math.sqrt(2.0), r.body_radius)
+            for sign, out in ((-0.5, pts0), (0.5, pts1)):
+                x, y, th = r.x + sign * e * r.vx, r.y + sign * e * r.vy, r.theta + sign * e * r.omega
+                for a in (0.0, math.pi / 2, math.pi, 1.5 * math.pi):  # points on the rim sweep the most
+                    out.append((x + reach * math.cos(th + a), y + reach * math.sin(th + a), r.hat_height))
+        if scene.ball is not None and scene.ball_velocity != (0.0, 0.0):
+            (bx, by), (vx, vy), z = scene.ball, scene.ball_velocity, scene.field.ball_radius
+            pts0.append((bx - 0.5 * e * vx, by - 0.5 * e * vy, z))
+            pts1.append((bx + 0.5 * e * vx, by + 0.5 * e * vy, z))
+        if not pts0:
+            return 1
+        with np.errstate(invalid="ignore"):
+            d = np.linalg.norm(model.project(np.array(pts1)) - model.project(np.array(pts0)), axis=1)
+        d = d[np.isfinite(d)]
+        if len(d) == 0:
+            return 1
+        return int(min(max(math.ceil(float(d.max()) / max(params.motion_blur_step_px, 1e-3)) + 1, 1),
+                       max(params.motion_blur_max_steps, 1)))
+
+    def _draw_board(self, img: np.ndarray, canvas: _Canvas, model: PinholeModel, board: SceneBoard) -> None:
+        corners = np.asarray(board.corners, dtype=float).reshape(4, 3)
+        if np.any((corners @ model.R.T + model.t)[:, 2] < _NEAR):
+            return  # touching the near plane: not drawn
+        quad = model.project(corners)
+        box = _boxes(quad[None], model.width, model.height)[0]
+        if box is None:
+            return
+        canvas.dirty.append(box)
+        _warp_bitmap(img, self._board_level(board.bitmap, _longest_side(quad)), quad)
+
+    def _board_level(self, bitmap: np.ndarray, footprint_px: float) -> np.ndarray:
+        """A BGRA mip level of a board bitmap just larger than its footprint (no aliasing), cached per bitmap."""
+        entry = self._board_levels.get(id(bitmap))
+        if entry is None or entry[0] is not bitmap:
+            src = bitmap if bitmap.ndim == 3 else cv2.cvtColor(bitmap, cv2.COLOR_GRAY2BGR)
+            levels = [np.dstack([src[:, :, :3], np.full(src.shape[:2], 255, np.uint8)])]
+            while max(levels[-1].shape[:2]) > 16:
+                h, w = levels[-1].shape[:2]
+                levels.append(cv2.resize(levels[-1], (max(w // 2, 1), max(h // 2, 1)), interpolation=cv2.INTER_AREA))
+            entry = self._board_levels[id(bitmap)] = (bitmap, levels)  # holding the bitmap keeps its id unique
+            while len(self._board_levels) > 4 * self._max:
+                self._board_levels.popitem(last=False)
+        best = entry[1][0]
+        for level in entry[1]:
+            if max(level.shape[:2]) >= footprint_px:
+                best = level
+            else:
+                break
+        return best
 
     def visible_hats(self, camera: CameraSpec | PinholeModel, scene: Scene, min_margin_px: float = 2.0,
                      params: RenderParams = RenderParams()) -> dict[int, bool]:
@@ -396,19 +689,20 @@ class Renderer:
         This is the ground truth of what a detector can be asked to find.
         """
         model = self._model(camera)
-        items = self._drawables(model, scene, params)  # far to near
+        optics = self.optics(model)
+        items = self._drawables(model if optics is None else optics.ideal, scene, params)  # far to near
         out: dict[int, bool] = {}
         for i, item in enumerate(items):
             if item.kind != "robot":
                 continue
-            quad = item.hat_quad
+            quad = self._in_frame(item.hat_quad, model, optics)
             ok = bool(np.all(np.isfinite(quad)))
             if ok:
                 ok = bool(np.all(quad[:, 0] >= min_margin_px) and np.all(quad[:, 0] <= model.width - 1 - min_margin_px)
                           and np.all(quad[:, 1] >= min_margin_px)
                           and np.all(quad[:, 1] <= model.height - 1 - min_margin_px))
             if ok:
-                hat_poly = quad.astype(np.float32)
+                hat_poly = item.hat_quad.astype(np.float32)  # occlusion is the same on the ideal canvas
                 for nearer in items[i + 1:]:
                     if len(nearer.silhouette) < 3:
                         continue
@@ -423,13 +717,15 @@ class Renderer:
                      params: RenderParams = RenderParams()) -> bool:
         """The ball is in the image and at most `max_hidden` of its outline is covered by nearer things."""
         model = self._model(camera)
-        items = self._drawables(model, scene, params)
+        optics = self.optics(model)
+        items = self._drawables(model if optics is None else optics.ideal, scene, params)
         for i, item in enumerate(items):
             if item.kind != "ball":
                 continue
             sil = item.silhouette.astype(np.float32)
-            if len(sil) < 3 or sil[:, 0].min() < 0 or sil[:, 1].min() < 0 or sil[:, 0].max() > model.width - 1 \
-                    or sil[:, 1].max() > model.height - 1:
+            seen = self._in_frame(item.silhouette, model, optics)
+            if len(sil) < 3 or not np.all(np.isfinite(seen)) or seen[:, 0].min() < 0 or seen[:, 1].min() < 0 \
+                    or seen[:, 0].max() > model.width - 1 or seen[:, 1].max() > model.height - 1:
                 return False
             area = abs(cv2.contourArea(sil))
             hidden = 0.0
@@ -438,6 +734,13 @@ class Renderer:
                     hidden += cv2.intersectConvexConvex(sil, nearer.silhouette.astype(np.float32))[0]
             return hidden <= max_hidden * area
         return False
+
+    @staticmethod
+    def _in_frame(canvas_px: np.ndarray, model: PinholeModel, optics: _Optics | None) -> np.ndarray:
+        """Canvas pixels to where they land in the camera's frame (through the lens when there is one)."""
+        if optics is None or len(canvas_px) == 0:
+            return canvas_px
+        return model.to_image(canvas_px + optics.offset)
 
     def background(self, model: PinholeModel, spec: FieldSpec, markers: Sequence[FieldMarker],
                    params: RenderParams) -> np.ndarray:
@@ -642,6 +945,23 @@ class Renderer:
             cv2.add(img[y0:y1, x0:x1], pos[y0:y1, x0:x1], dst=o)
             cv2.subtract(o, neg[y0:y1, x0:x1], dst=o)
         return out
+
+
+    def _add_shot_noise(self, img: np.ndarray, rng: np.random.Generator, params: RenderParams) -> None:
+        """Read noise plus noise that grows with the signal (photon shot noise, amplified by the gain), in place."""
+        h, w = img.shape[:2]
+        pad = params.noise_bank_pad
+        key = (img.shape, pad)
+        if self._unit_noise is None or self._unit_noise[0] != key:
+            gen = np.random.default_rng(0x5A07)
+            self._unit_noise = (key, gen.standard_normal((h + pad, w + pad) + img.shape[2:]).astype(np.float32))
+        dy, dx = (int(v) for v in rng.integers(0, pad + 1, size=2))
+        unit = self._unit_noise[1][dy:dy + h, dx:dx + w]
+        f = img.astype(np.float32)
+        sigma = np.sqrt(np.float32(params.noise_sigma ** 2) + np.float32(params.shot_noise) * f)
+        f += unit * sigma
+        np.clip(f + np.float32(0.5), 0, 255, out=f)
+        img[:] = f.astype(np.uint8)
 
 
 class _NoiseBank:

@@ -10,6 +10,11 @@ image centre and square pixels: one view of a plane fixes one focal length.
 A camera that is bumped drifts away from its calibration; the
 :class:`CalibrationMonitor` watches the reprojection error of the markers in
 each frame and re-estimates the pose when it stays above a threshold.
+
+A real lens must be known first (vision_server/intrinsics.py measures it from
+a printed board): :class:`Intrinsics` is the camera matrix and distortion, and
+the calibration file holds either the intrinsics alone (until the pose on the
+field is solved) or both.
 """
 
 from __future__ import annotations
@@ -69,9 +74,12 @@ class Calibration:
     markers: tuple[int, ...]  # ids of the field markers used
     focal_estimated: bool = False  # True when the focal length was found by search, not given
     created: float = 0.0  # s since the epoch
+    intrinsics_error_px: float = 0.0  # RMS px of the board calibration that gave K and dist (0: not measured)
+    intrinsics_source: str = ""  # where K and dist came from (a board calibration, a team file, a field of view)
 
     def model(self) -> PinholeModel:
-        return PinholeModel(np.array(self.K), np.array(self.R), np.array(self.t), self.width, self.height)
+        return PinholeModel(np.array(self.K), np.array(self.R), np.array(self.t), self.width, self.height,
+                            np.array(self.dist))
 
     def to_dict(self) -> dict:
         return {
@@ -88,6 +96,8 @@ class Calibration:
             "markers": list(self.markers),
             "focal_estimated": self.focal_estimated,
             "created": self.created,
+            "intrinsics_error_px": _finite_or_none(self.intrinsics_error_px),
+            "intrinsics_source": self.intrinsics_source,
         }
 
     @classmethod
@@ -104,6 +114,11 @@ class Calibration:
             if name not in obj:
                 raise CalibrationFileError(f"{where}: missing field {name!r}")
             return obj[name]
+
+        if "R" not in obj and "t" not in obj and "K" in obj:
+            raise CalibrationFileError(f"{where} holds only the lens intrinsics, not the camera's pose on the field: "
+                                       f"run `protege calibrate --intrinsics {where} --out {where}`, or give it to "
+                                       f"the vision server as [vision] intrinsics")
 
         def matrix(name: str, shape: tuple[int, ...]) -> np.ndarray:
             raw = need(name)
@@ -123,21 +138,18 @@ class Calibration:
         if not isinstance(camera, str):
             raise CalibrationFileError(f"{where}: 'camera' must be a string")
         K, R, t = matrix("K", (3, 3)), matrix("R", (3, 3)), matrix("t", (3,))
-        dist = np.asarray(obj.get("dist", [0.0] * 5), dtype=float).ravel()
+        dist = _dist_field(obj, where)
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
             raise CalibrationFileError(f"{where}: 'R' is not a rotation matrix")
         markers = obj.get("markers", [])
         return cls(camera, int(size[0]), int(size[1]), _tup2(K), tuple(float(v) for v in dist), _tup2(R),
                    tuple(float(v) for v in t), float(obj.get("reprojection_error_px", float("nan"))),
                    tuple(int(m) for m in markers), bool(obj.get("focal_estimated", False)),
-                   float(obj.get("created", 0.0)))
+                   float(obj.get("created", 0.0)), _zero_if_none(obj.get("intrinsics_error_px")),
+                   str(obj.get("intrinsics_source", "")))
 
     def save(self, path: str | Path) -> None:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
-        tmp.replace(path)  # never leave a half-written calibration behind
+        _write_json(Path(path), self.to_dict())
 
     @classmethod
     def load(cls, path: str | Path) -> "Calibration":
@@ -153,11 +165,169 @@ class Calibration:
     def with_pose(self, R: np.ndarray, t: np.ndarray, error: float, markers: Sequence[int]) -> "Calibration":
         return Calibration(self.camera, self.width, self.height, self.K, self.dist, _tup2(R),
                            tuple(float(v) for v in np.ravel(t)), float(error), tuple(markers), self.focal_estimated,
-                           time.time())
+                           time.time(), self.intrinsics_error_px, self.intrinsics_source)
 
 
 def _tup2(a: np.ndarray) -> tuple:
     return tuple(tuple(float(v) for v in row) for row in np.asarray(a))
+
+
+def _finite_or_none(v: float) -> float | None:
+    return float(v) if math.isfinite(v) and v > 0 else None  # null in the file: not measured
+
+
+def _zero_if_none(v: object) -> float:
+    return 0.0 if v is None else float(v)  # type: ignore[arg-type]
+
+
+def _dist_field(obj: dict, where: str) -> np.ndarray:
+    raw = obj.get("dist", [0.0] * 5)
+    try:
+        d = np.asarray(raw, dtype=float).ravel()
+    except (TypeError, ValueError):
+        raise CalibrationFileError(f"{where}: field 'dist' is not numeric") from None
+    if len(d) not in (0, 4, 5, 8) or not np.all(np.isfinite(d)):
+        raise CalibrationFileError(f"{where}: field 'dist' must be 4, 5 or 8 finite OpenCV coefficients "
+                                   f"(k1, k2, p1, p2[, k3[, k4, k5, k6]]), got {len(d)}")
+    return d if len(d) else np.zeros(5)
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """A lens: camera matrix and distortion at one image size, and how well they were measured."""
+
+    width: int
+    height: int
+    K: tuple[tuple[float, float, float], ...]
+    dist: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    rms_px: float = 0.0  # RMS reprojection error of the board calibration, px (0: not measured)
+    views: int = 0  # board views the fit used
+    source: str = ""  # what they came from
+    created: float = 0.0
+
+    def __post_init__(self) -> None:
+        K = np.asarray(self.K, dtype=float)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise ValueError(f"camera matrix must be 3x3, finite, with positive focal lengths: {self.K!r}")
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(f"image size {self.width}x{self.height} must be positive")
+
+    @classmethod
+    def from_matrix(cls, camera_matrix: Sequence[float] | Sequence[Sequence[float]], dist: Sequence[float],
+                    width: int, height: int, source: str = "") -> "Intrinsics":
+        """From [fx, fy, cx, cy] or the 9 numbers (or 3 rows) of K, and OpenCV distortion coefficients."""
+        a = np.asarray(camera_matrix, dtype=float).ravel()
+        if len(a) == 4:
+            fx, fy, cx, cy = a
+            K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        elif len(a) == 9:
+            K = a.reshape(3, 3)
+        else:
+            raise ValueError(f"camera_matrix: give fx, fy, cx, cy or the 9 numbers of K, not {len(a)} numbers")
+        d = np.asarray(dist if len(dist) else [0.0] * 5, dtype=float).ravel()
+        if len(d) not in (4, 5, 8):
+            raise ValueError(f"dist: give 4, 5 or 8 OpenCV coefficients (k1, k2, p1, p2[, k3...]), not {len(d)}")
+        return cls(int(width), int(height), _tup2(K), tuple(float(v) for v in d), source=source)
+
+    @classmethod
+    def from_fov(cls, width: int, height: int, hfov_deg: float) -> "Intrinsics":
+        return cls(width, height, _tup2(default_intrinsics(width, height, hfov_deg)),
+                   source=f"hfov {hfov_deg:g} deg, no distortion")
+
+    def matrix(self) -> np.ndarray:
+        return np.array(self.K, dtype=float)
+
+    def coefficients(self) -> np.ndarray:
+        return np.array(self.dist, dtype=float)
+
+    def scaled_to(self, width: int, height: int) -> "Intrinsics":
+        """The same lens at another resolution of the same sensor (same aspect ratio; distortion unchanged)."""
+        if (width, height) == (self.width, self.height):
+            return self
+        sx, sy = width / self.width, height / self.height
+        if abs(sx - sy) > 0.01 * max(sx, sy):
+            raise CalibrationError(f"the intrinsics are for {self.width}x{self.height}; frames of {width}x{height} "
+                                   f"have another aspect ratio (a cropped mode): calibrate the lens at this size")
+        K = self.matrix().copy()
+        K[0, :] *= sx
+        K[1, :] *= sy
+        # pixel centres: x' + 0.5 = s (x + 0.5)
+        K[0, 2] += 0.5 * sx - 0.5
+        K[1, 2] += 0.5 * sy - 0.5
+        return Intrinsics(width, height, _tup2(K), self.dist, self.rms_px, self.views,
+                          f"{self.source} (scaled from {self.width}x{self.height})", self.created)
+
+    def to_dict(self, camera: str = "main") -> dict:
+        """An intrinsics-only calibration file (no pose yet)."""
+        return {
+            "format": CALIBRATION_FORMAT,
+            "version": CALIBRATION_VERSION,
+            "camera": camera,
+            "image_size": [self.width, self.height],
+            "K": [list(r) for r in self.K],
+            "dist": list(self.dist),
+            "intrinsics_error_px": _finite_or_none(self.rms_px),
+            "intrinsics_views": self.views,
+            "intrinsics_source": self.source,
+            "created": self.created,
+        }
+
+    def save(self, path: str | Path, camera: str = "main") -> None:
+        _write_json(Path(path), self.to_dict(camera))
+
+    @classmethod
+    def from_dict(cls, obj: object, where: str = "intrinsics") -> "Intrinsics":
+        """The lens part of any calibration file (intrinsics-only or full)."""
+        if not isinstance(obj, dict):
+            raise CalibrationFileError(f"{where}: expected a JSON object, got {type(obj).__name__}")
+        if obj.get("format") != CALIBRATION_FORMAT:
+            raise CalibrationFileError(f"{where}: 'format' is {obj.get('format')!r}, expected {CALIBRATION_FORMAT!r}")
+        size = obj.get("image_size")
+        if (not isinstance(size, list) or len(size) != 2 or not all(isinstance(v, int) and v > 0 for v in size)):
+            raise CalibrationFileError(f"{where}: 'image_size' must be [width, height] positive integers")
+        try:
+            K = np.asarray(obj["K"], dtype=float)
+        except KeyError:
+            raise CalibrationFileError(f"{where}: missing field 'K'") from None
+        except (TypeError, ValueError):
+            raise CalibrationFileError(f"{where}: field 'K' is not numeric") from None
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+            raise CalibrationFileError(f"{where}: field 'K' must be 3x3 finite numbers")
+        dist = _dist_field(obj, where)
+        try:
+            return cls(int(size[0]), int(size[1]), _tup2(K), tuple(float(v) for v in dist),
+                       _zero_if_none(obj.get("intrinsics_error_px")), int(obj.get("intrinsics_views", 0)),
+                       str(obj.get("intrinsics_source", "") or f"calibration file {where}"),
+                       float(obj.get("created", 0.0)))
+        except ValueError as exc:
+            raise CalibrationFileError(f"{where}: {exc}") from None
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Intrinsics":
+        path = Path(path)
+        if not path.is_file():
+            raise CalibrationFileError(f"intrinsics file {path} does not exist (run `protege calibrate-intrinsics`)")
+        try:
+            obj = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise CalibrationFileError(f"intrinsics file {path} is not valid JSON: {exc}") from None
+        return cls.from_dict(obj, str(path))
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    tmp.replace(path)  # never leave a half-written calibration behind
+
+
+def file_has_pose(path: str | Path) -> bool:
+    """True when a calibration file holds the camera's pose (False: intrinsics only, or unreadable)."""
+    try:
+        obj = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return isinstance(obj, dict) and "R" in obj and "t" in obj
 
 
 def default_intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:
@@ -299,32 +469,46 @@ def observe_field_markers(images: Iterable[np.ndarray], marker_params: MarkerPar
 
 def calibrate_from_frames(frames: Iterable[np.ndarray], camera: str = "main", *, K: np.ndarray | None = None,
                           hfov_deg: float | None = None, dist: Sequence[float] | None = None,
+                          intrinsics: Intrinsics | None = None,
                           markers: Sequence[FieldMarker] | None = None,
                           params: CalibrationParams = CalibrationParams(),
                           marker_params: MarkerParams = MarkerParams()) -> Calibration:
     """A calibration from frames of a still camera looking at the field.
 
-    Give the intrinsics as K, or as a horizontal field of view; with neither,
-    the focal length is estimated. Raises CalibrationError when too few
-    markers are seen or the fit is poor.
+    Give the lens as `intrinsics` (camera matrix and distortion, scaled to the
+    frames' size), as K (and `dist`), or as a horizontal field of view; with
+    none, the focal length is estimated (a distortion-free lens assumed).
+    Raises CalibrationError when too few markers are seen or the fit is poor.
     """
     markers = default_field_markers() if markers is None else tuple(markers)
     seen, (width, height) = observe_field_markers(frames, marker_params, {m.marker_id for m in markers})
     focal_estimated = False
+    error_px, source = 0.0, ""
+    if intrinsics is not None:
+        lens = intrinsics.scaled_to(width, height)
+        K, dist, error_px, source = lens.matrix(), lens.coefficients(), lens.rms_px, lens.source
+    elif K is not None:
+        source = "camera matrix given"
     if K is None and hfov_deg is not None:
         K = default_intrinsics(width, height, hfov_deg)
+        source = f"hfov {hfov_deg:g} deg, no distortion"
     if K is None:
         K, R, t, err, used = estimate_focal_and_pose(seen, width, height, markers, params)
         focal_estimated = True
+        source = "focal length estimated from the field markers, no distortion"
         dist = None
     else:
         R, t, err, used = estimate_pose(seen, K, dist, markers, params)
     if err > params.max_reprojection_error_px:
-        raise CalibrationError(f"reprojection error {err:.2f} px exceeds {params.max_reprojection_error_px} px: "
-                               f"wrong intrinsics or markers not where the field says")
+        lens_hint = ("; if the lens bends straight lines, measure it first (protege calibrate-intrinsics) and "
+                     "give the vision server the result ([vision] intrinsics)"
+                     if dist is None or not np.any(np.asarray(dist, dtype=float) != 0) else "")
+        raise CalibrationError(f"field-marker reprojection error {err:.2f} px exceeds "
+                               f"{params.max_reprojection_error_px} px ({source}): wrong intrinsics or markers not "
+                               f"where the field says{lens_hint}")
     d = tuple(float(v) for v in (np.zeros(5) if dist is None else np.ravel(dist)))
     return Calibration(camera, width, height, _tup2(K), d, _tup2(R), tuple(float(v) for v in t), float(err),
-                       tuple(used), focal_estimated, time.time())
+                       tuple(used), focal_estimated, time.time(), error_px, source)
 
 
 def reprojection_error(calibration: Calibration, seen: dict[int, np.ndarray],

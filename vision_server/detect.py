@@ -23,7 +23,8 @@ from typing import TYPE_CHECKING, Mapping, Union
 import cv2
 import numpy as np
 
-from ..runtime.geometry import DEFAULT_FIELD, FIELD_MARKER_ID_BASE, PinholeModel, sphere_outline, wrap_angle
+from ..runtime.geometry import (DEFAULT_FIELD, FIELD_MARKER_ID_BASE, PinholeModel, sphere_outline, undistort_pixels,
+                                wrap_angle)
 from .markers import FrameError, MarkerFinder, MarkerParams, check_frame, to_gray
 
 if TYPE_CHECKING:
@@ -232,13 +233,8 @@ class Detector:
     @calibration.setter
     def calibration(self, calibration: "Calibration | PinholeModel") -> None:
         """Swap the camera model (after a recalibration) without rebuilding the detector."""
-        if isinstance(calibration, PinholeModel):
-            self._model = calibration
-            self._dist = None
-        else:
-            self._model = calibration.model()
-            dist = np.asarray(calibration.dist, dtype=float)
-            self._dist = dist if np.any(dist != 0.0) else None
+        self._model = calibration if isinstance(calibration, PinholeModel) else calibration.model()
+        self._dist = self._model.dist  # None for a pinhole
         self._calibration = calibration
         if hasattr(self, "_tracks"):
             self.reset_tracking()  # image positions from the old pose would mislead the windows
@@ -394,11 +390,11 @@ class Detector:
 
     # ------------------------------------------------------------ hats
     def _undistort(self, pts: np.ndarray) -> np.ndarray:
+        """Image pixels to ideal pinhole pixels. The exact inverse of the lens model: cv2.undistortPoints'
+        fixed few iterations leave ~1 px of error in the corners of a k1 = -0.25 lens."""
         if self._dist is None:
             return pts
-        und = cv2.undistortPoints(pts.reshape(-1, 1, 2).astype(np.float64), self._model.K, self._dist,
-                                  P=self._model.K)
-        return und.reshape(-1, 2)
+        return undistort_pixels(pts.reshape(-1, 2), self._model.K, self._dist)
 
     def _hat(self, hat_id: int, quad_px: np.ndarray) -> HatDetection | None:
         p = self.params

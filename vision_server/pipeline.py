@@ -20,7 +20,8 @@ import numpy as np
 from ..runtime.config import ConfigError
 from ..runtime.geometry import DEFAULT_FIELD, FieldMarker, FieldSpec, default_field_markers
 from ..runtime.messages import BallDetection, DetectionFrame, RobotDetection, RobotPose
-from .calibration import Calibration, CalibrationError, CalibrationMonitor, CalibrationParams, calibrate_from_frames
+from .calibration import (Calibration, CalibrationError, CalibrationFileError, CalibrationMonitor, CalibrationParams,
+                          Intrinsics, calibrate_from_frames, file_has_pose)
 from .detect import Detector, DetectorParams
 from .markers import FrameError
 from .sources import Frame
@@ -44,9 +45,16 @@ class VisionParams:
 
     camera: str = "main"  # camera name: keys camera/<camera>/frame and vision/<camera>/detections
     source: str = "zenoh"  # "zenoh", a device index, a URL or a video file
-    calibration: str = ""  # calibration JSON to load; "" = calibrate from the first frames
+    calibration: str = ""  # calibration JSON to load; "" = calibrate from the first frames (a file holding only
+    #                        intrinsics, from `protege calibrate-intrinsics`, is used as the lens and the pose solved)
     save_calibration: str = ""  # where to write a calibration made at start-up ("" = do not)
+    intrinsics: str = ""  # lens for start-up calibration: a file from `protege calibrate-intrinsics` (or any
+    #                       calibration file: its K and dist), scaled to the frames' size when it differs
+    camera_matrix: tuple[float, ...] = ()  # lens as numbers instead: fx, fy, cx, cy (or the 9 of K), at frame size
+    dist: tuple[float, ...] = ()  # OpenCV distortion coefficients (k1, k2, p1, p2[, k3]) for camera_matrix or hfov
     hfov_deg: float = 0.0  # known horizontal field of view for start-up calibration; 0 = estimate focal length
+    uncalibrated_log_period: float = 5.0  # s between log lines saying why the server cannot calibrate
+    calibration_publish_period: float = 5.0  # s between republishing camera/<camera>/calibration (and on changes)
     calibration_frames: int = 5  # frames whose marker corners are combined for start-up calibration
     recalibrate: bool = True  # re-estimate the pose when the field markers drift
     publish_poses: bool = True  # fan out RobotPose per robot
@@ -85,8 +93,39 @@ class VisionConfig:
         return table
 
 
+def lens_from_params(v: VisionParams, width: int, height: int) -> Intrinsics | None:
+    """The lens the start-up calibration assumes, from [vision]: camera_matrix (+ dist), else an intrinsics
+    file, else a calibration file holding only intrinsics, else hfov_deg (+ dist); None = estimate the focal
+    length (a distortion-free lens). Raises CalibrationError / CalibrationFileError when they cannot be used."""
+    if v.camera_matrix:
+        try:
+            return Intrinsics.from_matrix(v.camera_matrix, v.dist, width, height, "[vision] camera_matrix and dist")
+        except ValueError as exc:
+            raise CalibrationError(f"[vision] {exc}") from None
+    path = v.intrinsics or (v.calibration if v.calibration and not file_has_pose(v.calibration) else "")
+    if path:
+        lens = Intrinsics.load(path).scaled_to(width, height)
+        if v.dist:
+            lens = Intrinsics.from_matrix(lens.matrix().ravel(), v.dist, width, height,
+                                          f"{lens.source}, dist from [vision]")
+        return lens
+    if v.hfov_deg:
+        lens = Intrinsics.from_fov(width, height, v.hfov_deg)
+        if v.dist:
+            lens = Intrinsics.from_matrix(lens.matrix().ravel(), v.dist, width, height,
+                                          f"hfov {v.hfov_deg:g} deg and [vision] dist")
+        return lens
+    return None
+
+
 class VisionPipeline:
-    """Frames in, (DetectionFrame, [RobotPose]) out; calibrates itself when it has no calibration."""
+    """Frames in, (DetectionFrame, [RobotPose]) out; calibrates itself when it has no calibration.
+
+    `state` says where it stands, for the node's status: "calibrating" (collecting the first frames),
+    "uncalibrated" (it tried and could not; `reason` says why, and it keeps trying on new frames) or
+    "calibrated". While not calibrated it publishes nothing, and says why in its log every
+    ``uncalibrated_log_period`` seconds.
+    """
 
     def __init__(self, config: VisionConfig, calibration: Calibration | None = None,
                  clock: Callable[[], float] = time.time) -> None:
@@ -97,9 +136,15 @@ class VisionPipeline:
         self.monitor: CalibrationMonitor | None = None
         self.counters: dict[str, int] = {"frames": 0, "bad_frames": 0, "published": 0, "recalibrations": 0,
                                          "calibration_waiting": 0}
+        self.state = "calibrating"
+        self.reason = f"collecting {config.vision.calibration_frames} frames to calibrate from the field markers"
+        self.calibration_changes = 0  # bumped whenever the calibration in use changes (the node republishes it)
         self._pending: list[np.ndarray] = []
-        if calibration is None and config.vision.calibration:
+        self._last_log = float("-inf")
+        if calibration is None and config.vision.calibration and file_has_pose(config.vision.calibration):
             calibration = Calibration.load(config.vision.calibration)
+        elif calibration is None and config.vision.calibration:
+            Intrinsics.load(config.vision.calibration)  # fail now, loudly, on a file that is neither
         if calibration is not None:
             self._use(calibration)
 
@@ -113,6 +158,16 @@ class VisionPipeline:
             self.detector = Detector(calibration, self.hats, self.config.detector)
         else:
             self.detector.calibration = calibration
+        self.state, self.reason = "calibrated", ""
+        self.calibration_changes += 1
+
+    def _complain(self, reason: str) -> None:
+        """Say why there is no calibration: in `state`/`reason` always, in the log every few seconds."""
+        self.state, self.reason = "uncalibrated", reason
+        now = time.monotonic()
+        if now - self._last_log >= self.config.vision.uncalibrated_log_period:
+            self._last_log = now
+            log.warning("uncalibrated, publishing nothing (%d frames so far): %s", self.counters["frames"], reason)
 
     def _bootstrap(self, frame: Frame) -> bool:
         """Collect frames until a calibration can be made from them; True once calibrated."""
@@ -123,20 +178,24 @@ class VisionPipeline:
         self._pending.append(frame.image)
         v = self.config.vision
         if len(self._pending) < v.calibration_frames:
+            if self.state == "calibrating":
+                self.reason = f"collecting frames to calibrate from the field markers " \
+                              f"({len(self._pending)}/{v.calibration_frames})"
             return False
         try:
-            cal = calibrate_from_frames(self._pending, v.camera, hfov_deg=v.hfov_deg or None,
+            h, w = frame.image.shape[:2]
+            lens = lens_from_params(v, w, h)
+            cal = calibrate_from_frames(self._pending, v.camera, intrinsics=lens,
                                         markers=self.config.field_markers, params=self.config.calibration,
                                         marker_params=self.config.detector.markers)
-        except (CalibrationError, FrameError) as exc:
+        except (CalibrationError, CalibrationFileError, FrameError) as exc:
             self.counters["calibration_waiting"] += 1
-            if self.counters["calibration_waiting"] in (1, 10, 100):
-                log.warning("cannot calibrate yet from %d frames: %s", len(self._pending), exc)
+            self._complain(str(exc))
             self._pending = self._pending[-v.calibration_frames + 1:] if v.calibration_frames > 1 else []
             return False
         self._pending = []
-        log.info("calibrated from field markers %s: reprojection error %.3f px", list(cal.markers),
-                 cal.reprojection_error_px)
+        log.info("calibrated from field markers %s: reprojection error %.3f px (lens: %s)", list(cal.markers),
+                 cal.reprojection_error_px, cal.intrinsics_source)
         if v.save_calibration:
             cal.save(v.save_calibration)
         self._use(cal)
@@ -159,6 +218,7 @@ class VisionPipeline:
             if new is not None:
                 self.detector.calibration = new
                 self.counters["recalibrations"] += 1
+                self.calibration_changes += 1
                 log.warning("camera moved: recalibrated (error now %.3f px)", new.reprojection_error_px)
         cam = self.config.vision.camera
         min_c = self.config.vision.min_confidence
