@@ -1,6 +1,6 @@
 """The ``protege`` command line.
 
-Subcommands: launch, check, router, spy, hz, nodes, learn-self, model, calibrate.
+Subcommands: launch, check, router, spy, hz, nodes, learn-self, model, calibrate, calibrate-intrinsics, vision.
 Tools that talk to a running team find its router like every protege client
 (:func:`protege.runtime.zconfig.find_router`): ``--router``, else a zenoh config
 file (``--zenoh-config`` / ``ZENOH_CONFIG``), else ``PROTEGE_ROUTER``, else
@@ -199,15 +199,28 @@ def build_parser() -> argparse.ArgumentParser:
     # handled before parsing (see main); listed here so `protege --help` shows it
     sub.add_parser("calibrate", add_help=False,
                    help="calibrate a camera from the field markers; writes a calibration file (--help for more)")
+    sub.add_parser("calibrate-intrinsics", add_help=False,
+                   help="lens intrinsics from a printed ChArUco/chessboard board, or print one (--help for more)")
+    sub.add_parser("vision", add_help=False,
+                   help="run a vision server on a camera, file or stream (--help for more)")
     return parser
+
+
+#: Subcommands with their own parser (every flag theirs, --help included): name -> "module:function".
+_OWN_PARSER = {
+    "calibrate": "protege.vision_server.calibration:main",
+    "calibrate-intrinsics": "protege.vision_server.intrinsics:main",
+    "vision": "protege.vision_server.node:vision_command",
+}
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["calibrate"]:  # its own parser takes every flag, --help included
-        from protege.vision_server.calibration import main as calibrate_main
+    if argv[:1] and argv[0] in _OWN_PARSER:  # its own parser takes every flag, --help included
+        import importlib
 
-        return calibrate_main(argv[1:])
+        module, _, fn = _OWN_PARSER[argv[0]].partition(":")
+        return getattr(importlib.import_module(module), fn)(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args)

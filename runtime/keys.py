@@ -70,6 +70,9 @@ class Keys:
     def camera_frames(self) -> str:
         return f"{self.prefix}/camera/*/frame"
 
+    def camera_calibration(self, camera: str) -> str:
+        return f"{self.prefix}/camera/{check_chunk('camera', camera)}/calibration"
+
     def detections(self, camera: str) -> str:
         return f"{self.prefix}/vision/{check_chunk('camera', camera)}/detections"
 

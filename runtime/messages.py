@@ -334,6 +334,16 @@ class TruthRobot:
 
 
 @dataclass
+class TruthView:
+    """What one camera frame rendered at this tick could show: a detector can be asked to find exactly these."""
+
+    camera: str
+    seq: int  # the CameraFrame's seq
+    hats: list[int]  # hat ids wholly in the frame and not hidden by anything nearer
+    ball: bool  # the ball is in the frame and at most a quarter of it is hidden
+
+
+@dataclass
 class Truth(Message):
     """Ground truth from the simulator. For evaluation only; the imitator never subscribes."""
 
@@ -343,6 +353,30 @@ class Truth(Message):
     robots: list[TruthRobot]
     ball_x: float
     ball_y: float
+    views: list[TruthView] = field(default_factory=list)  # one per camera frame rendered at this tick
+
+
+@dataclass
+class CameraCalibration(Message):
+    """A camera's calibration as the vision server uses it: lens and pose (published whenever it changes)."""
+
+    KIND: ClassVar[str] = "camera_calibration"
+    camera: str
+    width: int
+    height: int
+    K: list[float]  # 3x3 camera matrix, row by row
+    dist: list[float]  # OpenCV distortion coefficients (k1, k2, p1, p2, k3[, k4, k5, k6])
+    R: list[float]  # 3x3 world-to-camera rotation, row by row (x_cam = R x_world + t)
+    t: list[float]  # m
+    position: list[float]  # camera centre in the field frame, m
+    reprojection_error_px: float  # RMS of the field-marker corners under this calibration
+    markers: list[int]  # field markers the pose was solved from
+    intrinsics_error_px: float = 0.0  # RMS of the board calibration that gave K and dist (0: not measured)
+    intrinsics_source: str = ""  # where K and dist came from
+    focal_estimated: bool = False  # the focal length was searched for from the field markers (no lens given)
+    t_calibrated: float = 0.0  # s since the epoch, when this calibration was made
+    t_sent: float = 0.0
+    changes: int = 0  # how many calibrations this server has used since it started (1 = the first)
 
 
 @dataclass
@@ -472,17 +506,19 @@ class NodeStatus(Message):
     KIND: ClassVar[str] = "node_status"
     node: str
     role: str
-    state: str  # "starting" | "running" | "stopping"
+    state: str  # "starting" | "running" | "stopping" (a node may add its own, e.g. the vision server's "uncalibrated")
     pid: int
     t_wall: float  # s since the epoch
     uptime: float
     counters: dict[str, int] = field(default_factory=dict)
+    detail: str = ""  # why the node is in that state, when it is not simply running
 
 
 CATALOGUE: tuple[type[Message], ...] = (
     Clock,
     Ack,
     CameraFrame,
+    CameraCalibration,
     DetectionFrame,
     RobotPose,
     EpisodeEvent,

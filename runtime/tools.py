@@ -144,6 +144,8 @@ def nodes(settings: ZenohSettings, prefix: str, *, listen: float = 1.5, out: IO[
         if st is not None:
             dropped = sum(v for k, v in st.counters.items() if k.startswith("dropped/"))
             row.update(role=st.role, state=st.state, pid=st.pid, uptime=round(st.uptime, 1), dropped=dropped)
+            if st.detail:
+                row["detail"] = repr(st.detail)  # e.g. why a vision server is uncalibrated
         table[name] = row
         extra = " ".join(f"{k}={v}" for k, v in row.items() if k != "alive")
         out.write(f"{name:20s} {extra}\n")

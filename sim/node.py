@@ -32,7 +32,7 @@ from ..hardware.can_protocol import MotorControllerParams
 from ..hardware.profiles import Actuation, profile
 from ..runtime.clock import ClockMaster
 from ..runtime.keys import Keys
-from ..runtime.messages import CameraFrame, EpisodeEvent, Truth, TruthRobot
+from ..runtime.messages import CameraFrame, EpisodeEvent, Truth, TruthRobot, TruthView
 from ..runtime.node import Node, configure_logging, run_node_cli
 from ..runtime.zconfig import ZenohSettings
 from .bodies import DifferentialBody
@@ -224,6 +224,7 @@ class SimNode:
         """Camera frames due at this tick, then truth (the clock tick goes last)."""
         tick, t = self.world.tick, self.stamp(self.world.t)
         scene = None
+        views: list[TruthView] = []
         for cam in self.cameras:
             if tick % cam.every:
                 continue
@@ -235,6 +236,11 @@ class SimNode:
             cam.publisher.put(CameraFrame(seq=cam.seq, t_capture=t, camera=cam.spec.name, width=cam.spec.width,
                                           height=cam.spec.height, format=fmt, data=data))
             t2 = time.perf_counter()
+            if self.truth_pub is not None:  # what this frame could show: detection rates from the outside
+                params = self.config.sim.render
+                shown = self.renderer.visible_hats(cam.spec, scene, params=params)
+                views.append(TruthView(cam.spec.name, cam.seq, sorted(h for h, ok in shown.items() if ok),
+                                       self.renderer.ball_visible(cam.spec, scene, params=params)))
             cam.seq += 1
             self.frames += 1
             self.frame_bytes += len(data)
@@ -243,7 +249,7 @@ class SimNode:
         if self.truth_pub is not None:
             bx, by = self.world.ball
             robots = [TruthRobot(rid, p.x, p.y, p.theta) for rid, p in self.world.poses().items()]
-            self.truth_pub.put(Truth(tick=tick, t=t, robots=robots, ball_x=bx, ball_y=by))
+            self.truth_pub.put(Truth(tick=tick, t=t, robots=robots, ball_x=bx, ball_y=by, views=views))
 
     def advance(self) -> None:
         """One tick: physics, referee, outputs, clock."""

@@ -347,10 +347,12 @@ class World:
         """What the camera renderer needs for this instant."""
         robots = tuple(
             SceneRobot(hat_id=self.specs[rid].hat, x=p.x, y=p.y, theta=p.theta, hat_size=b.profile.hat_size,
-                       hat_height=b.profile.hat_height, body_radius=b.radius)
+                       hat_height=b.profile.hat_height, body_radius=b.radius, vx=float(b.body.velocity[0]),
+                       vy=float(b.body.velocity[1]), omega=float(b.body.angular_velocity))  # for motion blur
             for rid, b in self.bodies.items() for p in (b.pose,)
         )
-        return Scene(ball=self.ball, robots=robots, field=self.field)
+        v = self.ball_body.velocity
+        return Scene(ball=self.ball, robots=robots, field=self.field, ball_velocity=(float(v[0]), float(v[1])))
 
     def hat_ids(self) -> dict[str, int]:
         return {rid: spec.hat for rid, spec in self.specs.items()}

@@ -24,7 +24,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import cv2
 import numpy as np
@@ -582,11 +582,15 @@ class CalibrationMonitor:
 
 
 def calibrate_command(source: str, out_path: str, *, camera: str = "main", frames: int = 30,
-                      hfov_deg: float | None = None, team: str = "default", timeout: float = 10.0) -> Calibration:
+                      hfov_deg: float | None = None, team: str = "default", timeout: float = 10.0,
+                      intrinsics: "Intrinsics | Callable[[int, int], Intrinsics] | None" = None) -> Calibration:
     """Calibrate from `frames` frames of `source` and write the calibration file (for `protege calibrate`).
 
     `source` is "zenoh" (camera/<camera>/frame of `team`, router from the
-    environment), a device index, a URL or a video file.
+    environment), a device index, a URL or a video file. With `intrinsics`
+    (the lens, or a function of the frames' width and height giving it),
+    only the pose is solved; else `hfov_deg`, else the focal length is
+    estimated.
     """
     from .sources import open_source
 
@@ -601,9 +605,18 @@ def calibrate_command(source: str, out_path: str, *, camera: str = "main", frame
                 break
     if not images:
         raise CalibrationError(f"no frames from {source!r} within {timeout} s")
-    cal = calibrate_from_frames(images, camera, hfov_deg=hfov_deg)
+    if callable(intrinsics):
+        intrinsics = intrinsics(images[0].shape[1], images[0].shape[0])
+    cal = calibrate_from_frames(images, camera, hfov_deg=hfov_deg, intrinsics=intrinsics)
     cal.save(out_path)
     return cal
+
+
+def _numbers(text: str, what: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.replace(" ", "").split(",") if v)
+    except ValueError:
+        raise SystemExit(f"{what} {text!r}: expected comma-separated numbers") from None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -615,19 +628,46 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--team", default="default")
     ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--hfov", type=float, default=None, help="known horizontal field of view, deg (else estimated)")
+    ap.add_argument("--intrinsics", help="the lens: a file from `protege calibrate-intrinsics` (or a calibration "
+                                         "file); default: --out itself when it holds only intrinsics")
+    ap.add_argument("--camera-matrix", help="the lens as numbers: fx,fy,cx,cy (or the 9 numbers of K)")
+    ap.add_argument("--dist", help="OpenCV distortion coefficients k1,k2,p1,p2[,k3] (with --camera-matrix or --hfov)")
     ap.add_argument("--timeout", type=float, default=10.0)
     ap.add_argument("--out", required=True, help="calibration JSON file to write")
     a = ap.parse_args(argv)
     try:
+        lens = None
+        dist = _numbers(a.dist, "--dist") if a.dist else ()
+        if a.camera_matrix or (a.hfov and dist):
+            matrix = _numbers(a.camera_matrix, "--camera-matrix") if a.camera_matrix else None
+            lens = _lens_from_numbers(matrix, dist, a.hfov)
+        elif a.intrinsics or (Path(a.out).is_file() and not file_has_pose(a.out)):
+            lens = Intrinsics.load(a.intrinsics or a.out)
+            if dist:
+                lens = Intrinsics.from_matrix(lens.matrix().ravel(), dist, lens.width, lens.height, lens.source)
         cal = calibrate_command(a.source, a.out, camera=a.camera, frames=a.frames, hfov_deg=a.hfov, team=a.team,
-                                timeout=a.timeout)
+                                timeout=a.timeout, intrinsics=lens)
     except (CalibrationError, CalibrationFileError, OSError, ValueError) as exc:
         print(f"calibration failed: {exc}")
         return 1
     pos = cal.model().centre
     print(f"wrote {a.out}: camera at ({pos[0]:.3f}, {pos[1]:.3f}, {pos[2]:.3f}) m, f = {cal.K[0][0]:.1f} px, "
-          f"reprojection error {cal.reprojection_error_px:.3f} px over markers {list(cal.markers)}")
+          f"reprojection error {cal.reprojection_error_px:.3f} px over markers {list(cal.markers)} "
+          f"(lens: {cal.intrinsics_source})")
     return 0
+
+
+def _lens_from_numbers(matrix: tuple[float, ...] | None, dist: tuple[float, ...],
+                       hfov_deg: float | None) -> "Callable[[int, int], Intrinsics]":
+    """A lens given as numbers on the command line; its image size is the frames' (known once they are read)."""
+
+    def at(width: int, height: int) -> Intrinsics:
+        if matrix is None:
+            base = Intrinsics.from_fov(width, height, float(hfov_deg or 0.0))
+            return Intrinsics.from_matrix(base.matrix().ravel(), dist, width, height, f"hfov {hfov_deg:g} deg and --dist")
+        return Intrinsics.from_matrix(matrix, dist, width, height, "--camera-matrix and --dist")
+
+    return at
 
 
 if __name__ == "__main__":

@@ -53,6 +53,7 @@ class VisionParams:
     camera_matrix: tuple[float, ...] = ()  # lens as numbers instead: fx, fy, cx, cy (or the 9 of K), at frame size
     dist: tuple[float, ...] = ()  # OpenCV distortion coefficients (k1, k2, p1, p2[, k3]) for camera_matrix or hfov
     hfov_deg: float = 0.0  # known horizontal field of view for start-up calibration; 0 = estimate focal length
+    realtime: bool = False  # a video file source is paced at its own timestamps (else read as fast as it goes)
     uncalibrated_log_period: float = 5.0  # s between log lines saying why the server cannot calibrate
     calibration_publish_period: float = 5.0  # s between republishing camera/<camera>/calibration (and on changes)
     calibration_frames: int = 5  # frames whose marker corners are combined for start-up calibration

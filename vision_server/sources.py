@@ -153,13 +153,19 @@ def _plausible(image: Any, expected_size: tuple[int, int] | None) -> bool:
 class VideoCaptureSource(FrameSource):
     """cv2.VideoCapture: a device index, a URL (rtsp://, http://) or a video file.
 
-    A file is read frame by frame (none skipped), timestamps from its frame
-    rate. A live device or stream is read on a background thread that keeps
-    only the newest frame, so a slow detector never falls behind the camera.
+    A file is read frame by frame (none skipped). Its frames' `t_capture` is
+    the file's own timestamp (the container's presentation time, s from the
+    start of the file; the frame rate's multiples when the container has
+    none). With `realtime` a file is paced at that time: frame k is handed
+    out no earlier than its timestamp after the first read, and its
+    `t_capture` is then the wall time it was due (so it lines up with a live
+    team's clock). A live device or stream is read on a background thread
+    that keeps only the newest frame, so a slow detector never falls behind
+    the camera; its `t_capture` is the wall time of the grab.
     """
 
     def __init__(self, target: int | str, camera: str = "main", expected_size: tuple[int, int] | None = None,
-                 live: bool | None = None) -> None:
+                 live: bool | None = None, realtime: bool = False) -> None:
         super().__init__()
         self.camera = camera
         self.expected_size = expected_size
@@ -168,8 +174,11 @@ class VideoCaptureSource(FrameSource):
             raise OSError(f"cv2.VideoCapture could not open {target!r}")
         is_file = isinstance(target, str) and "://" not in target
         self.live = (not is_file) if live is None else live
+        self.realtime = realtime and not self.live
+        self._wall0: float | None = None  # wall time at which the file's t = 0 is due (realtime)
         fps = self._cap.get(cv2.CAP_PROP_FPS)
         self._dt = 1.0 / fps if fps and fps > 0 else 1.0 / 30.0
+        self._last_t = float("-inf")
         self._seq = 0
         self._latest: Frame | None = None
         self._cond = threading.Condition()
@@ -188,8 +197,27 @@ class VideoCaptureSource(FrameSource):
         if not _plausible(image, self.expected_size):
             self.dropped += 1
             return None
-        t = time.time() if self.live else seq * self._dt
+        if self.live:
+            return Frame(seq, time.time(), image, self.camera)
+        t = self._file_time(seq)
+        if self.realtime:
+            now = time.time()
+            if self._wall0 is None:
+                self._wall0 = now - t
+            due = self._wall0 + t
+            if due > now:
+                time.sleep(due - now)
+            t = due
         return Frame(seq, t, image, self.camera)
+
+    def _file_time(self, seq: int) -> float:
+        """The frame's timestamp in the file (s); the frame rate's multiple when the container gives none."""
+        msec = self._cap.get(cv2.CAP_PROP_POS_MSEC)
+        t = msec / 1000.0 if msec and msec > 0 else seq * self._dt
+        if seq > 0 and t <= self._last_t:  # a container without timestamps reports 0 (or repeats)
+            t = seq * self._dt if seq * self._dt > self._last_t else self._last_t + self._dt
+        self._last_t = t
+        return t
 
     def _run(self) -> None:
         failures = 0
@@ -297,9 +325,40 @@ class ZenohFrameSource(FrameSource):
             pass
 
 
+class ImageFolderSource(FrameSource):
+    """Still images of a folder (sorted by name) as frames `dt` apart: a recording saved as pictures."""
+
+    SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+    def __init__(self, folder: str, camera: str = "main", expected_size: tuple[int, int] | None = None,
+                 dt: float = 1.0 / 30.0) -> None:
+        super().__init__()
+        from pathlib import Path
+
+        self.files = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in self.SUFFIXES)
+        if not self.files:
+            raise OSError(f"{folder}: no images ({', '.join(self.SUFFIXES)}) in this folder")
+        self.camera, self.expected_size, self._dt = camera, expected_size, dt
+        self._next = 0
+
+    def read(self, timeout: float | None = None) -> Frame | None:
+        while self._next < len(self.files):
+            seq = self._next
+            self._next += 1
+            image = cv2.imread(str(self.files[seq]), cv2.IMREAD_COLOR)
+            if image is None or not _plausible(image, self.expected_size):
+                self.dropped += 1
+                continue
+            self.frames_read += 1
+            return Frame(seq, seq * self._dt, image, self.camera)
+        self.exhausted = True
+        return None
+
+
 def open_source(spec: str, *, team: str = "default", camera: str = "main", session: Any = None,
-                expected_size: tuple[int, int] | None = None) -> FrameSource:
-    """A source from its command-line spelling: "zenoh", a device index ("0"), a URL or a file path.
+                expected_size: tuple[int, int] | None = None, realtime: bool = False) -> FrameSource:
+    """A source from its command-line spelling: "zenoh", a device index ("0"), a URL, a video file or a
+    folder of images. `realtime` paces a file at its own timestamps (see VideoCaptureSource).
 
     For "zenoh" without a session, one is opened from the environment
     (PROTEGE_ROUTER / ZENOH_CONFIG) and closed with the source.
@@ -320,8 +379,12 @@ def open_source(spec: str, *, team: str = "default", camera: str = "main", sessi
 
             src.close = close_all  # type: ignore[method-assign]
         return src
+    import os
+
+    if os.path.isdir(spec):
+        return ImageFolderSource(spec, camera, expected_size)
     target: int | str = int(spec) if spec.isdigit() else spec
-    return VideoCaptureSource(target, camera, expected_size)
+    return VideoCaptureSource(target, camera, expected_size, realtime=realtime)
 
 
 def write_video(path: str, images: Sequence[np.ndarray], fps: float = 30.0, fourcc: str = "FFV1") -> None:
