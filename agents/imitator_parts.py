@@ -24,8 +24,8 @@ from typing import TYPE_CHECKING, Mapping
 
 from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
 from ..runtime.messages import EpisodeEvent, LearningPreference, Prediction
-from .acting.policy import ActingParams, Choice, Executor, ExperienceMemory, Policy, View, mirror_map
-from .acting.repertoire import Repertoire, build_policy, episode_items
+from .acting.policy import ActingParams, Choice, EpisodeItem, Executor, ExperienceMemory, Policy, View, mirror_map
+from .acting.repertoire import Repertoire, build_policy, episode_items, piece_experience
 from .learning.items import PrimitiveEffect
 from .learning.learner import ItemSeen, Learner, Piece as LearnerPiece
 from .learning.params import LearningParams
@@ -67,6 +67,7 @@ class LearningPart:
         self.memory = memory if memory is not None else ExperienceMemory(
             acting, mirror_map({n: (e.change, e.duration) for n, e in effects.items()}) if acting.mirror else None)
         self.episode_items: dict[str, list[ItemSeen]] = {}  # demonstrator -> items of its running episode
+        self.episode_pieces: dict[str, list[EpisodeItem]] = {}  # demonstrator -> its primitive pieces, likewise
         self.items = 0  # items the learner parsed
         self.refused = 0  # pieces the learner refused (non-finite, unknown label)
         self.lp_history: list[tuple[float, dict[str, float]]] = []
@@ -79,6 +80,9 @@ class LearningPart:
         try:
             lp_piece = LearnerPiece(seg.label, seg.start_t, seg.end_t, (seg.dx, seg.dy, seg.dtheta), before, after)
             seen = self.learner.observe(piece.demonstrator, lp_piece)
+            if seg.label in self.effects and before is not None:
+                self.episode_pieces.setdefault(piece.demonstrator, []).append(
+                    piece_experience(lp_piece, self.params, self.field))
         except ValueError as exc:
             self.refused += 1
             brain.counters.add("learning/refused")
@@ -98,11 +102,17 @@ class LearningPart:
                 self.close_episode(d)
 
     def close_episode(self, demonstrator: str) -> int:
-        """The demonstrator's episode ended: its items become experiences (their returns are now known)."""
-        items = self.episode_items.pop(demonstrator, [])
-        if not items:
-            return 0
-        return self.memory.add_episode(demonstrator, episode_items(items, self.params, self.field))
+        """The demonstrator's episode ended: what it did becomes experiences (their returns are now known).
+
+        Every primitive piece is an experience in the situation it started in (the demonstrator's choices at
+        the finest grain); every item of more than one primitive (a behaviour) is one too, at its start.
+        """
+        pieces = self.episode_pieces.pop(demonstrator, [])
+        items = [s for s in self.episode_items.pop(demonstrator, []) if len(s.primitives) > 1]
+        n = self.memory.add_episode(demonstrator, pieces) if pieces else 0
+        if items:
+            n += self.memory.add_episode(demonstrator, episode_items(items, self.params, self.field))
+        return n
 
     def finish(self, brain: "ImitatorBrain") -> None:
         for d in sorted(brain.demonstrators):

@@ -66,7 +66,7 @@ class ActingParams:
     mirror: bool = True  # also learn every experience mirrored about the robot's heading (the field's symmetry)
     neighbours: int = 12  # the kernel's width is the distance to this many nearest experiences ...
     max_distance: float = 3.0  # ... and experiences farther than this (scaled units) do not count
-    advantage_temperature: float = 0.2  # usefulness; a choice that went this much better than usual weighs e times more
+    advantage_temperature: float = 1.0  # usefulness; a choice that went this much better than usual weighs e times more
     beam: int = 4  # first options expanded for the second step
 
     def __post_init__(self) -> None:
@@ -95,20 +95,36 @@ class View:
     ball: tuple[float, float] | None
 
 
+def features_of(states: np.ndarray, field_spec: FieldSpec = DEFAULT_FIELD) -> np.ndarray:
+    """Situations [x, y, theta, ball_x, ball_y] (rows) as [range, bearing, alignment, ball-goal] (rows).
+
+    Where the ball is relative to the robot (``range`` m, ``bearing`` rad in the robot frame) and to the
+    attacked goal (``alignment``: the angle between the robot->ball and the ball->goal directions, 0 when the
+    robot is right behind the ball; and the ball's distance to the goal, m). The same for every body,
+    anywhere on the field; NaN rows without a ball.
+    """
+    rx, ry = states[:, 3] - states[:, 0], states[:, 4] - states[:, 1]
+    gx, gy = field_spec.half_length - states[:, 3], -states[:, 4]
+    to_ball = np.arctan2(ry, rx)
+    return np.stack([np.hypot(rx, ry), _wrap(to_ball - states[:, 2]), _wrap(np.arctan2(gy, gx) - to_ball),
+                     np.hypot(gx, gy)], axis=1)
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+#: Feature columns that are angles (wrapped in distances) and how mirroring about the robot's heading flips each.
+ANGLE_COLUMNS = [1, 2]
+MIRROR_SIGNS = np.array([1.0, -1.0, -1.0, 1.0])
+
+
 def situation_features(x: float, y: float, theta: float, ball: tuple[float, float] | None,
                        field_spec: FieldSpec = DEFAULT_FIELD) -> np.ndarray | None:
-    """Where the ball is relative to the robot and to the attacked goal: [range, bearing, alignment, ball-goal].
-
-    ``alignment`` is the angle between the robot->ball and the ball->goal directions. These describe a
-    situation the same way for every body, anywhere on the field; None without a ball.
-    """
+    """One situation's features (see :func:`features_of`); None without a ball."""
     if ball is None:
         return None
-    rx, ry = ball[0] - x, ball[1] - y
-    gx, gy = field_spec.half_length - ball[0], -ball[1]
-    to_ball = math.atan2(ry, rx)
-    return np.array([math.hypot(rx, ry), wrap_angle(to_ball - theta),
-                     wrap_angle(math.atan2(gy, gx) - to_ball), math.hypot(gx, gy)])
+    return features_of(np.array([[x, y, theta, ball[0], ball[1]]]), field_spec)[0]
 
 
 def compose(x: float, y: float, theta: float, change: Change) -> tuple[float, float, float]:
@@ -239,7 +255,7 @@ class ExperienceMemory:
                 added += 1
                 mirrored = self._mirrored(item.primitives)
                 if mirrored is not None:
-                    self.add(Experience(demonstrator, mirrored, feats * np.array([1.0, -1.0, -1.0, 1.0]), ret,
+                    self.add(Experience(demonstrator, mirrored, feats * MIRROR_SIGNS, ret,
                                         item.duration, (item.ball_shift[0], -item.ball_shift[1])))
         return added
 
@@ -292,7 +308,7 @@ class ExperienceMemory:
         p = self.params
         scale = np.array([p.range_scale, p.bearing_scale, p.alignment_scale, p.goal_distance_scale])
         d = query[:, None, :] - feats[None, :, :]
-        d[..., 1:3] = (d[..., 1:3] + math.pi) % (2.0 * math.pi) - math.pi
+        d[..., ANGLE_COLUMNS] = (d[..., ANGLE_COLUMNS] + math.pi) % (2.0 * math.pi) - math.pi
         d /= scale
         d *= d
         return np.sqrt(d.sum(axis=-1))
@@ -465,12 +481,7 @@ class Policy:
         return useful.reshape(n, m), nxt
 
     def _features(self, states: np.ndarray) -> np.ndarray:
-        rx, ry = states[:, 3] - states[:, 0], states[:, 4] - states[:, 1]
-        gx, gy = self.field.half_length - states[:, 3], -states[:, 4]
-        to_ball = np.arctan2(ry, rx)
-        wrap = lambda a: (a + math.pi) % (2.0 * math.pi) - math.pi  # noqa: E731
-        return np.stack([np.hypot(rx, ry), wrap(to_ball - states[:, 2]), wrap(np.arctan2(gy, gx) - to_ball),
-                         np.hypot(gx, gy)], axis=1)
+        return features_of(states, self.field)
 
     def choose(self, view: View) -> Choice:
         """The option to execute now (always one: with no ball in view, the one predicted to help most anyway)."""

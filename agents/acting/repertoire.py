@@ -26,9 +26,9 @@ import numpy as np
 
 from ...runtime.geometry import DEFAULT_FIELD, FieldSpec
 from ..learning.items import PrimitiveEffect
-from ..learning.learner import ItemSeen, Learner
+from ..learning.learner import ItemSeen, Learner, Piece
 from ..learning.params import LearningParams
-from ..learning.situation import usefulness
+from ..learning.situation import Situation, outcome, usefulness
 from .policy import ActingParams, EpisodeItem, ExperienceMemory, Option, Policy, make_option, situation_features
 
 Repertoire = Literal["learned", "pooled", "primitives_only"]
@@ -68,21 +68,30 @@ def options_for(learner: Learner | None, effects: Mapping[str, PrimitiveEffect],
     return opts
 
 
+def _experience(primitives: tuple[str, ...], before: Situation | None, after: Situation | None, start_t: float,
+                end_t: float, useful: float, field_spec: FieldSpec) -> EpisodeItem:
+    feats = None if before is None else situation_features(before.x, before.y, before.theta, before.ball, field_spec)
+    shift = (0.0, 0.0)
+    if before is not None and after is not None and before.ball is not None and after.ball is not None:
+        dx, dy = after.ball[0] - before.ball[0], after.ball[1] - before.ball[1]
+        c, sn = math.cos(before.theta), math.sin(before.theta)
+        shift = (c * dx + sn * dy, -sn * dx + c * dy)
+    return EpisodeItem(primitives, feats, start_t, max(end_t - start_t, 1e-3), useful, shift)
+
+
 def episode_items(seen: Sequence[ItemSeen], learning: LearningParams,
                   field_spec: FieldSpec = DEFAULT_FIELD) -> list[EpisodeItem]:
     """One demonstrator's items of one episode as the experience memory takes them."""
-    out = []
-    for s in seen:
-        b = s.before
-        feats = None if b is None else situation_features(b.x, b.y, b.theta, b.ball, field_spec)
-        shift = (0.0, 0.0)
-        if b is not None and s.after is not None and b.ball is not None and s.after.ball is not None:
-            dx, dy = s.after.ball[0] - b.ball[0], s.after.ball[1] - b.ball[1]
-            c, sn = math.cos(b.theta), math.sin(b.theta)
-            shift = (c * dx + sn * dy, -sn * dx + c * dy)
-        out.append(EpisodeItem(tuple(s.primitives), feats, s.start_t, max(s.end_t - s.start_t, 1e-3),
-                               usefulness(s.outcome, learning), shift))
-    return out
+    return [_experience(tuple(s.primitives), s.before, s.after, s.start_t, s.end_t, usefulness(s.outcome, learning),
+                        field_spec) for s in seen]
+
+
+def piece_experience(piece: Piece, learning: LearningParams, field_spec: FieldSpec = DEFAULT_FIELD) -> EpisodeItem:
+    """One recognised primitive piece of a demonstrator as an experience (no referee credit: goals come with
+    the item the learner credits)."""
+    o = outcome(piece.before, piece.after, field=field_spec)
+    return _experience((piece.label,), piece.before, piece.after, piece.start_t, piece.end_t,
+                       usefulness(o, learning), field_spec)
 
 
 def usefulness_of_moves(learning: LearningParams):
