@@ -17,6 +17,7 @@ through the brain.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass
@@ -98,8 +99,17 @@ class LearningPart:
         demos = [event.robot] if event.robot in brain.demonstrators else sorted(brain.demonstrators)
         for d in demos:
             self._took(d, self.learner.referee(d, event.event), brain)
+            if event.event in ("goal", "own_goal"):
+                self._credit_last_piece(d, event.event == "goal")
             if event.event in ("goal", "own_goal", "timeout", "reset"):
                 self.close_episode(d)
+
+    def _credit_last_piece(self, demonstrator: str, goal: bool) -> None:
+        """The referee's goal (or own goal) counts for the piece that ended the episode, as for its item."""
+        pieces = self.episode_pieces.get(demonstrator)
+        if pieces:
+            bonus = self.params.goal_value if goal else -self.params.own_goal_value
+            pieces[-1] = dataclasses.replace(pieces[-1], usefulness=pieces[-1].usefulness + bonus)
 
     def close_episode(self, demonstrator: str) -> int:
         """The demonstrator's episode ended: what it did becomes experiences (their returns are now known).
