@@ -163,7 +163,7 @@ def test_memory_refuses_non_finite():
 
 
 def test_primitives_only_approaches_the_ball():
-    policy = Policy(options(), usefulness, params=ActingParams(repertoire="primitives_only"))
+    policy = Policy(options(), usefulness, params=ActingParams())
     v = View(0.0, 0.0, 0.0, (0.5, 0.0))  # ball straight ahead
     assert policy.choose(v).option.primitives[0] == "forward"
 
@@ -187,7 +187,7 @@ def test_learning_is_used_learned_scores_more_than_primitives_only():
     demo_goals = demonstrate(memory, range(100, 125))
     assert demo_goals >= 20  # the test's demonstrator really plays
     learned = Policy(options(), usefulness, memory=memory, weights={"expert": 1.0})
-    ablation = Policy(options(), usefulness, params=ActingParams(repertoire="primitives_only"))
+    ablation = Policy(options(), usefulness, params=ActingParams())
     starts = range(12)
     learned_goals = sum(play(learned, s)[0] == "goal" for s in starts)
     ablation_goals = sum(play(ablation, s)[0] == "goal" for s in starts)

@@ -22,7 +22,7 @@ chosen maximises the gain over ``V(s)`` per second of its duration.
 
 With nothing learned (no experiences, primitives only) the same code only
 knows the immediate criteria of its own moves: that is the ``primitives_only``
-ablation, a setting of this policy, not another policy.
+ablation, the same policy given an empty memory, not another policy.
 
 Pure: no zenoh, no clock, no files. :class:`Executor` runs a chosen item
 primitive by primitive and says when to decide again.
@@ -45,16 +45,13 @@ Change = tuple[float, float, float]  # (dx, dy, dtheta) in the robot frame at th
 class ActingParams:
     """How the imitator chooses and executes items; the team file's [imitator.acting] table."""
 
-    repertoire: str = "learned"  # "learned" (main model + experiences) | "primitives_only" (the ablation)
     discount_half_life: float = 4.0  # s; what followed an item counts half after this long
     range_scale: float = 0.075  # m; one scaled unit of the ball's distance from the robot
     bearing_scale: float = 0.135  # rad; one scaled unit of the ball's bearing in the robot frame
     alignment_scale: float = 0.15  # rad; one scaled unit of robot->ball vs ball->goal direction
     goal_distance_scale: float = 0.6  # m; one scaled unit of the ball's distance to the attacked goal
     prior_weight: float = 0.5  # kernel mass of "nothing known" (value 0) mixed into every estimate
-    experience_weight: float = 2.0  # kernel mass at which an item's own experiences and the model count equally
     max_repeat: int = 8  # parameterized behaviours are considered for k = 1 .. this
-    min_gain: float = -math.inf  # below this gain rate the policy still acts (it always returns an item)
     depart_distance: float = 0.06  # m; the robot this far from its predicted path -> decide again
     depart_angle: float = 0.35  # rad; likewise for heading
     ball_moved: float = 0.05  # m; the ball moved this far since the decision -> decide again
@@ -70,14 +67,14 @@ class ActingParams:
     beam: int = 4  # first options expanded for the second step
 
     def __post_init__(self) -> None:
-        if self.repertoire not in ("learned", "primitives_only"):
-            raise ValueError("acting.repertoire must be 'learned' or 'primitives_only'")
         for name in ("discount_half_life", "range_scale", "bearing_scale", "alignment_scale", "goal_distance_scale",
                      "depart_distance", "depart_angle", "ball_moved"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"acting.{name} must be > 0")
-        if self.prior_weight < 0 or self.experience_weight <= 0 or self.failure_penalty < 0:
-            raise ValueError("acting.prior_weight and failure_penalty must be >= 0, experience_weight > 0")
+        if self.prior_weight < 0 or self.failure_penalty < 0 or self.min_evidence < 0:
+            raise ValueError("acting.prior_weight, failure_penalty and min_evidence must be >= 0")
+        if self.lookahead not in (1, 2) or self.beam < 1 or self.advantage_temperature <= 0:
+            raise ValueError("acting.lookahead must be 1 or 2, beam >= 1, advantage_temperature > 0")
         if self.max_repeat < 1 or self.failure_memory < 0 or self.max_experiences < 1 or self.neighbours < 1:
             raise ValueError("acting.max_repeat, max_experiences and neighbours must be >= 1, failure_memory >= 0")
 
@@ -376,7 +373,7 @@ class Policy:
 
     @property
     def learned(self) -> bool:
-        return self.params.repertoire == "learned" and len(self.memory) > 0
+        return len(self.memory) > 0
 
     def failed(self, option: Option) -> None:
         """The option departed from its prediction: hold it back for a few decisions."""

@@ -109,11 +109,9 @@ def build_policy(learner: Learner | None, memory: ExperienceMemory, effects: Map
         raise ValueError(f"unknown repertoire {repertoire!r}; use one of {', '.join(REPERTOIRES)}")
     opts = options_for(learner, effects, repertoire, acting, use_candidates=use_candidates)
     if repertoire == "primitives_only":
-        params = ActingParams(**{**acting.__dict__, "repertoire": "primitives_only"})
-        return Policy(opts, usefulness_of_moves(learning), params=params, field_spec=field_spec,
-                      rng=np.random.default_rng(seed))
+        return Policy(opts, usefulness_of_moves(learning), params=acting, field_spec=field_spec,
+                      rng=np.random.default_rng(seed))  # an empty memory: nothing learned
     weights = {d: 1.0 for d in (learner.lp if learner is not None else {})} if repertoire == "pooled" \
         else dict(learner.lp if learner is not None else {})
-    params = ActingParams(**{**acting.__dict__, "repertoire": "learned"})
-    return Policy(opts, usefulness_of_moves(learning), memory=memory, weights=weights, params=params,
+    return Policy(opts, usefulness_of_moves(learning), memory=memory, weights=weights, params=acting,
                   field_spec=field_spec, rng=np.random.default_rng(seed))
