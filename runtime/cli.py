@@ -1,6 +1,7 @@
 """The ``protege`` command line.
 
-Subcommands: launch, check, router, spy, hz, nodes, learn-self, model, calibrate, calibrate-intrinsics, vision.
+Subcommands: launch, check, router, spy, hz, nodes, learn-self, model, experiment, calibrate, calibrate-intrinsics,
+vision.
 Tools that talk to a running team find its router like every protege client
 (:func:`protege.runtime.zconfig.find_router`): ``--router``, else a zenoh config
 file (``--zenoh-config`` / ``ZENOH_CONFIG``), else ``PROTEGE_ROUTER``, else
@@ -197,6 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_model)
 
     # handled before parsing (see main); listed here so `protege --help` shows it
+    sub.add_parser("experiment", add_help=False,
+                   help="watch, learn, play, compare against every baseline, report (--help for more)")
     sub.add_parser("calibrate", add_help=False,
                    help="calibrate a camera from the field markers; writes a calibration file (--help for more)")
     sub.add_parser("calibrate-intrinsics", add_help=False,
@@ -211,6 +214,7 @@ _OWN_PARSER = {
     "calibrate": "protege.vision_server.calibration:main",
     "calibrate-intrinsics": "protege.vision_server.intrinsics:main",
     "vision": "protege.vision_server.node:vision_command",
+    "experiment": "protege.agents.experiment.experiment:main",
 }
 
 
