@@ -51,6 +51,7 @@ from .recognition.recognizer import PrimitiveRecognizer, RecognizerParams
 from .recognition.segmenter import MultiSegmenter, Segment, SegmenterParams
 from .recognition.self_observation import SelfObservation, SelfObservationParams, SelfObserver
 from .recognition.training import train
+from .worldview import WorldView
 from .acting.policy import ActingParams
 from .imitator_parts import ActingPart, LearningPart, effects_from
 from .learning.params import LearningParams
@@ -151,10 +152,6 @@ class History:
                 if best is None or abs(times[j] - t) < abs(times[best] - t):
                     best = j
         return None if best is None else self._v[best]
-
-    def latest(self) -> tuple[float, ...] | None:
-        """(t, *values) of the newest sample, or None."""
-        return (self._t[-1], *self._v[-1]) if self._t else None
 
     def forget(self, before: float) -> None:
         """Drop samples older than `before` (a new placement: they describe another situation)."""
@@ -392,6 +389,7 @@ class ImitatorBrain:
         self.since: dict[str, float] = {}  # demonstrator -> its poses before this time are of an old placement
         self.ball = History(params.history_seconds)
         self.listeners: list[PieceListener] = []
+        self.view = WorldView(field_spec, radii={robot: profile.radius})  # what acting sees of the ball
         self._outputs: list[Message] = []
         self.learning: LearningPart | None = None
         self.acting: ActingPart | None = None
@@ -415,6 +413,8 @@ class ImitatorBrain:
         """One camera frame's detections: every robot's pose, then the ball(s)."""
         t = frame.t_capture
         self._saw(t)
+        if self.acting is not None:
+            self.view.update_detections(frame)
         for r in frame.robots:
             if r.id and r.confidence >= self.params.min_confidence:
                 self._robot(r.id, t, r.x, r.y, r.theta)
@@ -430,6 +430,8 @@ class ImitatorBrain:
         if self.params.camera and pose.camera != self.params.camera:
             return
         self._saw(pose.t_capture)
+        if self.acting is not None:
+            self.view.update_pose(pose)
         if pose.confidence >= self.params.min_confidence:
             self._robot(pose.robot, pose.t_capture, pose.x, pose.y, pose.theta)
 
@@ -442,6 +444,7 @@ class ImitatorBrain:
                 self.since[robot] = event.t
                 self.histories[robot].forget(before=event.t)
             self.ball.forget(before=event.t)  # every reset re-places the ball
+            self.view.forget(before=event.t)
         self.mode.on_episode(event)
         if self.learning is not None and self.params.learn:
             self.learning.on_episode(event, self)
@@ -479,11 +482,10 @@ class ImitatorBrain:
         return self.acting is not None and self.acting.playing
 
     def latest_ball(self, now: float, max_age: float = 0.5) -> tuple[float, float] | None:
-        """The newest ball vision saw, if it is fresh enough to act on."""
-        b = self.ball.latest()
-        if b is None or now - b[0] > max_age:
-            return None
-        return (b[1], b[2])
+        """The ball to act on: seen, or followed by the world view's tracker while a robot hides it."""
+        self.view.advance(now)
+        b = self.view.ball_seen(max_age=max_age)
+        return None if b is None else (b.x, b.y)
 
     # ------------------------------------------------------------ outputs
     def take_outputs(self) -> list[Message]:
