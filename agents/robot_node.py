@@ -37,7 +37,7 @@ from ..runtime.clock import ClockParams, LockstepParticipant, clock_params
 from ..runtime.config import ConfigError, build_params, check_fields, read_config_file
 from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
 from ..runtime.keys import Keys, check_chunk
-from ..runtime.messages import CommandRecord, DetectionFrame, EpisodeEvent, Message, RobotPose, register
+from ..runtime.messages import CommandRecord, DetectionFrame, EpisodeEvent, Message, NodeStatus, RobotPose, register
 from ..runtime.node import Node, configure_logging, run_node_cli
 from ..runtime.zconfig import ZenohSettings
 from .demonstrators.skills import Skill, SkillError, known_skills, make_skill
@@ -333,6 +333,8 @@ class RobotNode(Node):
                                 view=WorldView(field_spec=config.field))
         self.mode = config.clock.mode
         self.adapter: HardwareAdapter | None = adapter  # None: opened (and closed) by the node
+        self.bounds.field = config.field  # poses and balls beyond the team's field (plus a margin) are refused
+        self._view_rejected = (id(None), 0)  # (world view, its rejections already counted)
 
     # -------------------------------------------------- lifecycle
     def open(self) -> None:
@@ -434,6 +436,22 @@ class RobotNode(Node):
             self.counters.add("adapter_errors")
             self.brain.errors += 1
             self.brain.last_error = f"{type(exc).__name__}: {exc}"
+
+    def status(self) -> NodeStatus:
+        """The heartbeat, with the live rejections of the world view and the wire's own drops counted in."""
+        view = self.brain.view
+        seen_view, seen = self._view_rejected
+        if id(view) != seen_view:
+            seen = 0
+        if view.rejected > seen:
+            self.counters.add("rejected/worldview/unusable", view.rejected - seen)  # low confidence, NaN, old
+        self._view_rejected = (id(view), view.rejected)
+        bus = getattr(self.adapter, "bus", None)
+        for name in ("dropped", "overflows"):
+            value = getattr(bus, name, None)
+            if isinstance(value, int):
+                self.counters.set(f"wire/{name}", value)
+        return super().status()
 
     def publish_robot_status(self) -> None:
         healthy = True

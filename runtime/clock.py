@@ -104,14 +104,41 @@ class WallClock:
 
 
 class SimClock:
-    """Sim time: the time of the latest ``clock`` tick followed."""
+    """Sim time: the time of the latest ``clock`` tick followed, and the rules for following one.
 
-    def __init__(self) -> None:
+    :meth:`judge` says what a clock message is to a follower (pure, so the node's
+    input bounds can keep a second follower on the receiving thread): ``follow``,
+    ``resend`` (a tick already followed), or why not: ``inconsistent`` (t is not
+    tick * dt), ``jump`` (too far ahead) or ``run`` (another run). A jump or a new
+    run is followed once the next message of the same stream confirms it.
+    """
+
+    def __init__(self, max_tick_jump: int = ClockParams.max_tick_jump) -> None:
         self.tick = -1
         self.t = 0.0
         self.run = ""
+        self.max_tick_jump = max_tick_jump
+        self._candidate: Clock | None = None
+
+    def judge(self, message: Clock) -> str:
+        if not consistent(message):
+            return "inconsistent"
+        following = self.tick >= 0
+        if following and message.run == self.run:
+            if message.tick <= self.tick:
+                return "resend"
+            if message.tick - self.tick <= self.max_tick_jump:
+                return "follow"
+        elif not following and message.tick <= self.max_tick_jump:
+            return "follow"  # a fresh start near tick 0
+        c = self._candidate
+        if c is not None and c.run == message.run and c.tick <= message.tick <= c.tick + self.max_tick_jump:
+            return "follow"  # the next message of the same stream confirms the jump (or the new run)
+        self._candidate = message
+        return "run" if following and message.run != self.run else "jump"
 
     def update(self, message: Clock) -> None:
+        self._candidate = None
         if message.run != self.run:
             self.tick, self.t, self.run = message.tick, message.t, message.run
         elif message.tick > self.tick:
@@ -231,6 +258,14 @@ class LockstepBarrier:
         return True
 
 
+#: What a follower refuses, and what it logs.
+_REFUSALS = {
+    "inconsistent": "its t is not tick * dt",
+    "jump": "a jump of more than {jump} ticks, until the next tick confirms it",
+    "run": "a new run, until its next tick confirms it",
+}
+
+
 class LockstepParticipant:
     """Makes a node a lockstep member: runs tick handlers, then acks the tick.
 
@@ -244,14 +279,13 @@ class LockstepParticipant:
 
     def __init__(self, node, *, lockstep: bool = True, params: ClockParams = ClockParams()) -> None:
         self.node = node  # protege.runtime.node.Node
-        self.clock = SimClock()
+        self.clock = SimClock(params.max_tick_jump)
         self.lockstep = lockstep
         self.params = params
         self._handlers: list[Callable[[int, float], None]] = []
         self._reset_handlers: list[Callable[[str], None]] = []
         self._held: set[int] = set()
         self._lock = threading.Lock()
-        self._candidate: Clock | None = None  # a jump or a new run, waiting for the next message to confirm it
         self._last_wall: float | None = None
         self._last_refusal_log = -math.inf
         self._clock_key = node.keys.clock()
@@ -284,32 +318,10 @@ class LockstepParticipant:
             self.node.log.warning("clock: refused tick %d of run %r (%s); following tick %d of run %r",
                                   message.tick, message.run, detail, self.clock.tick, self.clock.run)
 
-    def _judge(self, message: Clock) -> str:
-        """'follow', 'resend' or 'refuse' for a consistent clock message."""
-        following = self.clock.tick >= 0
-        if following and message.run == self.clock.run:
-            if message.tick <= self.clock.tick:
-                return "resend"
-            if message.tick - self.clock.tick <= self.params.max_tick_jump:
-                return "follow"
-        elif not following and message.tick <= self.params.max_tick_jump:
-            return "follow"  # a fresh start near tick 0
-        c = self._candidate
-        if c is not None and c.run == message.run and c.tick <= message.tick <= c.tick + self.params.max_tick_jump:
-            return "follow"  # the next message of the same stream confirms the jump (or the new run)
-        self._candidate = message
-        return "refuse"
-
     def _on_clock(self, message: Clock, _key: str) -> None:
-        if not consistent(message):
-            self._refuse("inconsistent", message, f"t={message.t!r} dt={message.dt!r} is not tick * dt")
-            return
-        verdict = self._judge(message)
-        if verdict == "refuse":
-            new_run = message.run != self.clock.run and self.clock.tick >= 0
-            self._refuse("run" if new_run else "jump", message,
-                         "a new run, until its next tick confirms it" if new_run else
-                         f"a jump of more than {self.params.max_tick_jump} ticks, until the next tick confirms it")
+        verdict = self.clock.judge(message)
+        if verdict in _REFUSALS:
+            self._refuse(verdict, message, _REFUSALS[verdict].format(jump=self.params.max_tick_jump))
             return
         if verdict == "resend":  # a re-sent tick: we did it already, just ack again
             with self._lock:
@@ -317,7 +329,6 @@ class LockstepParticipant:
             if not held:
                 self._ack(message.tick)
             return
-        self._candidate = None
         now_wall = time.monotonic()
         if self._last_wall is not None and now_wall - self._last_wall >= self.params.gap_report:
             self.node.counters.add("clock/gaps")

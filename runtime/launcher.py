@@ -25,6 +25,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import IO, Callable
 
+from .bounds import FIELD_ENV, field_env
 from .node import CONFIG_ERROR_EXIT, PARENT_ENV
 from .team import NodeSpec, RestartPolicy, Team
 from .zconfig import CONFIG_ENV, LOOPBACK, ROUTER_ENV, free_port, tcp_endpoint
@@ -129,6 +130,7 @@ class Launcher:
         env[ROUTER_ENV] = self.endpoint
         env[PARENT_ENV] = str(os.getpid())
         env["PROTEGE_TEAM"] = self.team.name
+        env[FIELD_ENV] = field_env(self.team.field_spec)  # every node's input bounds (runtime/bounds.py)
         env["PYTHONUNBUFFERED"] = "1"
         if self.team.zenoh.config:
             env[CONFIG_ENV] = str(Path(self.team.zenoh.config).resolve())

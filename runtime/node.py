@@ -32,9 +32,10 @@ from typing import TYPE_CHECKING, Any, Callable, Generic, Iterable, Sequence, Ty
 
 import zenoh
 
+from .bounds import BoundsParams, InputBounds, Rejected, decode_bounded, field_from_env
 from .config import ConfigError
 from .keys import Keys
-from .messages import Message, NodeStatus
+from .messages import CameraFrame, Message, NodeStatus
 from .zconfig import ZenohSettings, open_session
 
 if TYPE_CHECKING:
@@ -68,6 +69,16 @@ class Counters:
     def get(self, name: str) -> int:
         with self._lock:
             return self._values.get(name, 0)
+
+    def set(self, name: str, value: int) -> None:
+        """A gauge rather than a count (e.g. a bus' own drop counter, copied in)."""
+        with self._lock:
+            self._values[name] = value
+
+    def total(self, prefix: str) -> int:
+        """Sum of every counter whose name starts with `prefix` (e.g. ``rejected/``)."""
+        with self._lock:
+            return sum(v for k, v in self._values.items() if k.startswith(prefix))
 
     def snapshot(self) -> dict[str, int]:
         with self._lock:
@@ -103,7 +114,7 @@ class TypedPublisher(Generic[M]):
 @dataclass
 class _Subscription:
     key: str
-    decode: Callable[[bytes], Any]
+    message_type: type[Message] | None  # None: raw bytes
     handler: Callable[[Any, str], None]
     queue: collections.deque = field(default_factory=collections.deque)
     zsub: Any = None
@@ -122,6 +133,7 @@ class Node:
         zenoh_settings: ZenohSettings | None = None,
         heartbeat_period: float = HEARTBEAT_PERIOD,
         session: zenoh.Session | None = None,
+        bounds: BoundsParams = BoundsParams(),
     ) -> None:
         self.name = name
         self.keys = keys
@@ -144,6 +156,10 @@ class Node:
         #: Set by a subclass that follows the sim clock; then :meth:`now` is sim time.
         self.participant: LockstepParticipant | None = None
         self._closers: list[tuple[Callable[[], None], str]] = []
+        #: What every subscription refuses before its handler sees it (runtime/bounds.py). The field comes
+        #: from the launcher ($PROTEGE_FIELD); a node that knows it from its config sets ``bounds.field``.
+        self.bounds = InputBounds(bounds, field=field_from_env(), now=self.now,
+                                  sim_clock=lambda: self.participant is not None)
 
     # ------------------------------------------------------------ lifecycle
     @property
@@ -260,29 +276,66 @@ class Node:
 
     def subscribe(self, key: str, message_type: type[M], handler: Callable[[M, str], None], *,
                   depth: int = QUEUE_DEPTH) -> None:
-        """Call ``handler(message, key)`` on the node's thread for each valid sample on `key`."""
-        self._subscribe(key, message_type.decode, handler, depth)
+        """Call ``handler(message, key)`` on the node's thread for each valid sample on `key` that is within
+        the node's input bounds (runtime/bounds.py); the rest are counted (``dropped/<key>`` when malformed,
+        ``rejected/<key>/<reason>`` when out of bounds) and never reach the handler."""
+        self._subscribe(key, message_type, handler, depth)
 
     def subscribe_raw(self, key: str, handler: Callable[[bytes, str], None], *, depth: int = QUEUE_DEPTH) -> None:
-        """Like :meth:`subscribe`, but hands over the payload bytes undecoded."""
-        self._subscribe(key, bytes, handler, depth)
+        """Like :meth:`subscribe`, but hands over the payload bytes undecoded (only their size is bounded)."""
+        self._subscribe(key, None, handler, depth)
 
-    def _subscribe(self, key: str, decode: Callable[[bytes], Any], handler: Callable[[Any, str], None],
+    def _warn_once(self, key: str, text: str, *args: Any) -> None:
+        with self._warned_lock:
+            first = key not in self._warned_keys
+            self._warned_keys.add(key)
+        if first:
+            self.log.warning(text, *args)
+
+    def accept(self, message_type: type[M] | None, payload: bytes, key: str) -> Any:
+        """Decode `payload` (raw: None as the type) within the node's bounds: the message, or None when it
+        was dropped or rejected (and counted). What subscriptions and query replies go through."""
+        if message_type is None:
+            if len(payload) > self.bounds.params.max_camera_payload:
+                self.counters.add(f"rejected/{key}/too_large")
+                self._warn_once(f"{key}#too_large", "rejecting a %d-byte sample on %s (logged once)", len(payload), key)
+                return None
+            return payload
+        try:
+            message = decode_bounded(message_type, payload, self.bounds.params)
+        except Rejected as exc:
+            self._reject(key, exc.reason, str(exc))
+            return None
+        except Exception as exc:  # DecodeError, or a decoder's own bug: either way, not zenoh's problem
+            self.counters.add(f"dropped/{key}")
+            self._warn_once(key, "dropping malformed sample on %s (logged once per key): %s", key, exc)
+            return None
+        return self.bounds.check(message, lambda reason: self._reject(key, reason))
+
+    def _reject(self, key: str, reason: str, detail: str = "") -> None:
+        self.counters.add(f"rejected/{key}/{reason}")
+        self._warn_once(f"{key}#{reason}", "rejecting %s on %s (logged once per key and reason)%s", reason, key,
+                        f": {detail}" if detail else "")
+
+    def _subscribe(self, key: str, message_type: type[Message] | None, handler: Callable[[Any, str], None],
                    depth: int) -> None:
-        sub = _Subscription(key, decode, handler, collections.deque(maxlen=depth))
+        sub = _Subscription(key, message_type, handler, collections.deque(maxlen=depth))
+        p = self.bounds.params
+        limit = p.max_camera_payload if message_type in (None, CameraFrame) else p.max_payload
 
         def on_sample(sample: zenoh.Sample) -> None:
-            # runs on a zenoh thread: decode, enqueue, wake; never block, never raise
+            # runs on a zenoh thread: bound, decode, enqueue, wake; never block, never raise
             sample_key = str(sample.key_expr)
             try:
-                message = sub.decode(sample.payload.to_bytes())
-            except Exception as exc:  # DecodeError, or a decoder's own bug: either way, not zenoh's problem
+                size = len(sample.payload)
+                if size > limit:  # before even copying it out of zenoh
+                    self._reject(sample_key, "too_large", f"{size} bytes, more than {limit}")
+                    return
+                message = self.accept(sub.message_type, sample.payload.to_bytes(), sample_key)
+            except Exception:  # a bug in the bounds must not reach zenoh's thread either
                 self.counters.add(f"dropped/{sample_key}")
-                with self._warned_lock:
-                    first = sample_key not in self._warned_keys
-                    self._warned_keys.add(sample_key)
-                if first:
-                    self.log.warning("dropping malformed sample on %s (logged once per key): %s", sample_key, exc)
+                return
+            if message is None:
                 return
             if len(sub.queue) == sub.queue.maxlen:
                 self.counters.add(f"overflow/{sample_key}")

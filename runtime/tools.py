@@ -120,6 +120,15 @@ def hz(settings: ZenohSettings, keyexpr: str, *, window: float = 1.0, duration: 
     return rates
 
 
+def rejections(counters: dict[str, int]) -> dict[str, int]:
+    """``rejected/<key>/<reason>`` counters summed by reason (the last chunk)."""
+    out: dict[str, int] = collections.Counter()
+    for name, value in counters.items():
+        if name.startswith("rejected/"):
+            out[name.rsplit("/", 1)[-1]] += value
+    return dict(out)
+
+
 def nodes(settings: ZenohSettings, prefix: str, *, listen: float = 1.5, out: IO[str] = sys.stdout) -> dict[str, dict]:
     """List live nodes (liveliness tokens under ``<prefix>/alive/*``) with their latest heartbeat."""
     status: dict[str, NodeStatus] = {}
@@ -146,6 +155,10 @@ def nodes(settings: ZenohSettings, prefix: str, *, listen: float = 1.5, out: IO[
             row.update(role=st.role, state=st.state, pid=st.pid, uptime=round(st.uptime, 1), dropped=dropped)
             if st.detail:
                 row["detail"] = repr(st.detail)  # e.g. why a vision server is uncalibrated
+            reasons = rejections(st.counters)
+            row["rejected"] = sum(reasons.values())
+            if reasons:  # by reason, most first: what the node's input bounds refused (runtime/bounds.py)
+                row["why"] = ",".join(f"{r}:{n}" for r, n in sorted(reasons.items(), key=lambda kv: -kv[1]))
         table[name] = row
         extra = " ".join(f"{k}={v}" for k, v in row.items() if k != "alive")
         out.write(f"{name:20s} {extra}\n")

@@ -99,6 +99,7 @@ class SimNode:
         self.hosts: list[ActuationHost] = hosts if hosts is not None else self._default_hosts()
         for host in self.hosts:
             host.attach(node)
+        node.every(1.0, self.sync_wire_counters)
         self._can_hosts = [h for h in self.hosts if isinstance(h, SimCANControllerHost)]
         keys = node.keys
         # express like the clock (no batching delay), so a tick's frame and truth do not trail its clock tick.
@@ -148,6 +149,18 @@ class SimNode:
             hosts.append(SimCANControllerHost({rid: profile(r.body) for rid, r in can.items()}, params=params,
                                               can_nodes=nodes))
         return hosts
+
+    def sync_wire_counters(self) -> None:
+        """Copy each simulated wire's own counters (CAN frames dropped or overflowed, IR packets lost) into the
+        node's, so the heartbeat shows them live rather than only in the last log line."""
+        for host in self.hosts:
+            stats = getattr(host, "stats", None)
+            if stats is None:
+                continue
+            for robot, values in stats().items():
+                for name, value in values.items():
+                    if isinstance(value, int) and ("drop" in name or "overflow" in name or "lost" in name):
+                        self.node.counters.set(f"wire/{robot}/{name}", value)
 
     def close(self) -> None:
         for host in self.hosts:
