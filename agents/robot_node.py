@@ -92,6 +92,8 @@ class RobotNodeParams:
     vision: str = "detections"  # "detections" (vision/*/detections) or "poses" (robot/*/pose)
     autostart: bool = False  # play from launch without waiting for an episode start (hardware without a referee)
     stop_on_pause: bool = True  # send a stop to a differential body when its episode ends mid-primitive
+    resume: bool = True  # on start, ask the sim for the running episode and join it (a restarted robot plays on)
+    resume_timeout: float = 2.0  # s to wait for the sim's answer
 
 
 # fields the launcher writes for every robot that this node does not need
@@ -361,6 +363,25 @@ class RobotNode(Node):
         self.every(params.status_period, self.publish_robot_status)
         self.log.info("robot %s (%s, skill %s, adapter %s, clock %s) ready", self.config.robot, self.profile.kind,
                       self.config.skill, self.config.adapter, self.mode)
+        if params.resume:
+            self.resume_episode()
+
+    def resume_episode(self) -> bool:
+        """Join the episode the sim is running (a robot restarted mid-episode plays it instead of sitting it
+        out); True when there was one. Live events after it arrive on the subscription, declared before."""
+        try:
+            events = self.query(self.keys.episode(), EpisodeEvent, self.config.node_params.resume_timeout)
+        except Exception as exc:  # zenoh.ZError: nobody to ask is not a reason not to start
+            self.log.warning("could not ask for the running episode: %s", exc)
+            return False
+        for event in events:
+            self._on_episode(event, self.keys.episode())
+        if events:
+            last = events[-1]
+            self.counters.add("episodes_resumed")
+            self.log.info("joined the running episode %d (last event %s): %s", last.episode, last.event,
+                          self.brain.state)
+        return bool(events)
 
     # -------------------------------------------------- handlers
     def _on_detections(self, frame: DetectionFrame, _key: str) -> None:

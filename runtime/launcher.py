@@ -30,6 +30,8 @@ from .node import CONFIG_ERROR_EXIT, PARENT_ENV
 from .team import NodeSpec, RestartPolicy, Team
 from .zconfig import CONFIG_ENV, LOOPBACK, ROUTER_ENV, free_port, tcp_endpoint
 
+#: Environment variable naming the run's state directory: the sim's schedule journal lives there.
+STATE_DIR_ENV = "PROTEGE_STATE_DIR"
 #: Seconds a stopping node gets between SIGTERM and SIGKILL.
 GRACE_PERIOD = 3.0
 #: Seconds to wait for the embedded router to accept connections.
@@ -131,6 +133,7 @@ class Launcher:
         env[PARENT_ENV] = str(os.getpid())
         env["PROTEGE_TEAM"] = self.team.name
         env[FIELD_ENV] = field_env(self.team.field_spec)  # every node's input bounds (runtime/bounds.py)
+        env[STATE_DIR_ENV] = str((self.run_dir / "state").resolve())  # what a restarted node resumes from
         env["PYTHONUNBUFFERED"] = "1"
         if self.team.zenoh.config:
             env[CONFIG_ENV] = str(Path(self.team.zenoh.config).resolve())

@@ -346,6 +346,20 @@ class Node:
         sub.zsub = self.session.declare_subscriber(key, on_sample)
         self._subs.append(sub)
 
+    def query(self, key: str, message_type: type[M], timeout: float = 2.0) -> list[M]:
+        """Ask whoever serves `key` (a queryable) and return its replies that decode within the node's bounds.
+
+        What a node that (re)starts mid-run uses to learn the present (the sim answers ``episode`` with the
+        running episode's events). No queryable: [] at once."""
+        out: list[M] = []
+        for reply in self.session.get(key, timeout=timeout):
+            if reply.ok is None:
+                continue
+            message = self.accept(message_type, reply.ok.payload.to_bytes(), str(reply.ok.key_expr))
+            if message is not None:
+                out.append(message)
+        return out
+
     def every(self, period: float, fn: Callable[[], None]) -> None:
         """Run ``fn()`` on the node's thread every `period` seconds of wall time."""
         self._timers.append([time.monotonic() + period, period, fn])

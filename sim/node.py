@@ -17,13 +17,17 @@ sim/config.py and docs/protocol.md, "Simulator node", for the JSON).
 from __future__ import annotations
 
 import logging
+import os
 import sys
+import threading
 import time
+from pathlib import Path
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 import cv2
 import numpy as np
+import zenoh
 
 from ..hardware.backends.sim_can import SimCANControllerHost
 from ..hardware.backends.sim_ir import SimIRReceiverHost
@@ -38,7 +42,7 @@ from ..runtime.zconfig import ZenohSettings
 from .bodies import DifferentialBody
 from ..runtime.config import build_params
 from .config import SimConfig
-from .referee import Referee
+from .referee import Journal, Referee
 from .render import Renderer
 from .world import Placement, Scenario, World, WorldEvent
 
@@ -48,6 +52,10 @@ log = logging.getLogger("protege.sim")
 
 #: Seconds the node waits after its last publication before closing zenoh (so the `end` event gets out).
 LINGER = 0.5
+#: Environment variable naming the run's state directory (the launcher sets it): the schedule journal goes there.
+STATE_DIR_ENV = "PROTEGE_STATE_DIR"
+#: The schedule journal's file name in the state directory (sim/referee.py, Journal).
+JOURNAL_NAME = "sim-episodes.jsonl"
 
 
 class ActuationHost(Protocol):
@@ -93,9 +101,20 @@ class SimNode:
         self.params = config.clock
         self.mode = config.clock.mode
         self.world = World(config.robot_specs(), config.sim.field, config.world_params)
-        self.referee = Referee(config, self._place, stamp=self.stamp)
+        state_dir = os.environ.get(STATE_DIR_ENV)
+        self.journal = Journal(Path(state_dir) / JOURNAL_NAME) if state_dir else None
+        self.referee = Referee(config, self._place, stamp=self.stamp, journal=self.journal)
         # only the team's lockstep nodes count: anyone else's token or ack is logged, counted and ignored
         self.master = ClockMaster(node, config.clock, expected=config.expect_lockstep or None)
+        self.referee.run = self.master.run
+        self.resumed = ""
+        if self.journal is not None:
+            self.resumed = self.referee.resume(self.journal.read())
+            log.info("schedule journal %s: %s", self.journal.path, self.resumed)
+        # the running episode's events, for a node that (re)starts in the middle of it (a query on `episode`)
+        self._current: list[EpisodeEvent] = []
+        self._current_lock = threading.Lock()
+        node._declared.append(node.session.declare_queryable(node.keys.episode(), self._on_episode_query))
         self.hosts: list[ActuationHost] = hosts if hosts is not None else self._default_hosts()
         for host in self.hosts:
             host.attach(node)
@@ -223,8 +242,25 @@ class SimNode:
 
     def _send(self, events: list[EpisodeEvent]) -> None:
         for msg in events:
+            with self._current_lock:
+                if msg.event == "reset":
+                    self._current = []
+                self._current.append(msg)
             self.episode_pub.put(msg)
             log.info("episode %d: %s %s", msg.episode, msg.event, msg.detail or "")
+
+    def _on_episode_query(self, query: Any) -> None:
+        """Zenoh thread: answer with the events of the running episode since its reset (nothing before the first)."""
+        with self._current_lock:
+            events = list(self._current)
+        encoding = zenoh.Encoding(EpisodeEvent.zenoh_encoding())
+        for msg in events:
+            try:
+                query.reply(self.node.keys.episode(), msg.encode(), encoding=encoding)
+            except Exception as exc:  # the querier went away: not the sim's problem
+                log.debug("episode query reply failed: %s", exc)
+                return
+        self.node.counters.add("episode_queries")
 
     def start_episode(self) -> None:
         self._send(self.referee.start(self.world.t))
@@ -307,7 +343,7 @@ class SimNode:
             if missing:
                 log.warning("nodes not there after %.0f s, starting without them: %s",
                             self.params.join_timeout, ", ".join(sorted(missing)))
-        if node.stopping:
+        if node.stopping or self.done:  # done: a restarted sim whose journal says the schedule ended
             return 0
         self._t_wall0 = time.time()
         self._mono0 = time.monotonic()
