@@ -53,13 +53,19 @@ def cmd_launch(args: argparse.Namespace) -> int:
     team = load_team(args.team_file, overrides)
     if not _report_problems(team, "launch"):
         return 2
-    launcher = Launcher(team, Path(args.run_dir) if args.run_dir else None)
     try:
+        launcher = Launcher(team, Path(args.run_dir) if args.run_dir else None,
+                            only=_names(args.only), exclude=_names(args.exclude))
         result = launcher.run(duration=args.duration)
     except LaunchError as exc:
         print(f"protege launch: {exc}", file=sys.stderr)
         return 1
     return result.exit_code
+
+
+def _names(values: list[str] | None) -> list[str] | None:
+    """--only a,b --only c -> [a, b, c] (None when not given)."""
+    return None if not values else [n for v in values for n in v.split(",") if n]
 
 
 def _report_problems(team: "Team", command: str) -> bool:
@@ -147,6 +153,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", help="where logs and node configs go (default runs/<team>-<time>)")
     p.add_argument("--zenoh-config", help=f"a zenoh config file for every node (replaces the loopback default; "
                                           f"same as zenoh.config in the team file, or ${CONFIG_ENV})")
+    p.add_argument("--only", action="append", metavar="NODE[,NODE]",
+                   help="start only these nodes (a field PC: sim,vision-main; a robot's computer: its robot)")
+    p.add_argument("--except", dest="exclude", action="append", metavar="NODE[,NODE]",
+                   help="start every node but these (they run on other hosts)")
     p.set_defaults(fn=cmd_launch)
 
     p = sub.add_parser("check", help="validate a team file and list the nodes it would start")

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import IO, Callable
 
 from .bounds import FIELD_ENV, field_env
-from .node import CONFIG_ERROR_EXIT, PARENT_ENV
+from .node import CONFIG_ERROR_EXIT, HEARTBEAT_DIR_ENV, PARENT_ENV
 from .team import NodeSpec, RestartPolicy, Team
 from .zconfig import CONFIG_ENV, LOOPBACK, ROUTER_ENV, free_port, tcp_endpoint
 
@@ -38,6 +38,8 @@ GRACE_PERIOD = 3.0
 ROUTER_READY_TIMEOUT = 10.0
 #: First restart delay; doubles with each restart of the same node.
 RESTART_BACKOFF = 0.5
+#: Seconds a node may take from its start to its first heartbeat before it can be called hung (imports, models).
+STARTUP_GRACE = 30.0
 
 
 class LaunchError(RuntimeError):
@@ -49,10 +51,13 @@ class _Child:
     spec: NodeSpec
     log_path: Path
     process: subprocess.Popen | None = None
-    restarts: int = 0
+    restarts: int = 0  # since the node was last stable (policy.stable_period): what max_restarts limits
+    total_restarts: int = 0
     started_at: float = 0.0
+    started_wall: float = 0.0
     next_start: float | None = None  # pending restart time
     done: bool = False  # exited for good (cleanly, or failed past its policy)
+    hung: bool = False  # killed by the launcher for a stopped heartbeat
     reader: threading.Thread | None = None
 
 
@@ -84,14 +89,29 @@ def wait_for_port(host: str, port: int, timeout: float) -> bool:
     return False
 
 
+def select_specs(specs: list[NodeSpec], only: list[str] | None = None, exclude: list[str] | None = None
+                 ) -> list[NodeSpec]:
+    """The part of a team one launcher runs (``--only`` / ``--except``: e.g. the field PC runs sim and vision,
+    each robot's computer its robot). Unknown names are a :class:`LaunchError` naming the team's nodes."""
+    names = [s.name for s in specs]
+    for name in list(only or []) + list(exclude or []):
+        if name not in names:
+            raise LaunchError(f"{name!r} is not a node of this team (nodes: {', '.join(names)})")
+    chosen = [s for s in specs if (not only or s.name in only) and s.name not in (exclude or [])]
+    if not chosen:
+        raise LaunchError("--only/--except leave no node to start")
+    return chosen
+
+
 class Launcher:
     """Runs one team. Use :meth:`run` (blocking) or :meth:`start` / :meth:`poll` / :meth:`stop`."""
 
     def __init__(self, team: Team, run_dir: Path | None = None, *, echo: IO[str] | None = None, quiet: bool = False,
                  python: str = sys.executable, grace_period: float = GRACE_PERIOD,
-                 extra_env: dict[str, str] | None = None, specs: list[NodeSpec] | None = None) -> None:
+                 extra_env: dict[str, str] | None = None, specs: list[NodeSpec] | None = None,
+                 only: list[str] | None = None, exclude: list[str] | None = None) -> None:
         self.team = team
-        self.specs = specs if specs is not None else team.node_specs()
+        self.specs = select_specs(specs if specs is not None else team.node_specs(), only, exclude)
         stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
         self.run_dir = Path(run_dir or Path("runs") / f"{team.name}-{stamp}-{os.getpid()}")
         # each node's output, prefixed; sys.stdout is looked up now (it may have been replaced since import)
@@ -134,18 +154,29 @@ class Launcher:
         env["PROTEGE_TEAM"] = self.team.name
         env[FIELD_ENV] = field_env(self.team.field_spec)  # every node's input bounds (runtime/bounds.py)
         env[STATE_DIR_ENV] = str((self.run_dir / "state").resolve())  # what a restarted node resumes from
+        env[HEARTBEAT_DIR_ENV] = str(self._beats.resolve())
         env["PYTHONUNBUFFERED"] = "1"
         if self.team.zenoh.config:
             env[CONFIG_ENV] = str(Path(self.team.zenoh.config).resolve())
         return env
 
+    @property
+    def _beats(self) -> Path:
+        return self.run_dir / "heartbeat"
+
     def _spawn(self, child: _Child, argv: list[str]) -> None:
+        try:
+            (self._beats / child.spec.name).unlink()  # the last life's heartbeat is not this one's
+        except FileNotFoundError:
+            pass
         child.process = subprocess.Popen(
             argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             env=self._env(), start_new_session=True,  # Ctrl-C reaches the launcher only; it stops the rest
         )
         child.started_at = time.monotonic()
+        child.started_wall = time.time()
         child.next_start = None
+        child.hung = False
         assert child.process.stdout is not None
         child.reader = threading.Thread(target=self._pump, args=(child, child.process.stdout), daemon=True)
         child.reader.start()
@@ -157,6 +188,7 @@ class Launcher:
     def start(self) -> None:
         (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
         (self.run_dir / "config").mkdir(parents=True, exist_ok=True)
+        self._beats.mkdir(parents=True, exist_ok=True)
         specs = self.specs
         for spec in specs:
             (self.run_dir / "config" / f"{spec.name}.json").write_text(json.dumps(spec.config, indent=2))
@@ -211,19 +243,23 @@ class Launcher:
             assert child.process is not None
             code = child.process.poll()
             if code is None:
+                self._watch(child, now)
                 continue
             spec = child.spec
-            if code == 0:
+            if child.hung:
+                self.say(f"{spec.name} was hung; killed")
+            elif code == 0:
                 child.done = True
                 self.say(f"{spec.name} finished")
                 if spec.main:
                     return self._finish(0, f"{spec.name} finished the run")
                 continue
             self.say(f"{spec.name} failed: {_describe_exit(code)}; log: {child.log_path}")
-            if code == CONFIG_ERROR_EXIT:
+            if code == CONFIG_ERROR_EXIT and not child.hung:
                 self.say(f"{spec.name} rejected its configuration; not restarting it")
             elif spec.policy.restart == "on-failure" and child.restarts < spec.policy.max_restarts:
                 child.restarts += 1
+                child.total_restarts += 1
                 delay = RESTART_BACKOFF * (2 ** (child.restarts - 1))
                 child.next_start = now + delay
                 self.say(f"restarting {spec.name} in {delay:.1f} s")
@@ -236,13 +272,36 @@ class Launcher:
             return self._finish(130 if self._stop_reason == "interrupted" else 0, self._stop_reason)
         return None
 
+    def _watch(self, child: _Child, now: float) -> None:
+        """A running child: reset its restart count once it has been stable; kill it when its heartbeat stopped."""
+        policy = child.spec.policy
+        if child.restarts and now - child.started_at >= policy.stable_period:
+            self.say(f"{child.spec.name} stable for {policy.stable_period:g} s; its restart count "
+                     f"({child.restarts}) is back to 0")
+            child.restarts = 0
+        if policy.hang_timeout <= 0 or child.hung:
+            return
+        try:
+            last = (self._beats / child.spec.name).stat().st_mtime
+            allowed = policy.hang_timeout
+        except FileNotFoundError:
+            last, allowed = child.started_wall, max(policy.hang_timeout, STARTUP_GRACE)  # no first beat yet
+        silent = time.time() - last
+        if silent < allowed:
+            return
+        assert child.process is not None
+        self.say(f"{child.spec.name} is hung: no heartbeat for {silent:.1f} s while its process "
+                 f"(pid {child.process.pid}, {_process_state(child.process.pid)}) lives; killing it")
+        child.hung = True
+        _signal_group(child.process, signal.SIGKILL)  # SIGTERM would wait behind a stopped or stuck process
+
     def request_stop(self, reason: str = "interrupted") -> None:
         self._stop_reason = reason
         self._stop_requested.set()
 
     def _finish(self, code: int, reason: str) -> LaunchResult:
         self.stop(reason)
-        return LaunchResult(code, reason, self.run_dir, {n: c.restarts for n, c in self.children.items()})
+        return LaunchResult(code, reason, self.run_dir, {n: c.total_restarts for n, c in self.children.items()})
 
     def stop(self, reason: str = "") -> None:
         """SIGTERM every process (nodes first, router last), SIGKILL what is left after the grace period."""
@@ -288,6 +347,17 @@ class Launcher:
             if deadline is not None and time.monotonic() >= deadline:
                 self.request_stop(f"--duration {duration:g} s elapsed")
             self._stop_requested.wait(0.1)
+
+
+def _process_state(pid: int) -> str:
+    """The kernel's word for a process (``T`` stopped, ``D`` waiting on a device, ...), for the hung report."""
+    names = {"R": "running", "S": "sleeping", "D": "in uninterruptible wait", "T": "stopped", "t": "traced",
+             "Z": "a zombie"}
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return "state unknown"
+    return f"state {state}: {names.get(state, '?')}"
 
 
 def _signal_group(process: subprocess.Popen, sig: int) -> None:
