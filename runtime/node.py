@@ -49,6 +49,9 @@ log = logging.getLogger("protege.node")
 HEARTBEAT_PERIOD = 1.0
 #: Environment variable with the launcher's pid: a node whose launcher died stops itself (no orphans).
 PARENT_ENV = "PROTEGE_PARENT_PID"
+#: Environment variable naming the directory where each node touches ``<node>`` at every heartbeat: the
+#: launcher (which never opens zenoh) tells a hung node (process alive, heartbeat stopped) from a busy one.
+HEARTBEAT_DIR_ENV = "PROTEGE_HEARTBEAT_DIR"
 #: Default depth of a subscription's queue; the oldest sample is dropped (and counted) past it.
 QUEUE_DEPTH = 256
 #: Exit status by which a node says its config is wrong: the launcher does not restart it (it cannot help).
@@ -418,6 +421,14 @@ class Node:
     def publish_status(self) -> None:
         if self._status_pub is not None:
             self._status_pub.put(self.status())
+        beat_dir = os.environ.get(HEARTBEAT_DIR_ENV)
+        if beat_dir and self.state == "running":
+            try:
+                path = os.path.join(beat_dir, self.name)
+                with open(path, "a"):
+                    os.utime(path)
+            except OSError:
+                pass  # the launcher's run directory went away: nothing to tell it
 
 
 def _undeclare(obj: Any) -> None:

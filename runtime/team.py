@@ -34,9 +34,13 @@ from .zconfig import DEFAULT_PORT
 
 @dataclass(frozen=True)
 class RestartPolicy:
+    """What the launcher does when a node fails or hangs (docs/protocol.md, "The launcher")."""
+
     restart: Literal["never", "on-failure"] = "on-failure"
-    max_restarts: int = 3  # restarts allowed before the node counts as failed
+    max_restarts: int = 3  # restarts allowed before the node counts as failed ...
     required: bool = True  # a required node that fails for good stops the team with a non-zero exit
+    stable_period: float = 60.0  # ... s of running without a failure after which its restart count is back to 0
+    hang_timeout: float = 30.0  # s without a heartbeat while the process lives: hung, killed, restarted (0 = never)
 
 
 @dataclass(frozen=True)
@@ -46,6 +50,8 @@ class NodeEntry:
     restart: Literal["never", "on-failure"] = RestartPolicy.restart
     max_restarts: int = RestartPolicy.max_restarts
     required: bool = RestartPolicy.required
+    stable_period: float = RestartPolicy.stable_period
+    hang_timeout: float = RestartPolicy.hang_timeout
     module: str | None = None  # extra node: run as `python -m <module> --config <file>` (its config is not checked)
     kind: str | None = None  # extra node of a registered kind (runtime/nodekinds.py): module and config check from it
     config: dict[str, Any] = field(default_factory=dict)  # extra node: its config (team and node are added)
@@ -53,7 +59,7 @@ class NodeEntry:
     main: bool = False  # this node ending cleanly ends the run (then it, not the sim, is the main node)
 
     def policy(self) -> RestartPolicy:
-        return RestartPolicy(self.restart, self.max_restarts, self.required)
+        return RestartPolicy(self.restart, self.max_restarts, self.required, self.stable_period, self.hang_timeout)
 
 
 @dataclass(frozen=True)
