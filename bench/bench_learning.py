@@ -247,7 +247,7 @@ def replay(data: Mapping, params: LearningParams = LearningParams()) -> dict:
     pieces = 0
     seconds = 0.0
     timeline: list[dict] = []  # one row per finished episode: repertoire sizes and LPs
-    clock = time.perf_counter
+    clock = time.process_time  # CPU time of this process: the figure holds on a machine shared with others
     for ev in data["events"]:
         kind, d = ev[0], ev[1]
         t0 = clock()

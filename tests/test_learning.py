@@ -14,6 +14,7 @@ import pytest
 
 from protege.agents.learning import (MAIN, Behaviour, ForwardModel, ItemSeen, Learner, LearningParams, Outcome,
                                      Piece, PrimitiveEffect, Situation, compose, compose_all, outcome, usefulness)
+from protege.agents.learning.forward_model import ItemStats
 from protege.agents.learning.matching import StreamMatcher
 
 TURN = 2 * math.pi / 16  # sixteen turns make a full circle: a spin in place changes nothing
@@ -173,9 +174,10 @@ def test_matching_is_greedy_longest_with_bounded_lookahead():
 def test_a_repeated_pair_becomes_a_behaviour_after_the_number_of_right_predictions_the_params_imply():
     p = LearningParams(**FIXED_LP)
     lr = Learner(EFFECTS, ["d"], p)
-    c, needed = 1.0 / len(EFFECTS), 0  # a fresh entry starts at 1/n; each right prediction adds step * LP
+    # a fresh entry starts at 1/n; each right prediction moves it the fraction step * LP of the way to 1
+    c, needed = 1.0 / len(EFFECTS), 0
     while c <= p.creation_threshold:
-        c = min(1.0, c + p.confidence_step * p.lp_default)
+        c += p.confidence_step * p.lp_default * (1.0 - c)
         needed += 1
     assert needed >= 3
     w, rights, prev, created = Walker(), 0, None, False
@@ -306,6 +308,114 @@ def test_the_faster_of_two_same_outcome_predictions_gains_permanency_the_slower_
     assert lr.counts["comparisons"] == 1
 
 
+def test_a_wrong_prediction_teaches_the_model_what_followed_and_no_row_gets_stuck():
+    p = LearningParams(**FIXED_LP, creation_threshold=1.0)  # no behaviours: the matrix alone
+    lr = Learner(EFFECTS, ["d"], p)
+    m = lr.models()["d"]
+    w = Walker()
+    for _ in range(30):  # after a left turn comes a forward ...
+        feed(lr, "d", [w.piece(TL), w.piece(F)])
+    r = p.confidence_step * p.lp_default  # each step moves the row the fraction r toward what followed
+    c_f = 1 - (1 - 1 / len(EFFECTS)) * (1 - r) ** 30  # from 1/n, thirty forwards after a left turn
+    c_tr = (1 - c_f) / (len(EFFECTS) - 1)
+    assert m.confidence(TL, F) == pytest.approx(c_f) and m.confidence(TL, TR) == pytest.approx(c_tr)
+    expected = 0
+    while c_tr <= c_f:  # when the right turn's entry overtakes the forward's
+        c_f, c_tr = c_f * (1 - r), c_tr * (1 - r) + r
+        expected += 1
+    switched_after = None
+    for i in range(40):  # ... then, from now on, a right turn: the model follows what it sees
+        out = feed(lr, "d", [w.piece(TL), w.piece(TR)])
+        if switched_after is None and out[-1].predicted == TR:
+            switched_after = i
+    assert switched_after == expected
+    assert out[-1].right and m.confidence(TL, TR) > 0.5 > m.confidence(TL, F)
+    # rows stay distributions: each entry is how often that item followed, never a stuck row of zeros
+    assert np.allclose(m.matrix.sum(axis=1), 1.0)
+
+
+def test_tied_durations_equal_to_the_nanosecond_go_by_matrix_order():
+    m = ForwardModel("d", [F, B])
+    durations = {F: 0.30000000000000004, B: 0.3}  # two self-observed means that differ in the last bit
+    assert m.predict(F, durations.__getitem__) == (F, 0.5)
+
+
+def test_an_item_predicted_at_another_k_is_right_and_a_turn_then_any_drive_is_one_behaviour():
+    p = LearningParams(**FIXED_LP)
+    lr = Learner(EFFECTS, ["d"], p)
+    m = lr.models()["d"]
+    runs = [2, 5, 3, 1, 4, 6, 2, 3]
+    for _ in range(12):
+        for n in runs:
+            feed(lr, "d", Walker().run([TL] + [F] * n), "reset")
+    name = "turn_left+(forward x k)"
+    assert name in m
+    b = m.behaviours[name]
+    assert b.repeat and b.head == 1 and b.unit == (F,) and b.primitives(3) == (TL, F, F, F)
+    assert not [x for x in m.behaviours.values() if not x.repeat and x.sequence[0] == TL]  # no fixed variants left
+    for n in (1, 3, 6):
+        assert [(s.item, s.k) for s in feed(lr, "d", Walker().run([TL] + [F] * n), "reset")] == [(name, n)]
+    assert set(runs) <= set(b.ks)
+    # the same item up to its repeat count: predicting `forward x k` when one forward follows is right
+    lr2 = Learner(EFFECTS, ["e"], p)
+    m2 = lr2.models()["e"]
+    m2.add(Behaviour.of((F,), repeat=True))
+    m2.learn(TL, "forward x k", 0.5)
+    out = feed(lr2, "e", Walker().run([TL, F, TR]))
+    assert (out[1].item, out[1].predicted, out[1].right) == (F, "forward x k", True)
+    m2.learn(TR, F, 0.5)
+    out = feed(lr2, "e", Walker().run([F, F, F, TL]))
+    assert (out[0].item, out[0].k, out[0].predicted, out[0].right) == ("forward x k", 3, F, True)
+
+
+def test_a_pair_after_a_parameterized_item_is_not_frozen_at_one_k_and_its_confidence_keeps():
+    def run(freeze: bool) -> Learner:
+        lr = Learner(EFFECTS, ["d"], LearningParams(**FIXED_LP, freeze_k=freeze))
+        for _ in range(40):
+            feed(lr, "d", Walker().run([F, F, F, TR]), "reset")
+        return lr
+
+    lr = run(False)
+    m = lr.models()["d"]
+    assert set(m.behaviours) == {"forward x k"}  # forward x k then turn_right would stand for k = 3 only
+    assert m.confidence("forward x k", TR) > lr.params.creation_threshold  # not reset: nothing was created
+    frozen = run(True).models()["d"]
+    assert "forward*3+turn_right" in frozen.behaviours  # the colleague's rule, as a setting
+
+
+def test_a_gap_that_goes_nowhere_is_a_pause_not_a_spin_and_keeps_the_context():
+    lr = Learner(EFFECTS, ["h"])
+    lr.models()["h"].add(Behaviour.of((TL,), repeat=True))  # turn_left x 16 spins on the spot: no change either
+    w = Walker()
+    out = feed(lr, "h", [w.piece(F), w.piece(F), w.piece("gap", change=(0.0, 0.004, 0.0), duration=0.4),
+                         w.piece(F), w.piece(F), w.piece(TL)])
+    assert [(s.item, s.k) for s in out] == [(F, 1), (F, 1), (F, 1), (F, 1)]  # one stream, nothing bridged in
+    assert lr.summary()["gaps"] == {"seen": 1, "bridged": 0, "unbridged": 0, "still": 1, "by": {}}
+    assert all(s.predicted is not None for s in out[1:])  # the pause did not break the context
+    # a gap that does go somewhere is still bridged by the closest item
+    out = lr.observe("h", w.piece("gap", change=EFFECTS[TR].change, duration=0.4))
+    assert [s.item for s in out][-1] == TR and lr.gaps["bridged"] == 1
+
+
+def test_the_main_model_weighs_what_it_sees_by_who_did_it():
+    s = ItemStats()
+    s.add(0.05, 20, weight=0.9)
+    s.add(-0.05, 20, weight=0.1)
+    assert s.usefulness == pytest.approx(0.04)  # (0.9 * 0.05 - 0.1 * 0.05) / 1.0
+    lr = Learner(EFFECTS, ["good", "bad"])
+    lr.lp.update(good=0.9, bad=0.1)
+    tl_f = Behaviour.of((TL, F))
+    lr.models()[MAIN].add(tl_f)
+    toward = Walker(-1.0, 0.0, -TURN, (0.5, 0.0))  # turns to the ball and drives at it: the robot gets closer
+    away = Walker(-1.0, 0.0, math.pi - TURN, (0.5, 0.0))  # the same motion, away from the ball
+    for _ in range(3):
+        feed(lr, "good", toward.run([TL, F]), "reset")
+        feed(lr, "bad", away.run([TL, F]), "reset")
+    main = lr.models()[MAIN].stats[tl_f.name]
+    own = lr.models()["bad"].stats[tl_f.name]
+    assert own.usefulness < 0 < main.usefulness  # harmful in the bad one's hands, useful in the imitator's eyes
+
+
 def _expert(mirror: bool) -> tuple[list[Piece], str]:
     """Approach the ball and push it toward the attacked goal (mirror: toward the own goal)."""
     s = -1.0 if mirror else 1.0
@@ -356,7 +466,7 @@ def test_a_gap_around_the_ball_is_bridged_by_turn_drive_turn_not_by_a_slower_loo
     lr.observe("humanoid", w.piece(F))
     out = lr.observe("humanoid", w.piece("gap", change=gap_change, duration=1.2))
     assert [(s.item, s.bridged_gap, s.primitives) for s in out][-1] == (ttt.name, True, ttt.sequence)
-    assert lr.summary()["gaps"] == {"seen": 1, "bridged": 1, "unbridged": 0, "by": {ttt.name: 1}}
+    assert lr.summary()["gaps"] == {"seen": 1, "bridged": 1, "unbridged": 0, "still": 0, "by": {ttt.name: 1}}
     assert lr.prediction("humanoid") is not None  # the bridge is the context the models continue from
     # the loop was a real contender: alone, it bridges the same gap
     alone = learner(loop)

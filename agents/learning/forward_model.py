@@ -27,10 +27,13 @@ class ItemStats:
     usefulness: float = 0.0  # running mean of the usefulness of its outcomes
     n: int = 0  # samples in the mean (capped by usefulness_memory: older samples fade)
     last_weight: float = 0.0  # weight of the newest sample (so a referee's credit can amend it)
+    w: float = 0.0  # total weight in the mean (capped by usefulness_memory; = n when every sample weighs 1)
 
-    def add(self, u: float, memory: int) -> None:
+    def add(self, u: float, memory: int, weight: float = 1.0) -> None:
+        """One more outcome; `weight` in [0, 1] is how much it counts (the main model: its demonstrator's LP)."""
         self.n = min(self.n + 1, memory)
-        self.last_weight = 1.0 / self.n
+        self.w = min(self.w + weight, float(memory))
+        self.last_weight = weight / self.w if self.w > 0 else 0.0
         self.usefulness += (u - self.usefulness) * self.last_weight
 
     def amend(self, du: float) -> None:
@@ -38,11 +41,11 @@ class ItemStats:
         self.usefulness += du * self.last_weight
 
     def to_list(self) -> list[float]:
-        return [self.uses, self.last_used, self.usefulness, self.n, self.last_weight]
+        return [self.uses, self.last_used, self.usefulness, self.n, self.last_weight, self.w]
 
     @classmethod
     def from_list(cls, v: Sequence[float]) -> "ItemStats":
-        return cls(int(v[0]), int(v[1]), float(v[2]), int(v[3]), float(v[4]))
+        return cls(int(v[0]), int(v[1]), float(v[2]), int(v[3]), float(v[4]), float(v[5]) if len(v) > 5 else float(v[3]))
 
 
 class ForwardModel:
@@ -150,6 +153,22 @@ class ForwardModel:
         self._m[i, j] = v
         return v
 
+    def learn(self, a: str, b: str, rate: float) -> float:
+        """`b` followed `a`: row `a` moves the fraction `rate` of the way toward certainty that `b` follows.
+
+        confidence(a -> b) rises by rate * (1 - c), every other entry of the row falls by the fraction `rate`
+        (a wrong prediction's entry among them). A row that starts at the default 1/n sums to 1 and keeps
+        summing to 1 (any drift from a reset or a new column fades at the same rate), so each entry tends to
+        how often that item follows `a` in the recent stream. Returns the new confidence(a -> b).
+        """
+        if not 0.0 <= rate <= 1.0:
+            raise ValueError(f"rate must be in [0, 1], got {rate!r}")
+        i, j = self._index[a], self._index[b]
+        row = self._m[i, : self.n]
+        row *= 1.0 - rate
+        row[j] = min(1.0, row[j] + rate)
+        return float(row[j])
+
     def reset(self, a: str, b: str) -> None:
         """Back to the default 1/n (after the confidence created a behaviour)."""
         self._m[self._index[a], self._index[b]] = 1.0 / self.n
@@ -163,8 +182,8 @@ class ForwardModel:
         j = int(row.argmax())
         best = row[j]
         ties = np.flatnonzero(row >= best - _TIE)
-        if len(ties) > 1:
-            j = min((int(t) for t in ties), key=lambda t: (duration(self._names[t]), t))
+        if len(ties) > 1:  # durations equal to the nanosecond tie too (self-observed means differ in the ulp)
+            j = min((int(t) for t in ties), key=lambda t: (round(duration(self._names[t]), 9), t))
         return self._names[j], float(row[j])
 
     # ---------------------------------------------------------------- state
@@ -172,7 +191,7 @@ class ForwardModel:
     def state(self) -> dict:
         return {"name": self.name, "primitives": list(self.primitives), "items": list(self._names),
                 "matrix": self._m[: self.n, : self.n].copy(),
-                "behaviours": [self.behaviours[n].to_dict() for n in self._names if n in self.behaviours],
+                "behaviours": [b.to_dict() for b in self.behaviours.values()],  # in the order they came
                 "stats": {n: s.to_list() for n, s in self.stats.items()}, "version": self.version}
 
     @classmethod
@@ -184,8 +203,9 @@ class ForwardModel:
         by_name = {b["name"]: Behaviour.from_dict(b) for b in d["behaviours"]}
         for name in d["items"][len(primitives):]:
             m.add(by_name[name])
-        if list(m._names) != list(d["items"]):
+        if list(m._names) != list(d["items"]) or set(m.behaviours) != set(by_name):
             raise ValueError(f"model {d['name']!r}: items do not match the saved order")
+        m.behaviours = {name: m.behaviours[name] for name in by_name}  # their own order (summaries list it)
         mat = np.asarray(d["matrix"], dtype=float)
         if mat.shape != (m.n, m.n) or not np.all(np.isfinite(mat)):
             raise ValueError(f"model {d['name']!r}: a {mat.shape} matrix for {m.n} items")

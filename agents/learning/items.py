@@ -64,8 +64,7 @@ def within(a: Change, b: Change, tol_xy: float, tol_theta: float) -> bool:
     return math.hypot(a[0] - b[0], a[1] - b[1]) <= tol_xy and abs(wrap_angle(a[2] - b[2])) <= tol_theta
 
 
-def behaviour_name(sequence: Sequence[str], repeat: bool) -> str:
-    """A stable, readable name: runs are written `forward*3`, parts joined by `+`; parameterized: `... x k`."""
+def _runs(sequence: Sequence[str]) -> str:
     parts: list[str] = []
     i = 0
     while i < len(sequence):
@@ -74,10 +73,37 @@ def behaviour_name(sequence: Sequence[str], repeat: bool) -> str:
             j += 1
         parts.append(sequence[i] if j - i == 1 else f"{sequence[i]}*{j - i}")
         i = j
-    body = "+".join(parts)
+    return "+".join(parts)
+
+
+def behaviour_name(sequence: Sequence[str], repeat: bool, head: int = 0) -> str:
+    """A stable, readable name: runs are written `forward*3`, parts joined by `+`; parameterized: `... x k`,
+    after its fixed head if it has one: `turn_left+(forward x k)`."""
     if not repeat:
-        return body
-    return f"{body} x k" if len(sequence) == 1 else f"({body}) x k"
+        return _runs(sequence)
+    unit = sequence[head:]
+    body = _runs(unit)
+    tail = f"{body} x k" if len(unit) == 1 else f"({body}) x k"
+    return tail if head == 0 else f"{_runs(sequence[:head])}+({tail})"
+
+
+def expand(sequence: Sequence[str], repeat: bool, head: int, k: int) -> tuple[str, ...]:
+    """The primitives of a behaviour's shape at k: the sequence, or its head then its unit k times."""
+    if not repeat:
+        return tuple(sequence)
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    return tuple(sequence[:head]) + tuple(sequence[head:]) * k
+
+
+def repeat_count(sequence: Sequence[str], head: Sequence[str], unit: Sequence[str]) -> int:
+    """k if `sequence` is `head` followed by k >= 1 units, else 0 (how a fixed item fits a parameterized one)."""
+    h, u = len(head), len(unit)
+    rest = len(sequence) - h
+    if u == 0 or rest < u or rest % u or tuple(sequence[:h]) != tuple(head):
+        return 0
+    k = rest // u
+    return k if tuple(sequence[h:]) == tuple(unit) * k else 0
 
 
 def repeated_unit(sequence: Sequence[str]) -> tuple[str, ...] | None:
@@ -91,17 +117,19 @@ def repeated_unit(sequence: Sequence[str]) -> tuple[str, ...] | None:
 
 @dataclass(eq=False)
 class Behaviour:
-    """A learned item: a flattened primitive sequence, or (repeat) a unit standing for any number k >= 2 of it."""
+    """A learned item: a flattened primitive sequence, or (repeat) a unit standing for any number k of it,
+    possibly after a fixed head (`turn_left+(forward x k)`: a turn, then a drive of any length)."""
 
-    name: str  # stable and readable, from behaviour_name(sequence, repeat)
-    sequence: tuple[str, ...]  # flattened primitive names; parameterized: the repeated unit
-    repeat: bool = False  # parameterized: `sequence` is the unit, matched for any k >= 2
+    name: str  # stable and readable, from behaviour_name(sequence, repeat, head)
+    sequence: tuple[str, ...]  # flattened primitive names; parameterized: the head's, then the repeated unit
+    repeat: bool = False  # parameterized: `sequence[head:]` is the unit, matched for any k >= min_k
     permanency: float = 0.5  # in [0, max]: 0 removes it, above the upper threshold it is permanent
     permanent: bool = False  # permanent in its model (no longer decays)
     source: str = ""  # the demonstrator whose model created it
     ks: dict[int, int] = field(default_factory=dict)  # parameterized: how often each k was matched
     candidate: bool = False  # in the main model's candidate buffer (not yet the imitator's)
     absorbed: bool = False  # part of a newer behaviour of its model: removed once no longer used on its own
+    head: int = 0  # parameterized: how many leading primitives of `sequence` come once, before the unit
 
     def __post_init__(self) -> None:
         self.sequence = tuple(self.sequence)
@@ -109,21 +137,30 @@ class Behaviour:
             raise ValueError("a behaviour needs at least one primitive")
         if not self.repeat and len(self.sequence) < 2:
             raise ValueError("a non-parameterized behaviour needs at least two primitives")
+        if not 0 <= self.head < len(self.sequence) or (self.head and not self.repeat):
+            raise ValueError(f"head must leave a unit and needs repeat: head={self.head} for {self.sequence!r}")
         if not self.name:
-            self.name = behaviour_name(self.sequence, self.repeat)
+            self.name = behaviour_name(self.sequence, self.repeat, self.head)
 
     @classmethod
-    def of(cls, sequence: Sequence[str], repeat: bool = False, **kw: object) -> "Behaviour":
+    def of(cls, sequence: Sequence[str], repeat: bool = False, head: int = 0, **kw: object) -> "Behaviour":
         """A behaviour named from its sequence (the one way names are made, so models agree on them)."""
-        return cls(behaviour_name(sequence, repeat), tuple(sequence), repeat, **kw)  # type: ignore[arg-type]
+        return cls(behaviour_name(sequence, repeat, head), tuple(sequence), repeat, head=head,  # type: ignore[arg-type]
+                   **kw)
+
+    @property
+    def unit(self) -> tuple[str, ...]:
+        """What repeats (parameterized), else the whole sequence."""
+        return self.sequence[self.head:] if self.repeat else self.sequence
+
+    @property
+    def min_k(self) -> int:
+        """The fewest repetitions it matches: 2 for a bare unit (one is the unit itself), 1 after a head."""
+        return 1 if self.head else 2
 
     def primitives(self, k: int = 1) -> tuple[str, ...]:
-        """What to execute: the sequence, or for a parameterized behaviour its unit k times."""
-        if self.repeat:
-            if k < 1:
-                raise ValueError(f"k must be >= 1, got {k}")
-            return self.sequence * k
-        return self.sequence
+        """What to execute: the sequence, or for a parameterized behaviour its head then its unit k times."""
+        return expand(self.sequence, self.repeat, self.head, k)
 
     def change(self, effects: Mapping[str, PrimitiveEffect], k: int = 1) -> Change:
         """Predicted robot-frame change from the self-observed effects (composed, not summed)."""
@@ -142,16 +179,16 @@ class Behaviour:
     def copy(self) -> "Behaviour":
         """An independent copy (models never share a behaviour object: each evaluates its own)."""
         return Behaviour(self.name, self.sequence, self.repeat, self.permanency, self.permanent, self.source,
-                         dict(self.ks), self.candidate, self.absorbed)
+                         dict(self.ks), self.candidate, self.absorbed, self.head)
 
     def to_dict(self) -> dict:
         return {"name": self.name, "sequence": list(self.sequence), "repeat": self.repeat,
                 "permanency": self.permanency, "permanent": self.permanent, "source": self.source,
                 "ks": [[k, c] for k, c in sorted(self.ks.items())], "candidate": self.candidate,
-                "absorbed": self.absorbed}
+                "absorbed": self.absorbed, "head": self.head}
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "Behaviour":
         return cls(str(d["name"]), tuple(d["sequence"]), bool(d["repeat"]), float(d["permanency"]),
                    bool(d["permanent"]), str(d["source"]), {int(k): int(c) for k, c in d["ks"]},
-                   bool(d["candidate"]), bool(d["absorbed"]))
+                   bool(d["candidate"]), bool(d["absorbed"]), int(d.get("head", 0)))

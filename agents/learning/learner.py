@@ -14,10 +14,10 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from ...runtime.geometry import DEFAULT_FIELD, FieldSpec
+from ...runtime.geometry import DEFAULT_FIELD, FieldSpec, wrap_angle
 from .forward_model import MAIN, ForwardModel
 from .items import GAP, IDENTITY, IDLE, Behaviour, Change, PrimitiveEffect, change_distance, compose, \
-    compose_all, repeated_unit, within
+    compose_all, expand, repeat_count, repeated_unit, within
 from .matching import StreamMatcher
 from .params import LearningParams
 from .situation import Outcome, Situation, _finite, outcome, usefulness
@@ -153,10 +153,11 @@ class Learner:
         self._streams: dict[str, _Stream] = {}
         self.lp: dict[str, float] = {}  # learning preference per demonstrator, in [0, 1]
         self.counts: dict[str, int] = {c: 0 for c in COUNTS}
-        self.gaps: dict = {"seen": 0, "bridged": 0, "unbridged": 0, "by": {}}
-        self._defs: dict[str, tuple[tuple[str, ...], bool]] = {}  # behaviour name -> (sequence, repeat)
+        self.gaps: dict = {"seen": 0, "bridged": 0, "unbridged": 0, "still": 0, "by": {}}
+        self._defs: dict[str, tuple[tuple[str, ...], bool, int]] = {}  # behaviour -> (sequence, repeat, head)
         self._geom_cache: dict[tuple[str, int], tuple[Change, float]] = {}
-        self._kcache: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # parameterized: changes, durations k=2..
+        self._kcache: dict[str, tuple[np.ndarray, np.ndarray, int]] = {}  # parameterized: changes, durations
+        # for k = min_k .. max_k, and min_k
         for d in demonstrators:
             self._ensure(d)
 
@@ -173,12 +174,14 @@ class Learner:
         if piece.label == IDLE:
             return []
         if piece.label == GAP:
-            out = self._parse(demonstrator, st, final=True)
             item = self._bridge(demonstrator, st, piece)
+            if item == IDLE:
+                return []  # closest to standing still: a pause, skipped like an idle piece
+            out = self._parse(demonstrator, st, final=True)
             if item is None:
                 self._break(st)
             else:
-                out.append(self._step(demonstrator, st, item))
+                out.append(self._step(demonstrator, st, item))  # type: ignore[arg-type]
             return out
         st.pending.append(piece)
         st.labels.append(piece.label)
@@ -266,7 +269,7 @@ class Learner:
             models[key] = {
                 "matrix_size": m.n,
                 "behaviours": [{"name": b.name, "permanency": round(b.permanency, 4), "permanent": b.permanent,
-                                "candidate": b.candidate, "source": b.source, "repeat": b.repeat,
+                                "candidate": b.candidate, "source": b.source, "repeat": b.repeat, "head": b.head,
                                 "length": len(b.sequence), "uses": m.stats[b.name].uses,
                                 "usefulness": round(m.stats[b.name].usefulness, 4),
                                 **({"ks": {str(k): c for k, c in sorted(b.ks.items())}} if b.repeat else {})}
@@ -280,7 +283,8 @@ class Learner:
                       "main_rate": st.main_right / st.main_total if st.main_total else None}
         return {"lp": dict(self.lp), "models": models, "accuracy": acc,
                 "gaps": {"seen": self.gaps["seen"], "bridged": self.gaps["bridged"],
-                         "unbridged": self.gaps["unbridged"], "by": dict(self.gaps["by"])},
+                         "unbridged": self.gaps["unbridged"], "still": self.gaps["still"],
+                         "by": dict(self.gaps["by"])},
                 "counts": dict(self.counts)}
 
     def state(self) -> dict:
@@ -288,7 +292,8 @@ class Learner:
         return {"version": STATE_VERSION, "primitives": list(self._prims),
                 "lp": dict(self.lp), "counts": dict(self.counts),
                 "gaps": {"seen": self.gaps["seen"], "bridged": self.gaps["bridged"],
-                         "unbridged": self.gaps["unbridged"], "by": dict(self.gaps["by"])},
+                         "unbridged": self.gaps["unbridged"], "still": self.gaps["still"],
+                         "by": dict(self.gaps["by"])},
                 "main": self._main.state(),
                 "models": {d: m.state() for d, m in self._models.items()},
                 "streams": {d: st.state() for d, st in self._streams.items()}}
@@ -314,6 +319,7 @@ class Learner:
             lr.counts.update({str(k): int(v) for k, v in state["counts"].items()})
             g = state["gaps"]
             lr.gaps = {"seen": int(g["seen"]), "bridged": int(g["bridged"]), "unbridged": int(g["unbridged"]),
+                       "still": int(g.get("still", 0)),
                        "by": {str(k): int(v) for k, v in g["by"].items()}}
         except (KeyError, TypeError, IndexError) as e:
             raise ValueError(f"malformed learner state: {e!r}") from None
@@ -321,7 +327,7 @@ class Learner:
             raise ValueError("malformed learner state: models, streams and LPs name different demonstrators")
         for m in (lr._main, *lr._models.values()):
             for b in m.behaviours.values():
-                lr._defs[b.name] = (b.sequence, b.repeat)
+                lr._defs[b.name] = (b.sequence, b.repeat, b.head)
         return lr
 
     # ================================================================ stream handling
@@ -364,8 +370,9 @@ class Learner:
             out.append(self._step(d, st, item))
         return out
 
-    def _bridge(self, d: str, st: _Stream, piece: Piece) -> _Item | None:
-        """The repertoire item whose predicted change is closest to the gap's (ties: the shortest)."""
+    def _bridge(self, d: str, st: _Stream, piece: Piece) -> _Item | str | None:
+        """The repertoire item whose predicted change is closest to the gap's (ties: the shortest); IDLE when
+        standing still (no change, no time) is closer, None when nothing comes within gap_max_distance."""
         p = self.params
         self.gaps["seen"] += 1
         key = (self._models[d].version, self._main.version)
@@ -377,11 +384,15 @@ class Learner:
         dth = (ch[:, 2] - g[2] + math.pi) % (2 * math.pi) - math.pi
         dist = np.sqrt((ch[:, 0] - g[0]) ** 2 + (ch[:, 1] - g[1]) ** 2 + (p.angle_length * dth) ** 2)
         best = float(dist.min())
-        if best > p.gap_max_distance:
+        still = math.sqrt(g[0] ** 2 + g[1] ** 2 + (p.angle_length * wrap_angle(g[2])) ** 2)
+        if min(best, still) > p.gap_max_distance:
             self.gaps["unbridged"] += 1
             return None
+        if still <= best + p.gap_tie_tol:  # standing still ties every item (it takes no time)
+            self.gaps["still"] += 1
+            return IDLE
         tied = np.flatnonzero(dist <= best + p.gap_tie_tol)
-        j = min((int(t) for t in tied), key=lambda t: (dur[t], dist[t], names[t], ks[t]))
+        j = min((int(t) for t in tied), key=lambda t: (round(float(dur[t]), 9), dist[t], names[t], ks[t]))
         name, k = names[j], ks[j]
         self.gaps["bridged"] += 1
         by = self.gaps["by"]
@@ -404,10 +415,10 @@ class Learner:
                 seen.add(name)
                 b = m.behaviours.get(name)
                 if b is not None and b.repeat:
-                    kc, kd = self._kchanges(name)
+                    kc, kd, k0 = self._kchanges(name)
                     for i in range(len(kd)):
                         names.append(name)
-                        ks.append(i + 2)
+                        ks.append(i + k0)
                         changes.append(tuple(kc[i]))  # type: ignore[arg-type]
                         durs.append(float(kd[i]))
                 else:
@@ -456,7 +467,9 @@ class Learner:
                 continue
             s.uses += 1
             s.last_used = st.step
-            s.add(u, p.usefulness_memory)
+            # the main model weighs what it sees by whom it saw do it: a saboteur's use of a behaviour says
+            # little about what the behaviour does for the imitator
+            s.add(u, p.usefulness_memory, self._lp(d) if m.is_main else 1.0)
             b = m.behaviours.get(it.name)
             if b is not None and b.repeat:
                 b.ks[it.k] = b.ks.get(it.k, 0) + 1
@@ -477,21 +490,38 @@ class Learner:
             return None  # the item was removed since
         b = m.behaviours.get(pred)
         kp = it.k if pred == it.name else (b.mode_k() if b is not None else 1)
-        ok = pred == it.name or within(self._geom(pred, kp)[0], it.change, p.right_tol_xy, p.right_tol_theta)
+        ok = pred == it.name or self._same_motion(pred, b, it) or within(self._geom(pred, kp)[0], it.change,
+                                                                         p.right_tol_xy, p.right_tol_theta)
+        rate = p.confidence_step * (p.main_rate if m.is_main else self._lp(d))
         if not ok:
-            m.adjust(ctx, pred, -p.confidence_step)
+            # the predicted link falls, and the model learns what did follow (an item it does not know: as the
+            # first of its primitives, the part of it the model can name)
+            seen = it.name if it.name in m else it.primitives[0]
+            m.learn(ctx, seen, rate)
             return False
-        rate = p.main_rate if m.is_main else self._lp(d)
-        c = m.adjust(ctx, pred, p.confidence_step * rate)
+        c = m.learn(ctx, pred, rate)
         if b is not None and not b.permanent:
             if not (m.is_main and p.main_useful_only and not self._useful(m, pred)):
                 self._raise(m, b, p.perm_step)
         if not m.is_main and c > p.creation_threshold:
             kc = st.ctx[1] if st.ctx is not None and st.ctx[0] == ctx else 1
-            self._create(m, st, ctx, kc, pred, kp)
-            if ctx in m and pred in m:
-                m.reset(ctx, pred)
+            if pred != it.name and it.name in self._defs and self._same_motion(pred, b, it):
+                made = self._create(m, st, ctx, kc, it.name, it.k)  # the general form of the predicted item
+            else:
+                made = self._create(m, st, ctx, kc, pred, kp)
+            if made and ctx in m and pred in m:
+                m.reset(ctx, pred)  # only a confidence that created something starts over
         return True
+
+    def _same_motion(self, pred: str, b: Behaviour | None, it: _Item) -> bool:
+        """The same item up to its repeat count: a parameterized item and a fixed one (or a primitive) whose
+        primitives are its head and unit repeated some k >= 1 times (`forward` and `forward x k`)."""
+        if b is not None and b.repeat:
+            return repeat_count(it.primitives, b.sequence[:b.head], b.unit) > 0
+        obs = self._defs.get(it.name)
+        if obs is not None and obs[1]:
+            return repeat_count(self._expand(pred, 1), obs[0][:obs[2]], obs[0][obs[2]:]) > 0
+        return False
 
     def _predict_all(self, d: str, st: _Stream) -> None:
         """Every model predicts the next item of this stream; same-outcome predictions are compared."""
@@ -552,37 +582,56 @@ class Learner:
         return self._geom(ni, ki), self._geom(nj, kj)
 
     def _best_k(self, name: str, target: Change) -> int:
-        kc, _ = self._kchanges(name)
+        kc, _, k0 = self._kchanges(name)
         dth = (kc[:, 2] - target[2] + math.pi) % (2 * math.pi) - math.pi
         dist = (kc[:, 0] - target[0]) ** 2 + (kc[:, 1] - target[1]) ** 2 + (self.params.angle_length * dth) ** 2
-        return int(dist.argmin()) + 2
+        return int(dist.argmin()) + k0
 
     # ================================================================ repertoire changes
 
-    def _create(self, m: ForwardModel, st: _Stream, a: str, ka: int, b: str, kb: int) -> None:
-        """The pair (a, b) was predicted often enough: a new behaviour of their flattened primitives
-        (a repetition of one unit becomes the parameterized `unit x k`)."""
+    def _create(self, m: ForwardModel, st: _Stream, a: str, ka: int, b: str, kb: int) -> bool:
+        """The pair (a, b) was predicted often enough: a new behaviour of their flattened primitives.
+
+        A repetition of one unit becomes the parameterized `unit x k`; an item followed by a parameterized
+        one keeps the parameter (`turn_left` then `forward x k` makes `turn_left+(forward x k)`, one behaviour
+        for every length of the drive); anything else is fixed (a parameterized first part at the k it had,
+        with freeze_k; without, that pair is not made). True if a behaviour was created.
+        """
         p = self.params
         seq = self._expand(a, ka) + self._expand(b, kb)
+        da, db = self._defs.get(a), self._defs.get(b)
+        if da is not None and da[1] and repeat_count(seq, da[0][:da[2]], da[0][da[2]:]):
+            return False  # more of `a` itself (a run split at max_k)
         unit = repeated_unit(seq)
         if unit is not None:
             if len(unit) > p.max_sequence:
-                return
+                return False
             nb = Behaviour.of(unit, True)
+        elif da is not None and da[1] and not p.freeze_k:
+            return False  # it would stand for one k of `a` only: parameterized behaviours exist to avoid that
+        elif db is not None and db[1]:
+            unit = db[0][db[2]:]
+            head = self._expand(a, ka) + db[0][:db[2]]
+            while len(head) >= len(unit) and head[len(head) - len(unit):] == unit:
+                head = head[: len(head) - len(unit)]  # the run starts earlier: canonical heads do not end in it
+            if len(head) + len(unit) > p.max_sequence:
+                return False
+            nb = Behaviour.of(head + unit, True, head=len(head)) if head else Behaviour.of(unit, True)
         else:
             if len(seq) > p.max_sequence:
-                return
+                return False
             nb = Behaviour.of(seq, False)
         if nb.name in m:
-            return
+            return False
         nb.permanency, nb.source = p.perm_mid, m.name
         if not self._add(m, nb, st.step):
-            return
+            return False
         self.counts["created"] += 1
         for part in (a, b):
             pb = m.behaviours.get(part)
             if pb is not None and pb is not nb:
                 pb.absorbed = True
+        return True
 
     def _add(self, m: ForwardModel, b: Behaviour, step: int) -> bool:
         """Add to a model, making room by dropping its least permanent non-permanent behaviour if full."""
@@ -693,12 +742,12 @@ class Learner:
         if b.name in self._defs:
             return
         if len(self._defs) > 8 * self.params.max_behaviours * (len(self._models) + 1):
-            live = {x.name: (x.sequence, x.repeat) for m in (self._main, *self._models.values())
+            live = {x.name: (x.sequence, x.repeat, x.head) for m in (self._main, *self._models.values())
                     for x in m.behaviours.values()}
             self._defs = live
             self._geom_cache = {k: v for k, v in self._geom_cache.items() if k[0] in live or k[0] in self.effects}
             self._kcache = {k: v for k, v in self._kcache.items() if k in live}
-        self._defs[b.name] = (b.sequence, b.repeat)
+        self._defs[b.name] = (b.sequence, b.repeat, b.head)
 
     def _expand(self, name: str, k: int = 1) -> tuple[str, ...]:
         if name in self.effects:
@@ -710,8 +759,8 @@ class Learner:
                     self._define(m.behaviours[name])
                     break
             got = self._defs[name]
-        seq, rep = got
-        return seq * k if rep else seq
+        seq, rep, head = got
+        return expand(seq, rep, head, k) if rep else seq
 
     def _geom(self, name: str, k: int = 1) -> tuple[Change, float]:
         key = (name, k)
@@ -722,19 +771,26 @@ class Learner:
             self._geom_cache[key] = g
         return g
 
-    def _kchanges(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        """A parameterized behaviour's changes and durations for k = 2 .. max_k."""
+    def _kchanges(self, name: str) -> tuple[np.ndarray, np.ndarray, int]:
+        """A parameterized behaviour's changes and durations for k = min_k .. max_k, and its min_k."""
         got = self._kcache.get(name)
         if got is None:
-            unit = self._expand(name, 1)
-            uc = compose_all(self.effects[q].change for q in unit)
-            ud = sum(self.effects[q].duration for q in unit)
-            cur, rows, durs = uc, [], []
-            for k in range(2, self.params.max_k + 1):
+            self._expand(name, 1)  # learns the definition of a behaviour seeded from outside
+            seq, _, head = self._defs[name]
+            hc = compose_all(self.effects[q].change for q in seq[:head])
+            hd = sum(self.effects[q].duration for q in seq[:head])
+            uc = compose_all(self.effects[q].change for q in seq[head:])
+            ud = sum(self.effects[q].duration for q in seq[head:])
+            k0 = 1 if head else 2
+            cur = compose(hc, uc)
+            for _ in range(k0 - 1):
                 cur = compose(cur, uc)
+            rows, durs = [], []
+            for k in range(k0, self.params.max_k + 1):
                 rows.append(cur)
-                durs.append(ud * k)
-            got = (np.array(rows, dtype=float), np.array(durs, dtype=float))
+                durs.append(hd + ud * k)
+                cur = compose(cur, uc)
+            got = (np.array(rows, dtype=float).reshape(-1, 3), np.array(durs, dtype=float), k0)
             self._kcache[name] = got
         return got
 

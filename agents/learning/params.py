@@ -22,13 +22,15 @@ class LearningParams:
     max_sequence: int = 12  # primitives in a non-parameterized behaviour; a longer pair is not created
     max_k: int = 30  # longest run a parameterized behaviour matches as one item (a longer run is split)
     lookahead: int = 32  # pending primitive pieces held while a longer match may still come (>= max_k)
+    freeze_k: bool = False  # a pair whose first item is parameterized is created with that item at the k it
+    # had (True), or not at all (False: one behaviour per k of it is what parameterized behaviours avoid)
     max_behaviours: int = 64  # per model; beyond it the least permanent non-permanent behaviour is dropped
     # ---- permanency
     perm_max: float = 1.0  # permanency lies in [0, perm_max]; new and buffered behaviours start at the midpoint
     perm_upper: float = 0.9  # above this a behaviour is permanent in its model (no longer decays)
     perm_step: float = 0.05  # permanency gained when its model predicts the behaviour right
     decay_scale: float = 0.01  # a demonstrator model's decay per prediction step: decay_scale * (1 - LP)
-    main_decay: float = 0.002  # the candidate buffer's fixed decay per main-model step (the imitator's own rate)
+    main_decay: float = 0.001  # the candidate buffer's fixed decay per main-model step (the imitator's own rate)
     main_useful_only: bool = True  # the main model raises a candidate's permanency only if it is useful
     compare_step: float = 0.03  # permanency the faster behaviour gains and the slower loses in a comparison
     same_outcome_tol: float = 0.03  # m (weighted change distance): two predicted changes are "the same outcome"
