@@ -216,6 +216,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="lens intrinsics from a printed ChArUco/chessboard board, or print one (--help for more)")
     sub.add_parser("vision", add_help=False,
                    help="run a vision server on a camera, file or stream (--help for more)")
+    sub.add_parser("check-skill", add_help=False,
+                   help="check a custom skill class (module:Class) against seeded situations on every body")
     return parser
 
 
@@ -225,6 +227,7 @@ _OWN_PARSER = {
     "calibrate-intrinsics": "protege.vision_server.intrinsics:main",
     "vision": "protege.vision_server.node:vision_command",
     "experiment": "protege.agents.experiment.experiment:main",
+    "check-skill": "protege.agents.demonstrators.conformance:main",
 }
 
 

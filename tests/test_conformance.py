@@ -226,3 +226,12 @@ def test_a_team_file_loads_the_users_class(user_module, tmp_path, capsys):
     assert cli_main(["check", str(bad)]) != 0
     said = capsys.readouterr()
     assert "robots.chaser.skill" in said.err and "no class 'Missing'" in said.err
+
+
+def test_the_cli_runs_the_check(capsys):
+    from protege.runtime.cli import main
+
+    assert main(["check-skill", "expert"]) == 0
+    assert "OK on wheeled, tank, humanoid" in capsys.readouterr().out
+    assert main(["check-skill", "nosuch_module_xyz:Thing"]) != 0
+    assert "cannot import module" in capsys.readouterr().out
