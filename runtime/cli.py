@@ -1,6 +1,6 @@
 """The ``protege`` command line.
 
-Subcommands: launch, check, router, spy, hz, nodes, learn-self, model, experiment, calibrate, calibrate-intrinsics,
+Subcommands: launch, check, router, spy, hz, nodes, secure, learn-self, model, experiment, calibrate, calibrate-intrinsics,
 vision.
 Tools that talk to a running team find its router like every protege client
 (:func:`protege.runtime.zconfig.find_router`): ``--router``, else a zenoh config
@@ -130,6 +130,21 @@ def cmd_nodes(args: argparse.Namespace) -> int:
     return 0 if table else 1
 
 
+def cmd_secure(args: argparse.Namespace) -> int:
+    from .secure import acl, init_secure
+    from .team import load_team
+
+    team = load_team(args.team_file, args.set or [])
+    if args.action == "acl":
+        print(json.dumps(acl(team), indent=2))
+        return 0
+    who = init_secure(team, Path(args.out), hosts=args.host or ("127.0.0.1", "localhost"), force=args.force)
+    print(f"protege secure: test CA, router certificate and credentials for {len(who)} identities in {args.out} "
+          f"({', '.join(who)}); private keys in {args.out}/private (mode 0600; the directory's .gitignore keeps "
+          f"it out of git). Use it with [zenoh] secure = \"{args.out}\" or the files in {args.out}/nodes.")
+    return 0
+
+
 def cmd_learn_self(args: argparse.Namespace) -> int:
     from protege.agents.learn_self_cli import learn_self_command  # lazy: runtime/ never imports agents/ at import time
 
@@ -188,6 +203,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_nodes)
+
+    p = sub.add_parser("secure", help="TLS + per-node credentials + per-identity ACL for a team (test certificates)")
+    p.add_argument("action", choices=("init", "acl"), help="init: make them in --out; acl: print the ACL")
+    p.add_argument("team_file")
+    p.add_argument("--out", default="secure", help="directory for the CA, certificates and credentials")
+    p.add_argument("--host", action="append", help="a name or address the router is reached at (repeatable)")
+    p.add_argument("--force", action="store_true", help="replace existing credentials")
+    p.add_argument("--set", action="append", metavar="PATH=VALUE")
+    p.set_defaults(fn=cmd_secure)
 
     p = sub.add_parser("learn-self", help="self-observation: execute random primitives, train the HMMs")
     p.add_argument("--out", help="model file to write (default: the imitator's model_path)")

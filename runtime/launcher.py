@@ -125,6 +125,7 @@ class Launcher:
         self._echo_lock = threading.Lock()
         self._stop_requested = threading.Event()
         self._stop_reason = ""
+        self._secure_configs: dict[str, Path] = {}  # identity -> its zenoh config (a secure team)
 
     # ------------------------------------------------------------ output
     def say(self, text: str) -> None:
@@ -146,7 +147,7 @@ class Launcher:
         stream.close()
 
     # ------------------------------------------------------------ start
-    def _env(self) -> dict[str, str]:
+    def _env(self, name: str = "") -> dict[str, str]:
         env = dict(os.environ)
         env.update(self.extra_env)
         env[ROUTER_ENV] = self.endpoint
@@ -158,6 +159,8 @@ class Launcher:
         env["PYTHONUNBUFFERED"] = "1"
         if self.team.zenoh.config:
             env[CONFIG_ENV] = str(Path(self.team.zenoh.config).resolve())
+        if self._secure_configs:  # a secure team: each node connects with its own identity
+            env[CONFIG_ENV] = str(self._secure_configs[name].resolve())
         return env
 
     @property
@@ -171,7 +174,7 @@ class Launcher:
             pass
         child.process = subprocess.Popen(
             argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            env=self._env(), start_new_session=True,  # Ctrl-C reaches the launcher only; it stops the rest
+            env=self._env(child.spec.name), start_new_session=True,  # Ctrl-C reaches the launcher only
         )
         child.started_at = time.monotonic()
         child.started_wall = time.time()
@@ -206,9 +209,20 @@ class Launcher:
                     f"port {port} on {LOOPBACK} is in use (is another team running?); "
                     "stop it, or run with --set zenoh.port=0 to take any free port")
             self.endpoint = tcp_endpoint(port)
-            self._router = _Child(NodeSpec("router", "protege.runtime.router", {}, RestartPolicy()),
+            router_argv = [self.python, "-m", "protege.runtime.router", "--listen", self.endpoint]
+            if self.team.zenoh.secure:
+                from .secure import run_configs
+
+                self.endpoint = f"tls/{LOOPBACK}:{port}"
+                # every spec of the team gets an identity, also those another host runs (--only/--except)
+                every = {s.name: s for s in self.team.node_specs() + list(self.specs)}
+                self._secure_configs = run_configs(Path(self.team.zenoh.secure), self.run_dir / "zenoh", self.team,
+                                                   list(every.values()), self.endpoint)
+                router_argv = [self.python, "-m", "protege.runtime.router",
+                               "--zenoh-config", str(self._secure_configs["router"])]
+            self._router = _Child(NodeSpec("router", "protege.runtime.router", {}, RestartPolicy(hang_timeout=0)),
                                   self.run_dir / "logs" / "router.log")
-            self._spawn(self._router, [self.python, "-m", "protege.runtime.router", "--listen", self.endpoint])
+            self._spawn(self._router, router_argv)
             if not wait_for_port(LOOPBACK, port, ROUTER_READY_TIMEOUT):
                 self.stop("router did not start")
                 raise LaunchError(f"the embedded zenoh router did not listen on {self.endpoint} "

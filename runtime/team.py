@@ -67,6 +67,7 @@ class ZenohSection:
     router: str = "embedded"  # "embedded" (the launcher starts one on loopback) or an endpoint "tcp/host:port"
     port: int = DEFAULT_PORT  # port of the embedded router on 127.0.0.1; 0 = any free port
     config: str | None = None  # a zenoh config file for every node (multi-host); replaces the defaults
+    secure: str | None = None  # a `protege secure init` directory: TLS, per-node credentials, per-identity ACL
 
 
 @dataclass(frozen=True)
@@ -213,6 +214,10 @@ def parse_team(data: dict[str, Any], source: Path | None = None) -> Team:
     if zenoh_section.router != "embedded" and not zenoh_section.router.startswith(("tcp/", "udp/", "tls/", "quic/")):
         raise ConfigError("zenoh.router", f"{zenoh_section.router!r} is neither 'embedded' nor an endpoint",
                           "'embedded' or 'tcp/<host>:<port>'")
+    if zenoh_section.secure is not None and (zenoh_section.config is not None or zenoh_section.router != "embedded"):
+        raise ConfigError("zenoh.secure", "a secure team runs its own embedded router and writes every node's config",
+                          "drop zenoh.config and keep zenoh.router = 'embedded' (other hosts: the files "
+                          "`protege secure init` wrote)")
     if not 0 <= zenoh_section.port <= 65535:
         raise ConfigError("zenoh.port", f"{zenoh_section.port} is not a TCP port", "0..65535 (0 = any free port)")
     clock = clock_params(data.get("clock"))
