@@ -10,6 +10,10 @@ another process (the vision node runs as a subprocess; loopback router).
 
     .venv/bin/python bench/bench_vision.py [--quick] [--frames N] [--camera default|low]
         [--set FIELD=VALUE ...]   (DetectorParams overrides, e.g. --set track=false --set full_search_every=5)
+    .venv/bin/python bench/bench_vision.py --conditions [--frames 300] [--only NAME,...]
+        (one row per real-camera condition beside the clean one: lens distortion with the lens known,
+         blur, camera shake, body motion during the exposure, a native 640x480 camera, pixel noise, low
+         light, and the ball close to a robot; hats found per body, errors, ms/frame, calibration)
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -32,8 +37,9 @@ from protege.runtime.geometry import DEFAULT_FIELD, CameraSpec, wrap_angle
 from protege.runtime.keys import Keys
 from protege.runtime.messages import DetectionFrame
 from protege.runtime.zconfig import ROUTER_ENV, open_session, router_settings
-from protege.sim.render import Renderer, RenderParams, Scene, SceneRobot
-from protege.vision_server.calibration import calibrate_from_frames
+from protege.runtime.geometry import PinholeModel
+from protege.sim.render import Renderer, RenderParams, Scene, SceneRobot, random_scene
+from protege.vision_server.calibration import CalibrationError, Intrinsics, calibrate_from_frames
 from protege.vision_server.detect import Detector, DetectorParams
 from protege.vision_server.sources import encode_camera_frame
 
@@ -61,6 +67,7 @@ class Motion:
 
     def step(self) -> Scene:
         hx, hy = self.limits
+        vel = []
         for s, spec in zip(self.state, ROBOTS):
             if self.rng.random() < 0.05:
                 s[4] = self.rng.uniform(-2.0, 2.0)
@@ -70,6 +77,7 @@ class Motion:
             if abs(s[0]) > hx or abs(s[1]) > hy:
                 s[0], s[1] = max(-hx, min(hx, s[0])), max(-hy, min(hy, s[1]))
                 s[2] = wrap_angle(math.atan2(-s[1], -s[0]) + self.rng.uniform(-0.5, 0.5))
+            vel.append((spec[5] * math.cos(s[2]), spec[5] * math.sin(s[2]), s[4]))
         b = self.ball
         b[0] += b[2] * DT
         b[1] += b[3] * DT
@@ -77,24 +85,37 @@ class Motion:
             b[2] = -b[2]
         if abs(b[1]) > hy:
             b[3] = -b[3]
-        robots = tuple(SceneRobot(spec[1], s[0], s[1], s[2], spec[2], spec[3], spec[4])
-                       for s, spec in zip(self.state, ROBOTS))
-        return Scene(ball=(b[0], b[1]), robots=robots)
+        robots = tuple(SceneRobot(spec[1], s[0], s[1], s[2], spec[2], spec[3], spec[4], vx=v[0], vy=v[1], omega=v[2])
+                       for s, spec, v in zip(self.state, ROBOTS, vel))
+        return Scene(ball=(b[0], b[1]), robots=robots, ball_velocity=(b[2], b[3]))
 
 
 def detector_overrides(items: list[str]) -> dict:
-    """FIELD=VALUE strings (VALUE as JSON, else a string) for DetectorParams; unknown fields are refused."""
-    known = set(DetectorParams.__dataclass_fields__)
-    out = {}
+    """FIELD=VALUE strings (VALUE as JSON, else a string) for DetectorParams, nested tables dotted
+    (fit.enabled=false, markers.threshold_constant_per_noise=0); unknown fields are refused."""
+    out: dict = {}
     for item in items:
         name, sep, value = item.partition("=")
-        if not sep or name not in known:
-            raise SystemExit(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(known))}")
+        parts = name.split(".")
+        cls, table = DetectorParams, out
+        for i, part in enumerate(parts):
+            known = cls.__dataclass_fields__
+            if not sep or part not in known:
+                raise SystemExit(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(known))}")
+            if i < len(parts) - 1:
+                cls = known[part].type if isinstance(known[part].type, type) else type(getattr(cls(), part))
+                table = table.setdefault(part, {})
         try:
-            out[name] = json.loads(value)
+            table[parts[-1]] = json.loads(value)
         except json.JSONDecodeError:
-            out[name] = value
+            table[parts[-1]] = value
     return out
+
+
+def detector_params(overrides: dict | None) -> DetectorParams:
+    from protege.runtime.config import build_params
+
+    return build_params(DetectorParams, overrides or {}, "detector")
 
 
 def accuracy(camera: CameraSpec, frames: int, seed: int, overrides: dict | None = None) -> tuple[dict, object]:
@@ -103,7 +124,7 @@ def accuracy(camera: CameraSpec, frames: int, seed: int, overrides: dict | None 
     renderer = Renderer()
     calibration = calibrate_from_frames([renderer.render(camera, Scene(), rng) for _ in range(5)], camera.name,
                                         hfov_deg=camera.hfov_deg)
-    params = DetectorParams(**(overrides or {}))
+    params = detector_params(overrides)
     detector = Detector(calibration, {r[1]: (r[0], r[3], r[2]) for r in ROBOTS}, params)
     motion = Motion(rng)
     times, cpu, pos, ground, head, ball = [], [], [], [], [], []
@@ -234,6 +255,170 @@ def latency(camera: CameraSpec, calibration, frames: int, seed: int, node_thread
             "latency_ms_max": round(float(lat.max()), 2) if len(lat) else None}
 
 
+# ------------------------------------------------------------------ real-camera conditions
+
+BODY_OF = {1: "wheeled", 2: "wheeled", 3: "tank", 5: "tank", 4: "humanoid"}
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One way a real camera differs from the clean sim camera (a row of the --conditions table)."""
+
+    name: str
+    camera: CameraSpec = CameraSpec()
+    render: RenderParams = RenderParams()
+    lens_known: bool = True  # calibration is given the camera's K and dist (what calibrate-intrinsics measures)
+    scenes: str = "motion"  # "motion": five robots wander | "ball_near": the ball 0.15 m or closer to a robot
+
+
+CONDITIONS = (
+    Condition("clean"),
+    Condition("lens k1=-0.25", CameraSpec(dist=(-0.25, 0.0, 0.0, 0.0, 0.0))),
+    Condition("lens k1=+0.10", CameraSpec(dist=(0.10, 0.0, 0.0, 0.0, 0.0))),
+    Condition("gaussian blur 2px", render=RenderParams(blur_sigma=2.0)),
+    Condition("shake 5px", render=RenderParams(shake_px=5.0, shake_angle_deg=30.0)),
+    Condition("body motion 1/10s", render=RenderParams(exposure_s=0.1)),
+    Condition("defocus r=2px", render=RenderParams(defocus_radius_px=2.0)),
+    Condition("native 640x480", CameraSpec(width=640, height=480)),
+    Condition("noise sigma=10", render=RenderParams(noise_sigma=10.0)),
+    Condition("low light gain 4", render=RenderParams(noise_sigma=6.0, shot_noise=4.0)),
+    Condition("ball near a robot", scenes="ball_near"),
+)
+
+
+def _ball_near_scene(rng: np.random.Generator) -> Scene:
+    """Five robots at random, the ball 0.15 m or closer (centre to centre) to one of them."""
+    bodies = [(r[1], r[2], r[3], r[4]) for r in ROBOTS]
+    for _ in range(100):
+        scene = random_scene(rng, bodies, ball=False)
+        host = scene.robots[int(rng.integers(len(scene.robots)))]
+        d = rng.uniform(host.body_radius + DEFAULT_FIELD.ball_radius + 0.005, 0.15)
+        a = rng.uniform(-math.pi, math.pi)
+        bx, by = host.x + d * math.cos(a), host.y + d * math.sin(a)
+        clear = all(math.hypot(bx - r.x, by - r.y) > r.body_radius + DEFAULT_FIELD.ball_radius + 0.003
+                    for r in scene.robots)
+        if clear and DEFAULT_FIELD.inside(bx, by, margin=0.03):
+            return Scene(ball=(bx, by), robots=scene.robots)
+    raise RuntimeError("could not place the ball near a robot")
+
+
+def run_condition(cond: Condition, frames: int, seed: int, overrides: dict | None = None) -> dict:
+    """Calibrate (with the lens known, as a user who ran calibrate-intrinsics would) and detect `frames` frames."""
+    cv2.setNumThreads(1)
+    rng = np.random.default_rng(seed)
+    renderer = Renderer()
+    cam = cond.camera
+    model = PinholeModel.from_spec(cam)
+    row: dict = {"condition": cond.name, "frames": frames}
+    empty = [renderer.render(cam, Scene(), rng, cond.render) for _ in range(5)]
+    if model.dist is not None:  # what happens without the lens: the issue's "refused"
+        try:
+            plain = calibrate_from_frames(empty, cam.name, hfov_deg=cam.hfov_deg)
+            row["pinhole_calibration"] = f"ok ({plain.reprojection_error_px:.2f} px)"
+        except CalibrationError as exc:
+            row["pinhole_calibration"] = f"refused ({str(exc).split(':')[0]})"
+    lens = Intrinsics.from_matrix(model.K.ravel(), list(cam.distortion()), cam.width, cam.height, "known") \
+        if cond.lens_known else None
+    try:
+        calibration = calibrate_from_frames(empty, cam.name, intrinsics=lens, hfov_deg=cam.hfov_deg)
+    except CalibrationError as exc:
+        row.update(calibration="refused", calibration_reason=str(exc))
+        return row
+    row["calibration"] = f"ok ({calibration.reprojection_error_px:.2f} px)"
+    row["calibration_error_px"] = round(calibration.reprojection_error_px, 3)
+    detector = Detector(calibration, {r[1]: (r[0], r[3], r[2]) for r in ROBOTS}, detector_params(overrides))
+    motion = Motion(rng) if cond.scenes == "motion" else None
+    times, cpu, pos, head, ball_err = [], [], [], [], []
+    visible: dict[str, int] = {}
+    found: dict[str, int] = {}
+    ball_vis = ball_found = false_ids = 0
+    for _ in range(frames):
+        scene = motion.step() if motion is not None else _ball_near_scene(rng)
+        img = renderer.render(cam, scene, rng, cond.render)
+        vis = renderer.visible_hats(cam, scene, params=cond.render)
+        t0, c0 = time.perf_counter(), time.thread_time()
+        robots, balls = detector.detect(img)
+        times.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+        got = {r.hat_id: r for r in robots}
+        false_ids += sum(1 for r in robots if not vis.get(r.hat_id, False))
+        for truth in scene.robots:
+            body = BODY_OF[truth.hat_id]
+            d = got.get(truth.hat_id)
+            if vis[truth.hat_id]:
+                visible[body] = visible.get(body, 0) + 1
+                found[body] = found.get(body, 0) + (d is not None)
+            if d is not None:
+                pos.append(math.hypot(d.x - truth.x, d.y - truth.y))
+                head.append(abs(math.degrees(wrap_angle(d.theta - truth.theta))))
+        if renderer.ball_visible(cam, scene, params=cond.render):
+            ball_vis += 1
+            ball_found += bool(balls)
+            if balls:
+                ball_err.append(math.hypot(balls[0].x - scene.ball[0], balls[0].y - scene.ball[1]))
+    ms = np.array(times) * 1000
+    pos_mm, ball_mm = np.array(pos) * 1000, np.array(ball_err) * 1000
+    row.update({
+        "hats_found": round(sum(found.values()) / max(sum(visible.values()), 1), 4),
+        **{f"found_{b}": round(found.get(b, 0) / max(visible.get(b, 0), 1), 4) for b in ("wheeled", "tank", "humanoid")},
+        "visible_hats": sum(visible.values()), "false_ids": false_ids,
+        "pos_mm_median": round(float(np.median(pos_mm)), 2) if len(pos_mm) else None,
+        "pos_mm_p95": round(float(np.percentile(pos_mm, 95)), 2) if len(pos_mm) else None,
+        "heading_deg_median": round(float(np.median(head)), 3) if head else None,
+        "heading_deg_p95": round(float(np.percentile(head, 95)), 3) if head else None,
+        "ball_found": round(ball_found / max(ball_vis, 1), 4), "ball_visible_frames": ball_vis,
+        "ball_mm_median": round(float(np.median(ball_mm)), 2) if len(ball_mm) else None,
+        "ball_mm_p95": round(float(np.percentile(ball_mm, 95)), 2) if len(ball_mm) else None,
+        "ms_per_frame": round(float(ms.mean()), 2), "ms_p99": round(float(np.percentile(ms, 99)), 2),
+        "cpu_ms_per_frame": round(float(np.mean(cpu)) * 1000, 2),
+        "fitted": detector.stats["hats_fitted"] + detector.stats["hats_fitted_new"],
+    })
+    return row
+
+
+def conditions_table(frames: int, seed: int, overrides: dict, only: list[str] | None = None) -> list[dict]:
+    rows = []
+    for cond in CONDITIONS:
+        if only and cond.name not in only:
+            continue
+        rows.append(run_condition(cond, frames, seed, overrides))
+    clean = next((r for r in rows if r["condition"] == "clean" and "ms_per_frame" in r), None)
+    for r in rows:  # CPU time of the detecting thread: steadier than wall time on shared cores
+        if clean is not None and "ms_per_frame" in r:
+            r["time_vs_clean"] = round(r["cpu_ms_per_frame"] / clean["cpu_ms_per_frame"], 2)
+    return rows
+
+
+def print_conditions(rows: list[dict], frames: int) -> None:
+    def pct(v: float | None) -> str:
+        return "-" if v is None else f"{100 * v:.1f}"
+
+    head = ("condition", "calibration", "hats %", "wheeled", "tank", "humanoid", "pos mm med/p95", "head deg",
+            "ball % / mm", "cpu ms", "x clean", "false")
+    lines = [head]
+    for r in rows:
+        cal = r.get("calibration", "")
+        if "pinhole_calibration" in r:
+            cal += f"; pinhole {r['pinhole_calibration'].split(' (')[0]}"
+        if r.get("calibration") == "refused":
+            lines.append((r["condition"], cal, "-", "-", "-", "-", "-", "-", "-", "-", "-", "-"))
+            continue
+        lines.append((r["condition"], cal, pct(r["hats_found"]), pct(r["found_wheeled"]), pct(r["found_tank"]),
+                      pct(r["found_humanoid"]), f"{r['pos_mm_median']} / {r['pos_mm_p95']}",
+                      f"{r['heading_deg_median']}", f"{pct(r['ball_found'])} / {r['ball_mm_median']}",
+                      f"{r['cpu_ms_per_frame']}", f"{r.get('time_vs_clean', '-')}", f"{r['false_ids']}"))
+    widths = [max(len(str(line[i])) for line in lines) for i in range(len(head))]
+    print(f"vision under real-camera conditions: {frames} frames each, 5 robots (2 wheeled, 2 tanks, 1 humanoid); "
+          f"lens known from its intrinsics; hats % of those wholly in view and unoccluded")
+    for k, line in enumerate(lines):
+        print("  " + "  ".join(f"{str(c):<{w}}" for c, w in zip(line, widths)))
+        if k == 0:
+            print("  " + "  ".join("-" * w for w in widths))
+    for r in rows:
+        if r.get("calibration") == "refused":
+            print(f"  {r['condition']}: calibration refused: {r['calibration_reason']}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="a few hundred frames")
@@ -244,8 +429,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--node-threads", type=int, default=1, help="OpenCV threads of the vision node (0 = default)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a DetectorParams field (repeatable), e.g. track=false")
+    ap.add_argument("--conditions", action="store_true", help="the real-camera conditions table (no latency run)")
+    ap.add_argument("--only", help="with --conditions: comma-separated condition names")
     a = ap.parse_args(argv)
     overrides = detector_overrides(a.set)
+    if a.conditions:
+        frames = a.frames or (60 if a.quick else 300)
+        rows = conditions_table(frames, a.seed, overrides, a.only.split(",") if a.only else None)
+        print_conditions(rows, frames)
+        print(json.dumps({"bench": "vision_conditions", "frames": frames, "detector_overrides": overrides,
+                          "rows": rows}))
+        return 0
     frames = a.frames or (300 if a.quick else 3000)
     lat_frames = a.latency_frames or (300 if a.quick else 1500)
     camera = CAMERAS[a.camera]

@@ -25,7 +25,8 @@ import numpy as np
 
 from ..runtime.geometry import (DEFAULT_FIELD, FIELD_MARKER_ID_BASE, PinholeModel, sphere_outline, undistort_pixels,
                                 wrap_angle)
-from .markers import FrameError, MarkerFinder, MarkerParams, check_frame, to_gray
+from .hatfit import HatFit, HatFitParams, HatFitter
+from .markers import FrameError, MarkerFinder, MarkerParams, check_frame, estimate_noise, to_gray
 
 if TYPE_CHECKING:
     from .calibration import Calibration
@@ -36,6 +37,7 @@ class DetectorParams:
     """Detector tuning; team files override fields by name."""
 
     markers: MarkerParams = MarkerParams()  # ArUco tuning, shared with calibration
+    fit: HatFitParams = HatFitParams()  # hats ArUco cannot read (blur, low resolution) fitted to the pixels
     min_side_px: float = 5.0  # a marker whose shortest side is below this is ignored
     full_confidence_side_px: float = 20.0  # shortest side at which size no longer lowers confidence
     shape_tolerance: float = 0.12  # relative misfit of the back-projected square at which confidence halves
@@ -52,6 +54,10 @@ class DetectorParams:
     ball_area_ratio_max: float = 3.0  # a blob this many times larger/smaller than a ball there is rejected
     max_balls: int = 1  # report at most this many balls, best first
     ball_search_nearest: bool = True  # coarse colour search samples every k-th pixel (no averaging): cheaper
+    ball_denoise_above: float = 4.0  # frame noise (grey levels) above which the ball's colour masks are median-
+    #                                  filtered: noise specks would otherwise outnumber (and outscore) the ball
+    ball_candidates: int = 8  # coarse orange blobs measured per whole-image search, largest first
+    noise_every: int = 10  # frames between estimates of the frame's noise (ArUco threshold, ball masks)
     # tracking: read hats, field markers and the ball in windows around where they are expected
     track: bool = True  # False = search the whole image every frame
     full_search_every: int = 10  # frames; the whole image is looked at at least this often (finds new hats)
@@ -182,6 +188,11 @@ class _Track:
     x: float  # m, field position at that height
     y: float
     missed: int = 0  # frames since last seen
+    theta: float = 0.0  # rad, heading (hats)
+    dx: float = 0.0  # m per frame, field motion (hats): where a fit starts next frame
+    dy: float = 0.0
+    dtheta: float = 0.0
+    fitted: bool = False  # last found by fitting, not by ArUco: its absence from ArUco's read is expected
 
 
 class Detector:
@@ -213,6 +224,7 @@ class Detector:
         n_ids = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, params.markers.dictionary)).bytesList.shape[0]
         field_ids = range(FIELD_MARKER_ID_BASE, n_ids)
         self._finder = MarkerFinder(params.markers, [*self._hats, *field_ids] if params.team_hats_only else None)
+        self._fitter = HatFitter(params.fit, params.markers.dictionary)
         self._last_seen: dict[int, HatDetection] = {}
         self._tracks: dict[int, _Track] = {}  # hat id -> track (seen in the last track_keep_frames frames)
         self._field_tracks: dict[int, np.ndarray] = {}  # field marker id -> last quad (the camera is still)
@@ -221,8 +233,9 @@ class Detector:
         self._started = False  # the first frame is searched whole
         self._band_index = 0  # next band of the spread-out whole-image search
         self._field_turn = 0  # next field marker whose window is read
+        self.noise = 0.0  # the frame's pixel noise, grey levels (estimated every noise_every frames)
         self.stats: dict[str, int] = {"frames": 0, "full_searches": 0, "forced_full_searches": 0,
-                                      "ball_full_searches": 0}
+                                      "ball_full_searches": 0, "hats_fitted": 0, "hats_fitted_new": 0}
         self.calibration = calibration
 
     # ------------------------------------------------------------ calibration
@@ -260,6 +273,9 @@ class Detector:
                              f"{self._model.width}x{self._model.height}")
         p = self.params
         self.stats["frames"] += 1
+        if (self.stats["frames"] - 1) % max(p.noise_every, 1) == 0:
+            self.noise = estimate_noise(image)
+            self._finder.set_noise(self.noise)
         out = Detections()
         hints = {i: np.array([r.px, r.py, r.side_px]) for i, r in self._last_seen.items()}
         every = max(1, p.full_search_every)
@@ -274,6 +290,7 @@ class Detector:
             found = self._find_in_windows(image, hints, band)
             if found is None:  # a hat seen last frame is not in its window: it jumped, or left
                 self.stats["forced_full_searches"] += 1
+        whole = found is None
         if found is None:
             found = self._finder.find_with_retry(to_gray(image), self._hats, hints)
             self.stats["full_searches"] += 1
@@ -294,9 +311,12 @@ class Detector:
                 if best[marker_id].confidence >= hat.confidence:
                     continue
             best[marker_id] = hat
+        fitted: set[int] = set()
+        if p.fit.enabled and len(best) < len(self._hats):
+            fitted = self._fit_missing(image, best, whole)
         out.robots = sorted(best.values(), key=lambda r: r.hat_id)
         self._last_seen.update(best)  # where to look first if a hat goes missing (a search hint only)
-        self._update_tracks(best, out.field_markers, full)
+        self._update_tracks(best, out.field_markers, full, fitted)
         if p.ball and image.ndim == 3 and image.shape[2] >= 3:
             out.balls = self._find_balls(image[:, :, :3])
         return out
@@ -362,12 +382,12 @@ class Detector:
                 if not any(i == marker_id and np.abs(q.mean(axis=0) - centre).max() < 2.0 for i, q in found):
                     found.append((marker_id, quad))
         seen = {i for i, _ in found}
-        if any(t.missed == 0 and i not in seen for i, t in self._tracks.items()):
+        if any(t.missed == 0 and not t.fitted and i not in seen for i, t in self._tracks.items()):
             return None
         return found
 
     def _update_tracks(self, hats: dict[int, HatDetection], field_markers: dict[int, np.ndarray],
-                       full: bool) -> None:
+                       full: bool, fitted: set[int] = frozenset()) -> None:
         keep = self.params.track_keep_frames
         for hat_id in list(self._tracks):
             if hat_id not in hats:
@@ -378,15 +398,85 @@ class Detector:
                     del self._tracks[hat_id]
         for hat_id, d in hats.items():
             old = self._tracks.get(hat_id)
-            vx, vy = (d.px - old.px, d.py - old.py) if old is not None and old.missed == 0 else (0.0, 0.0)
+            moving = old is not None and old.missed == 0
+            vx, vy = (d.px - old.px, d.py - old.py) if moving else (0.0, 0.0)
             radius = float(np.linalg.norm(d.corners - np.array([d.px, d.py]), axis=1).max())
             height = self._hats.get(hat_id, ("", self.params.unknown_hat_height, None))[1]
             # 1.6x the marker's reach: its white margin and some of the dark body around it
-            self._tracks[hat_id] = _Track(d.px, d.py, vx, vy, 1.6 * radius, height, d.x, d.y)
+            self._tracks[hat_id] = _Track(
+                d.px, d.py, vx, vy, 1.6 * radius, height, d.x, d.y, theta=d.theta,
+                dx=d.x - old.x if moving else 0.0, dy=d.y - old.y if moving else 0.0,
+                dtheta=math.remainder(d.theta - old.theta, 2 * math.pi) if moving else 0.0,
+                fitted=hat_id in fitted)
         if full:
             self._field_tracks = dict(field_markers)
         else:
             self._field_tracks.update(field_markers)
+
+    # ------------------------------------------------------------ fitted hats
+    def _fit_missing(self, image: np.ndarray, best: dict[int, HatDetection], whole: bool) -> set[int]:
+        """Team hats ArUco did not read: fitted where their track predicts them, and (on frames searched
+        whole) looked for among bright square blobs; adds them to `best`, returns the ids fitted."""
+        fp = self.params.fit
+        gray = None
+        fitted: set[int] = set()
+        untracked: dict[int, tuple[float, float]] = {}
+        for hat_id, (robot, height, size) in self._hats.items():
+            if hat_id in best or size is None:
+                continue
+            t = self._tracks.get(hat_id)
+            if t is None:
+                untracked[hat_id] = (size, height)
+                continue
+            k = 1 + t.missed
+            x, y, th = t.x + t.dx * k, t.y + t.dy * k, t.theta + t.dtheta * k
+            quad = self._fitter.corners(self._model, x, y, th, size, height)
+            if not np.all(np.isfinite(quad)) or float(_side_lengths(quad).max()) > fp.max_side_px:
+                continue  # big enough for ArUco: if it did not read it, it is hidden or gone
+            if gray is None:
+                gray = to_gray(image)
+            f = self._fitter.fit(gray, self._model, hat_id, size, height, x, y, th,
+                                 step_m=min(fp.step_m, 0.5 * self.params.track_margin_m * k + 0.002))
+            if f.score >= fp.min_score and self._inside_image(f.corners):
+                best[hat_id] = self._hat_from_fit(f, robot, height, size)
+                fitted.add(hat_id)
+                self.stats["hats_fitted"] += 1
+        if untracked and whole:
+            if gray is None:
+                gray = to_gray(image)
+            taken = [np.array([d.px, d.py]) for d in best.values()]
+            for f in self._fitter.find_new(gray, self._model, untracked, self._image_to_plane, taken):
+                if not self._inside_image(f.corners):
+                    continue
+                robot, height, size = self._hats[f.hat_id]
+                best[f.hat_id] = self._hat_from_fit(f, robot, height, size)
+                fitted.add(f.hat_id)
+                self.stats["hats_fitted_new"] += 1
+        return fitted
+
+    def _inside_image(self, quad: np.ndarray) -> bool:
+        m = self.params.markers.border_margin_px
+        return bool(np.all(np.isfinite(quad)) and quad[:, 0].min() >= m and quad[:, 1].min() >= m
+                    and quad[:, 0].max() <= self._model.width - 1 - m and quad[:, 1].max() <= self._model.height - 1 - m)
+
+    def _image_to_plane(self, pixel: np.ndarray, height: float) -> tuple[float, float] | None:
+        ideal = self._undistort(np.asarray(pixel, dtype=float).reshape(1, 2))
+        xy = self._model.pixel_to_plane(ideal, height)[0]
+        return (float(xy[0]), float(xy[1])) if np.all(np.isfinite(xy)) else None
+
+    def _hat_from_fit(self, f: HatFit, robot: str, height: float, size: float) -> HatDetection:
+        """A HatDetection from a fitted pose: the pose is the measurement; the image quad follows from it."""
+        p = self.params
+        centre = np.array([[f.x, f.y, height]])
+        px = self._model.project_image(centre)[0]
+        ideal = self._model.project(centre)
+        _, ground = self._to_planes(ideal, 0.0)
+        side = float(_side_lengths(f.corners).min())
+        span = max(p.full_confidence_side_px - p.min_side_px, 1e-6)
+        c_size = min(1.0, max(0.0, (side - p.min_side_px) / span)) * 0.5 + 0.5
+        return HatDetection(f.hat_id, robot, float(f.x), float(f.y), wrap_angle(f.theta),
+                            round(float(c_size * f.score), 4), float(px[0]), float(px[1]), float(ground[0]),
+                            float(ground[1]), side, f.corners)
 
     # ------------------------------------------------------------ hats
     def _undistort(self, pts: np.ndarray) -> np.ndarray:
@@ -476,12 +566,19 @@ class Detector:
         return (np.array([p.ball_hue_min, p.ball_saturation_min, p.ball_value_min], np.uint8),
                 np.array([p.ball_hue_max, 255, 255], np.uint8))
 
+    def _orange(self, bgr: np.ndarray) -> np.ndarray:
+        """The ball-coloured pixels (uint8 mask); median-filtered on a noisy frame (specks out, holes filled)."""
+        lo, hi = self._ball_range()
+        mask = cv2.inRange(cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV), lo, hi)
+        if self.noise > self.params.ball_denoise_above and min(mask.shape[:2]) >= 3:
+            mask = cv2.medianBlur(mask, 3)
+        return mask
+
     def _balls_in_window(self, bgr: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> list[BallSighting] | None:
         """The ball measured inside one window at full size; None if it is not wholly there."""
         if x1 - x0 < 4 or y1 - y0 < 4:
             return None  # predicted out of the image
-        lo, hi = self._ball_range()
-        mask = cv2.inRange(cv2.cvtColor(bgr[y0:y1, x0:x1], cv2.COLOR_BGR2HSV), lo, hi)
+        mask = self._orange(bgr[y0:y1, x0:x1])
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         if len(contours) == 0:
             return None
@@ -509,14 +606,13 @@ class Detector:
             small = cv2.resize(bgr, (w // k, h // k), interpolation=cv2.INTER_NEAREST)
         else:
             small = cv2.resize(bgr, (w // k, h // k), interpolation=cv2.INTER_AREA)
-        lo, hi = self._ball_range()
-        mask = cv2.inRange(cv2.cvtColor(small, cv2.COLOR_BGR2HSV), lo, hi)
+        mask = self._orange(small)
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         found = []
-        for contour in contours:
-            x, y, cw, ch = cv2.boundingRect(contour)
-            if cw * ch * k * k < p.ball_min_area_px * 0.5:
-                continue
+        boxes = [cv2.boundingRect(c) for c in contours]
+        boxes = [b for b in boxes if b[2] * b[3] * k * k >= p.ball_min_area_px * 0.5]
+        boxes.sort(key=lambda b: -b[2] * b[3])
+        for x, y, cw, ch in boxes[: max(p.ball_candidates, p.max_balls)]:
             sighting = self._measure_blob(bgr, x * k, y * k, (x + cw) * k, (y + ch) * k, 2 * k)
             if sighting is not None:
                 found.append(sighting)
@@ -527,8 +623,7 @@ class Detector:
         """Sub-pixel centroid and area of the orange in a box (padded) at full size, as a ball sighting."""
         h, w = bgr.shape[:2]
         x0, y0, x1, y1 = max(x0 - pad, 0), max(y0 - pad, 0), min(x1 + pad, w), min(y1 + pad, h)
-        lo, hi = self._ball_range()
-        m = cv2.inRange(cv2.cvtColor(bgr[y0:y1, x0:x1], cv2.COLOR_BGR2HSV), lo, hi)
+        m = self._orange(bgr[y0:y1, x0:x1])
         mo = cv2.moments(m, binaryImage=True)
         area = mo["m00"]
         if area < self.params.ball_min_area_px:

@@ -7,6 +7,7 @@ see markers the same way.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import Iterable
 
@@ -36,6 +37,9 @@ class MarkerParams:
     threshold_window_min: int = 3  # adaptive threshold window sizes, px (min, max, step)
     threshold_window_max: int = 13
     threshold_window_step: int = 10
+    threshold_constant: float = 7.0  # grey levels a pixel must be below its window's mean to count as dark ...
+    threshold_constant_per_noise: float = 3.5  # ... or this many times the frame's noise, if more (0 = fixed):
+    #   on a noisy sensor the fixed constant lets noise specks through as thousands of candidate contours
     corner_refinement: str = "contour"  # none | subpix | contour | apriltag (contour: line fit, best on tiny hats)
     corner_refinement_window: int = 3  # px half-window for sub-pixel corner refinement
     corner_refinement_iterations: int = 40  # max iterations of the corner refinement
@@ -75,6 +79,17 @@ class MarkerFinder:
         self.detector = make_aruco_detector(params, dictionary)
         self._aruco_params = self.detector.getDetectorParameters()
         self._max_perimeter_rate = float(self._aruco_params.maxMarkerPerimeterRate)
+        self.threshold_constant = params.threshold_constant
+
+    def set_noise(self, sigma: float) -> None:
+        """Raise the threshold constant above the frame's noise (grey levels, as estimate_noise gives it)."""
+        p = self.params
+        c = max(p.threshold_constant, p.threshold_constant_per_noise * sigma) if p.threshold_constant_per_noise > 0 \
+            else p.threshold_constant
+        if abs(c - self.threshold_constant) > 0.1 * self.threshold_constant:  # a change worth the setter
+            self.threshold_constant = c
+            self._aruco_params.adaptiveThreshConstant = c
+            self.detector.setDetectorParameters(self._aruco_params)
 
     def find(self, gray: np.ndarray) -> list[tuple[int, np.ndarray]]:
         return [(int(self.ids[i]), quad) for i, quad in find_markers(self.detector, gray, self.params)]
@@ -187,6 +202,7 @@ def make_aruco_detector(params: MarkerParams = MarkerParams(),
     p.adaptiveThreshWinSizeMin = params.threshold_window_min
     p.adaptiveThreshWinSizeMax = params.threshold_window_max
     p.adaptiveThreshWinSizeStep = params.threshold_window_step
+    p.adaptiveThreshConstant = params.threshold_constant
     p.cornerRefinementMethod = _REFINEMENT[params.corner_refinement]
     p.cornerRefinementWinSize = params.corner_refinement_window
     p.cornerRefinementMaxIterations = params.corner_refinement_iterations
@@ -195,6 +211,15 @@ def make_aruco_detector(params: MarkerParams = MarkerParams(),
     p.perspectiveRemovePixelPerCell = params.pixels_per_cell
     p.errorCorrectionRate = params.error_correction_rate
     return cv2.aruco.ArucoDetector(dictionary, p)
+
+
+def estimate_noise(image: np.ndarray, row_step: int = 4) -> float:
+    """The frame's pixel noise (standard deviation, grey levels) from neighbouring pixels of every
+    `row_step`-th row: robust (median) and cheap, since most of a frame is flat."""
+    rows = image[::row_step]
+    gray = to_gray(rows) if rows.ndim == 3 else rows
+    d = np.abs(np.diff(gray.astype(np.int16), axis=1))
+    return float(np.median(d)) / (0.6745 * math.sqrt(2.0))
 
 
 def check_frame(image: np.ndarray) -> None:
