@@ -1,0 +1,164 @@
+"""Issue #11, the ACL row: a secure team (TLS, one identity per node, a per-identity ACL) really limits each robot.
+
+No or wrong credentials cannot connect; robot "tank" can drive itself but not robot "clumsy" (clumsy's truth pose
+does not change), cannot read truth/** and cannot publish the clock; the evaluator reads truth.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+import zenoh
+
+from protege.hardware.backends.sim_can import SimCANAdapter, SimCANParams
+from protege.hardware.profiles import profile
+from protege.runtime.config import ConfigError
+from protege.runtime.keys import Keys
+from protege.runtime.messages import Clock, Truth
+from protege.runtime.secure import CREDENTIALS, client_config, credentials, init_secure, run_configs, write_json5
+from protege.runtime.team import parse_team
+from protege.runtime.zconfig import LOOPBACK, ZenohSettings, free_port, open_session
+
+from conftest import ROOT, wait_until
+
+TEAM = {
+    "team": "secteam", "zenoh": {"port": 0, "secure": "unused"},
+    "clock": {"mode": "sim", "real_time_factor": 1.0, "join_timeout": 0.5},
+    "episodes": {"count": 1, "time_limit": 120.0},
+    "camera": {"main": {"width": 160, "height": 90, "fps": 5}},
+    "robots": {"tank": {"body": "tank", "hat": 2, "adapter": "sim-can", "start": [-0.6, -0.3, 0.0]},
+               "clumsy": {"body": "wheeled", "hat": 4, "adapter": "sim-can", "start": [0.6, 0.3, 0.0]}},
+}
+
+
+@pytest.fixture(scope="module")
+def secure_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("secure")
+    init_secure(parse_team(TEAM), out)
+    return out
+
+
+def test_init_makes_one_identity_per_node_and_keeps_private_keys_private(secure_dir):
+    who = credentials(secure_dir)
+    assert set(who) == {"sim", "vision-main", "tank", "clumsy", "evaluator"}
+    assert len(set(who.values())) == len(who)  # one password each
+    for private in ("private/ca-key.pem", "private/router-key.pem", CREDENTIALS, "nodes/tank.json5"):
+        assert (secure_dir / private).stat().st_mode & 0o077 == 0, private
+    assert (secure_dir / ".gitignore").read_text().splitlines()[-1] == "*"
+    with pytest.raises(ConfigError, match="already holds credentials"):
+        init_secure(parse_team(TEAM), secure_dir)
+    acl = json.loads((secure_dir / "router.json5").read_text().split("\n", 1)[1])["access_control"]
+    assert acl["default_permission"] == "deny" and {s["id"] for s in acl["subjects"]} == set(who)
+
+
+def _session(path) -> zenoh.Session:
+    return open_session(ZenohSettings(mode="client", config_file=str(path)))
+
+
+@pytest.mark.integration
+def test_a_robot_cannot_drive_another_read_truth_or_publish_the_clock(secure_dir, tmp_path):
+    team = parse_team(TEAM)
+    keys = Keys(team.name)
+    port = free_port()
+    endpoint = f"tls/{LOOPBACK}:{port}"
+    specs = team.node_specs()
+    configs = run_configs(secure_dir, tmp_path / "zenoh", team, specs, endpoint)
+    sim_spec = next(s for s in specs if s.name == "sim")
+    (tmp_path / "sim.json").write_text(json.dumps(sim_spec.config))
+    env = {k: v for k, v in os.environ.items() if k not in ("PROTEGE_ROUTER", "ZENOH_CONFIG")}
+    router = subprocess.Popen([sys.executable, "-m", "protege.runtime.router", "--zenoh-config",
+                               str(configs["router"])], env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                              text=True)
+    sim = None
+    sessions: list[zenoh.Session] = []
+    try:
+        assert router.stdout.readline().startswith("ready")
+        # no credentials, a wrong password: refused
+        anonymous = client_config(secure_dir, "tank", [endpoint])
+        del anonymous["transport"]["auth"]
+        wrong = client_config(secure_dir, "tank", [endpoint], password="not-the-password")
+        for name, conf in (("anonymous", anonymous), ("wrong", wrong)):
+            conf["connect"]["timeout_ms"] = 1500
+            with pytest.raises(zenoh.ZError):
+                _session(write_json5(tmp_path / f"{name}.json5", conf)).close()
+        evaluator, tank = _session(configs["evaluator"]), _session(configs["tank"])
+        sessions += [evaluator, tank]
+        truths: list[Truth] = []
+        tank_truth: list[bytes] = []
+        clocks: list[Clock] = []
+        evaluator.declare_subscriber(keys.truth("world"), lambda s: truths.append(Truth.decode(s.payload.to_bytes())))
+        evaluator.declare_subscriber(keys.clock(), lambda s: clocks.append(Clock.decode(s.payload.to_bytes())))
+        tank.declare_subscriber(keys.all_truth(), lambda s: tank_truth.append(s.payload.to_bytes()))
+        sim = subprocess.Popen([sys.executable, "-m", "protege.sim.node", "--config", str(tmp_path / "sim.json")],
+                               env=dict(env, ZENOH_CONFIG=str(configs["sim"])), cwd=str(ROOT.parent),
+                               stdout=open(tmp_path / "sim.log", "wb"), stderr=subprocess.STDOUT)
+        assert wait_until(lambda: len(truths) >= 5, 30), (tmp_path / "sim.log").read_text()[-2000:]
+
+        def pose(robot: str) -> tuple[float, float]:
+            r = next(r for r in truths[-1].robots if r.id == robot)
+            return r.x, r.y
+
+        tank0, clumsy0 = pose("tank"), pose("clumsy")
+        own = SimCANAdapter("tank", profile("tank"), session=tank, clock=time.monotonic,
+                            params=SimCANParams(team=team.name))
+        other = SimCANAdapter("clumsy", profile("wheeled"), session=tank, clock=time.monotonic,
+                              params=SimCANParams(team=team.name))
+        forged = tank.declare_publisher(keys.clock())
+        t_end = time.monotonic() + 3.0
+        while time.monotonic() < t_end:  # drive both for 3 s of wall (= sim) time
+            for adapter in (own, other):
+                if not adapter.status().busy:
+                    adapter.execute("forward")
+                adapter.poll()
+            forged.put(Clock(10 ** 12, 10 ** 12 / 30, 1 / 30).encode())
+            time.sleep(0.02)  # the control loop's period, not a wait for a result
+        n = len(truths)
+        assert wait_until(lambda: len(truths) >= n + 3, 10)
+        moved = lambda a, b: math.hypot(a[0] - b[0], a[1] - b[1])  # noqa: E731
+        assert moved(pose("tank"), tank0) > 0.05, "tank could not drive itself: the ACL is too tight"
+        assert moved(pose("clumsy"), clumsy0) < 0.005, "tank drove clumsy"
+        assert tank_truth == [], "tank read truth/**"
+        assert clocks and all(c.tick < 10 ** 6 for c in clocks), "tank published the clock"
+        own.close()
+        other.close()
+    finally:
+        for s in sessions:
+            s.close()
+        for proc in (sim, router):
+            if proc is not None and proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+
+
+@pytest.mark.integration
+def test_the_launcher_gives_each_node_its_own_identity(secure_dir, tmp_path):
+    import io
+
+    from protege.runtime.launcher import Launcher
+    from protege.runtime.team import NodeSpec
+    from protege.runtime.tools import nodes
+
+    team = parse_team({**TEAM, "zenoh": {"port": 0, "secure": str(secure_dir)}})
+    # a stand-in node under the tank's name: it holds the tank's identity and publishes its heartbeat
+    spec = NodeSpec("tank", "support.ticker_node", {"node": "tank", "team": team.name})
+    env = {"PYTHONPATH": os.pathsep.join([str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")])}
+    launcher = Launcher(team, tmp_path / "run", echo=io.StringIO(), extra_env=env, specs=[spec])
+    launcher.start()
+    try:
+        assert launcher.endpoint.startswith("tls/")
+        tank_conf = json.loads((tmp_path / "run" / "zenoh" / "tank.json5").read_text().split("\n", 1)[1])
+        assert tank_conf["transport"]["auth"]["usrpwd"]["user"] == "tank"
+        evaluator = ZenohSettings(mode="client", config_file=str(tmp_path / "run" / "zenoh" / "evaluator.json5"))
+        assert wait_until(lambda: "tank" in nodes(evaluator, f"protege/{team.name}", listen=0.5, out=io.StringIO()),
+                          20)
+    finally:
+        launcher.stop()
