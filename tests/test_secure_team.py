@@ -162,3 +162,16 @@ def test_the_launcher_gives_each_node_its_own_identity(secure_dir, tmp_path):
                           20)
     finally:
         launcher.stop()
+
+
+def test_the_shipped_secure_router_config_is_the_per_identity_acl_of_the_soccer_team():
+    from conftest import TEAMS, ZENOH_CONFIGS
+
+    from protege.runtime.secure import acl
+    from protege.runtime.team import load_team
+
+    shipped = json.loads("\n".join(l for l in (ZENOH_CONFIGS / "router-secure.json5").read_text().splitlines()
+                                   if not l.startswith("//")))
+    assert shipped["access_control"] == acl(load_team(TEAMS / "soccer.toml"))
+    node = zenoh.Config.from_file(str(ZENOH_CONFIGS / "node-secure.json5"))
+    assert json.loads(node.get_json("transport/auth/usrpwd/user")) == "NODE"
