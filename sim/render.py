@@ -392,6 +392,25 @@ class _Optics:
     map2: np.ndarray
 
 
+_OPTICS_CACHE: OrderedDict[tuple, _Optics] = OrderedDict()  # shared by every renderer: solving a lens takes ~1 s
+_OPTICS_LOCK = threading.Lock()
+
+
+def _cached_optics(model: PinholeModel) -> _Optics:
+    key = _camera_key(model)
+    with _OPTICS_LOCK:
+        optics = _OPTICS_CACHE.get(key)
+        if optics is not None:
+            _OPTICS_CACHE.move_to_end(key)
+            return optics
+    optics = _optics(model)
+    with _OPTICS_LOCK:
+        _OPTICS_CACHE[key] = optics
+        while len(_OPTICS_CACHE) > 8:
+            _OPTICS_CACHE.popitem(last=False)
+    return optics
+
+
 def _optics(model: PinholeModel, max_canvas_scale: float = 3.0) -> _Optics:
     """The canvas and remap of a distorted camera: every frame pixel is traced back through the lens
     (exact inverse of OpenCV's model); pixels with no inverse (beyond a strong barrel lens's fold) stay black."""
@@ -414,11 +433,11 @@ def _optics(model: PinholeModel, max_canvas_scale: float = 3.0) -> _Optics:
     return _Optics(canvas, lo, map1, map2)
 
 
-def _ideal_map(model: PinholeModel, step: int = 8) -> np.ndarray:
+def _ideal_map(model: PinholeModel, step: int = 4) -> np.ndarray:
     """For every frame pixel (H, W, 2), the ideal pinhole pixel the lens took it from.
 
     The lens's inverse is smooth, so it is solved exactly on a grid every `step` px and interpolated
-    bilinearly in between (error ~1e-3 px for real lenses, far below what a detector resolves); pixels
+    bilinearly in between (error < 0.02 px, far below what a detector resolves); pixels
     within two grid cells of where the lens has no inverse, or bends too fast for that, are solved exactly.
     """
     w, h = model.width, model.height
@@ -430,19 +449,16 @@ def _ideal_map(model: PinholeModel, step: int = 8) -> np.ndarray:
     iv = np.minimum(np.searchsorted(ys, v, side="right") - 1, len(ys) - 2)
     fu = ((u - xs[iu]) / (xs[iu + 1] - xs[iu]))[None, :, None]
     fv = ((v - ys[iv]) / (ys[iv + 1] - ys[iv]))[:, None, None]
-    c00 = coarse[iv][:, iu]
-    c01 = coarse[iv][:, iu + 1]
-    c10 = coarse[iv + 1][:, iu]
-    c11 = coarse[iv + 1][:, iu + 1]
-    out = (c00 * (1 - fu) + c01 * fu) * (1 - fv) + (c10 * (1 - fu) + c11 * fu) * fv
+    rows = coarse[:, iu] * (1 - fu) + coarse[:, iu + 1] * fu  # along x on the grid's rows: small
+    out = rows[iv] * (1 - fv) + rows[iv + 1] * fv  # then along y: separable bilinear
     # near the fold of a strong barrel lens the inverse bends sharply: solve the cells around it exactly
-    # (and wherever the grid's second differences say bilinear interpolation would be off by > 0.01 px)
+    # (and wherever the grid's second differences say bilinear interpolation would be off by > 0.02 px)
     curvy = ~np.all(np.isfinite(coarse), axis=2)
     with np.errstate(invalid="ignore"):
         d2u = np.abs(coarse[:, 2:] - 2 * coarse[:, 1:-1] + coarse[:, :-2]).max(axis=2)
         d2v = np.abs(coarse[2:] - 2 * coarse[1:-1] + coarse[:-2]).max(axis=2)
-    curvy[:, 1:-1] |= ~(d2u < 0.08)
-    curvy[1:-1] |= ~(d2v < 0.08)
+    curvy[:, 1:-1] |= ~(d2u < 0.16)
+    curvy[1:-1] |= ~(d2v < 0.16)
     fold = cv2.dilate(curvy.astype(np.uint8), np.ones((5, 5), np.uint8))
     lost = fold[iv][:, iu].astype(bool) | ~np.all(np.isfinite(out), axis=2)
     if lost.any():
@@ -581,7 +597,7 @@ class Renderer:
         key = _camera_key(model)
         optics = self._optics.get(key)
         if optics is None:
-            optics = self._optics[key] = _optics(model)
+            optics = self._optics[key] = _cached_optics(model)
             while len(self._optics) > self._max:
                 self._optics.popitem(last=False)
         else:
