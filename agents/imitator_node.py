@@ -573,7 +573,7 @@ def model_command(args: Any) -> int:
         print(f"protege model: {key or selector}: {why}", file=sys.stderr)
     if args.json:
         for key, m in good:
-            print(json.dumps({"key": key, **m.to_dict()}, sort_keys=True))
+            print(json.dumps({"key": key, **m.to_dict()}))
     else:
         print("\n\n".join(format_model(m, key) for key, m in good))
     return 0 if good else 1
