@@ -137,3 +137,69 @@ def test_a_killed_sim_resumes_its_schedule_and_restarts_the_clock_of_the_team(ro
     assert {"event": "interrupted", "episode": 1} .items() <= next(
         r for r in records if r["event"] == "interrupted").items()
     assert "episodes about everyone: 3, goals 0, own goals 0, timeouts 3" in (tmp_path / "sim2.log").read_text()
+
+
+# ------------------------------------------------------------------ a robot killed while it plays
+
+
+@pytest.mark.integration
+def test_a_robot_killed_while_it_plays_is_restarted_and_plays_its_episode(tmp_path):
+    import io
+
+    import msgpack
+
+    from protege.runtime.launcher import Launcher
+    from protege.runtime.team import parse_team
+    from protege.runtime.zconfig import open_session
+
+    team = parse_team({
+        "team": "fault-robotrestart", "zenoh": {"port": 0},
+        "clock": {"mode": "lockstep", "ack_timeout": 5.0},
+        "episodes": {"count": 1, "time_limit": 120.0},
+        "camera": {"main": {"width": 160, "height": 90, "fps": 2}},
+        "sim": {"episode_robot": "tank", "ball_start": [0.3, 0.2]},
+        "robots": {"tank": {"body": "tank", "hat": 2, "adapter": "sim-ir", "start": [-0.9, -0.4, 0.0]}},
+    })
+    specs = team.node_specs()
+    for spec in specs:
+        if spec.name == "vision-main":  # the truth relay stands in for the vision server (same name, lockstep)
+            spec.module, spec.kind, spec.config = "support.truth_relay", "", {"node": spec.name, "team": team.name}
+    env = {"PYTHONPATH": os.pathsep.join([str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")])}
+    out = io.StringIO()
+    launcher = Launcher(team, tmp_path / "run", echo=out, extra_env=env, specs=specs)
+    launcher.start()
+    statuses: list[dict] = []
+    sim_status: dict[str, int] = {}
+    events: list[EpisodeEvent] = []
+    commands: list[bytes] = []
+    try:
+        with open_session(client_settings(launcher.endpoint)) as session:
+            session.declare_subscriber(f"protege/{team.name}/robot/tank/status",
+                                       lambda s: statuses.append(msgpack.unpackb(s.payload.to_bytes())))
+            session.declare_subscriber(f"protege/{team.name}/status/sim", lambda s: sim_status.update(
+                msgpack.unpackb(s.payload.to_bytes())["counters"]))
+            session.declare_subscriber(f"protege/{team.name}/episode",
+                                       lambda s: events.append(EpisodeEvent.decode(s.payload.to_bytes())))
+            session.declare_subscriber(f"protege/{team.name}/truth/commands",
+                                       lambda s: commands.append(s.payload.to_bytes()))
+            playing = lambda: [s for s in statuses if s["state"] == "playing" and s["episode"] == 0]  # noqa: E731
+            assert wait_until(lambda: launcher.poll() is None and any(s["executed"] >= 5 for s in playing()), 90), \
+                out.getvalue()[-3000:]
+            victim = launcher.children["tank"].process
+            victim.send_signal(signal.SIGKILL)
+            commands_at_kill = len(commands)
+            # restarted by the launcher, it asks the sim for the running episode and plays it to its end
+            deadline = time.monotonic() + 120
+            while (result := launcher.poll()) is None and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert result is not None and result.exit_code == 0, out.getvalue()[-3000:]
+            assert launcher.children["tank"].total_restarts == 1
+            assert len(commands) > commands_at_kill  # the new process drove
+            outcome = [e for e in events if e.event in ("goal", "own_goal", "timeout")]
+            assert [(e.episode, e.event) for e in outcome] == [(0, "goal")], outcome  # not a timeout nobody played
+            assert sim_status.get("clock/waits", 0) >= 1  # the clock waited for the restart
+    finally:
+        launcher.stop()
+    log = (tmp_path / "run" / "logs" / "tank.log").read_text()
+    assert "joined the running episode 0 (last event start): playing" in log and "episode 0 goal" in log
+    assert "lockstep: the clock waits at tick" in (tmp_path / "run" / "logs" / "sim.log").read_text()
