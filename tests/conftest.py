@@ -106,3 +106,14 @@ def unreachable_router(monkeypatch, tmp_path):
     monkeypatch.chdir(tmp_path)  # and no runs/latest/endpoint of a real run
     yield endpoint
     hold.close()
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked `slow` run when asked for (``-m slow``, or PROTEGE_SLOW=1: what .ci/run does), so the default
+    suite stays quick; each says how to run it."""
+    if os.environ.get("PROTEGE_SLOW") == "1" or "slow" in (config.getoption("markexpr") or ""):
+        return
+    skip = pytest.mark.skip(reason="slow: run with `pytest -m slow` or PROTEGE_SLOW=1 (CI's .ci/run does)")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)

@@ -80,6 +80,7 @@ def _sim_config(team: str) -> dict:
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_a_killed_sim_resumes_its_schedule_and_restarts_the_clock_of_the_team(router_endpoint, tmp_path):
     keys = Keys("fault-simrestart")
     config = tmp_path / "sim.json"
@@ -143,6 +144,7 @@ def test_a_killed_sim_resumes_its_schedule_and_restarts_the_clock_of_the_team(ro
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_a_robot_killed_while_it_plays_is_restarted_and_plays_its_episode(tmp_path):
     import io
 

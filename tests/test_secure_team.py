@@ -62,6 +62,7 @@ def _session(path) -> zenoh.Session:
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_a_robot_cannot_drive_another_read_truth_or_publish_the_clock(secure_dir, tmp_path):
     team = parse_team(TEAM)
     keys = Keys(team.name)
