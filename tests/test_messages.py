@@ -20,6 +20,12 @@ def sample_messages():
         m.Recognized(t=1.0, imitator="imitator", demonstrator="tank", label="gap", start_t=0.5, end_t=1.0,
                      frames=15, dx=0.1, dy=0.05, dtheta=0.0, score=-3.2),
         m.LearningPreference(t=2.0, imitator="imitator", lp={"tank": 0.7, "twin": 0.4}),
+        m.ImitatorModel(t=3.0, imitator="imitator", mode="observe", repertoire="learned", learning=True,
+                        primitives=["forward", "turn_left"], lp={"tank": 0.6},
+                        models=[m.ModelTable("main", 3, [m.ModelItem("forward x k", ["forward"], True, 0.5, False,
+                                                                     True, "tank", 4, 0.1, {"2": 3})])],
+                        accuracy=[m.ModelAccuracy("tank", 7, 10, 5, 10)], counts={"created": 1},
+                        gaps=m.GapBridges(2, 1, 1, {"turn_left": 1}), experiences=12, saves=1),
         m.NodeStatus(node="sim", role="sim", state="running", pid=12, t_wall=1.0, uptime=2.0,
                      counters={"dropped/x": 1}),
     ]
