@@ -270,7 +270,7 @@ def _has_loop(b: Behaviour) -> bool:
 def test_a_pointless_loop_never_reaches_the_main_model_while_the_straight_path_does():
     lr = Learner(EFFECTS, ["straight", "looper"])
     killed_lp = None
-    for _ in range(200):
+    for _ in range(600):  # a useless candidate dies after perm_mid / main_decay main-model steps (~200 rounds)
         feed(lr, "straight", _approach(False), "reset")
         lp_before = lr.lp["looper"]
         killed = lr.counts["killed"]

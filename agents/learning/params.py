@@ -20,8 +20,9 @@ class LearningParams:
     right_tol_xy: float = 0.02  # m: a prediction is right if it is the observed item, or its predicted change
     right_tol_theta: float = 0.15  # rad: ... lands within these of the observed change (position, heading)
     max_sequence: int = 12  # primitives in a non-parameterized behaviour; a longer pair is not created
-    max_k: int = 30  # longest run a parameterized behaviour matches as one item (a longer run is split)
-    lookahead: int = 32  # pending primitive pieces held while a longer match may still come (>= max_k)
+    max_k: int = 60  # longest run a parameterized behaviour matches as one item (a longer run is split): the
+    # tank's 1.7 cm steps cross a metre in 60
+    lookahead: int = 64  # pending primitive pieces held while a longer match may still come (>= max_k)
     freeze_k: bool = False  # a pair whose first item is parameterized is created with that item at the k it
     # had (True), or not at all (False: one behaviour per k of it is what parameterized behaviours avoid)
     max_behaviours: int = 64  # per model; beyond it the least permanent non-permanent behaviour is dropped
@@ -30,7 +31,7 @@ class LearningParams:
     perm_upper: float = 0.9  # above this a behaviour is permanent in its model (no longer decays)
     perm_step: float = 0.05  # permanency gained when its model predicts the behaviour right
     decay_scale: float = 0.01  # a demonstrator model's decay per prediction step: decay_scale * (1 - LP)
-    main_decay: float = 0.001  # the candidate buffer's fixed decay per main-model step (the imitator's own rate)
+    main_decay: float = 0.0005  # the candidate buffer's fixed decay per main-model step (the imitator's own rate)
     main_useful_only: bool = True  # the main model raises a candidate's permanency only if it is useful
     compare_step: float = 0.03  # permanency the faster behaviour gains and the slower loses in a comparison
     same_outcome_tol: float = 0.03  # m (weighted change distance): two predicted changes are "the same outcome"
