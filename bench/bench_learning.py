@@ -16,9 +16,10 @@
    model over time, each demonstrator's top-1 next-item prediction accuracy over time (its own model's
    prediction checked by the learner's rule), the final LPs and what the main repertoire holds.
 
-Goals (issue #9): top-1 accuracy of each expert-skilled demonstrator >= 70 % over its late demonstrations;
-LP ranks tank (expert) > clumsy > saboteur in every seed; the twin's loop never in the main repertoire;
-the main repertoire holds more than primitives; < 1 ms per recognised item.
+Goals (issue #9): top-1 accuracy of each expert (skill "expert": the tank) >= 70 % over the last third of
+its demonstrations; LP ranks expert > clumsy > saboteur in every seed; the twin's loop never permanent in
+the main repertoire; the main repertoire holds more than primitives; < 1 ms per recognised item. The
+"prim bigram" column is a reference: an online most-frequent-successor counter over single primitives.
 
 Prints a table, then one JSON line with every figure.
 """
@@ -56,8 +57,6 @@ ROOT = Path(__file__).resolve().parent.parent
 TEAM_FILE = ROOT / "deploy" / "teams" / "soccer.toml"
 CACHE = ROOT / "runs" / "bench-learning"
 CACHE_VERSION = 1
-#: skills that play the expert's controller toward the attacked goal (their streams should be predictable)
-EXPERT_SKILLS = ("expert", "looping", "humanoid")
 ACCURACY_GOAL = 0.70
 LATE_FRACTION = 1.0 / 3.0  # "after its demonstrations": the last third of each demonstrator's episodes
 
@@ -91,10 +90,11 @@ def sim_config(team: Any, episodes: int, time_limit: float, seed: int) -> SimCon
     return SimConfig.from_dict(cfg)
 
 
-def recognizer(vision: bool, seed: int = 0, regen: bool = False) -> tuple[PrimitiveRecognizer, Path]:
-    """The imitator's recogniser from in-process self-observation (through vision), cached."""
+def recognizer(seed: int = 0) -> tuple[PrimitiveRecognizer, Path]:
+    """The imitator's recogniser from in-process self-observation (rendered frames through vision), cached:
+    the streams are recorded with it, and their cache names carry a hash of it."""
     path = CACHE / f"self-model-s{seed}.npz"
-    if path.exists() and not regen:
+    if path.exists():
         return PrimitiveRecognizer.load(path), path
     path.parent.mkdir(parents=True, exist_ok=True)
     obs = observe_in_process(SelfObservationParams(seed=seed))
@@ -184,7 +184,7 @@ def record(seed: int, episodes: int, time_limit: float, vision: bool, rec: Primi
 def load_or_record(seed: int, episodes: int, time_limit: float, vision: bool, rec_seed: int = 0,
                    regen: bool = False) -> tuple[dict, Path, bool]:
     """The recorded stream of that run, from the cache if it is there (recorded now otherwise)."""
-    rec, rec_path = recognizer(vision, rec_seed)
+    rec, rec_path = recognizer(rec_seed)
     tag = hashlib.sha1(rec_path.read_bytes()).hexdigest()[:8]
     path = CACHE / f"stream-{'vision' if vision else 'truth'}-s{seed}-e{episodes}-t{time_limit:g}-{tag}.json"
     if path.exists() and not regen:
