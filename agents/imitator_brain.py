@@ -72,8 +72,9 @@ class ImitatorParams:
     repertoire: Literal["learned", "pooled", "primitives_only"] = "learned"  # what acting chooses from (the
     # others are baselines: every demonstrator's behaviours trusted alike; nothing learned)
     learn: bool = True  # learn from the demonstrators (off: play with what the state file holds)
-    state_path: str = "runs/imitator-state.npz"  # what was learned: written at every episode end and on
-    # shutdown, read at start ("" = neither)
+    state_path: str = "auto"  # what was learned: written at every episode end and on shutdown, read at start;
+    # "auto" = the launcher's per-run state folder (a restarted node resumes, a new launch starts fresh),
+    # a path = that file (resumes across launches), "" = neither
     model_path: str = "runs/self-model.npz"  # recogniser model: read in observe, written in self-observe
     if_missing: Literal["auto", "fail", "learn-in-process"] = "auto"  # observe without a model file:
     # auto = learn in-process when the adapter is simulated (the sim IS the body), else fail with a message
@@ -460,7 +461,7 @@ class ImitatorBrain:
         """Primitives to execute now (self-observe: one per episode start; playing: the policy's next one)."""
         self._saw(now)
         if self.acting is not None:
-            return self.acting.control(now, self.latest_ball(now))
+            return self.acting.control(now, self.latest_ball(now)) if self.acting.playing else []
         return self.mode.control(now)
 
     def executed(self, name: str, t_sent: float, t_end: float) -> None:
@@ -483,6 +484,9 @@ class ImitatorBrain:
 
     def latest_ball(self, now: float, max_age: float = 0.5) -> tuple[float, float] | None:
         """The ball to act on: seen, or followed by the world view's tracker while a robot hides it."""
+        track = self.view.track
+        if track is None or now - track.last.t > self.view.params.ball_hold_time:
+            return None  # never seen, or too long ago to predict (and never integrated over a clock jump)
         self.view.advance(now)
         b = self.view.ball_seen(max_age=max_age)
         return None if b is None else (b.x, b.y)

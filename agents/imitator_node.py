@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -52,6 +53,7 @@ from ..hardware.profiles import PROFILES, profile as body_profile
 from ..runtime.clock import ClockParams, LockstepParticipant, clock_params
 from ..runtime.config import ConfigError, build_params, check_fields, params_to_dict, read_config_file
 from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
+from ..runtime.launcher import STATE_DIR_ENV
 from ..runtime.keys import Keys, check_chunk
 from ..runtime.messages import (
     DecodeError, DetectionFrame, EpisodeEvent, GapBridges, ImitatorModel, LearningPreference, ModelAccuracy,
@@ -97,6 +99,19 @@ class ImitatorConfig:
     @property
     def node_name(self) -> str:
         return self.node or self.robot
+
+    @property
+    def state_file(self) -> str:
+        """Where the learning is saved and resumed from ("" = nowhere).
+
+        ``state_path = "auto"`` puts it in the launcher's per-run state folder ($PROTEGE_STATE_DIR), so a
+        node the launcher restarts resumes while a new launch starts fresh; a path resumes across launches.
+        """
+        path = self.imitator.state_path
+        if path != "auto":
+            return path
+        folder = os.environ.get(STATE_DIR_ENV, "")
+        return str(Path(folder) / f"imitator-{self.robot}.npz") if folder else ""
 
     @property
     def demonstrators(self) -> tuple[str, ...]:
@@ -330,24 +345,24 @@ class ImitatorNode(Node):
     # ------------------------------------------------------------ learned state and the model query
     def save_state(self, why: str) -> bool:
         """Write what was learned to ``state_path`` (atomically); a failure is logged and counted, not fatal."""
-        learning, p = self.brain.learning, self.params
-        if learning is None or not p.learn or not p.state_path:
+        learning, p, path = self.brain.learning, self.params, self.config.state_file
+        if learning is None or not p.learn or not path:
             return False
         try:
-            save_learning(p.state_path, learning, robot=self.config.robot, body=self.config.body,
+            save_learning(path, learning, robot=self.config.robot, body=self.config.body,
                           t=self.brain.now if math.isfinite(self.brain.now) else 0.0)
         except (OSError, ValueError) as exc:
             self.counters.add("state/save_errors")
-            self.log.error("could not save the learned state to %s (%s): %s", p.state_path, why, exc)
+            self.log.error("could not save the learned state to %s (%s): %s", path, why, exc)
             return False
         self.saves += 1
         self.counters.add("state/saves")
-        self.log.debug("learned state saved to %s (%s)", p.state_path, why)
+        self.log.debug("learned state saved to %s (%s)", path, why)
         return True
 
     def model(self) -> ImitatorModel:
         """The repertoire as the ``imitator/<me>/model`` queryable serves it."""
-        return model_message(self.brain, state_path=self.params.state_path if self.params.learn else "",
+        return model_message(self.brain, state_path=self.config.state_file if self.params.learn else "",
                              saves=self.saves, resumed_from=self.resumed_from)
 
     def _answer_queries(self) -> int:
@@ -437,9 +452,9 @@ def resume_learning(config: ImitatorConfig,
     :class:`ModelFileError` naming it: never a silent restart that would overwrite what was learned.
     """
     p = config.imitator
-    if not p.state_path:
+    if not config.state_file:
         return None, None
-    path = Path(p.state_path)
+    path = Path(config.state_file)
     if not path.exists():
         if not p.learn:
             log.warning("no learned state at %s: playing with primitives only", path)
