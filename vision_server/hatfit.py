@@ -53,7 +53,8 @@ class HatFitParams:
     max_evaluations: int = 120  # per fit
     candidate_window_px: int = 21  # adaptive threshold window for bright square blobs (new hats)
     candidate_offset: float = 5.0  # grey levels above the local mean a blob must be
-    max_candidates: int = 16  # blobs tried per search, largest response first
+    max_candidates: int = 40  # bright blobs screened per search for hats without a track, largest first ...
+    max_fits_new: int = 12  # ... and (blob, id) pairs fitted among them, best screened first
     candidate_area_tolerance: float = 0.5  # a blob's area may differ this much (relative) from a margin square's
 
 
@@ -210,60 +211,94 @@ class HatFitter:
     def find_new(self, gray: np.ndarray, model: PinholeModel, wanted: dict[int, tuple[float, float]],
                  ideal_to_plane, taken: Sequence[np.ndarray] = (),
                  window: tuple[int, int, int, int] | None = None) -> list[HatFit]:
-        """Hats of `wanted` (id -> (size, height)) among the bright quads; each accepted fit beats the other ids.
+        """Hats of `wanted` (id -> (size, height)) among the bright square blobs.
 
-        `ideal_to_plane(pixel (2,), height) -> (x, y) | None` back-projects an image pixel onto a hat plane;
-        quads overlapping `taken` centres (hats already found) are skipped.
+        Every blob is screened against every id of a plausible size at four headings (no search), the best
+        pairs are fitted, and ids are given to blobs jointly: the assignment with the highest total score
+        wins, and an id is accepted only if every assignment that places it elsewhere (or nowhere) scores
+        `min_margin_new` less. Two tanks whose ids look alike under blur are told apart by both blobs at
+        once. `ideal_to_plane(pixel (2,), height) -> (x, y) | None` back-projects an image pixel onto a hat
+        plane; blobs at `taken` centres (hats already found) are skipped.
         """
         p = self.params
-        out: list[HatFit] = []
-        remaining = dict(wanted)
+        blobs: list[tuple[np.ndarray, list[float], float]] = []
         for centre, side, base in self.candidates(gray, window, self.margin_area_range(model, wanted)):
-            if not remaining:
-                break
-            if any(np.linalg.norm(centre - c) < 4.0 for c in taken) or \
-                    any(np.linalg.norm(centre - f.corners.mean(axis=0)) < 4.0 for f in out):
+            if any(np.linalg.norm(centre - c) < 4.0 for c in taken):
                 continue
-            fits: list[HatFit] = []
-            for hat_id, (size, height) in remaining.items():
+            same = next((b for b in blobs if np.linalg.norm(b[0] - centre) < 3.0), None)
+            if same is not None:
+                same[1].append(side)  # the same blob read as margin and as marker: one place, two sizes
+            else:
+                blobs.append((centre, [side], base))
+        screened = []  # (start score, blob index, id, x, y, theta)
+        for b, (centre, sides, base) in enumerate(blobs):
+            for hat_id, (size, height) in wanted.items():
                 xy = ideal_to_plane(centre, height)
                 if xy is None:
                     continue
-                # the margin square of this hat, here, would be this large: skip blobs of another size
                 expect = self.corners(model, xy[0], xy[1], 0.0, size * (_CELLS + 2) / _CELLS, height)
                 if not np.all(np.isfinite(expect)):
                     continue
                 area = abs(cv2.contourArea(expect.astype(np.float32)))
-                if abs(side * side / max(area, 1e-9) - 1.0) > p.candidate_area_tolerance:
-                    continue
-                if math.sqrt(area) * _CELLS / (_CELLS + 2) > p.max_side_px:
-                    continue
-                best = None
+                if math.sqrt(area) * _CELLS / (_CELLS + 2) > p.max_side_px or \
+                        all(abs(sd * sd / max(area, 1e-9) - 1.0) > p.candidate_area_tolerance for sd in sides):
+                    continue  # a blob of another size than this hat would have here
                 for quarter in range(4):
                     theta = _image_to_heading(model, xy, height, base + quarter * math.pi / 2)
-                    f = self.fit(gray, model, hat_id, size, height, xy[0], xy[1], theta)
-                    if best is None or f.score > best.score:
-                        best = f
-                if best is not None:
-                    fits.append(best)
-            if not fits:
+                    s0 = float(self.scores(gray, model, hat_id, xy[0], xy[1], theta, size, height).max())
+                    screened.append((s0, b, hat_id, xy[0], xy[1], theta))
+        screened.sort(key=lambda c: -c[0])
+        fits: dict[tuple[int, int], HatFit] = {}  # (blob, id) -> best fit
+        turns: dict[tuple[int, int], float] = {}  # (blob, id) -> best score at the fit's other quarter turns
+        tried: set[tuple[int, int]] = set()
+        for s0, b, hat_id, x, y, theta in screened:
+            if len(tried) >= p.max_fits_new or s0 < p.min_score_new - 0.3:
+                break
+            if (b, hat_id) in tried:
                 continue
-            fits.sort(key=lambda f: -f.score)
-            top = fits[0]
-            if top.score < p.min_score_new:
+            tried.add((b, hat_id))
+            size, height = wanted[hat_id]
+            f = self.fit(gray, model, hat_id, size, height, x, y, theta)
+            if f.score < p.min_score_new or not np.all(np.isfinite(f.corners)):
                 continue
-            # the other team ids at the same place: the id must be clear (hats of another size were skipped)
-            rival = max((float(self.scores(gray, model, other, top.x, top.y, top.theta + q * math.pi / 2,
-                                           remaining.get(other, wanted[top.hat_id])[0],
-                                           remaining.get(other, wanted[top.hat_id])[1]).max())
-                         for other in wanted if other != top.hat_id for q in range(4)), default=0.0)
-            own_turns = max(float(self.scores(gray, model, top.hat_id, top.x, top.y, top.theta + q * math.pi / 2,
-                                              *wanted[top.hat_id]).max()) for q in (1, 2, 3))
-            if top.score - max(rival, own_turns) < p.min_margin_new:
-                continue
-            out.append(top)
-            del remaining[top.hat_id]
+            fits[(b, hat_id)] = f
+            turns[(b, hat_id)] = max(float(self.scores(gray, model, hat_id, f.x, f.y, f.theta + q * math.pi / 2,
+                                                       size, height).max()) for q in (1, 2, 3))
+        if not fits:
+            return []
+        ids = sorted({i for _, i in fits})
+        best = _best_assignment(ids, fits, {})
+        out = []
+        for hat_id, b in best[1].items():
+            f = fits[(b, hat_id)]
+            if f.score - turns[(b, hat_id)] < p.min_margin_new:
+                continue  # the heading is a quarter turn from ambiguous
+            rival = _best_assignment(ids, fits, {hat_id: b})[0]  # the best where this id is not on this blob
+            if best[0] - rival >= p.min_margin_new:
+                out.append(f)
         return out
+
+
+def _best_assignment(ids: list[int], fits: dict[tuple[int, int], HatFit],
+                     forbid: dict[int, int]) -> tuple[float, dict[int, int]]:
+    """Ids to blobs (each blob at most once, an id may stay unplaced) maximising the summed fit scores;
+    `forbid` (id -> blob) excludes one placement. Brute force: a few ids and blobs per frame."""
+    options = {i: [b for (b, j) in fits if j == i and forbid.get(i) != b] for i in ids}
+
+    def search(k: int, used: frozenset) -> tuple[float, dict[int, int]]:
+        if k == len(ids):
+            return 0.0, {}
+        i = ids[k]
+        total, placed = search(k + 1, used)  # i not placed
+        for b in options[i]:
+            if b in used:
+                continue
+            sub, sub_placed = search(k + 1, used | {b})
+            if sub + fits[(b, i)].score > total:
+                total, placed = sub + fits[(b, i)].score, {**sub_placed, i: b}
+        return total, placed
+
+    return search(0, frozenset())
 
 
 def _normalised(a: np.ndarray) -> np.ndarray:
