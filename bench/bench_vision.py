@@ -331,7 +331,8 @@ def run_condition(cond: Condition, frames: int, seed: int, overrides: dict | Non
     times, cpu, pos, head, ball_err = [], [], [], [], []
     visible: dict[str, int] = {}
     found: dict[str, int] = {}
-    ball_vis = ball_found = false_ids = 0
+    ball_vis = ball_found = false_ids = wrong = ball_in_view = ball_in_view_found = 0
+    ball_near_err = []
     for _ in range(frames):
         scene = motion.step() if motion is not None else _ball_near_scene(rng)
         img = renderer.render(cam, scene, rng, cond.render)
@@ -342,6 +343,10 @@ def run_condition(cond: Condition, frames: int, seed: int, overrides: dict | Non
         cpu.append(time.thread_time() - c0)
         got = {r.hat_id: r for r in robots}
         false_ids += sum(1 for r in robots if not vis.get(r.hat_id, False))
+        truth_at = {t.hat_id: t for t in scene.robots}
+        # reported where that robot is not (5 cm off): a wrong id or an invented hat
+        wrong += sum(1 for r in robots if r.hat_id not in truth_at
+                     or math.hypot(r.x - truth_at[r.hat_id].x, r.y - truth_at[r.hat_id].y) > 0.05)
         for truth in scene.robots:
             body = BODY_OF[truth.hat_id]
             d = got.get(truth.hat_id)
@@ -356,12 +361,20 @@ def run_condition(cond: Condition, frames: int, seed: int, overrides: dict | Non
             ball_found += bool(balls)
             if balls:
                 ball_err.append(math.hypot(balls[0].x - scene.ball[0], balls[0].y - scene.ball[1]))
+        if scene.ball is not None and renderer.ball_visible(cam, scene, max_hidden=1.0, params=cond.render):
+            ball_in_view += 1  # in the frame, however much a robot hides it
+            ball_in_view_found += bool(balls)
+            near = min((math.hypot(scene.ball[0] - t.x, scene.ball[1] - t.y) for t in scene.robots), default=9.0)
+            if balls and near < 0.15:
+                ball_near_err.append(math.hypot(balls[0].x - scene.ball[0], balls[0].y - scene.ball[1]))
     ms = np.array(times) * 1000
     pos_mm, ball_mm = np.array(pos) * 1000, np.array(ball_err) * 1000
     row.update({
         "hats_found": round(sum(found.values()) / max(sum(visible.values()), 1), 4),
         **{f"found_{b}": round(found.get(b, 0) / max(visible.get(b, 0), 1), 4) for b in ("wheeled", "tank", "humanoid")},
-        "visible_hats": sum(visible.values()), "false_ids": false_ids,
+        "visible_hats": sum(visible.values()), "false_ids": false_ids, "wrong_place": wrong,
+        "ball_found_in_view": round(ball_in_view_found / max(ball_in_view, 1), 4),
+        "ball_near_robot_mm_median": round(float(np.median(ball_near_err)) * 1000, 2) if ball_near_err else None,
         "pos_mm_median": round(float(np.median(pos_mm)), 2) if len(pos_mm) else None,
         "pos_mm_p95": round(float(np.percentile(pos_mm, 95)), 2) if len(pos_mm) else None,
         "heading_deg_median": round(float(np.median(head)), 3) if head else None,
@@ -394,22 +407,26 @@ def print_conditions(rows: list[dict], frames: int) -> None:
         return "-" if v is None else f"{100 * v:.1f}"
 
     head = ("condition", "calibration", "hats %", "wheeled", "tank", "humanoid", "pos mm med/p95", "head deg",
-            "ball % / mm", "cpu ms", "x clean", "false")
+            "ball % / mm (in view %)", "cpu ms", "x clean", "seen hidden", "wrong")
     lines = [head]
     for r in rows:
         cal = r.get("calibration", "")
         if "pinhole_calibration" in r:
             cal += f"; pinhole {r['pinhole_calibration'].split(' (')[0]}"
         if r.get("calibration") == "refused":
-            lines.append((r["condition"], cal, "-", "-", "-", "-", "-", "-", "-", "-", "-", "-"))
+            lines.append((r["condition"], cal, "-", "-", "-", "-", "-", "-", "-", "-", "-", "-", "-"))
             continue
         lines.append((r["condition"], cal, pct(r["hats_found"]), pct(r["found_wheeled"]), pct(r["found_tank"]),
                       pct(r["found_humanoid"]), f"{r['pos_mm_median']} / {r['pos_mm_p95']}",
-                      f"{r['heading_deg_median']}", f"{pct(r['ball_found'])} / {r['ball_mm_median']}",
-                      f"{r['cpu_ms_per_frame']}", f"{r.get('time_vs_clean', '-')}", f"{r['false_ids']}"))
+                      f"{r['heading_deg_median']}",
+                      f"{pct(r['ball_found'])} / {r['ball_mm_median']} ({pct(r['ball_found_in_view'])})",
+                      f"{r['cpu_ms_per_frame']}", f"{r.get('time_vs_clean', '-')}", f"{r['false_ids']}",
+                      f"{r['wrong_place']}"))
     widths = [max(len(str(line[i])) for line in lines) for i in range(len(head))]
     print(f"vision under real-camera conditions: {frames} frames each, 5 robots (2 wheeled, 2 tanks, 1 humanoid); "
-          f"lens known from its intrinsics; hats % of those wholly in view and unoccluded")
+          f"lens known from its intrinsics; hats % of those wholly in view and unoccluded; ball % of frames with "
+          f"it at most 1/4 hidden (in view %: however hidden); 'seen hidden' = hats read though the truth calls "
+          f"them partly hidden or cut by the edge; 'wrong' = hats reported 5 cm or more from that robot")
     for k, line in enumerate(lines):
         print("  " + "  ".join(f"{str(c):<{w}}" for c, w in zip(line, widths)))
         if k == 0:
