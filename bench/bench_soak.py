@@ -57,7 +57,7 @@ def team_file(out: Path, source: Path = SOCCER) -> Path:
     """The soak team: soccer.toml's demonstrators only, on a free port, episodes until stopped."""
     data = tomllib.loads(source.read_text())
     robots = {rid: r for rid, r in data["robots"].items() if r.get("role", "demonstrator") != "imitator"}
-    lines = [f'team = "soak"', "", "[zenoh]", 'router = "embedded"', "port = 0", "", "[clock]", 'mode = "lockstep"',
+    lines = ['team = "soak"', "", "[zenoh]", 'router = "embedded"', "port = 0", "", "[clock]", 'mode = "lockstep"',
              f"dt = {data.get('clock', {}).get('dt', 1 / 30)}", "", "[episodes]", "count = 0", "time_limit = 60.0",
              "seed = 1", "", "[sim]", f"episode_robots = {json.dumps(list(robots))}", ""]
     for cam, table in data.get("camera", {}).items():

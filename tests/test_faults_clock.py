@@ -6,8 +6,6 @@ forged acks and liveliness tokens against the master, a router outage that pause
 
 from __future__ import annotations
 
-import collections
-import os
 import signal
 import threading
 import time
@@ -18,7 +16,7 @@ from protege.agents.robot_node import RobotConfig, RobotNode
 from protege.hardware.profiles import profile
 from protege.runtime.clock import ClockMaster, ClockParams, LockstepBarrier, LockstepParticipant, consistent
 from protege.runtime.keys import Keys
-from protege.runtime.messages import Ack, Clock
+from protege.runtime.messages import Ack, Clock, DetectionFrame
 from protege.runtime.node import Counters, Node
 from protege.runtime.zconfig import client_settings
 
@@ -82,10 +80,6 @@ def test_consistent_clock_messages():
 
 
 # ------------------------------------------------------------------ the follower, on a stand-in node
-
-
-class _Keys(Keys):
-    pass
 
 
 class StubNode:
@@ -226,8 +220,6 @@ def test_a_forged_clock_tick_does_not_stop_a_robot_deciding(zenoh_client):
             stop.set()
             thread.join(5)
 
-
-from protege.runtime.messages import DetectionFrame  # noqa: E402  (used above, kept with the zenoh tests)
 
 
 @pytest.mark.integration

@@ -13,7 +13,7 @@ import textwrap
 
 import pytest
 
-from protege.runtime.launcher import LaunchError, Launcher, select_specs
+from protege.runtime.launcher import LaunchError, select_specs
 from protege.runtime.team import RestartPolicy
 from protege.runtime.tools import nodes
 from protege.runtime.zconfig import LOOPBACK, client_settings
@@ -73,9 +73,13 @@ def test_restart_counts_decay_after_a_stable_period(tmp_path):
 
 
 def _port_free(port: int) -> bool:
+    """Nobody listens there any more (a new router could take it: zenoh binds with SO_REUSEADDR, so the
+    closed connections' TIME_WAIT does not count)."""
     with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((LOOPBACK, port))
+            s.listen()
             return True
         except OSError:
             return False

@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import io
 import math
-import threading
-import time
 
 import msgpack
 import pytest
