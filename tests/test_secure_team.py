@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -39,6 +40,8 @@ TEAM = {
 
 @pytest.fixture(scope="module")
 def secure_dir(tmp_path_factory):
+    if shutil.which("openssl") is None:
+        pytest.skip("the openssl command (which `protege secure init` uses to make certificates) is not installed")
     out = tmp_path_factory.mktemp("secure")
     init_secure(parse_team(TEAM), out)
     return out
@@ -176,3 +179,20 @@ def test_the_shipped_secure_router_config_is_the_per_identity_acl_of_the_soccer_
     assert shipped["access_control"] == acl(load_team(TEAMS / "soccer.toml"))
     node = zenoh.Config.from_file(str(ZENOH_CONFIGS / "node-secure.json5"))
     assert json.loads(node.get_json("transport/auth/usrpwd/user")) == "NODE"
+
+
+def test_protege_secure_init_and_acl_on_the_command_line(secure_dir, tmp_path, capsys):
+    from conftest import TEAMS
+
+    from protege.runtime.cli import main
+
+    assert main(["secure", "init", str(TEAMS / "small.toml"), "--out", str(tmp_path / "s"), "--host", "10.0.0.5"]) == 0
+    assert "6 identities" in capsys.readouterr().out
+    router_cert = subprocess.run(["openssl", "x509", "-in", str(tmp_path / "s" / "router.pem"), "-noout", "-text"],
+                                 capture_output=True, text=True).stdout
+    assert "IP Address:10.0.0.5" in router_cert
+    node = json.loads((tmp_path / "s" / "nodes" / "tank.json5").read_text().split("\n", 1)[1])
+    assert node["connect"]["endpoints"] == ["tls/10.0.0.5:7447"]
+    assert main(["secure", "init", str(TEAMS / "small.toml"), "--out", str(tmp_path / "s")]) == 2  # no overwrite
+    assert main(["secure", "acl", str(TEAMS / "small.toml")]) == 0
+    assert json.loads(capsys.readouterr().out)["default_permission"] == "deny"
