@@ -38,8 +38,6 @@ GRACE_PERIOD = 3.0
 ROUTER_READY_TIMEOUT = 10.0
 #: First restart delay; doubles with each restart of the same node.
 RESTART_BACKOFF = 0.5
-#: Seconds a node may take from its start to its first heartbeat before it can be called hung (imports, models).
-STARTUP_GRACE = 30.0
 
 
 class LaunchError(RuntimeError):
@@ -297,11 +295,10 @@ class Launcher:
             return
         try:
             last = (self._beats / child.spec.name).stat().st_mtime
-            allowed = policy.hang_timeout
         except FileNotFoundError:
-            last, allowed = child.started_wall, max(policy.hang_timeout, STARTUP_GRACE)  # no first beat yet
+            return  # no first heartbeat yet: still starting (an imitator may learn its self-model for minutes)
         silent = time.time() - last
-        if silent < allowed:
+        if silent < policy.hang_timeout:
             return
         assert child.process is not None
         self.say(f"{child.spec.name} is hung: no heartbeat for {silent:.1f} s while its process "

@@ -421,14 +421,26 @@ class Node:
     def publish_status(self) -> None:
         if self._status_pub is not None:
             self._status_pub.put(self.status())
+        if self.state == "running":
+            self._beat(time.time())
+
+    def quiet_for(self, seconds: float) -> None:
+        """Tell the launcher this node's loop will be busy (no heartbeat) for up to `seconds` (a long training),
+        so it is not taken for hung until then."""
+        self._beat(time.time() + seconds)
+
+    def _beat(self, until: float) -> None:
         beat_dir = os.environ.get(HEARTBEAT_DIR_ENV)
-        if beat_dir and self.state == "running":
-            try:
-                path = os.path.join(beat_dir, self.name)
-                with open(path, "a"):
-                    os.utime(path)
-            except OSError:
-                pass  # the launcher's run directory went away: nothing to tell it
+        if not beat_dir:
+            return
+        try:
+            path = os.path.join(beat_dir, self.name)
+            with open(path, "a"):
+                pass
+            if os.stat(path).st_mtime < until:  # never pull back a quiet_for promise
+                os.utime(path, (until, until))
+        except OSError:
+            pass  # the launcher's run directory went away: nothing to tell it
 
 
 def _undeclare(obj: Any) -> None:

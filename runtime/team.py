@@ -40,7 +40,7 @@ class RestartPolicy:
     max_restarts: int = 3  # restarts allowed before the node counts as failed ...
     required: bool = True  # a required node that fails for good stops the team with a non-zero exit
     stable_period: float = 60.0  # ... s of running without a failure after which its restart count is back to 0
-    hang_timeout: float = 30.0  # s without a heartbeat while the process lives: hung, killed, restarted (0 = never)
+    hang_timeout: float = 60.0  # s without a heartbeat while the process lives: hung, killed, restarted (0 = never)
 
 
 @dataclass(frozen=True)

@@ -111,3 +111,17 @@ def test_the_embedded_router_dies_with_a_kill_9_launcher(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_a_node_about_to_be_busy_says_so_and_a_heartbeat_does_not_take_it_back(tmp_path, monkeypatch):
+    import time
+
+    from protege.runtime.keys import Keys
+    from protege.runtime.node import HEARTBEAT_DIR_ENV, Node
+
+    monkeypatch.setenv(HEARTBEAT_DIR_ENV, str(tmp_path))
+    node = Node("trainer", keys=Keys("beats"))  # not opened: the heartbeat file needs no zenoh
+    node.state = "running"
+    node.quiet_for(300)
+    node._beat(time.time())  # an ordinary beat in between
+    assert (tmp_path / "trainer").stat().st_mtime > time.time() + 250
