@@ -1,6 +1,9 @@
 # Two entry points for a fresh machine with Python >= 3.11:
-#   make demo   - install into .venv and run the default team simulation
+#   make demo   - install into .venv (with the report extra) and run a short experiment on the default team:
+#                 it watches, learns, plays, compares against every baseline and ends with the table
 #   make test   - install into .venv (with test extras) and run the test suite
+#   make demo-full - the full experiment (5 seeds x 10 evaluation starts; hours on 2 cores)
+#   make team   - launch the default team and let it play (Ctrl-C stops every process)
 #   make test-wheel - build the wheel, install it (no -e) in a fresh venv, run the tests against it
 #                     from a directory outside the tree, so what ships is what is tested
 PYTHON ?= python3
@@ -15,7 +18,11 @@ STAMP  := $(VENV)/.installed
 # that read docs/ or bench/):  make test-wheel WHEEL_TESTS="not source_tree"
 WHEEL_TESTS ?= (integration or installed) and not source_tree
 
-.PHONY: demo test test-wheel bench clean
+REPORT := $(VENV)/.installed-report
+# `protege experiment` options for the demo targets, e.g. make demo EXPERIMENT_ARGS=--in-process
+EXPERIMENT_ARGS ?=
+
+.PHONY: demo demo-full team test test-wheel bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,7 +30,18 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e ".[test]"
 	touch $(STAMP)
 
-demo: $(STAMP)
+# the experiment's pictures need matplotlib: the report extra (the test extras include it too)
+$(REPORT): $(STAMP)
+	$(BIN)/python -m pip install --quiet -e ".[report]"
+	touch $(REPORT)
+
+demo: $(REPORT)
+	$(BIN)/protege experiment deploy/teams/soccer.toml --quick $(EXPERIMENT_ARGS)
+
+demo-full: $(REPORT)
+	$(BIN)/protege experiment deploy/teams/soccer.toml --seeds 1,2,3,4,5 --evals 10 $(EXPERIMENT_ARGS)
+
+team: $(STAMP)
 	$(BIN)/protege launch deploy/teams/soccer.toml
 
 test: $(STAMP)

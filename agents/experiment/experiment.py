@@ -396,6 +396,21 @@ def _record(agent: str, body: str, robot: str, ep: EpisodeResult) -> EpisodeReco
 # ====================================================================== (a) self-observation
 
 
+def self_model_key(plan: Plan) -> tuple[dict[str, Any], str]:
+    """What a self-model depends on (the imitator's body, hat and id, the camera, the field, how the sim draws
+    and moves bodies, the self-observation and recogniser settings) and its digest: a saved model is reused
+    only when all of it matches."""
+    ip = plan.imitator_params
+    team = plan.team
+    camera = next(iter(team.cameras.values()))
+    key = {"version": SELF_MODEL_KEY_VERSION, "body": plan.body, "hat": team.robots[plan.imitator].hat,
+           "robot": plan.imitator, "camera": {k: v for k, v in params_to_dict(camera).items() if k != "name"},
+           "field": params_to_dict(plan.field),
+           "sim": {k: v for k, v in team.sections["sim"].items() if k in SIM_LOOK_FIELDS},
+           "self_observation": params_to_dict(ip.self_observation), "recognizer": params_to_dict(ip.recognizer)}
+    return key, hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
 def self_model(plan: Plan, params: ExperimentParams, say: Callable[[str], None]) -> tuple[PrimitiveRecognizer, Path,
                                                                                           str]:
     """The imitator's recogniser, its file and where it came from: a given file, a matching saved self-model,
@@ -404,26 +419,19 @@ def self_model(plan: Plan, params: ExperimentParams, say: Callable[[str], None])
         path = Path(params.self_model)
         return PrimitiveRecognizer.load(path), path, f"given self-model {path}"
     ip = plan.imitator_params
-    team = plan.team
-    camera = next(iter(team.cameras.values()))
-    cam = {k: v for k, v in params_to_dict(camera).items() if k != "name"}
-    look = {k: v for k, v in team.sections["sim"].items() if k in SIM_LOOK_FIELDS}
-    key = {"version": SELF_MODEL_KEY_VERSION, "body": plan.body, "hat": team.robots[plan.imitator].hat,
-           "robot": plan.imitator, "camera": cam, "field": params_to_dict(plan.field), "sim": look,
-           "self_observation": params_to_dict(ip.self_observation), "recognizer": params_to_dict(ip.recognizer)}
-    digest = hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:12]
+    key, digest = self_model_key(plan)
+    camera = next(iter(plan.team.cameras.values()))
     path = Path(params.cache_dir) / f"self-model-{plan.body}-{digest}.npz"
     what = f"body {plan.body}, camera {camera.name} at {list(camera.position)}"
     if path.exists():
         try:
             return PrimitiveRecognizer.load(path), path, f"saved self-model {path} (matches {what}; key {digest})"
-        except Exception as exc:  # a broken cache file is re-made, never trusted
+        except Exception as exc:  # a broken cache file is made again, never trusted
             say(f"self-model {path} unusable ({exc}); observing again")
     say(f"self-observation in-process ({what}): no saved self-model matches")
     t0 = time.monotonic()
-    obs = observe_in_process(ip.self_observation, body=plan.body, camera=cam, robot=plan.imitator,
-                             hat=team.robots[plan.imitator].hat,
-                             sim={"field": params_to_dict(plan.field), **look}, progress=say)
+    obs = observe_in_process(ip.self_observation, body=plan.body, camera=key["camera"], robot=plan.imitator,
+                             hat=key["hat"], sim={"field": key["field"], **key["sim"]}, progress=say)
     rec = train(obs, ip.recognizer, ip.self_observation)
     path.parent.mkdir(parents=True, exist_ok=True)
     rec.save(path)
@@ -923,13 +931,14 @@ def combine(plan: Plan, params: ExperimentParams, outcomes: Sequence[SeedOutcome
     modes: dict[str, str] = {}
     for o in outcomes:
         modes.update(o.modes)
-    gaps = {"seen": 0, "bridged": 0, "unbridged": 0, "by": {}}
+    gaps: dict[str, Any] = {"by": {}}
     for s in summaries.values():
-        g = s["gaps"]
-        for k in ("seen", "bridged", "unbridged"):
-            gaps[k] += int(g[k])
-        for k, v in g["by"].items():
-            gaps["by"][k] = gaps["by"].get(k, 0) + int(v)
+        for k, v in s["gaps"].items():
+            if k == "by":
+                for m, n in v.items():
+                    gaps["by"][m] = gaps["by"].get(m, 0) + int(n)
+            else:
+                gaps[k] = gaps.get(k, 0) + int(v)
     demo_stats = {}
     for d in demos:
         mine = [w for o in outcomes for w in o.watched if w.robot in (d, "")]
@@ -954,6 +963,7 @@ def combine(plan: Plan, params: ExperimentParams, outcomes: Sequence[SeedOutcome
         "eval_episodes": params.eval_episodes, "time_limit": plan.time_limit, "together": plan.together,
         "truth": params.truth, "self_model": self_model_source, "modes": modes,
         "starts": {"pinned": sum(o.pinned for o in outcomes), "drawn": sum(o.drawn for o in outcomes),
+                   **start_offsets(records),
                    "note": ("demonstrators placed exactly at the imitator's starts" if params.in_process else
                             "demonstrators placed by the sim from the same seeds (same draw for their body)")},
         "gaps": gaps, "demonstrations": demo_stats, "per_seed": per_seed, "shown_seed": shown.seed,
@@ -964,6 +974,19 @@ def combine(plan: Plan, params: ExperimentParams, outcomes: Sequence[SeedOutcome
                              repertoire=repertoire_entries(shown.learning), roles=roles, lp_history=history,
                              prediction_accuracy=acc, recognition=recognition, goals=goals, episodes=records,
                              team=plan.team.name, extra=extra)
+
+
+def start_offsets(records: Sequence[EpisodeRecord], reference: str = "imitator") -> dict[str, float]:
+    """How far every agent's starts were from the reference agent's start of the same seed (m): 0 = the same."""
+    ref = {r.seed: r.start for r in records if r.agent == reference}
+    robot = ball = 0.0
+    for r in records:
+        s = ref.get(r.seed)
+        if s is None:
+            continue
+        robot = max(robot, math.hypot(r.start.robot[0] - s.robot[0], r.start.robot[1] - s.robot[1]))
+        ball = max(ball, math.hypot(r.start.ball[0] - s.ball[0], r.start.ball[1] - s.ball[1]))
+    return {"max_robot_offset_m": round(robot, 4), "max_ball_offset_m": round(ball, 4)}
 
 
 def _seed_goals(plan: Plan, params: ExperimentParams, outcomes: Sequence[SeedOutcome],
@@ -1002,7 +1025,9 @@ def write_experiment(results: ExperimentResults, folder: str | Path,
              f" Self-model: {results.extra.get('self_model', '?')}.", "", "| agent | mode |", "|---|---|"]
     lines += [f"| {a} | {modes.get(a, results.mode)} |" for a in results.agents]
     st = results.extra.get("starts", {})
-    lines += ["", f"Starts: every agent played the same evaluation seeds; {st.get('note', '')}.",
+    lines += ["", f"Starts: every agent played the same evaluation seeds; {st.get('note', '')}: robot starts at "
+                  f"most {st.get('max_robot_offset_m', 0.0) * 100:.1f} cm and ball starts at most "
+                  f"{st.get('max_ball_offset_m', 0.0) * 100:.1f} cm from the imitator's.",
               f"Demonstrations: K = {results.extra.get('demo_episodes')} per demonstrator"
               f"{' (all at once on one ball)' if results.extra.get('together') else ' (one at a time)'}, "
               f"E = {results.extra.get('eval_episodes')} evaluation starts per seed, experiment seeds "
@@ -1010,8 +1035,10 @@ def write_experiment(results: ExperimentResults, folder: str | Path,
     g = results.extra.get("gaps", {})
     if g:
         by = ", ".join(f"{k} {v}" for k, v in sorted(g.get("by", {}).items())) or "none"
-        lines.append(f"Gaps in the recognised streams: {g.get('seen', 0)} seen, {g.get('bridged', 0)} bridged "
-                     f"({by}), {g.get('unbridged', 0)} left unbridged.")
+        rest = ", ".join(f"{k} {v}" for k, v in g.items() if k not in ("seen", "bridged", "unbridged", "by"))
+        lines.append(f"Gaps in the recognised streams (the learner's count): {g.get('seen', 0)} seen, "
+                     f"{g.get('bridged', 0)} bridged (by {by}), {g.get('unbridged', 0)} left unbridged"
+                     f"{'; ' + rest if rest else ''}.")
     lines += ["", "| seed | LP ranking | loops in main repertoire | imitator | main repertoire |", "|---|---|---|---|---|"]
     for s, row in results.extra.get("per_seed", {}).items():
         im = row["imitator"]
@@ -1084,11 +1111,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             for pr in problems:
                 print(f"protege experiment: {pr}", file=sys.stderr)
             return 2
-        folder = Path(params.out) if params.out else default_folder(team, params)
-        results = run_experiment(team, params, folder=folder)
     except (ConfigError, ValueError) as exc:
         print(f"protege experiment: {exc}", file=sys.stderr)
         return 2
+    folder = Path(params.out) if params.out else default_folder(team, params)
+    try:
+        results = run_experiment(team, params, folder=folder)
     except ExperimentError as exc:
         print(f"protege experiment: {exc}", file=sys.stderr)
         return 1

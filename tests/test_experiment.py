@@ -1,0 +1,153 @@
+"""The experiment end to end on the small team: in-process (vision and truth), once over a launched team, and the
+command line; the same seed gives the same starts; a self-model is reused only when it matches."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from protege.agents.experiment.experiment import (
+    BASELINE_NAMES, ExperimentParams, main, plan_team, evaluation_starts, run_experiment, self_model,
+    self_model_key, write_experiment,
+)
+from protege.agents.experiment.report import validate_results
+from protege.runtime.team import load_team
+
+from conftest import TEAMS
+
+pytest.importorskip("matplotlib")
+
+PNG = b"\x89PNG\r\n\x1a\n"
+SMALL = TEAMS / "small.toml"
+#: fewer self-observed executions than a real run: a usable recogniser in a few seconds
+QUICK_SELF = ["imitator.self_observation.executions=12"]
+
+
+def _team(*overrides: str):
+    return load_team(SMALL, [*QUICK_SELF, *overrides])
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory) -> Path:
+    """The small team's self-model, observed once for the module (in-process, through vision)."""
+    cache = tmp_path_factory.mktemp("self-model")
+    plan = plan_team(_team(), ExperimentParams())
+    _rec, path, source = self_model(plan, ExperimentParams(cache_dir=str(cache)), lambda s: None)
+    assert "self-observation in-process now" in source
+    return path
+
+
+def _short(model: Path, **kw) -> ExperimentParams:
+    base = dict(seeds=(3,), demo_episodes=1, eval_episodes=2, time_limit=6.0, self_model=str(model))
+    return ExperimentParams(**{**base, **kw})
+
+
+def _check_report(folder: Path, results, demonstrators: list[str], episodes: int) -> dict:
+    data = json.loads((folder / "results.json").read_text())
+    assert validate_results(data) == []
+    assert set(data["agents"]) == {"imitator", *demonstrators, *BASELINE_NAMES}
+    assert all(s["episodes"] == episodes for s in data["agents"].values()), data["agents"]
+    md = (folder / "results.md").read_text()
+    assert "| imitator | imitator |" in md and "## Goals" in md and "## How each row was produced" in md
+    for name in ("trajectories.png", "lp.png", "confusion.png", "repertoire.png"):
+        png = (folder / name).read_bytes()
+        assert png.startswith(PNG) and len(png) > 5000, name
+    # every agent played the same evaluation seeds
+    seeds = {a: sorted(e["seed"] for e in data["episodes"] if e["agent"] == a) for a in data["agents"]}
+    assert len({tuple(v) for v in seeds.values()}) == 1, seeds
+    assert data["seeds"] == seeds["imitator"]
+    assert set(data["lp"]) == set(demonstrators)
+    return data
+
+
+def test_the_same_seed_gives_the_same_starts_and_evaluation_never_replays_a_demonstration():
+    params = ExperimentParams(eval_episodes=4, demo_episodes=3)
+    plan = plan_team(load_team(SMALL), params)
+    a, b = evaluation_starts(plan, params, 7), evaluation_starts(plan, params, 7)
+    assert a == b and len(a) == 4
+    assert [s for s, _ in a] == [7 * params.seed_stride + params.eval_offset + i for i in range(4)]
+    other = evaluation_starts(plan, params, 8)
+    assert all(x[1] != y[1] for x, y in zip(a, other))
+    demo_seeds = {params.demo_seed(7) + j for j in range(params.demo_episodes)}
+    assert demo_seeds.isdisjoint(s for s, _ in a)
+    with pytest.raises(ValueError, match="overlap"):
+        ExperimentParams(demo_episodes=600)
+
+
+def test_a_self_model_is_reused_only_when_body_and_camera_match():
+    base = plan_team(load_team(SMALL), ExperimentParams())
+    moved = plan_team(load_team(SMALL, ["camera.main.position=[0.0, -1.5, 2.8]"]), ExperimentParams())
+    tank = plan_team(load_team(SMALL, ["robots.imitator.body=\"tank\""]), ExperimentParams())
+    again = plan_team(load_team(SMALL), ExperimentParams())
+    keys = [self_model_key(p)[1] for p in (base, moved, tank, again)]
+    assert keys[0] == keys[3]
+    assert len(set(keys[:3])) == 3
+
+
+def test_in_process_end_to_end_under_vision(model, tmp_path):
+    params = _short(model, in_process=True)
+    lines: list[str] = []
+    results = run_experiment(_team(), params, out=lines.append, folder=tmp_path)
+    files = write_experiment(results, tmp_path, params)
+    data = _check_report(files.folder, results, ["tank", "saboteur"], 2)
+    assert data["mode"] == "in-process"
+    assert set(data["extra"]["modes"].values()) == {"in-process", "in-process, truth poses"}
+    assert data["extra"]["modes"]["oracle"] == "in-process, truth poses"
+    # in-process every agent starts exactly where the imitator does (a tank is narrower: it fits)
+    assert data["extra"]["starts"] == {**data["extra"]["starts"], "max_robot_offset_m": 0.0, "max_ball_offset_m": 0.0}
+    # recognition was scored against the demonstrators' own command logs, per body
+    assert {"tank", "wheeled"} <= set(data["recognition"])
+    assert all(c["pairs"] > 0 for c in data["recognition"].values())
+    # progress: the phases, episode i/N, goals so far, elapsed and remaining
+    assert any("demonstrations" in s and "episode 2/2" in s for s in lines)
+    assert any("evaluation of oracle" in s and "goals so far" in s and "remaining" in s for s in lines)
+    assert any("self-model: given self-model" in s for s in lines)
+
+
+def test_in_process_on_truth_with_everyone_at_once_is_repeatable(model, tmp_path):
+    params = _short(model, in_process=True, truth=True, together=True)
+    first = run_experiment(_team(), params, out=None, folder=tmp_path / "a")
+    second = run_experiment(_team(), params, out=None, folder=tmp_path / "b")
+    assert first.extra["together"] and first.extra["truth"]
+    assert set(first.extra["modes"].values()) == {"in-process, truth poses"}
+    assert [(r.agent, r.seed, r.start, r.outcome, r.time) for r in first.episodes] == \
+        [(r.agent, r.seed, r.start, r.outcome, r.time) for r in second.episodes]
+    assert first.lp == second.lp
+    write_experiment(first, tmp_path / "a", params)
+    assert validate_results(json.loads((tmp_path / "a" / "results.json").read_text())) == []
+
+
+def test_the_command_prints_the_table_and_where_the_report_is(model, tmp_path, capsys):
+    out = tmp_path / "report"
+    code = main([str(SMALL), "--in-process", "--truth", "--seeds", "2", "--demos", "1", "--evals", "1",
+                 "--time-limit", "6", "--self-model", str(model), "--out", str(out)])
+    captured = capsys.readouterr()
+    text = captured.out
+    assert code == 0, captured.err
+    assert "| imitator | imitator | 1 |" in text and "## Goals" in text
+    assert f"report: {out / 'results.md'}" in text
+    assert validate_results(json.loads((out / "results.json").read_text())) == []
+    assert main([str(SMALL), "--in-process", "--baselines", "bogus"]) == 2
+
+
+@pytest.mark.integration
+def test_multi_process_end_to_end_over_a_launched_team(model, tmp_path):
+    params = _short(model)
+    lines: list[str] = []
+    results = run_experiment(_team(), params, out=lines.append, folder=tmp_path)
+    files = write_experiment(results, tmp_path, params)
+    data = _check_report(files.folder, results, ["tank", "saboteur"], 2)
+    assert data["mode"] == "multi-process"
+    modes = data["extra"]["modes"]
+    assert {modes[a] for a in ("imitator", "tank", "saboteur")} == {"multi-process"}
+    assert modes["bc"] == "in-process" and modes["oracle"] == "in-process, truth poses"
+    # the launched imitator learned, saved its state, and was evaluated from it
+    assert (tmp_path / "seed-3" / "imitator-state.npz").is_file()
+    assert (tmp_path / "seed-3" / "demonstrations" / "logs" / "imitator.log").is_file()
+    assert data["lp_history"] and all(data["lp_history"].values())
+    # the sim drew every robot's start from the same seed: the same ball, the robot's pose for its body
+    assert data["extra"]["starts"]["max_ball_offset_m"] < 1e-6
+    assert data["extra"]["starts"]["max_robot_offset_m"] < 0.1
+    assert any("launched team" in s and "episode 2/2" in s for s in lines)
