@@ -130,6 +130,8 @@ def test_the_command_prints_the_table_and_where_the_report_is(model, tmp_path, c
     assert f"report: {out / 'results.md'}" in text
     assert validate_results(json.loads((out / "results.json").read_text())) == []
     assert main([str(SMALL), "--in-process", "--baselines", "bogus"]) == 2
+    assert main([str(SMALL), "--truth"]) == 2  # a launched team sees through its vision server
+    assert "add --in-process" in capsys.readouterr().err
 
 
 @pytest.mark.integration

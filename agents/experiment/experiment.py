@@ -136,6 +136,9 @@ class ExperimentParams:
             raise ValueError(f"experiment: unknown baselines {unknown}; known: {', '.join(BASELINE_NAMES)}")
         if self.time_limit < 0:
             raise ValueError("experiment: time_limit must not be negative")
+        if self.truth and not self.in_process:
+            raise ValueError("experiment: truth poses for everything is an in-process sweep (add --in-process); "
+                             "a launched team always sees through its vision server")
         if self.eval_offset <= self.demo_offset or self.eval_offset - self.demo_offset < self.demo_episodes:
             raise ValueError("experiment: the evaluation seeds must not overlap the demonstrations'")
         if self.eval_offset + self.eval_episodes > self.seed_stride:
@@ -342,12 +345,14 @@ def training_from(watched: Iterable[Watched], spec: FieldSpec, params: BaselineP
 
 
 def best_demonstrator(watched: Sequence[Watched], demonstrators: Sequence[str]) -> str:
-    """The demonstrator with the best success in the demonstrations (the one mimic_best replays)."""
-    def key(d: str) -> tuple[float, float, str]:
+    """The demonstrator with the best success in the demonstrations (the one mimic_best replays); ties go to
+    fewer own goals, then the shorter median time to goal. Everyone-at-once episodes do not tell them apart."""
+    def key(d: str) -> tuple[float, float, float, str]:
         mine = [w for w in watched if w.robot == d]
         goals = [w.time for w in mine if w.outcome == "goal"]
-        rate = len(goals) / len(mine) if mine else 0.0
-        return (-rate, statistics.median(goals) if goals else math.inf, d)
+        n = max(1, len(mine))
+        own = sum(w.outcome == "own_goal" for w in mine) / n
+        return (-len(goals) / n, own, statistics.median(goals) if goals else math.inf, d)
 
     return min(demonstrators, key=key)
 
