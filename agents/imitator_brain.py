@@ -84,6 +84,7 @@ class ImitatorParams:
     min_confidence: float = 0.0  # vision detections below this are ignored
     control_period: float = 0.01  # s of wall time between control passes in real-time mode
     lockstep_frame_wait: float = 0.5  # s of wall time a tick waits for its camera frame before going on
+    resume_timeout: float = 2.0  # s to wait at start for the sim's answer on the running episode
     history_seconds: float = 10.0  # s of each demonstrator's vision poses and of the ball kept to look up
     # the situation at a recognised piece's start and end (a piece is at most a few seconds long)
     recognizer: RecognizerParams = field(default_factory=RecognizerParams)  # training (self-observe)
@@ -390,6 +391,7 @@ class ImitatorBrain:
         self.since: dict[str, float] = {}  # demonstrator -> its poses before this time are of an old placement
         self.ball = History(params.history_seconds)
         self.listeners: list[PieceListener] = []
+        self._events_seen: collections.deque = collections.deque(maxlen=16)  # recent episode events, for duplicates
         self.view = WorldView(field_spec, radii={robot: profile.radius})  # what acting sees of the ball
         self._outputs: list[Message] = []
         self.learning: LearningPart | None = None
@@ -437,7 +439,15 @@ class ImitatorBrain:
             self._robot(pose.robot, pose.t_capture, pose.x, pose.y, pose.theta)
 
     def on_episode(self, event: EpisodeEvent) -> None:
-        """A referee event: flushes streams at an episode's end, forgets poses of an old placement."""
+        """A referee event: flushes streams at an episode's end, forgets poses of an old placement.
+
+        An event heard twice (the subscription and the sim's answer to a resuming node) counts once.
+        """
+        key = (event.episode, event.event, event.t, event.robot)
+        if key in self._events_seen:
+            self.counters.add("duplicate_events")
+            return
+        self._events_seen.append(key)
         self._saw(event.t)
         if event.event in ("reset", "start"):
             affected = [event.robot] if event.robot in self.demonstrators else sorted(self.demonstrators)
@@ -477,6 +487,30 @@ class ImitatorBrain:
         self.mode.finish()
         if self.learning is not None and self.params.learn:
             self.learning.finish(self)
+
+    def clock_reset(self) -> None:
+        """The clock restarted (a new sim run): everything stamped with the old time goes, what was learned stays.
+
+        Streams are dropped, not flushed (their last pieces would pair old times with new ones); each
+        demonstrator's learning context is broken as at a reset.
+        """
+        if isinstance(self.mode, ObserveMode):
+            self.mode.multi.reset()
+        if self.learning is not None and self.params.learn:
+            for d in sorted(self.demonstrators):
+                self.learning.learner.referee(d, "reset")
+                self.learning.episode_items.pop(d, None)
+                self.learning.episode_pieces.pop(d, None)
+        for hist in self.histories.values():
+            hist.forget(before=math.inf)
+        self.ball.forget(before=math.inf)
+        self.view = WorldView(self.field, radii={self.robot: self.profile.radius})
+        self.since.clear()
+        self._events_seen.clear()
+        if self.acting is not None:
+            self.acting.stop()
+            self.acting.own = type(self.acting.own)()
+        self.now = -math.inf
 
     @property
     def playing(self) -> bool:

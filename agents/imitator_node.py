@@ -216,6 +216,7 @@ class ImitatorNode(Node):
         if self.mode in ("lockstep", "sim"):
             self.participant = LockstepParticipant(self, lockstep=self.mode == "lockstep")
             self.participant.on_tick(self._on_tick)
+            self.participant.on_reset(self._on_clock_reset)
         else:
             self.every(p.control_period, lambda: self.control(self.now()))
         if self.adapter is None:  # every mode acts through the imitator's own adapter, and only through it
@@ -226,6 +227,28 @@ class ImitatorNode(Node):
         self.log.info("imitator %s (%s, %s mode, adapter %s, clock %s) ready; demonstrators: %s",
                       self.config.robot, self.profile.kind, p.mode, self.config.adapter, self.mode,
                       ", ".join(sorted(self.brain.demonstrators)) or "none")
+        self.resume_episode()
+
+    def resume_episode(self) -> bool:
+        """A (re)started imitator asks the sim for the running episode and joins it (plays it if it is its own)."""
+        try:
+            events = self.query(self.keys.episode(), EpisodeEvent, self.params.resume_timeout)
+        except Exception as exc:  # zenoh.ZError: nobody to ask is not a reason not to start
+            self.log.warning("could not ask for the running episode: %s", exc)
+            return False
+        for event in events:
+            self._on_episode(event, self.keys.episode())
+        if events:
+            self.counters.add("episodes_resumed")
+            self.log.info("joined the running episode %d (last event %s)", events[-1].episode, events[-1].event)
+        return bool(events)
+
+    def _on_clock_reset(self, run: str) -> None:
+        """A new run (a restarted sim): time restarts, so every pose and stream stamped with the old time is stale."""
+        self.brain.clock_reset()
+        self._held.clear()
+        self._last_frame_t = -math.inf
+        self.log.info("clock restarted (run %s): streams, views and the running episode forgotten", run)
 
     # ------------------------------------------------------------ in: vision and episodes
     def _on_detections(self, frame: DetectionFrame, _key: str) -> None:

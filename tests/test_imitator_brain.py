@@ -216,3 +216,19 @@ def test_the_end_event_finishes_self_observation_early():
     assert brain.finished == "the sim's episodes ended"
     with pytest.raises(ValueError):
         brain.train()  # nothing was observed: not enough to train
+
+
+def test_a_clock_reset_forgets_old_times_but_keeps_what_was_learned(recognizer):
+    brain = ImitatorBrain("imitator", WHEELED, ImitatorParams(), demonstrators=["twin"], recognizer=recognizer)
+    stream = syn.demo_stream(WHEELED, ["forward"] * 6 + ["turn_left"] * 3, np.random.default_rng(3),
+                             start=(0.0, 0.0, 0.0), t0=100.0)
+    for i, (t, x, y, th) in enumerate(stream.poses):
+        brain.on_detections(_frame(i, t, [("twin", x, y, th)], ball=(0.5, 0.0)))
+    brain.on_episode(EpisodeEvent(0, "timeout", float(stream.poses[-1, 0]) + 0.01, robot="twin"))
+    learned = len(brain.learning.memory)
+    assert learned > 0 and brain.now > 100.0
+    brain.clock_reset()
+    assert brain.now == -math.inf and len(brain.histories["twin"]) == 0 and brain.view.track is None
+    assert len(brain.learning.memory) == learned  # what was learned stays
+    brain.on_detections(_frame(0, 0.1, [("twin", 0.0, 0.0, 0.0)], ball=(0.5, 0.0)))  # time starts again
+    assert brain.counters.get("stale_poses") == 0 and len(brain.histories["twin"]) == 1
