@@ -36,7 +36,7 @@ import numpy as np
 from protege.runtime.geometry import DEFAULT_FIELD, CameraSpec, wrap_angle
 from protege.runtime.keys import Keys
 from protege.runtime.messages import DetectionFrame
-from protege.runtime.zconfig import ROUTER_ENV, open_session, router_settings
+from protege.runtime.zconfig import ROUTER_ENV, open_session
 from protege.runtime.geometry import PinholeModel
 from protege.sim.render import Renderer, RenderParams, Scene, SceneRobot, random_scene
 from protege.vision_server.calibration import CalibrationError, Intrinsics, calibrate_from_frames
@@ -177,27 +177,53 @@ def accuracy(camera: CameraSpec, frames: int, seed: int, overrides: dict | None 
     }, calibration
 
 
+#: How camera frames reach the vision server (the --latency table's rows).
+TRANSPORTS = {
+    "tcp": "bgr8 over the router, zenoh shared memory off (what two hosts get)",
+    "shm": "bgr8, zenoh 1.x default: large puts go through a 16 MB shared-memory pool",
+    "shm-64MB": "bgr8, shared-memory pool of 64 MB (frames not dropped for want of pool)",
+    "jpeg": "JPEG q90 (encode + decode counted), shared memory on",
+    "inproc": "the vision server in the camera driver's process: no frame transport",
+}
+
+
+def _zenoh_json(mode: str, transport: str, endpoint: str) -> dict:
+    shm = {"enabled": transport != "tcp"}
+    if transport == "shm-64MB":
+        shm["transport_optimization"] = {"enabled": True, "pool_size": 64 * 1024 * 1024}
+    conf = {"mode": mode, "scouting": {"multicast": {"enabled": False}}, "transport": {"shared_memory": shm}}
+    conf["listen" if mode == "router" else "connect"] = {"endpoints": [endpoint]}
+    return conf
+
+
 def latency(camera: CameraSpec, calibration, frames: int, seed: int, node_threads: int = 1,
-            overrides: dict | None = None) -> dict:
-    """Publish frames at 30 fps; the vision node (another process) detects; we time the round trip."""
+            overrides: dict | None = None, transport: str = "shm") -> dict:
+    """Frames at 30 fps to a vision server; time from handing over a frame (before any encoding) to its
+    DetectionFrame arriving here. The server is another process (`inproc`: a thread of this one, fed directly)."""
+    from protege.runtime.zconfig import ZenohSettings, free_port, tcp_endpoint
+    from protege.vision_server.pipeline import HatSpec, VisionConfig, VisionParams, VisionPipeline
+    from protege.vision_server.sources import Frame
+
+    if transport not in TRANSPORTS:
+        raise SystemExit(f"--transport {transport!r}: one of {', '.join(TRANSPORTS)}")
     rng = np.random.default_rng(seed + 1)
     renderer = Renderer()
     motion = Motion(rng)
-    pool = [encode_camera_frame(renderer.render(camera, motion.step(), rng), 0, 0.0, camera.name) for _ in range(60)]
+    images = [renderer.render(camera, motion.step(), rng) for _ in range(60)]
+    fmt = "jpeg" if transport == "jpeg" else "bgr8"
     team = "benchvision"
     keys = Keys(team)
-    settings = router_settings()
-    with tempfile.TemporaryDirectory() as tmp, open_session(settings) as session:
+    endpoint = tcp_endpoint(free_port())
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = {}
+        for mode in ("router", "client"):
+            paths[mode] = os.path.join(tmp, f"{mode}.json5")
+            Path(paths[mode]).write_text(json.dumps(_zenoh_json(mode, transport, endpoint)))
+        router = open_session(ZenohSettings(mode="router", config_file=paths["router"]))
+        session = open_session(ZenohSettings(config_file=paths["client"]))
         cal_path = os.path.join(tmp, "cal.json")
         calibration.save(cal_path)
-        env = dict(os.environ, **{ROUTER_ENV: settings.listen[0], "PROTEGE_LOG_LEVEL": "WARNING"})
         hats = ",".join(f"{r[0]}:{r[1]}:{r[3]}:{r[2]}" for r in ROBOTS)
-        config_path = os.path.join(tmp, "vision.json")
-        Path(config_path).write_text(json.dumps({"vision": {"cv_threads": node_threads},
-                                                 "detector": overrides or {}}))
-        proc = subprocess.Popen([sys.executable, "-m", "protege.vision_server.node", "--config", config_path,
-                                 "--team", team, "--camera", camera.name, "--hats", hats, "--calibration", cal_path],
-                                env=env, cwd=str(ROOT))
         sent: dict[int, float] = {}
         received: dict[int, float] = {}
         lock = threading.Lock()
@@ -212,47 +238,103 @@ def latency(camera: CameraSpec, calibration, frames: int, seed: int, node_thread
                 received[det.seq] = t
 
         sub = session.declare_subscriber(keys.detections(camera.name), on_det)
-        pub = session.declare_publisher(keys.camera_frame(camera.name))
+        proc = None
+        inproc_queue: list = []
+        inproc_cond = threading.Condition()
+        stop = threading.Event()
+        worker = None
         try:
-            # warm up until the node answers
-            deadline = time.monotonic() + 30
+            if transport == "inproc":
+                config = VisionConfig(team=team, hats=tuple(HatSpec(r[0], r[1], r[3], r[2]) for r in ROBOTS),
+                                      vision=VisionParams(calibration=cal_path, cv_threads=node_threads),
+                                      detector=detector_params(overrides))
+                pipeline = VisionPipeline(config)
+                det_pub = session.declare_publisher(keys.detections(camera.name), express=True)
+
+                def serve() -> None:  # the camera driver's own thread: frames in memory, detections out on zenoh
+                    while not stop.is_set():
+                        with inproc_cond:
+                            while not inproc_queue and not stop.is_set():
+                                inproc_cond.wait(0.1)
+                            if stop.is_set():
+                                return
+                            frame = inproc_queue.pop()
+                            inproc_queue.clear()  # newest first, as the zenoh source does
+                        out = pipeline.process(frame)
+                        if out is not None:
+                            det_pub.put(out[0].encode())
+
+                worker = threading.Thread(target=serve, daemon=True)
+                worker.start()
+
+                def hand_over(seq: int, image: np.ndarray) -> None:
+                    with inproc_cond:
+                        inproc_queue.append(Frame(seq, seq * DT, image, camera.name))
+                        inproc_cond.notify()
+            else:
+                env = dict(os.environ, PROTEGE_LOG_LEVEL="WARNING")
+                env.pop(ROUTER_ENV, None)
+                config_path = os.path.join(tmp, "vision.json")
+                Path(config_path).write_text(json.dumps({"vision": {"cv_threads": node_threads},
+                                                         "detector": overrides or {}}))
+                proc = subprocess.Popen([sys.executable, "-m", "protege.vision_server.node", "--config", config_path,
+                                         "--team", team, "--camera", camera.name, "--hats", hats, "--calibration",
+                                         cal_path, "--zenoh-config", paths["client"]], env=env, cwd=str(ROOT))
+                pub = session.declare_publisher(keys.camera_frame(camera.name))
+
+                def hand_over(seq: int, image: np.ndarray) -> None:
+                    pub.put(encode_camera_frame(image, seq, seq * DT, camera.name, fmt, jpeg_quality=90).encode())
+
+            # warm up until the server answers
+            deadline = time.monotonic() + 60
             seq = 0
             while time.monotonic() < deadline:
-                msg = pool[0]
-                msg.seq, msg.t_capture = seq, seq * DT
-                pub.put(msg.encode())
+                hand_over(seq, images[0])
                 seq += 1
                 time.sleep(0.1)
                 with lock:
                     if received:
                         break
             if not received:
-                raise RuntimeError("the vision node never answered")
+                raise RuntimeError("the vision server never answered")
             time.sleep(0.3)
             start_seq = seq + 1000
             t_next = time.perf_counter()
             for i in range(frames):
-                msg = pool[i % len(pool)]
-                msg.seq, msg.t_capture = start_seq + i, (start_seq + i) * DT
-                payload = msg.encode()
                 now = time.perf_counter()
                 if now < t_next:
                     time.sleep(t_next - now)
-                sent[msg.seq] = time.perf_counter()
-                pub.put(payload)
+                sent[start_seq + i] = time.perf_counter()
+                hand_over(start_seq + i, images[i % len(images)])
                 t_next += DT
             time.sleep(0.5)
         finally:
+            stop.set()
+            if worker is not None:
+                worker.join(timeout=5)
             sub.undeclare()
-            pub.undeclare()
-            proc.terminate()
-            proc.wait(timeout=10)
+            if proc is not None:
+                proc.terminate()
+                proc.wait(timeout=10)
+            session.close()
+            router.close()
     with lock:
         lat = np.array([(received[s] - t) * 1000 for s, t in sent.items() if s in received])
-    return {"latency_frames": frames, "latency_received": int(len(lat)),
+    return {"transport": transport, "latency_frames": frames, "latency_received": int(len(lat)),
             "latency_ms_p50": round(float(np.percentile(lat, 50)), 2) if len(lat) else None,
             "latency_ms_p99": round(float(np.percentile(lat, 99)), 2) if len(lat) else None,
             "latency_ms_max": round(float(lat.max()), 2) if len(lat) else None}
+
+
+def print_latency(rows: list[dict], camera: CameraSpec) -> None:
+    print(f"frame latency, hand-over -> DetectionFrame received, {camera.width}x{camera.height} frames at 30 fps "
+          f"(loopback router, vision server on 1 OpenCV thread):")
+    w = max(len(t) for t in TRANSPORTS)
+    print(f"  {'transport':<{w}}  {'p50 ms':>7}  {'p99 ms':>7}  {'max ms':>7}  {'received':>9}  how")
+    for r in rows:
+        print(f"  {r['transport']:<{w}}  {r['latency_ms_p50']!s:>7}  {r['latency_ms_p99']!s:>7}  "
+              f"{r['latency_ms_max']!s:>7}  {r['latency_received']:>4}/{r['latency_frames']:<4}  "
+              f"{TRANSPORTS[r['transport']]}")
 
 
 # ------------------------------------------------------------------ real-camera conditions
@@ -448,6 +530,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="override a DetectorParams field (repeatable), e.g. track=false")
     ap.add_argument("--conditions", action="store_true", help="the real-camera conditions table (no latency run)")
     ap.add_argument("--only", help="with --conditions: comma-separated condition names")
+    ap.add_argument("--latency", action="store_true", help="the frame latency table: one row per transport")
+    ap.add_argument("--transports", default=",".join(TRANSPORTS), help="with --latency: which transports")
     a = ap.parse_args(argv)
     overrides = detector_overrides(a.set)
     if a.conditions:
@@ -456,6 +540,18 @@ def main(argv: list[str] | None = None) -> int:
         print_conditions(rows, frames)
         print(json.dumps({"bench": "vision_conditions", "frames": frames, "detector_overrides": overrides,
                           "rows": rows}))
+        return 0
+    if a.latency:
+        camera = CAMERAS[a.camera]
+        cv2.setNumThreads(1)
+        rng = np.random.default_rng(a.seed)
+        renderer = Renderer()
+        cal = calibrate_from_frames([renderer.render(camera, Scene(), rng) for _ in range(5)], camera.name,
+                                    hfov_deg=camera.hfov_deg)
+        n = a.latency_frames or (150 if a.quick else 600)
+        rows = [latency(camera, cal, n, a.seed, a.node_threads, overrides, t) for t in a.transports.split(",")]
+        print_latency(rows, camera)
+        print(json.dumps({"bench": "vision_latency", "camera": a.camera, "rows": rows}))
         return 0
     frames = a.frames or (300 if a.quick else 3000)
     lat_frames = a.latency_frames or (300 if a.quick else 1500)

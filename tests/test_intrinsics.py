@@ -14,7 +14,8 @@ from protege.sim.render import Renderer, RenderParams, Scene, SceneBoard
 from protege.vision_server.calibration import (Calibration, CalibrationError, CalibrationFileError, Intrinsics,
                                                calibrate_from_frames)
 from protege.vision_server.intrinsics import (BoardFinder, BoardParams, IntrinsicsError, IntrinsicsParams,
-                                              board_corners_facing, calibrate_intrinsics, png_dpi, write_board_png)
+                                              board_corners_facing, calibrate_intrinsics, png_dpi, write_board_png,
+                                              write_team_markers)
 from protege.vision_server.sources import write_video
 
 WEBCAM = (-0.25, 0.06, 0.0008, -0.0005, 0.0)  # a wide webcam: strong barrel distortion, a little tangential
@@ -92,6 +93,20 @@ def test_board_png_prints_at_its_stated_size_and_is_readable(tmp_path):
     order = np.lexsort((obj[:, 0], obj[:, 1]))
     pitch_px = np.median(np.diff(px[order][:6, 0]))
     assert abs(pitch_px / 200.0 * 25.4 - 30.0) < 0.2
+
+
+def test_printed_markers_have_their_stated_size_and_read_as_their_id(tmp_path):
+    paths = write_team_markers(tmp_path, dpi=150.0)
+    names = {p.name for p in paths}
+    assert {"field-40-120mm.png", "field-45-120mm.png", "hat-3-50mm.png", "hat-0-80mm.png"} <= names
+    for name, marker_id, side_mm in (("hat-3-50mm.png", 3, 50.0), ("field-42-120mm.png", 42, 120.0)):
+        data = (tmp_path / name).read_bytes()
+        img = cv2.imread(str(tmp_path / name), cv2.IMREAD_COLOR)
+        black_px = img.shape[0] * 6 / 8  # the margin is one cell of eight
+        assert black_px / png_dpi(data) * 25.4 == pytest.approx(side_mm, rel=0.002)
+        det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
+        _, ids, _ = det.detectMarkers(cv2.copyMakeBorder(img, 20, 20, 20, 20, cv2.BORDER_CONSTANT, value=(90, 90, 90)))
+        assert ids is not None and ids.ravel().tolist() == [marker_id]
 
 
 def test_too_few_views_or_the_wrong_board_are_refused_with_the_reason():

@@ -153,6 +153,45 @@ def _with_phys(png: bytes, dpi: float) -> bytes:
     return png[:ihdr_end] + chunk + png[ihdr_end:]
 
 
+def write_marker_png(path: str | Path, marker_id: int, side_mm: float, dpi: float = 300.0,
+                     dictionary: str = "DICT_4X4_50") -> tuple[int, int]:
+    """One ArUco marker to print: a black square of `side_mm` (border included) with a one-cell white margin
+    (what the detector and the renderer expect around hats and field markers), stating its size (pHYs)."""
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
+    cells = d.markerSize + 2  # the bits and the one-cell black border
+    cell_px = max(1, int(round(side_mm / cells * dpi / 25.4)))
+    core = cv2.aruco.generateImageMarker(d, int(marker_id), cells * cell_px, borderBits=1)
+    img = cv2.copyMakeBorder(core, cell_px, cell_px, cell_px, cell_px, cv2.BORDER_CONSTANT, value=255)
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise OSError("cv2 could not encode the marker as PNG")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # the PNG states the resolution the squares really have (cells are whole pixels)
+    path.write_bytes(_with_phys(buf.tobytes(), cell_px * cells / side_mm * 25.4))
+    return img.shape[1], img.shape[0]
+
+
+def write_team_markers(folder: str | Path, dpi: float = 300.0) -> list[Path]:
+    """The field's six calibration markers and a hat of every id and body size, as PNGs to print at 100 %."""
+    from ..hardware.profiles import PROFILES
+    from ..runtime.geometry import FIELD_MARKER_SIZE, default_field_markers
+
+    folder = Path(folder)
+    out = []
+    for m in default_field_markers():
+        p = folder / f"field-{m.marker_id}-{FIELD_MARKER_SIZE * 1000:g}mm.png"
+        write_marker_png(p, m.marker_id, FIELD_MARKER_SIZE * 1000, dpi)
+        out.append(p)
+    sizes = sorted({round(prof.hat_size * 1000, 1) for prof in PROFILES.values()})
+    for hat_id in range(10):
+        for size in sizes:
+            p = folder / f"hat-{hat_id}-{size:g}mm.png"
+            write_marker_png(p, hat_id, size, dpi)
+            out.append(p)
+    return out
+
+
 def png_dpi(data: bytes) -> float | None:
     """The resolution a PNG's pHYs chunk states, in dots per inch (None when it states none)."""
     pos = 8
@@ -355,6 +394,14 @@ def iter_frames(source: str, frame_step: int = 1, limit: int = 0) -> Iterator[np
 # ------------------------------------------------------------------ CLI
 
 
+def _until_interrupted(frames: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
+    """A live camera never ends: Ctrl-C stops reading, and the views so far are calibrated from."""
+    try:
+        yield from frames
+    except KeyboardInterrupt:
+        print("calibrate-intrinsics: stopped reading; fitting the views seen so far", flush=True)
+
+
 def _board_from_args(a: argparse.Namespace) -> BoardParams:
     try:
         sx, sy = (int(v) for v in a.squares.lower().split("x"))
@@ -388,6 +435,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--fit-k3", action="store_true", help="also fit k3 (default: fixed at 0)")
     ap.add_argument("--rational", action="store_true", help="OpenCV's rational (8-coefficient) model")
     ap.add_argument("--write-board", metavar="PNG", help="write the printable board as a PNG and exit")
+    ap.add_argument("--write-markers", metavar="DIR", help="write the six field markers and hats (ids 0-9, every "
+                                                           "body's hat size) as PNGs to print, and exit")
     ap.add_argument("--dpi", type=float, default=300.0, help="resolution of the written board")
     a = ap.parse_args(argv)
     try:
@@ -395,6 +444,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as exc:
         print(f"calibrate-intrinsics: {exc}")
         return 2
+    if a.write_markers:
+        paths = write_team_markers(a.write_markers, a.dpi)
+        print(f"wrote {len(paths)} markers to {a.write_markers} (field-<id>-<size>.png, hat-<id>-<size>.png): print at "
+              f"100 %; the size is the black square's side, the white margin around it belongs to the marker. Lay the "
+              f"field markers flat, 0.16 m outside the boundary at the corners and halfway lines (docs/protocol.md)")
+        return 0
     if a.write_board:
         w, h = write_board_png(a.write_board, board, a.dpi)
         wm, hm = board.size_mm
@@ -406,8 +461,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     params = IntrinsicsParams(min_views=a.min_views, max_rms_px=a.max_rms, fix_k3=not a.fit_k3,
                               rational=a.rational, frame_step=a.frame_step)
     try:
-        intr = calibrate_intrinsics(iter_frames(a.source, params.frame_step, a.frames), board, params,
-                                    source=f"{board.describe()} from {a.source}")
+        intr = calibrate_intrinsics(_until_interrupted(iter_frames(a.source, params.frame_step, a.frames)), board,
+                                    params, source=f"{board.describe()} from {a.source}")
     except (CalibrationError, OSError) as exc:
         print(f"calibrate-intrinsics failed: {exc}")
         return 1
