@@ -423,7 +423,7 @@ def model_message(brain: ImitatorBrain, *, state_path: str = "", saves: int = 0,
     for name in ["main", *sorted(k for k in summary["models"] if k != "main")]:
         entry = summary["models"][name]
         model = live[name]
-        items = [ModelItem(name=b["name"], primitives=list(model.behaviours[b["name"]].sequence),
+        items = [ModelItem(name=b["name"], primitives=list(model.behaviours[b["name"]].primitives(1)),
                            repeat=bool(b["repeat"]), permanency=float(b["permanency"]), permanent=bool(b["permanent"]),
                            candidate=bool(b["candidate"]), source=str(b["source"]), uses=int(b["uses"]),
                            usefulness=float(b["usefulness"]), ks={str(k): int(v) for k, v in b.get("ks", {}).items()})
