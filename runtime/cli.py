@@ -30,7 +30,24 @@ if TYPE_CHECKING:
 def _settings(args: argparse.Namespace) -> ZenohSettings:
     settings = client_settings_for(args.router, getattr(args, "zenoh_config", None))
     print(f"protege {args.command}: connecting to {settings.where()}", file=sys.stderr, flush=True)
+    args.zenoh_settings = settings  # for the one-line "no team" message in main
     return settings
+
+
+def _no_team(settings: ZenohSettings | None) -> str:
+    """One line for a router that is not there: where we looked and which rule sent us there."""
+    if settings is None:
+        return "no router reachable: is the team running?"
+    if settings.config_file:
+        return f"no team at the endpoints of {settings.config_file}: is it running?"
+    choice = settings.router
+    where = ", ".join(settings.connect) or "no endpoint"
+    if choice is None:
+        return f"no team at {where}: is it running?"
+    found = {"argument": "given with --router", "environment": "found in $PROTEGE_ROUTER",
+             "latest-run": f"found in {choice.detail}",
+             "default": f"the default (no --router, $PROTEGE_ROUTER unset, no {choice.detail})"}[choice.source]
+    return f"no team at {where}, {found}: is it running?"
 
 
 def _add_zenoh_args(p: argparse.ArgumentParser) -> None:
@@ -268,9 +285,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ZenohConfigError) as exc:
         print(f"protege {args.command}: {exc}", file=sys.stderr)
         return 2
-    except zenoh.ZError as exc:  # the router is not there (the tool said where it looked)
-        print(f"protege {args.command}: {exc}", file=sys.stderr)
+    except zenoh.ZError:  # the router is not there: one line, no traceback
+        print(f"protege {args.command}: {_no_team(getattr(args, 'zenoh_settings', None))}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        return 130
 
 
 if __name__ == "__main__":

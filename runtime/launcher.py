@@ -193,13 +193,6 @@ class Launcher:
         specs = self.specs
         for spec in specs:
             (self.run_dir / "config" / f"{spec.name}.json").write_text(json.dumps(spec.config, indent=2))
-        latest = self.run_dir.parent / "latest"
-        try:
-            if latest.is_symlink() or latest.exists():
-                latest.unlink()
-            latest.symlink_to(self.run_dir.name)
-        except OSError:
-            pass
         if self.team.zenoh.router == "embedded":
             port = self.team.zenoh.port or free_port()
             if self.team.zenoh.port and wait_for_port(LOOPBACK, port, 0.1):
@@ -228,6 +221,13 @@ class Launcher:
         else:
             self.endpoint = self.team.zenoh.router
         (self.run_dir / "endpoint").write_text(self.endpoint + "\n")
+        latest = self.run_dir.parent / "latest"  # only now: a launch that failed never hides the running one
+        try:
+            if latest.is_symlink() or latest.exists():
+                latest.unlink()
+            latest.symlink_to(self.run_dir.name)
+        except OSError:
+            pass
         self.say(f"team {self.team.name}: router {self.endpoint}, logs in {self.run_dir}")
         self.say(f"watch the traffic: protege spy 'protege/{self.team.name}/**' --router {self.endpoint}")
         for spec in specs:

@@ -1,0 +1,186 @@
+"""Every shell command in the README, run as written (or skipped with the reason it cannot run in a test).
+
+The commands run from a scratch directory that looks like a fresh checkout after `make demo`: `deploy/`
+and `.venv` (the interpreter running the tests) linked in, no `runs/`. Each command runs in bash after
+`. .venv/bin/activate`, like a reader who followed the README. A command the README gains that this
+file does not know fails the test, so the README cannot drift from what is tested.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+from conftest import PACKAGE, wait_until
+
+README = PACKAGE / "README.md"
+VENV = Path(sys.prefix)
+
+#: Appended to the README's launch command in the test, and why: 2 shared CPU cores. The sim, the vision server
+#: and one sim-can robot carry every kind of traffic the watching commands show; the sim clock instead of
+#: lockstep and a short join timeout let them run without the others (tests/test_team_e2e.py runs whole teams).
+LAUNCH_EXTRAS = "--only sim,vision-main,clumsy --set clock.mode=sim --set clock.join_timeout=1"
+
+#: Commands that cannot run inside a test, with the reason.
+SKIP = {
+    "make demo": "runs the whole experiment for minutes (tests/test_experiment.py covers it in-process)",
+    "make test": "runs this test suite",
+}
+
+#: Long-running watchers: what their output shows once they work (they are then stopped with Ctrl-C).
+WATCHERS = {
+    "protege spy": r"protege/soccer/clock clock ",
+    "protege spy 'protege/soccer/robot/*/pose'": r"protege/soccer/robot/clumsy/pose robot_pose .*'x': ",
+    "protege hz 'protege/soccer/**'": r"protege/soccer/clock .* Hz",
+    "python watch.py": r"protege/soccer/clock clock \{",
+    "python -m can.logger -i protege -c soccer/clumsy": r"ID: *0*[0-9a-f]+",
+}
+
+#: Commands that end by themselves: what their output shows.
+FINITE = {
+    "protege nodes": r"^sim .*state=running",
+}
+
+ACTIVATE = ". .venv/bin/activate"
+LAUNCH = "protege launch deploy/teams/soccer.toml"
+
+
+def blocks(text: str, lang: str) -> list[str]:
+    """The fenced code blocks of `text` in language `lang`."""
+    return re.findall(rf"^```{lang}\n(.*?)^```", text, flags=re.S | re.M)
+
+
+def commands(block: str) -> list[str]:
+    """The commands of a shell block: one a line, without their comments."""
+    out = []
+    for line in block.splitlines():
+        command = re.sub(r"\s+#.*$", "", line).strip()
+        if command and not command.startswith("#"):
+            out.append(command)
+    return out
+
+
+def readme_commands() -> list[str]:
+    return [c for b in blocks(README.read_text(), "sh") for c in commands(b)]
+
+
+def test_every_readme_command_is_known_to_this_test():
+    known = set(SKIP) | set(WATCHERS) | set(FINITE) | {ACTIVATE, LAUNCH}
+    found = readme_commands()
+    assert LAUNCH in found and ACTIVATE in found
+    assert [c for c in found if c not in known] == []
+
+
+def test_the_watching_snippet_skips_camera_frames_and_decodes_msgpack():
+    snippet = next(b for b in blocks(README.read_text(), "python") if b.startswith("# watch.py"))
+    assert '"/camera/" in' in snippet and "msgpack.unpackb" in snippet and "z_sub.py" not in README.read_text()
+
+
+class _Shell:
+    """A README command running in bash in the scratch checkout, its output collected as it comes."""
+
+    def __init__(self, cwd: Path, command: str) -> None:
+        self.command = command
+        self.proc = subprocess.Popen(["bash", "-c", f"{ACTIVATE} && exec {command}"], cwd=cwd,
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                     env=_clean_env(), start_new_session=True)
+        self.out: list[str] = []
+        self.err: list[str] = []
+        self._threads = [threading.Thread(target=self._drain, args=(s, b), daemon=True)
+                         for s, b in ((self.proc.stdout, self.out), (self.proc.stderr, self.err))]
+        for t in self._threads:
+            t.start()
+
+    @staticmethod
+    def _drain(stream, into: list[str]) -> None:
+        for line in stream:
+            into.append(line)
+
+    def shows(self, pattern: str) -> bool:
+        return any(re.search(pattern, line) for line in list(self.out))
+
+    def interrupt(self, timeout: float = 20.0) -> int:
+        """Ctrl-C, as a reader stops a watcher; the exit code."""
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGINT)
+        try:
+            return self.proc.wait(timeout=timeout)
+        finally:
+            if self.proc.poll() is None:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+            for t in self._threads:
+                t.join(timeout=5)
+
+    def text(self) -> str:
+        return "".join(self.out) + "".join(self.err)
+
+
+def _clean_env() -> dict[str, str]:
+    """The reader's environment: nothing that points at a router already (the tools must find the launch)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("PROTEGE_ROUTER", "ZENOH_CONFIG", "PROTEGE_TEAM")}
+    env["PATH"] = os.pathsep.join(p for p in env.get("PATH", "").split(os.pathsep) if not p.startswith(str(VENV)))
+    env.pop("VIRTUAL_ENV", None)
+    return env
+
+
+@pytest.fixture(scope="module")
+def checkout(tmp_path_factory):
+    """A scratch directory like a fresh checkout after `make demo`, with the watching snippet saved as watch.py."""
+    if not (VENV / "bin" / "activate").is_file():
+        pytest.skip(f"the tests do not run in a virtual environment ({VENV} has no bin/activate)")
+    root = tmp_path_factory.mktemp("checkout")
+    (root / "deploy").symlink_to(PACKAGE / "deploy")
+    (root / ".venv").symlink_to(VENV)
+    snippet = next(b for b in blocks(README.read_text(), "python") if b.startswith("# watch.py"))
+    (root / "watch.py").write_text(snippet)
+    return root
+
+
+def test_no_team_is_one_line_and_exit_1(checkout):
+    """Before any launch: each tool names where it looked and why, in one line, with no traceback."""
+    for command in ("protege nodes", "protege spy --count 1"):
+        shell = _Shell(checkout, f"{command} --router tcp/127.0.0.1:9")
+        assert shell.proc.wait(timeout=60) == 1
+        shell.interrupt()
+        assert "Traceback" not in shell.text(), shell.text()
+        assert any("no team at tcp/127.0.0.1:9, given with --router: is it running?" in line for line in shell.err)
+
+
+@pytest.mark.integration
+def test_readme_watching_commands_work_on_a_launched_team(checkout):
+    found = readme_commands()
+    launch = _Shell(checkout, f"{LAUNCH} {LAUNCH_EXTRAS}")
+    try:
+        assert wait_until(lambda: (checkout / "runs" / "latest" / "endpoint").is_file(), 60), launch.text()
+        for command in found:
+            if command in SKIP or command in (ACTIVATE, LAUNCH):
+                continue
+            if command in FINITE:
+                def nodes_ok() -> bool:
+                    shell = _Shell(checkout, command)
+                    code = shell.proc.wait(timeout=60)
+                    shell.interrupt()
+                    assert "Traceback" not in shell.text(), shell.text()
+                    return code == 0 and shell.shows(FINITE[command])
+                assert wait_until(nodes_ok, 60), command
+                continue
+            shell = _Shell(checkout, command)
+            try:
+                seen = wait_until(lambda: shell.shows(WATCHERS[command]) or shell.proc.poll() is not None, 90)
+                assert seen and shell.shows(WATCHERS[command]), f"{command}:\n{shell.text()[-3000:]}"
+            finally:
+                code = shell.interrupt()
+            assert "Traceback" not in "".join(shell.err) or command.startswith("python "), shell.text()[-3000:]
+            if command.startswith("protege "):
+                assert code in (0, 130), f"{command}: exit {code}\n{shell.text()[-2000:]}"
+                assert any("the newest run's, from runs/latest/endpoint" in line for line in shell.err)
+    finally:
+        assert launch.interrupt(60) in (0, 130), launch.text()[-3000:]
