@@ -122,9 +122,12 @@ def cmd_router(args: argparse.Namespace) -> int:
 def cmd_spy(args: argparse.Namespace) -> int:
     from .tools import spy
 
-    keyexpr = args.keyexpr or f"{_team_prefix(args)}/**"
+    from .tools import team_keyexprs
+
+    keyexpr = args.keyexpr or team_keyexprs(_team_prefix(args), camera=args.camera)
+    fields = [f for v in args.fields or [] for f in v.split(",") if f] or None
     try:
-        spy(_settings(args), keyexpr, count=args.count, duration=args.duration)
+        spy(_settings(args), keyexpr, count=args.count, duration=args.duration, fields=fields, as_json=args.json)
     except KeyboardInterrupt:
         pass
     return 0
@@ -134,7 +137,7 @@ def cmd_hz(args: argparse.Namespace) -> int:
     from .tools import hz
 
     try:
-        hz(_settings(args), args.keyexpr, window=args.window, duration=args.duration)
+        hz(_settings(args), args.keyexpr, window=args.window, duration=args.duration, wall=args.wall)
     except KeyboardInterrupt:
         pass
     return 0
@@ -202,17 +205,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_router)
 
     p = sub.add_parser("spy", help="print decoded samples, like `ros2 topic echo`")
-    p.add_argument("keyexpr", nargs="?", help="key expression (default protege/<team>/**)")
+    p.add_argument("keyexpr", nargs="?", help="key expression (default: every key of the team but camera frames)")
     p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
     p.add_argument("--count", type=int)
     p.add_argument("--duration", type=float)
+    p.add_argument("--camera", action="store_true", help="with no key expression: camera frames too (summarised)")
+    p.add_argument("--fields", action="append", metavar="F[,F]", help="show only these fields")
+    p.add_argument("--json", action="store_true", help="one JSON object a line: t, key, kind, fields")
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_spy)
 
     p = sub.add_parser("hz", help="print the rate of each key")
     p.add_argument("keyexpr")
-    p.add_argument("--window", type=float, default=1.0)
+    p.add_argument("--window", type=float, default=1.0, help="s of wall time between reports")
     p.add_argument("--duration", type=float)
+    p.add_argument("--wall", action="store_true", help="wall-clock rates even under a sim clock")
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_hz)
 

@@ -38,7 +38,7 @@ SKIP = {
 WATCHERS = {
     "protege spy": r"protege/soccer/clock clock ",
     "protege spy 'protege/soccer/robot/*/pose'": r"protege/soccer/robot/clumsy/pose robot_pose .*'x': ",
-    "protege hz 'protege/soccer/**'": r"protege/soccer/clock .* Hz",
+    "protege hz 'protege/soccer/**'": r"^protege/soccer/clock +[0-9.]+ +0\.0[0-9]+ ",
     "python watch.py": r"protege/soccer/clock clock \{",
     "python -m can.logger -i protege -c soccer/clumsy": r"ID: *0*[0-9a-f]+",
 }

@@ -1,0 +1,103 @@
+"""spy/hz: every registered kind decoded, CAN by command name, IR by field, --fields/--json, camera frames left
+out of the default subscription, hz in sim time with min/max/std and a header."""
+
+import io
+import json
+import threading
+
+import pytest
+
+from protege.hardware import can_protocol, ir_protocol
+from protege.hardware.backends.sim_ir import IRPacket
+from protege.hardware.backends.zenoh_can import CanFrame
+from protege.runtime.cli import main as cli_main
+from protege.runtime.messages import Clock, RobotPose
+from protege.runtime.tools import describe, hz, spy, team_keyexprs
+from protege.runtime.zconfig import client_settings, open_session
+
+from conftest import wait_until
+
+
+def test_can_frames_show_their_command_and_values():
+    msg = can_protocol.encode(5, "set_input_vel", vel=1.5, torque_ff=0.0)
+    kind, fields = describe(CanFrame.from_can(msg, "s1", 12.0).encode())
+    assert kind == "can_frame"
+    assert (fields["node"], fields["cmd"], fields["vel"], fields["torque_ff"]) == (5, "set_input_vel", 1.5, 0.0)
+    bad = CanFrame(arbitration_id=(5 << 5) | 0x1F, is_extended_id=False, dlc=0, data=b"", timestamp=0.0)
+    assert "unknown command" in describe(bad.encode())[1]["undecoded"]
+
+
+def test_ir_packets_show_their_fields_and_robot_status_decodes():
+    packet = IRPacket(robot="tank", t_sent=1.0, sender="r", data=ir_protocol.encode_pwm(2, 1, -3, 7))
+    kind, fields = describe(packet.encode())
+    assert kind == "ir_packet"
+    assert (fields["channel"], fields["mode"], fields["left"], fields["right"]) == (2, "pwm", -3, 7)
+    assert "data" not in fields and fields["robot"] == "tank"
+    from protege.agents.robot_node import RobotStatus
+
+    status = RobotStatus(robot="tank", t=1.0, state="playing", episode=2, body="tank", skill="expert", adapter="sim-ir")
+    assert describe(status.encode())[0] == "robot_status"
+
+
+def test_the_default_subscription_leaves_camera_frames_out():
+    keys = team_keyexprs("protege/soccer")
+    assert "protege/soccer/camera/*/calibration" in keys and "protege/soccer/robot/**" in keys
+    assert not any(k.startswith("protege/soccer/camera/*/frame") or k == "protege/soccer/**" for k in keys)
+    assert team_keyexprs("protege/soccer", camera=True) == ["protege/soccer/**"]
+
+
+@pytest.mark.integration
+def test_spy_json_fields_and_hz_in_sim_time(router):
+    settings = client_settings(router)
+    stop = threading.Event()
+
+    def publish() -> None:  # 0.1 s of sim time per tick, as fast as the wall clock allows
+        with open_session(settings) as session:
+            tick = 0
+            while not stop.is_set():
+                tick += 1
+                session.put("protege/hzt/clock", Clock(tick=tick, t=tick * 0.1, dt=0.1).encode())
+                pose = RobotPose(robot="a", seq=tick, t_capture=tick * 0.1, x=0.123456789, y=0.0, theta=0.0,
+                                 confidence=1.0)
+                session.put("protege/hzt/robot/a/pose", pose.encode())
+                stop.wait(0.004)
+
+    publisher = threading.Thread(target=publish, daemon=True)
+    publisher.start()
+    try:
+        out = io.StringIO()
+        assert spy(settings, team_keyexprs("protege/hzt"), count=4, duration=20, out=out, as_json=True,
+                   fields=["x", "seq"]) == 4
+        lines = [json.loads(line) for line in out.getvalue().splitlines()]
+        poses = [line for line in lines if line["kind"] == "robot_pose"]
+        assert poses and set(poses[0]["fields"]) == {"x", "seq"} and poses[0]["key"] == "protege/hzt/robot/a/pose"
+
+        out = io.StringIO()
+        rates = hz(settings, "protege/hzt/robot/**", window=0.5, duration=20, out=out,
+                   stop=_after_reports(out, 3))
+        text = out.getvalue()
+        assert "s of sim time (clock protege/hzt/clock)" in text and "min s" in text and "std s" in text
+        assert 8.0 < rates["protege/hzt/robot/a/pose"] < 12.0, text  # 10 Hz of sim time, whatever the wall rate
+        row = next(line for line in text.splitlines()[::-1] if line.startswith("protege/hzt/robot/a/pose"))
+        assert abs(float(row.split()[2]) - 0.1) < 0.02 or float(row.split()[2]) == 0.0, row  # min gap ~ one tick
+    finally:
+        stop.set()
+        publisher.join(timeout=10)
+
+
+def _after_reports(out: io.StringIO, n: int) -> threading.Event:
+    """An event set once `out` holds `n` hz reports (so the test waits on output, not on a wall-clock window)."""
+    done = threading.Event()
+
+    def watch() -> None:
+        wait_until(lambda: out.getvalue().count("--- ") >= n + 1, 30)
+        done.set()
+
+    threading.Thread(target=watch, daemon=True).start()
+    return done
+
+
+def test_spy_flags_parse(capsys, unreachable_router):
+    assert cli_main(["spy", "--json", "--fields", "x,y", "--count", "1", "--camera"]) == 1
+    err = capsys.readouterr().err
+    assert "no team at the endpoints of" in err and "Traceback" not in err
