@@ -326,6 +326,61 @@ def latency(camera: CameraSpec, calibration, frames: int, seed: int, node_thread
             "latency_ms_max": round(float(lat.max()), 2) if len(lat) else None}
 
 
+def pose_delivery(setting: str, frames: int = 300) -> dict:
+    """Six robots' poses and one camera's frames on one link to a subscriber too slow for the frames
+    (a `protege spy` decoding everything): how many poses arrive with zenoh's default (drop, data priority)
+    and with what the vision server uses (block, interactive_high). Shared memory off: the link congests."""
+    import zenoh
+
+    from protege.runtime.zconfig import build_config, client_settings, router_settings
+
+    rs = router_settings()
+    settings = client_settings(rs.listen[0])
+    router = zenoh.open(build_config(rs))
+    sessions = []
+    for _ in range(2):
+        conf = build_config(settings)
+        conf.insert_json5("transport/shared_memory/enabled", "false")
+        sessions.append(zenoh.open(conf))
+    pubs, subs = sessions
+    got = {"pose": 0, "frame": 0}
+
+    def on_sample(sample) -> None:
+        if str(sample.key_expr).endswith("/frame"):
+            got["frame"] += 1
+            time.sleep(0.045)  # slower than 30 fps: the router's queue to this subscriber fills
+        else:
+            got["pose"] += 1
+
+    sub = subs.declare_subscriber("benchposes/**", on_sample)
+    kw = {} if setting == "drop" else {"congestion_control": zenoh.CongestionControl.BLOCK,
+                                       "priority": zenoh.Priority.INTERACTIVE_HIGH}
+    frame_pub = pubs.declare_publisher("benchposes/camera/main/frame", express=True)
+    pose_pubs = [pubs.declare_publisher(f"benchposes/robot/r{i}/pose", express=True, **kw) for i in range(6)]
+    time.sleep(0.5)
+    frame, pose = bytes(1280 * 720 * 3), bytes(120)
+    sent = 0
+    t_next = time.perf_counter()
+    for _ in range(frames):
+        frame_pub.put(frame)
+        for p in pose_pubs:
+            p.put(pose)
+            sent += 1
+        t_next += DT
+        delay = t_next - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+    deadline = time.monotonic() + 10
+    while got["pose"] < sent and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(0.5)
+    sub.undeclare()
+    for sess in (pubs, subs, router):
+        sess.close()
+    return {"setting": setting, "poses_sent": sent, "poses_received": got["pose"],
+            "pose_loss": round(1 - got["pose"] / sent, 4), "frames_received": got["frame"], "frames_sent": frames}
+
+
 def print_latency(rows: list[dict], camera: CameraSpec) -> None:
     print(f"frame latency, hand-over -> DetectionFrame received, {camera.width}x{camera.height} frames at 30 fps "
           f"(loopback router, vision server on 1 OpenCV thread):")
@@ -551,7 +606,17 @@ def main(argv: list[str] | None = None) -> int:
         n = a.latency_frames or (150 if a.quick else 600)
         rows = [latency(camera, cal, n, a.seed, a.node_threads, overrides, t) for t in a.transports.split(",")]
         print_latency(rows, camera)
-        print(json.dumps({"bench": "vision_latency", "camera": a.camera, "rows": rows}))
+        loss = [pose_delivery(setting, 150 if a.quick else 300) for setting in ("drop", "block")]
+        print("pose delivery on a link congested by frames (6 robots x 30 Hz, a subscriber slower than the frames):")
+        for r in loss:
+            how = "drop, data priority (zenoh's default)" if r["setting"] == "drop" else \
+                "block, interactive_high (the vision server's)"
+            print(f"  {how:<48} poses {r['poses_received']}/{r['poses_sent']} ({100 * r['pose_loss']:.1f} % lost), "
+                  f"frames {r['frames_received']}/{r['frames_sent']}")
+        load = os.getloadavg()[0]
+        print(f"  (load average {load:.1f} on {os.cpu_count()} cores while measuring)")
+        print(json.dumps({"bench": "vision_latency", "camera": a.camera, "rows": rows, "pose_delivery": loss,
+                          "load_average": round(load, 2)}))
         return 0
     frames = a.frames or (300 if a.quick else 3000)
     lat_frames = a.latency_frames or (300 if a.quick else 1500)

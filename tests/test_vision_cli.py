@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from protege.runtime.geometry import CameraSpec, PinholeModel
 from protege.runtime.keys import Keys
@@ -70,6 +71,9 @@ def test_a_video_file_is_served_with_its_lens_its_own_timestamps_and_its_calibra
     with Node("watcher", keys=keys, zenoh_settings=client_settings(router_endpoint)) as watcher:
         watcher.subscribe(keys.detections("main"), DetectionFrame, lambda m, k: detections.append(m))
         watcher.subscribe(keys.camera_calibration("main"), CameraCalibration, lambda m, k: calibrations.append(m))
+        qos: list[tuple] = []  # how each pose was sent: poses must never be dropped silently, nor wait behind frames
+        raw = watcher.session.declare_subscriber(keys.poses(), lambda smp: qos.append((smp.congestion_control,
+                                                                                      smp.priority)))
         t0 = time.time()
         proc = _vision(["--source", str(video), "--hats", HATS, "--team", "clifile", "--intrinsics", str(lens_path),
                         "--realtime", "--router", router_endpoint], router_endpoint, tmp_path / "vision.log")
@@ -79,8 +83,10 @@ def test_a_video_file_is_served_with_its_lens_its_own_timestamps_and_its_calibra
         finally:
             if proc.poll() is None:
                 proc.kill()
+        raw.undeclare()
     assert proc.returncode == 0, (tmp_path / "vision.log").read_text(errors="replace")[-2000:]
     assert len(detections) >= 6  # 12 frames, the first 5 calibrate
+    assert qos and all(c == zenoh.CongestionControl.BLOCK and p == zenoh.Priority.INTERACTIVE_HIGH for c, p in qos)
     for det in detections:
         by_hat = {r.hat: r for r in det.robots}
         assert set(by_hat) == {1, 3}
