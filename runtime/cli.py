@@ -1,6 +1,6 @@
 """The ``protege`` command line.
 
-Subcommands: launch, check, router, spy, hz, nodes, secure, learn-self, model, experiment, calibrate, calibrate-intrinsics,
+Subcommands: launch, check, router, spy, hz, nodes, record, replay, secure, learn-self, model, experiment, calibrate, calibrate-intrinsics,
 vision.
 Tools that talk to a running team find its router like every protege client
 (:func:`protege.runtime.zconfig.find_router`): ``--router``, else a zenoh config
@@ -150,6 +150,29 @@ def cmd_nodes(args: argparse.Namespace) -> int:
     return 0 if table else 1
 
 
+def cmd_record(args: argparse.Namespace) -> int:
+    from .record import record
+
+    out = Path(args.out or f"runs/{args.team}-{__import__('time').strftime('%Y%m%d-%H%M%S')}.mcap")
+    settings = _settings(args)
+    print(f"protege record: to {out} (Ctrl-C stops)", file=sys.stderr, flush=True)
+    stats = record(settings, out, args.keyexpr, team=args.team, camera=args.camera, count=args.count,
+                   duration=args.duration, progress=sys.stderr)
+    print(f"protege record: {stats.summary()}")
+    return 0 if stats.messages else 1
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .record import replay
+
+    if not Path(args.file).is_file():
+        print(f"protege replay: no recording at {args.file}", file=sys.stderr)
+        return 2
+    sent = replay(_settings(args), args.file, speed=args.speed)
+    print(f"protege replay: {sent} messages from {args.file}")
+    return 0
+
+
 def cmd_secure(args: argparse.Namespace) -> int:
     from .secure import acl, init_secure
     from .team import load_team
@@ -227,6 +250,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_nodes)
+
+    p = sub.add_parser("record", help="record a team's traffic to an MCAP file, like `ros2 bag record`")
+    p.add_argument("keyexpr", nargs="?", help="key expression (default: every key of the team but camera frames)")
+    p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
+    p.add_argument("--out", "-o", help="MCAP file (default runs/<team>-<time>.mcap)")
+    p.add_argument("--camera", action="store_true", help="camera frames too (2.7 MB each)")
+    p.add_argument("--count", type=int, help="stop after this many messages")
+    p.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
+    _add_zenoh_args(p)
+    p.set_defaults(fn=cmd_record)
+
+    p = sub.add_parser("replay", help="republish an MCAP recording, like `ros2 bag play`")
+    p.add_argument("file")
+    p.add_argument("--speed", type=float, default=1.0, help="times the recorded pace (0 = as fast as possible)")
+    _add_zenoh_args(p)
+    p.set_defaults(fn=cmd_replay)
 
     p = sub.add_parser("secure", help="TLS + per-node credentials + per-identity ACL for a team (test certificates)")
     p.add_argument("action", choices=("init", "acl"), help="init: make them in --out; acl: print the ACL")

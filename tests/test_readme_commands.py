@@ -18,6 +18,9 @@ from pathlib import Path
 
 import pytest
 
+from protege.runtime.launcher import wait_for_port
+from protege.runtime.zconfig import LOOPBACK, free_port
+
 from conftest import PACKAGE, wait_until
 
 README = PACKAGE / "README.md"
@@ -46,7 +49,19 @@ WATCHERS = {
 #: Commands that end by themselves: what their output shows.
 FINITE = {
     "protege nodes": r"^sim .*state=running",
+    "protege replay runs/soccer.mcap --speed 2 --router tcp/127.0.0.1:7500": r"^protege replay: [1-9]\d* messages from",
 }
+
+#: Stopped with Ctrl-C once their stderr shows the first pattern; then their stdout shows the second.
+RECORDERS = {
+    "protege record -o runs/soccer.mcap": (r"record: [1-9]\d* messages on \d+ keys so far",
+                                           r"^protege record: [1-9]\d* messages on \d+ keys in runs/soccer.mcap"),
+}
+
+#: Started and left running until the end of the test (a router for the replay).
+BACKGROUND = {"protege router --listen tcp/127.0.0.1:7500"}
+#: The README's example port for the replay's router; the test takes a free one in its place (never a fixed port).
+README_PORT = "7500"
 
 ACTIVATE = ". .venv/bin/activate"
 LAUNCH = "protege launch deploy/teams/soccer.toml"
@@ -72,7 +87,7 @@ def readme_commands() -> list[str]:
 
 
 def test_every_readme_command_is_known_to_this_test():
-    known = set(SKIP) | set(WATCHERS) | set(FINITE) | {ACTIVATE, LAUNCH}
+    known = set(SKIP) | set(WATCHERS) | set(FINITE) | set(RECORDERS) | BACKGROUND | {ACTIVATE, LAUNCH}
     found = readme_commands()
     assert LAUNCH in found and ACTIVATE in found
     assert [c for c in found if c not in known] == []
@@ -103,8 +118,8 @@ class _Shell:
         for line in stream:
             into.append(line)
 
-    def shows(self, pattern: str) -> bool:
-        return any(re.search(pattern, line) for line in list(self.out))
+    def shows(self, pattern: str, err: bool = False) -> bool:
+        return any(re.search(pattern, line) for line in list(self.err if err else self.out))
 
     def interrupt(self, timeout: float = 20.0) -> int:
         """Ctrl-C, as a reader stops a watcher; the exit code."""
@@ -157,15 +172,31 @@ def test_no_team_is_one_line_and_exit_1(checkout):
 @pytest.mark.integration
 def test_readme_watching_commands_work_on_a_launched_team(checkout):
     found = readme_commands()
+    port = str(free_port())
     launch = _Shell(checkout, f"{LAUNCH} {LAUNCH_EXTRAS}")
+    background: list[_Shell] = []
     try:
         assert wait_until(lambda: (checkout / "runs" / "latest" / "endpoint").is_file(), 60), launch.text()
         for command in found:
             if command in SKIP or command in (ACTIVATE, LAUNCH):
                 continue
+            if command in BACKGROUND:
+                background.append(_Shell(checkout, command.replace(README_PORT, port)))
+                assert wait_for_port(LOOPBACK, int(port), 30), background[-1].text()
+                continue
+            if command in RECORDERS:
+                progress, summary = RECORDERS[command]
+                shell = _Shell(checkout, command)
+                try:
+                    assert wait_until(lambda: shell.shows(progress, err=True) or shell.proc.poll() is not None, 60)
+                finally:
+                    code = shell.interrupt()
+                assert code == 0 and shell.shows(summary), f"{command}: exit {code}\n{shell.text()[-3000:]}"
+                assert "Traceback" not in shell.text()
+                continue
             if command in FINITE:
                 def nodes_ok() -> bool:
-                    shell = _Shell(checkout, command)
+                    shell = _Shell(checkout, command.replace(README_PORT, port))
                     code = shell.proc.wait(timeout=60)
                     shell.interrupt()
                     assert "Traceback" not in shell.text(), shell.text()
@@ -183,4 +214,6 @@ def test_readme_watching_commands_work_on_a_launched_team(checkout):
                 assert code in (0, 130), f"{command}: exit {code}\n{shell.text()[-2000:]}"
                 assert any("the newest run's, from runs/latest/endpoint" in line for line in shell.err)
     finally:
+        for shell in background:
+            shell.interrupt()
         assert launch.interrupt(60) in (0, 130), launch.text()[-3000:]

@@ -1,0 +1,202 @@
+"""Record a team's traffic to an MCAP file and replay it onto a router, like `ros2 bag`.
+
+Each zenoh key is one MCAP channel: its topic is the key, its message encoding ``msgpack``, and its
+metadata carries the key, the zenoh encoding (``application/msgpack;protege.<kind>/<v>``) and the kind,
+so a replay republishes byte for byte what was heard. Every message has two stamps: ``log_time`` is the
+wall clock at reception (strictly increasing, so the file's order is the order heard), ``publish_time``
+the team's sim time at reception (the last ``clock`` sample), or the wall clock before any clock.
+Camera frames (2.7 MB each at 30 Hz) are left out unless asked for; the file is zstd-compressed.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Iterator
+
+import zenoh
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from .messages import Clock, DecodeError
+from .tools import describe, team_keyexprs
+from .zconfig import ZenohSettings, open_session
+
+PROFILE = "protege"
+MESSAGE_ENCODING = "msgpack"
+NS = 1_000_000_000
+
+
+@dataclass(frozen=True)
+class RecordParams:
+    """Defaults of record and replay."""
+
+    chunk_size: int = 4 * 1024 * 1024  # bytes per compressed MCAP chunk
+    speed: float = 1.0  # replay: 1 = as recorded, 2 = twice as fast, 0 = as fast as possible
+    progress_period: float = 5.0  # s of wall time between progress lines while recording
+
+
+@dataclass
+class RecordStats:
+    """What a recording holds."""
+
+    path: Path
+    messages: int = 0
+    channels: dict[str, int] = field(default_factory=dict)  # key -> messages
+
+    def summary(self) -> str:
+        return f"{self.messages} messages on {len(self.channels)} keys in {self.path}"
+
+
+class _McapSink:
+    """An MCAP writer fed from zenoh callbacks (any thread): one channel per key."""
+
+    def __init__(self, out: IO[bytes], params: RecordParams, metadata: dict[str, str]) -> None:
+        self.writer = Writer(out, chunk_size=params.chunk_size, compression=CompressionType.ZSTD)
+        self.writer.start(profile=PROFILE, library="protege")
+        self.writer.add_metadata("protege", metadata)
+        self.lock = threading.Lock()
+        self.channels: dict[str, int] = {}
+        self.counts: dict[str, int] = {}
+        self.last_log = 0
+        self.sim_t: float | None = None
+
+    def clock(self, t: float) -> None:
+        with self.lock:
+            self.sim_t = t
+
+    def add(self, key: str, encoding: str, payload: bytes) -> None:
+        with self.lock:
+            channel = self.channels.get(key)
+            if channel is None:
+                kind, _ = describe(payload)
+                channel = self.writer.register_channel(
+                    topic=key, message_encoding=MESSAGE_ENCODING, schema_id=0,
+                    metadata={"zenoh.key": key, "zenoh.encoding": encoding, "protege.kind": kind})
+                self.channels[key] = channel
+                self.counts[key] = 0
+            now = max(time.time_ns(), self.last_log + 1)  # strictly increasing: the file order is the heard order
+            self.last_log = now
+            publish = now if self.sim_t is None else int(round(self.sim_t * NS))
+            self.writer.add_message(channel, log_time=now, data=payload, publish_time=publish,
+                                    sequence=self.counts[key])
+            self.counts[key] += 1
+
+    def finish(self) -> None:
+        with self.lock:
+            self.writer.finish()
+
+
+def record(settings: ZenohSettings, path: str | Path, keyexpr: str | list[str] | None = None, *,
+           team: str = "soccer", camera: bool = False, count: int | None = None, duration: float | None = None,
+           stop: threading.Event | None = None, progress: IO[str] | None = None,
+           params: RecordParams = RecordParams()) -> RecordStats:
+    """Record `keyexpr` (default: every key of `team`, camera frames only with `camera`) until `count`
+    messages, `duration` s or `stop`; a line on `progress` every few seconds. Returns what was written."""
+    prefix = f"protege/{team}"
+    keyexprs = ([keyexpr] if isinstance(keyexpr, str) else list(keyexpr)) if keyexpr else \
+        team_keyexprs(prefix, camera=camera)
+    stop = stop or threading.Event()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    total = [0]
+    with open(path, "wb") as out:
+        sink = _McapSink(out, params, {"team": team, "keyexprs": " ".join(keyexprs), "camera": str(camera),
+                                       "publish_time": "sim time (ns) at reception; wall time before any clock",
+                                       "log_time": "wall time (ns) at reception"})
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if stop.is_set():
+                return
+            key = str(sample.key_expr)
+            if not camera and "/camera/" in key and key.endswith("/frame"):
+                return
+            sink.add(key, str(sample.encoding), sample.payload.to_bytes())
+            total[0] += 1
+            if count is not None and total[0] >= count:
+                stop.set()
+
+        def on_clock(sample: zenoh.Sample) -> None:
+            try:
+                sink.clock(Clock.decode(sample.payload.to_bytes()).t)
+            except DecodeError:
+                pass
+
+        with open_session(settings) as session:
+            clock_sub = session.declare_subscriber(f"{prefix}/clock", on_clock)
+            subs = [session.declare_subscriber(k, on_sample) for k in keyexprs]
+            t_end = None if duration is None else time.monotonic() + duration
+            try:
+                while not stop.is_set():
+                    left = None if t_end is None else t_end - time.monotonic()
+                    if left is not None and left <= 0:
+                        break
+                    stop.wait(params.progress_period if left is None else min(left, params.progress_period))
+                    if progress is not None and not stop.is_set():
+                        with sink.lock:
+                            heard, keys = sum(sink.counts.values()), len(sink.counts)
+                        progress.write(f"protege record: {heard} messages on {keys} keys so far\n")
+                        progress.flush()
+            except KeyboardInterrupt:  # Ctrl-C ends a recording; the file is still finished below
+                pass
+            finally:
+                stop.set()
+                for sub in subs + [clock_sub]:
+                    sub.undeclare()
+        sink.finish()
+    return RecordStats(path, sum(sink.counts.values()), dict(sink.counts))
+
+
+@dataclass(frozen=True)
+class Recorded:
+    """One recorded sample."""
+
+    key: str
+    encoding: str
+    payload: bytes
+    log_time: int  # ns, wall clock at reception
+    publish_time: int  # ns, sim time at reception (wall time before any clock)
+
+
+def read(path: str | Path) -> Iterator[Recorded]:
+    """The samples of a recording, in the order they were heard."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for _schema, channel, message in reader.iter_messages(log_time_order=True):
+            meta = channel.metadata
+            yield Recorded(meta.get("zenoh.key", channel.topic), meta.get("zenoh.encoding", ""), bytes(message.data),
+                           message.log_time, message.publish_time)
+
+
+def replay(settings: ZenohSettings, path: str | Path, *, speed: float | None = None,
+           stop: threading.Event | None = None, params: RecordParams = RecordParams()) -> int:
+    """Republish a recording onto `settings`' router at `speed` times the recorded pace (0 = as fast as
+    possible), each sample with its key and zenoh encoding; returns how many were published."""
+    speed = params.speed if speed is None else speed
+    stop = stop or threading.Event()
+    sent = 0
+    with open_session(settings) as session:
+        publishers: dict[str, zenoh.Publisher] = {}
+        t0_rec: int | None = None
+        t0_wall = time.monotonic()
+        for sample in read(path):
+            if stop.is_set():
+                break
+            if t0_rec is None:
+                t0_rec = sample.log_time
+            if speed > 0:
+                due = t0_wall + (sample.log_time - t0_rec) / NS / speed
+                delay = due - time.monotonic()
+                if delay > 0 and stop.wait(delay):
+                    break
+            pub = publishers.get(sample.key)
+            if pub is None:
+                encoding = zenoh.Encoding(sample.encoding or "application/msgpack")
+                pub = publishers[sample.key] = session.declare_publisher(sample.key, encoding=encoding)
+            pub.put(sample.payload)
+            sent += 1
+        for pub in publishers.values():
+            pub.undeclare()
+    return sent

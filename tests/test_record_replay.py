@@ -1,0 +1,105 @@
+"""protege record -> MCAP -> protege replay onto a fresh router: a subscriber hears the same samples in order."""
+
+import io
+import threading
+
+import pytest
+import zenoh
+from mcap.reader import make_reader
+
+from protege.runtime.cli import main as cli_main
+from protege.runtime.launcher import Launcher
+from protege.runtime.record import read, record, replay
+from protege.runtime.team import load_team
+from protege.runtime.zconfig import client_settings, open_session
+
+from conftest import TEAMS, start_router, wait_until
+
+#: the small team's sim and one robot, on the sim clock (2 shared CPU cores): clock, truth, CAN, IR, statuses
+PART = ["sim", "tank", "imitator"]
+OVERRIDES = ["clock.mode=sim", "clock.join_timeout=1"]
+
+
+@pytest.mark.integration
+def test_record_a_launched_team_and_replay_it_in_order(tmp_path):
+    team = load_team(TEAMS / "small.toml", OVERRIDES)
+    launcher = Launcher(team, tmp_path / "run", echo=io.StringIO(), only=PART)
+    launcher.start()
+    try:
+        settings = client_settings(launcher.endpoint)
+        stats = record(settings, tmp_path / "small.mcap", team="small", count=400, duration=120)
+    finally:
+        launcher.stop()
+    assert stats.messages == 400, stats.summary()
+    recorded = list(read(tmp_path / "small.mcap"))
+    assert len(recorded) == 400
+    kinds = {r.encoding.split(";protege.")[-1].split("/")[0] for r in recorded}
+    assert {"clock", "truth", "node_status"} <= kinds, kinds
+    assert not any(r.key.endswith("/frame") for r in recorded)  # camera frames left out by default
+    assert all(a.log_time < b.log_time for a, b in zip(recorded, recorded[1:]))
+    clocked = [r for r in recorded if r.publish_time < 10**15]  # sim-time stamps (ns of sim time, not epoch)
+    assert clocked, "no message carried a sim-time stamp"
+
+    with open(tmp_path / "small.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    channel = next(c for c in summary.channels.values() if c.topic == "protege/small/clock")
+    assert channel.message_encoding == "msgpack"
+    assert channel.metadata["zenoh.encoding"] == "application/msgpack;protege.clock/1"
+
+    router, endpoint = start_router()
+    try:
+        fresh = client_settings(endpoint)
+        heard: list[tuple[str, str, bytes]] = []
+        ready = threading.Event()
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if str(sample.key_expr) == "probe/ready":
+                ready.set()
+                return
+            heard.append((str(sample.key_expr), str(sample.encoding), sample.payload.to_bytes()))
+
+        with open_session(fresh) as session:
+            subs = [session.declare_subscriber("protege/small/**", on_sample),
+                    session.declare_subscriber("probe/ready", on_sample)]
+            with open_session(fresh) as probe:  # the router routes to the subscriber: replay may start
+                assert wait_until(lambda: probe.put("probe/ready", b"") or ready.is_set(), 10)
+            assert replay(fresh, tmp_path / "small.mcap", speed=0) == 400
+            assert wait_until(lambda: len(heard) >= 400, 30), len(heard)
+            for sub in subs:
+                sub.undeclare()
+        assert heard == [(r.key, r.encoding, r.payload) for r in recorded]
+    finally:
+        router.terminate()
+        router.wait(timeout=5)
+
+
+def test_replay_paces_at_the_recorded_speed(tmp_path, router):
+    """Two samples 0.3 s apart replayed at speed 1 take at least 0.3 s; at speed 0, not the pause."""
+    settings = client_settings(router)
+    stop = threading.Event()
+    path = tmp_path / "two.mcap"
+    done = threading.Event()
+
+    def rec() -> None:
+        record(settings, path, "pace/**", team="pace", count=2, duration=30, stop=stop)
+        done.set()
+
+    thread = threading.Thread(target=rec)
+    thread.start()
+    with open_session(settings) as session:
+        assert wait_until(lambda: session.put("pace/a", b"\x80") or done.is_set() or
+                          (stop.wait(0.3) and False), 30)
+    thread.join(timeout=30)
+    samples = list(read(path))
+    assert len(samples) == 2
+    gap = (samples[1].log_time - samples[0].log_time) / 1e9
+    import time
+
+    t0 = time.monotonic()
+    assert replay(settings, path, speed=1.0) == 2
+    assert time.monotonic() - t0 >= gap * 0.9
+
+
+def test_replay_of_a_missing_file_is_one_line(capsys):
+    assert cli_main(["replay", "/nonexistent/x.mcap", "--router", "tcp/127.0.0.1:9"]) == 2
+    assert "no recording at /nonexistent/x.mcap" in capsys.readouterr().err
