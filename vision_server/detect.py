@@ -234,6 +234,8 @@ class Detector:
         self._band_index = 0  # next band of the spread-out whole-image search
         self._field_turn = 0  # next field marker whose window is read
         self.noise = 0.0  # the frame's pixel noise, grey levels (estimated every noise_every frames)
+        self._new_wait: dict[int, int] = {}  # hat id -> frames until fitting looks for it again (no track)
+        self._new_misses: dict[int, int] = {}
         self.stats: dict[str, int] = {"frames": 0, "full_searches": 0, "forced_full_searches": 0,
                                       "ball_full_searches": 0, "hats_fitted": 0, "hats_fitted_new": 0}
         self.calibration = calibration
@@ -421,12 +423,15 @@ class Detector:
         gray = None
         fitted: set[int] = set()
         untracked: dict[int, tuple[float, float]] = {}
+        for hat_id in list(self._new_wait):
+            self._new_wait[hat_id] -= 1
         for hat_id, (robot, height, size) in self._hats.items():
             if hat_id in best or size is None:
                 continue
             t = self._tracks.get(hat_id)
             if t is None:
-                untracked[hat_id] = (size, height)
+                if self._new_wait.get(hat_id, 0) <= 0:
+                    untracked[hat_id] = (size, height)
                 continue
             k = 1 + t.missed
             x, y, th = t.x + t.dx * k, t.y + t.dy * k, t.theta + t.dtheta * k
@@ -452,6 +457,17 @@ class Detector:
                 best[f.hat_id] = self._hat_from_fit(f, robot, height, size)
                 fitted.add(f.hat_id)
                 self.stats["hats_fitted_new"] += 1
+            every = max(self.params.full_search_every, 1)
+            for hat_id in untracked:  # not there: look again later, less and less often
+                if hat_id in fitted:
+                    self._new_misses.pop(hat_id, None)
+                    self._new_wait.pop(hat_id, None)
+                else:
+                    misses = self._new_misses[hat_id] = self._new_misses.get(hat_id, 0) + 1
+                    self._new_wait[hat_id] = min(every * 2 ** (misses - 1), fp.new_search_backoff_max)
+        for hat_id in best:  # seen (by ArUco or fitting): a later disappearance starts the back-off afresh
+            self._new_misses.pop(hat_id, None)
+            self._new_wait.pop(hat_id, None)
         return fitted
 
     def _inside_image(self, quad: np.ndarray) -> bool:

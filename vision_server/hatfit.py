@@ -55,6 +55,9 @@ class HatFitParams:
     candidate_offset: float = 5.0  # grey levels above the local mean a blob must be
     max_candidates: int = 40  # bright blobs screened per search for hats without a track, largest first ...
     max_fits_new: int = 12  # ... and (blob, id) pairs fitted among them, best screened first
+    min_square_score: float = 0.3  # a blob is screened for ids only if it looks like any marker's square
+    new_search_backoff_max: int = 300  # frames: a hat not found by fitting is looked for again after 10, 20, 40 ...
+    #                                    frames, up to this (an absent robot costs a search every 10 s, not every 10)
     candidate_area_tolerance: float = 0.5  # a blob's area may differ this much (relative) from a margin square's
 
 
@@ -85,6 +88,8 @@ class HatFitter:
                                 [p, (_CELLS + 1) * p]], np.float32) - 0.5
         self._crop = p // 2  # compared: the marker and half of its margin (the rest may touch the robot)
         self._templates: dict[int, np.ndarray] = {}  # hat id -> (n_blur, n, n) zero-mean unit-norm templates
+        self._square: np.ndarray | None = None  # any marker: black border, white margin, grey inside
+        self._area_ranges: dict[tuple, tuple[float, float]] = {}
 
     # ---------------------------------------------------------------- templates
     def templates(self, hat_id: int) -> np.ndarray:
@@ -99,6 +104,20 @@ class HatFitter:
                 stack.append(_normalised(b[self._crop:-self._crop, self._crop:-self._crop]))
             t = self._templates[hat_id] = np.stack(stack)
         return t
+
+    def square_template(self) -> np.ndarray:
+        """What every marker shares (black border in a white margin; the bits averaged to grey), at the
+        middle blur: one look per blob says whether it is worth trying ids and headings on."""
+        if self._square is None:
+            p = self.params.px_per_cell
+            img = np.full((self._size, self._size), 255.0, np.float32)
+            img[p:-p, p:-p] = 0.0
+            img[2 * p:-2 * p, 2 * p:-2 * p] = 127.5
+            blur = self.params.blur_cells[len(self.params.blur_cells) // 2]
+            img = cv2.GaussianBlur(img, (0, 0), blur * p, borderType=cv2.BORDER_REPLICATE)
+            c = self._crop
+            self._square = _normalised(img[c:-c, c:-c])
+        return self._square
 
     # ---------------------------------------------------------------- scoring
     def corners(self, model: PinholeModel, x: float, y: float, theta: float, size: float,
@@ -158,7 +177,12 @@ class HatFitter:
     # ---------------------------------------------------------------- new hats
     def margin_area_range(self, model: PinholeModel, wanted: dict[int, tuple[float, float]],
                           field_half: tuple[float, float] = (1.5, 0.9)) -> tuple[float, float]:
-        """Smallest and largest image area (px^2) a wanted hat's white-margin square can have on the field."""
+        """Smallest and largest image area (px^2) a wanted hat's white-margin square can have on the field
+        (cached per camera pose and set of hats: it is the same every frame)."""
+        key = (model.K.tobytes(), model.R.tobytes(), model.t.tobytes(), tuple(sorted(set(wanted.values()))),
+               field_half)
+        if key in self._area_ranges:
+            return self._area_ranges[key]
         areas = []
         hx, hy = field_half
         for size, height in wanted.values():
@@ -167,10 +191,12 @@ class HatFitter:
                     q = self.corners(model, float(x), float(y), 0.0, size * (_CELLS + 2) / _CELLS, height)
                     if np.all(np.isfinite(q)):
                         areas.append(abs(cv2.contourArea(q.astype(np.float32))))
-        if not areas:
-            return 0.0, 0.0
         tol = self.params.candidate_area_tolerance
-        return min(areas) * (1.0 - tol), max(areas) * (1.0 + tol)
+        out = (min(areas) * (1.0 - tol), max(areas) * (1.0 + tol)) if areas else (0.0, 0.0)
+        if len(self._area_ranges) > 64:
+            self._area_ranges.clear()
+        self._area_ranges[key] = out
+        return out
 
     def candidates(self, gray: np.ndarray, window: tuple[int, int, int, int] | None = None,
                    area_range: tuple[float, float] | None = None) -> list[tuple[np.ndarray, float, float]]:
@@ -243,6 +269,10 @@ class HatFitter:
                 if math.sqrt(area) * _CELLS / (_CELLS + 2) > p.max_side_px or \
                         all(abs(sd * sd / max(area, 1e-9) - 1.0) > p.candidate_area_tolerance for sd in sides):
                     continue  # a blob of another size than this hat would have here
+                theta = _image_to_heading(model, xy, height, base)
+                patch = self._patch(gray, self.corners(model, xy[0], xy[1], theta, size, height))
+                if patch is None or float((patch * self.square_template()).mean()) < p.min_square_score:
+                    continue  # not a marker's square (of this size) at all
                 for quarter in range(4):
                     theta = _image_to_heading(model, xy, height, base + quarter * math.pi / 2)
                     s0 = float(self.scores(gray, model, hat_id, xy[0], xy[1], theta, size, height).max())
@@ -308,17 +338,16 @@ def _normalised(a: np.ndarray) -> np.ndarray:
     return a / sd if sd > 1e-6 else a
 
 
-def _image_to_heading(model: PinholeModel, xy: Sequence[float], height: float, edge_angle: float) -> float:
+def _image_to_heading(model: PinholeModel, xy: Sequence[float], height: float, edge_angle: float,
+                      ideal_centre: np.ndarray | None = None) -> float:
     """The heading at (x, y) on the plane z = height for which the marker's top edge (TL -> TR, which runs
-    along heading - 90 deg on the plane) points along `edge_angle` in the image (found through the camera)."""
+    along heading - 90 deg on the plane) points along `edge_angle` in the image: a short step along that
+    image direction, back-projected onto the plane, gives the edge's direction there."""
     x, y = xy
-    best, best_d = 0.0, float("inf")
-    for k in range(72):
-        th = k * math.pi / 36
-        a = th - math.pi / 2
-        uv = model.project(np.array([[x, y, height], [x + 0.01 * math.cos(a), y + 0.01 * math.sin(a), height]]))
-        d = uv[1] - uv[0]
-        diff = abs(math.remainder(math.atan2(d[1], d[0]) - edge_angle, 2 * math.pi))
-        if diff < best_d:
-            best, best_d = th, diff
-    return best
+    c = model.project(np.array([[x, y, height]]))[0] if ideal_centre is None else ideal_centre
+    step = c + 4.0 * np.array([math.cos(edge_angle), math.sin(edge_angle)])
+    p = model.pixel_to_plane(np.array([c, step]), height)
+    d = p[1] - p[0]
+    if not np.all(np.isfinite(d)) or not np.any(d):
+        return 0.0
+    return math.atan2(d[1], d[0]) + math.pi / 2
