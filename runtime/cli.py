@@ -1,6 +1,6 @@
 """The ``protege`` command line.
 
-Subcommands: launch, check, router, spy, hz, nodes, record, replay, secure, learn-self, model, experiment, calibrate, calibrate-intrinsics,
+Subcommands: launch, check, router, spy, hz, nodes, keys, show, pub, record, replay, secure, learn-self, model, experiment, calibrate, calibrate-intrinsics,
 vision.
 Tools that talk to a running team find its router like every protege client
 (:func:`protege.runtime.zconfig.find_router`): ``--router``, else a zenoh config
@@ -150,6 +150,33 @@ def cmd_nodes(args: argparse.Namespace) -> int:
     return 0 if table else 1
 
 
+def cmd_pub(args: argparse.Namespace) -> int:
+    from .tools import PubError, build_message, pub
+
+    try:
+        message = build_message(args.kind, args.fields)
+    except PubError as exc:
+        print(f"protege pub: {exc}", file=sys.stderr)
+        return 2
+    sent = pub(_settings(args), args.key, message, count=args.count, rate=args.rate)
+    print(f"protege pub: {sent} x {message.KIND} on {args.key}", file=sys.stderr)
+    return 0
+
+
+def cmd_keys(args: argparse.Namespace) -> int:
+    from .tools import keys
+
+    table = keys(_settings(args), _team_prefix(args), listen=args.listen, camera=args.camera)
+    return 0 if table else 1
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from .tools import show
+
+    info = show(_settings(args), _team_prefix(args), args.node, listen=args.listen)
+    return 0 if info else 1
+
+
 def cmd_record(args: argparse.Namespace) -> int:
     from .record import record
 
@@ -250,6 +277,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_nodes)
+
+    p = sub.add_parser("pub", help="publish one message, like `ros2 topic pub` (checked against its kind)")
+    p.add_argument("key", help="the zenoh key, e.g. protege/soccer/episode")
+    p.add_argument("kind", help="the message kind, e.g. episode_event (protege spy shows each key's kind)")
+    p.add_argument("fields", help="its fields as a JSON object (bytes as hex); v and kind are filled in")
+    p.add_argument("--count", type=int, default=1)
+    p.add_argument("--rate", type=float, default=1.0, help="Hz between repeats")
+    _add_zenoh_args(p)
+    p.set_defaults(fn=cmd_pub)
+
+    p = sub.add_parser("keys", help="live keys with kind, rate, publishers and subscribers, like `ros2 topic list -t`")
+    p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
+    p.add_argument("--listen", type=float, default=2.0, help="s to listen (the rates are over this)")
+    p.add_argument("--camera", action="store_true", help="pull camera frames too, for their rate")
+    _add_zenoh_args(p)
+    p.set_defaults(fn=cmd_keys)
+
+    p = sub.add_parser("show", help="a node's state, counters, keys and resolved config, like `ros2 node info`")
+    p.add_argument("node")
+    p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
+    p.add_argument("--listen", type=float, default=2.0, help="s to wait for its heartbeat")
+    _add_zenoh_args(p)
+    p.set_defaults(fn=cmd_show)
 
     p = sub.add_parser("record", help="record a team's traffic to an MCAP file, like `ros2 bag record`")
     p.add_argument("keyexpr", nargs="?", help="key expression (default: every key of the team but camera frames)")

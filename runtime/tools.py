@@ -12,7 +12,7 @@ import json
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import IO, Any
 
 import msgpack
@@ -341,3 +341,261 @@ def nodes(settings: ZenohSettings, prefix: str, *, listen: float = 1.5, out: IO[
         out.write(f"(no live nodes under {prefix})\n")
     out.flush()
     return table
+
+
+class PubError(ValueError):
+    """A `protege pub` request that does not make a valid message (the text names the field)."""
+
+
+def build_message(kind: str, text: str) -> Message:
+    """The `kind` message described by the JSON object `text`, validated by the message type's own decoder
+    (so an error names the field, e.g. ``robot_pose.x: expected a number, got 'a'``). ``v`` and ``kind`` are
+    filled in; a bytes field takes a hex string."""
+    import dataclasses
+    import typing
+
+    from .messages import BY_KIND
+
+    register_kinds()
+    cls = BY_KIND.get(kind)
+    if cls is None:
+        raise PubError(f"unknown kind {kind!r}; known: {', '.join(sorted(BY_KIND))}")
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise PubError(f"not JSON: {exc}") from None
+    if not isinstance(obj, dict):
+        raise PubError(f"{kind}: give a JSON object of its fields, not a {type(obj).__name__}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(obj) - names - {"v", "kind"})
+    if unknown:
+        raise PubError(f"{kind}.{unknown[0]}: no such field; {kind} has {', '.join(sorted(names))}")
+    hints = typing.get_type_hints(cls)
+    for name, value in list(obj.items()):
+        if hints.get(name) is bytes and isinstance(value, str):
+            try:
+                obj[name] = bytes.fromhex(value)
+            except ValueError:
+                raise PubError(f"{kind}.{name}: bytes are given as hex, got {value!r}") from None
+    required = [f.name for f in dataclasses.fields(cls)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    try:
+        return cls.from_dict({**obj, "v": cls.VERSION, "kind": cls.KIND})
+    except DecodeError as exc:  # the first bad or missing field in declaration order
+        missing = [n for n in required if n not in obj]
+        if "missing field" in str(exc) and missing:
+            raise PubError(f"{kind}.{missing[0]}: missing (required: {', '.join(required)})") from None
+        raise PubError(str(exc)) from None
+
+
+def pub(settings: ZenohSettings, key: str, message: Message, *, count: int = 1, rate: float = 1.0,
+        stop: threading.Event | None = None) -> int:
+    """Publish `message` on `key` `count` times at `rate` Hz (with its protege encoding); returns how many."""
+    stop = stop or threading.Event()
+    payload = message.encode()
+    sent = 0
+    with open_session(settings) as session:
+        publisher = session.declare_publisher(key, encoding=zenoh.Encoding(message.zenoh_encoding()))
+        while sent < count and not stop.is_set():
+            publisher.put(payload)
+            sent += 1
+            if sent < count:
+                stop.wait(1.0 / rate if rate > 0 else 0.0)
+        publisher.undeclare()
+    return sent
+
+
+# ------------------------------------------------------------------ who publishes and subscribes (keys, show)
+
+
+def _socket_pids() -> dict[int, int]:
+    """Loopback TCP port -> pid of the local process holding it (Linux /proc; {} elsewhere)."""
+    import os
+    import re
+
+    inode_port: dict[str, int] = {}
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = open(table).read().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            cols = line.split()
+            if len(cols) > 9:
+                inode_port[cols[9]] = int(cols[1].rsplit(":", 1)[1], 16)
+    pids: dict[int, int] = {}
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            for fd in os.listdir(f"/proc/{pid}/fd"):
+                m = re.fullmatch(r"socket:\[(\d+)\]", os.readlink(f"/proc/{pid}/fd/{fd}"))
+                if m and m.group(1) in inode_port:
+                    pids[inode_port[m.group(1)]] = int(pid)
+        except OSError:
+            continue
+    return pids
+
+
+@dataclass
+class Graph:
+    """Declarations the router knows: key expression -> the sessions (zids) that declared it, and zid -> a name."""
+
+    publishers: dict[str, list[str]] = field(default_factory=dict)
+    subscribers: dict[str, list[str]] = field(default_factory=dict)
+    queryables: dict[str, list[str]] = field(default_factory=dict)
+    names: dict[str, str] = field(default_factory=dict)  # zid -> node name (or pid), when it could be told
+
+    def name(self, zid: str) -> str:
+        return self.names.get(zid, zid[:8])
+
+    def who(self, table: dict[str, list[str]], key: str) -> list[str]:
+        """Names of the sessions in `table` whose declaration matches `key`."""
+        out: set[str] = set()
+        for expr, zids in table.items():
+            try:
+                if zenoh.KeyExpr(expr).intersects(zenoh.KeyExpr(key)):
+                    out.update(self.name(z) for z in zids)
+            except Exception:
+                continue
+        return sorted(out)
+
+    def of(self, node: str) -> dict[str, list[str]]:
+        """What `node` declared: publishes, subscribes, serves (key expressions)."""
+        zids = {z for z, n in self.names.items() if n == node}
+        pick = lambda table: sorted(k for k, who in table.items() if zids & set(who))  # noqa: E731
+        return {"publishes": pick(self.publishers), "subscribes": pick(self.subscribers),
+                "serves": pick(self.queryables)}
+
+
+def graph(session: zenoh.Session, pids: dict[int, str] | None = None, timeout: float = 2.0) -> Graph:
+    """Ask the router's admin space (read-only, enabled on protege's routers) for every declaration; name each
+    session by the node whose pid holds its connection (`pids`: pid -> node, from the nodes' heartbeats)."""
+    g = Graph()
+    links: dict[str, list[int]] = {}
+    for reply in session.get("@/*/router", timeout=timeout):
+        if reply.ok is None:
+            continue
+        try:
+            info = json.loads(reply.ok.payload.to_bytes())
+        except ValueError:
+            continue
+        for s in info.get("sessions", []):
+            ports = [int(str(link.get("dst", "")).rsplit(":", 1)[-1]) for link in s.get("links", [])
+                     if str(link.get("dst", "")).rsplit(":", 1)[-1].isdigit()]
+            links[s.get("peer", "")] = ports
+    for what, table in (("publisher", g.publishers), ("subscriber", g.subscribers), ("queryable", g.queryables)):
+        for reply in session.get(f"@/*/router/{what}/**", timeout=timeout):
+            if reply.ok is None:
+                continue
+            expr = str(reply.ok.key_expr).split(f"/router/{what}/", 1)[-1]
+            try:
+                who = json.loads(reply.ok.payload.to_bytes())
+            except ValueError:
+                continue
+            table[expr] = sorted(set(who.get("clients", []) + who.get("peers", [])))
+    if links:
+        port_pid = _socket_pids()
+        for zid, ports in links.items():
+            for port in ports:
+                pid = port_pid.get(port)
+                if pid is not None:
+                    g.names[zid] = (pids or {}).get(pid, f"pid {pid}")
+                    break
+    if str(session.zid()) in links:
+        g.names[str(session.zid())] = "(this tool)"
+    return g
+
+
+def _statuses(session: zenoh.Session, prefix: str, listen: float) -> dict[str, NodeStatus]:
+    status: dict[str, NodeStatus] = {}
+
+    def on_status(sample: zenoh.Sample) -> None:
+        try:
+            st = NodeStatus.decode(sample.payload.to_bytes())
+        except DecodeError:
+            return
+        status[st.node] = st
+
+    sub = session.declare_subscriber(f"{prefix}/status/*", on_status)
+    time.sleep(listen)  # heartbeats come about once a second: listening is the measurement
+    sub.undeclare()
+    return status
+
+
+def keys(settings: ZenohSettings, prefix: str, *, listen: float = 2.0, camera: bool = False,
+         out: IO[str] = sys.stdout) -> dict[str, dict[str, Any]]:
+    """Live keys of a team, like `ros2 topic list -t` + `info`: kind, rate over `listen` s, publishers and
+    subscribers (node names). Camera frames are not pulled unless `camera`: their rate shows as '-'."""
+    register_kinds()
+    heard: dict[str, list[Any]] = {}
+    lock = threading.Lock()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        kind = str(sample.encoding).rsplit("protege.", 1)[-1].split("/")[0] if "protege." in str(sample.encoding) \
+            else describe(sample.payload.to_bytes())[0]
+        with lock:
+            row = heard.setdefault(key, [kind, 0])
+            row[1] += 1
+
+    with open_session(settings) as session:
+        subs = [session.declare_subscriber(k, on_sample) for k in team_keyexprs(prefix, camera=camera)]
+        t0 = time.monotonic()
+        status = _statuses(session, prefix, listen)
+        span = time.monotonic() - t0
+        for sub in subs:
+            sub.undeclare()
+        g = graph(session, {st.pid: st.node for st in status.values()})
+    names = set(heard) | {k for k in g.publishers if k.startswith(prefix + "/") and "*" not in k}
+    table: dict[str, dict[str, Any]] = {}
+    for key in sorted(names):
+        silent = "camera_frame" if key.endswith("/frame") and "/camera/" in key else "(silent)"
+        kind, n = heard.get(key, [silent, None])
+        table[key] = {"kind": kind, "hz": None if n is None else round(n / span, 1),
+                      "publishers": g.who(g.publishers, key),
+                      "subscribers": [w for w in g.who(g.subscribers, key) if w != "(this tool)"]}
+    if table:
+        width = max(len(k) for k in table)
+        out.write(f"{'key':{width}s} {'kind':20s} {'Hz':>7s}  publishers -> subscribers\n")
+        for key, row in table.items():
+            rate = "-" if row["hz"] is None else f"{row['hz']:.1f}"
+            out.write(f"{key:{width}s} {row['kind']:20s} {rate:>7s}  {','.join(row['publishers']) or '?'} -> "
+                      f"{','.join(row['subscribers']) or '(none)'}\n")
+    else:
+        out.write(f"(no keys under {prefix})\n")
+    out.flush()
+    return table
+
+
+def show(settings: ZenohSettings, prefix: str, node: str, *, listen: float = 2.0,
+         config_dir: str | None = "runs/latest/config", out: IO[str] = sys.stdout) -> dict[str, Any] | None:
+    """A node like `ros2 node info` + `param`: its heartbeat (state, counters), the keys it publishes, subscribes
+    to and serves, and its resolved config (what the launcher handed it, from `config_dir`). None if unknown."""
+    import os
+
+    with open_session(settings) as session:
+        status = _statuses(session, prefix, listen)
+        g = graph(session, {st.pid: st.node for st in status.values()})
+    st = status.get(node)
+    if st is None:
+        out.write(f"no node {node!r} under {prefix} (live: {', '.join(sorted(status)) or 'none'})\n")
+        return None
+    info: dict[str, Any] = {"node": node, "role": st.role, "state": st.state, "pid": st.pid,
+                            "uptime": round(st.uptime, 1), "detail": st.detail, **g.of(node),
+                            "counters": dict(sorted(st.counters.items()))}
+    path = os.path.join(config_dir, f"{node}.json") if config_dir else None
+    if path and os.path.isfile(path):
+        try:
+            info["config"] = json.load(open(path))
+            info["config_file"] = path
+        except ValueError:
+            pass
+    out.write(f"{node}: {st.role}, {st.state}, pid {st.pid}, up {st.uptime:.1f} s"
+              + (f" ({st.detail})" if st.detail else "") + "\n")
+    for what in ("publishes", "subscribes", "serves"):
+        out.write(f"  {what}:\n" + "".join(f"    {k}\n" for k in info[what]) if info[what] else f"  {what}: -\n")
+    out.write("  counters:\n" + "".join(f"    {k} = {v}\n" for k, v in info["counters"].items()))
+    if "config" in info:
+        out.write(f"  config ({info['config_file']}):\n")
+        out.write("".join(f"    {line}\n" for line in json.dumps(info["config"], indent=2).splitlines()))
+    out.flush()
+    return info

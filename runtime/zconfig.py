@@ -168,6 +168,8 @@ def build_config(settings: ZenohSettings) -> zenoh.Config:
     # gossip only tells peers about each other through the router; it never leaves the links we opened
     conf.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     conf.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
+    if settings.mode == "router":  # read-only admin space: `protege keys`/`show` ask it who publishes and subscribes
+        conf.insert_json5("adminspace", '{"enabled": true, "permissions": {"read": true, "write": false}}')
     if settings.mode == "client":
         # give up quickly if the router is not there, and keep retrying after a router restart
         conf.insert_json5("connect/timeout_ms", "5000")

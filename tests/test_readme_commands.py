@@ -49,6 +49,8 @@ WATCHERS = {
 #: Commands that end by themselves: what their output shows.
 FINITE = {
     "protege nodes": r"^sim .*state=running",
+    "protege keys": r"^protege/soccer/clock +clock +[0-9.]+  sim -> .*clumsy",
+    "protege show clumsy": r"^clumsy: robot, running",
     "protege replay runs/soccer.mcap --speed 2 --router tcp/127.0.0.1:7500": r"^protege replay: [1-9]\d* messages from",
 }
 
