@@ -53,4 +53,5 @@ def test_a_tool_says_where_it_connects(unreachable_router, monkeypatch, capsys):
     assert cli_main(["nodes", "--team", "nobody"]) == 1
     err = capsys.readouterr().err
     assert f"connecting to {unreachable_router} (from $PROTEGE_ROUTER)" in err
-    assert "Unable to connect" in err or "router" in err
+    assert f"no team at {unreachable_router}, found in $PROTEGE_ROUTER: is it running?" in err  # one line
+    assert "Traceback" not in err
