@@ -162,3 +162,30 @@ def test_the_cli_calibrates_the_lens_then_the_field_pose_on_rendered_frames(tmp_
     saved = json.loads(cal_path.read_text())
     assert saved["intrinsics_error_px"] == pytest.approx(cal.intrinsics_error_px)
     assert math.isclose(saved["K"][0][0], Intrinsics.load(cal_path).K[0][0])
+
+
+def test_the_vision_pipeline_uses_a_lens_only_calibration_file_and_solves_the_pose(tmp_path):
+    from protege.sim.render import SceneRobot
+    from protege.vision_server.pipeline import HatSpec, VisionConfig, VisionParams, VisionPipeline
+    from protege.vision_server.sources import ArraySource
+
+    spec = CameraSpec(dist=WEBCAM)
+    truth = PinholeModel.from_spec(spec)
+    lens_path = tmp_path / "cam.json"
+    Intrinsics.from_matrix(truth.K.ravel(), WEBCAM, spec.width, spec.height, "measured").save(lens_path)
+    robot = SceneRobot(2, 0.9, 0.5, 1.0, 0.08, 0.12, 0.075)  # towards a corner: where the lens bends most
+    rng = np.random.default_rng(6)
+    frames = [Renderer().render(spec, Scene(robots=(robot,)), rng) for _ in range(6)]
+    config = VisionConfig(hats=(HatSpec("twin", 2, 0.12, 0.08),),
+                          vision=VisionParams(calibration=str(lens_path), calibration_frames=3))
+    pipeline = VisionPipeline(config)
+    assert pipeline.state == "calibrating"
+    out = [pipeline.process(f) for f in ArraySource(frames)]
+    assert out[:2] == [None, None] and pipeline.state == "calibrated"
+    assert np.linalg.norm(pipeline.calibration.model().centre - truth.centre) < 0.01
+    det = out[-1][0]
+    assert math.hypot(det.robots[0].x - robot.x, det.robots[0].y - robot.y) < 0.002
+    # the same frames without the lens: refused, and the state says why
+    blind = VisionPipeline(VisionConfig(hats=config.hats, vision=VisionParams(hfov_deg=70.0, calibration_frames=3)))
+    assert all(blind.process(f) is None for f in ArraySource(frames))
+    assert blind.state == "uncalibrated" and "calibrate-intrinsics" in blind.reason
