@@ -165,12 +165,17 @@ class RobotConfig:
                 raise ConfigError(f"node_params.{name}", "must be >= 0")
         # build the skill once now, so a bad parameter fails at load time with its name
         try:
-            make_skill(skill, skill_params)
+            built = make_skill(skill, skill_params)
         except ConfigError:
             raise
         except SkillError as exc:
             raise ConfigError("skill", str(exc)) from None
         field_spec = build_params(FieldSpec, _table(data, "field"), "field")
+        refusal = _refuses_body(built, PROFILES[body], field_spec)
+        if refusal:  # else it would launch, stand still and count SkillErrors
+            raise ConfigError("skill", f"{skill!r} cannot drive a {body} body: {refusal}",
+                              hint="give this robot another skill or body (protege check-skill tests a skill on "
+                                   "every body)")
         return cls(team=team, robot=robot, body=body, adapter=adapter, adapter_options=adapter_options,
                    skill=skill, skill_params=skill_params, clock=clock, node=node, seed=seed,
                    node_params=node_params, field=field_spec)
@@ -186,6 +191,24 @@ def _is_chunk(name: str) -> bool:
         return True
     except ValueError:
         return False
+
+
+def _refuses_body(skill: Skill, body: BodyProfile, spec: FieldSpec) -> str:
+    """Why `skill` refuses `body` (its SkillError on a first seeded situation), or "" if it takes it."""
+    from .demonstrators.conformance import ConformanceParams, situations
+
+    case = situations(ConformanceParams(situations=1), spec)[0]
+    try:
+        skill.decide(case.view("me", spec), "me", body, np.random.default_rng(0))
+    except SkillError as exc:
+        return str(exc)
+    except Exception:  # anything else is check-skill's business, not a body refusal
+        return ""
+    finally:
+        reset = getattr(skill, "reset", None)
+        if callable(reset):
+            reset()
+    return ""
 
 
 def _table(data: Mapping[str, Any], name: str) -> dict[str, Any]:

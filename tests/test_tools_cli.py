@@ -59,3 +59,11 @@ def test_check_lists_nodes_and_bad_fields_exit_2(capsys):
     err = capsys.readouterr().err
     assert "robots.tank.adapter" in err and "sim-can" in err
     assert cli_main(["check", str(TEAMS / "missing.toml")]) == 2
+
+
+def test_check_refuses_a_skill_that_cannot_drive_its_body(capsys):
+    soccer = str(TEAMS / "soccer.toml")
+    assert cli_main(["check", soccer, "--set", "robots.twin.skill=humanoid"]) == 2
+    err = capsys.readouterr().err
+    assert "robots.twin.skill: 'humanoid' cannot drive a wheeled body" in err and "nothing started" in err
+    assert cli_main(["check", soccer, "--set", "robots.humanoid.skill=expert"]) == 0  # the expert drives any body
