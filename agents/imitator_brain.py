@@ -60,6 +60,8 @@ log = logging.getLogger("protege.imitator")
 
 #: Episode events that end an episode (a demonstrator's stream is flushed on them).
 END_EVENTS = ("goal", "own_goal", "timeout", "end")
+#: The referee's order of events within one episode and instant (a reset places, a start follows, an end closes).
+EVENT_ORDER = {"reset": 0, "start": 1, "goal": 2, "own_goal": 2, "timeout": 2, "end": 3}
 
 
 @dataclass(frozen=True)
@@ -391,7 +393,7 @@ class ImitatorBrain:
         self.since: dict[str, float] = {}  # demonstrator -> its poses before this time are of an old placement
         self.ball = History(params.history_seconds)
         self.listeners: list[PieceListener] = []
-        self._events_seen: collections.deque = collections.deque(maxlen=16)  # recent episode events, for duplicates
+        self._last_event: tuple[int, float, int] | None = None  # (episode, t, order) of the last event applied
         self.view = WorldView(field_spec, radii={robot: profile.radius})  # what acting sees of the ball
         self._outputs: list[Message] = []
         self.learning: LearningPart | None = None
@@ -441,13 +443,15 @@ class ImitatorBrain:
     def on_episode(self, event: EpisodeEvent) -> None:
         """A referee event: flushes streams at an episode's end, forgets poses of an old placement.
 
-        An event heard twice (the subscription and the sim's answer to a resuming node) counts once.
+        Events are applied in the referee's order only: one heard twice, or one older than what was already
+        applied (the subscription delivering a reset after the sim's answer to a resuming node brought the
+        start), is dropped and counted.
         """
-        key = (event.episode, event.event, event.t, event.robot)
-        if key in self._events_seen:
-            self.counters.add("duplicate_events")
+        key = (event.episode, event.t, EVENT_ORDER.get(event.event, len(EVENT_ORDER)))
+        if self._last_event is not None and key <= self._last_event:
+            self.counters.add("stale_events")
             return
-        self._events_seen.append(key)
+        self._last_event = key
         self._saw(event.t)
         if event.event in ("reset", "start"):
             affected = [event.robot] if event.robot in self.demonstrators else sorted(self.demonstrators)
@@ -471,7 +475,12 @@ class ImitatorBrain:
         """Primitives to execute now (self-observe: one per episode start; playing: the policy's next one)."""
         self._saw(now)
         if self.acting is not None:
-            return self.acting.control(now, self.latest_ball(now)) if self.acting.playing else []
+            if not self.acting.playing:
+                return []
+            out = self.acting.control(now, self.latest_ball(now))
+            if self.acting.waiting == "no_fresh_pose":
+                self.counters.add("acting/no_fresh_pose")
+            return out
         return self.mode.control(now)
 
     def executed(self, name: str, t_sent: float, t_end: float) -> None:
@@ -506,7 +515,7 @@ class ImitatorBrain:
         self.ball.forget(before=math.inf)
         self.view = WorldView(self.field, radii={self.robot: self.profile.radius})
         self.since.clear()
-        self._events_seen.clear()
+        self._last_event = None
         if self.acting is not None:
             self.acting.stop()
             self.acting.own = type(self.acting.own)()

@@ -188,6 +188,7 @@ class ActingPart:
         self.executed = 0
         self.departures = {"robot": 0, "ball": 0}
         self.last_choice: Choice | None = None
+        self.waiting = ""  # why the last control pass executed nothing while playing ("busy", "no_fresh_pose")
         self._episodes = 0
 
     def on_own_pose(self, t: float, x: float, y: float, theta: float) -> None:
@@ -214,11 +215,16 @@ class ActingPart:
 
     def control(self, now: float, ball) -> list[str]:
         """The primitive to execute now, if the imitator plays, the last one ended and vision saw it since."""
-        if not self.playing or self.policy is None or now < self.busy_until - 1e-9:
+        self.waiting = ""
+        if not self.playing or self.policy is None:
+            return []
+        if now < self.busy_until - 1e-9:
+            self.waiting = "busy"
             return []
         own = self.own
         if own.t < self.episode_start - 1e-9 or now - own.t > self.max_pose_age:
-            return []  # no fresh pose of myself since the placement: wait for vision
+            self.waiting = "no_fresh_pose"  # no fresh pose of myself since the placement: wait for vision
+            return []
         view = View(own.x, own.y, own.theta, ball)
         name, why = self.executor.next_primitive(view)
         if why in self.departures:

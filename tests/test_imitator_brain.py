@@ -232,3 +232,14 @@ def test_a_clock_reset_forgets_old_times_but_keeps_what_was_learned(recognizer):
     assert len(brain.learning.memory) == learned  # what was learned stays
     brain.on_detections(_frame(0, 0.1, [("twin", 0.0, 0.0, 0.0)], ball=(0.5, 0.0)))  # time starts again
     assert brain.counters.get("stale_poses") == 0 and len(brain.histories["twin"]) == 1
+
+
+def test_a_resuming_imitator_keeps_the_start_it_was_told_when_the_older_reset_arrives_after(recognizer):
+    brain = ImitatorBrain("imitator", WHEELED, ImitatorParams(), demonstrators=["twin"], recognizer=recognizer)
+    start = EpisodeEvent(3, "start", 10.0, robot="imitator")
+    brain.on_episode(start)  # the sim's answer to the query at start-up
+    brain.on_episode(EpisodeEvent(3, "reset", 10.0, robot="imitator"))  # the subscription, late
+    brain.on_episode(start)  # ... and the same start again
+    assert brain.playing and brain.counters.get("stale_events") == 2
+    brain.on_episode(EpisodeEvent(3, "timeout", 20.0, robot="imitator"))
+    assert not brain.playing

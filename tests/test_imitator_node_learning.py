@@ -446,7 +446,7 @@ def test_a_launched_imitator_learns_then_plays_through_its_adapter_and_resumes(t
 
     # ... and every primitive it played went through its own adapter: counted there, and seen on its CAN wire
     played = sum(v for k, v in counters1.items() if k.startswith("played/"))
-    assert counters1["episodes_played"] == 1 and played == counters1["adapter/executed"] > 0
+    assert counters1["episodes_played"] == 1 and played == counters1.get("adapter/executed", 0) > 0, counters1
     assert counters1.get("adapter_errors", 0) == 0
     setpoints = [s["msg"] for s in run1 if s["key"] == keys.can("imitator")
                  and s["msg"]["arbitration_id"] & 0x1F == SET_INPUT_VEL
@@ -463,4 +463,5 @@ def test_a_launched_imitator_learns_then_plays_through_its_adapter_and_resumes(t
     steps2 = _stream_steps(state)
     for d in ("ace", "rover"):  # what run 2 parsed comes on top of what run 1 had: nothing started over
         assert steps1[d] == items1[d] and steps2[d] == steps1[d] + counters2.get(f"learning/items/{d}", 0)
-    assert counters2["episodes_played"] == 1 and counters2["adapter/executed"] > 0
+    brief2 = json.dumps({k: v for k, v in counters2.items() if not k.startswith(("sent/", "frames/", "segments/"))})
+    assert counters2["episodes_played"] == 1 and counters2.get("adapter/executed", 0) > 0, brief2
