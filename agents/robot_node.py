@@ -31,7 +31,7 @@ from typing import Any, ClassVar, Mapping
 
 import numpy as np
 
-from ..hardware.adapter import AdapterError, CommandReceipt, HardwareAdapter, known_backends, make_node_adapter
+from ..hardware.adapter import AdapterError, AdapterUnavailableError, CommandReceipt, HardwareAdapter, known_backends, make_node_adapter
 from ..hardware.profiles import PROFILES, BodyProfile, profile as body_profile
 from ..runtime.clock import ClockParams, LockstepParticipant, clock_params
 from ..runtime.config import ConfigError, build_params, check_fields, read_config_file
@@ -511,7 +511,8 @@ class RobotNode(Node):
 
 
 def main(config: RobotConfig | Mapping[str, Any], *, zenoh_settings: ZenohSettings | None = None) -> int:
-    """Run one robot until SIGINT/SIGTERM. Returns the exit status (1: adapter cannot open, 2: bad config)."""
+    """Run one robot until SIGINT/SIGTERM. Returns the exit status (1: adapter cannot open now, 2: bad config or an
+    adapter that cannot be used here, e.g. a missing CAN device: the launcher does not restart it)."""
     if not isinstance(config, RobotConfig):
         try:
             config = RobotConfig.from_dict(config)
@@ -522,6 +523,9 @@ def main(config: RobotConfig | Mapping[str, Any], *, zenoh_settings: ZenohSettin
         with RobotNode(config, zenoh_settings=zenoh_settings) as node:
             node.install_signal_handlers()
             node.spin()
+    except AdapterUnavailableError as exc:  # no such device or library here: restarting would not help
+        log.error("robot %s: cannot open its %s adapter: %s", config.robot, config.adapter, exc)
+        return 2
     except AdapterError as exc:
         log.error("robot %s: cannot open its %s adapter: %s", config.robot, config.adapter, exc)
         return 1

@@ -67,3 +67,33 @@ def test_check_refuses_a_skill_that_cannot_drive_its_body(capsys):
     err = capsys.readouterr().err
     assert "robots.twin.skill: 'humanoid' cannot drive a wheeled body" in err and "nothing started" in err
     assert cli_main(["check", soccer, "--set", "robots.humanoid.skill=expert"]) == 0  # the expert drives any body
+
+
+def test_a_missing_can_device_names_the_fix_and_is_not_restarted():
+    import errno
+
+    from protege.hardware.adapter import AdapterUnavailableError, make_adapter
+    from protege.hardware.backends.socketcan import SocketCANParams, missing_device_fix
+    from protege.hardware.profiles import profile
+
+    for code in (errno.ENODEV, errno.EAFNOSUPPORT):
+        fix = missing_device_fix(SocketCANParams(channel="can7"), OSError(code, "x"))
+        assert "ip link" in fix and "can7" in fix and 'interface = "virtual"' in fix
+    assert missing_device_fix(SocketCANParams(interface="virtual"), OSError(errno.ENODEV, "x")) == ""
+    assert missing_device_fix(SocketCANParams(), OSError(errno.EACCES, "x")) == ""
+    try:  # on this machine: no can7 (or no SocketCAN at all); either way the fix is named
+        adapter = make_adapter("socketcan", "r1", profile("wheeled"), channel="can7")
+    except AdapterUnavailableError as exc:
+        assert "ip link" in str(exc) and "can7" in str(exc)
+    else:  # someone made a can7 here
+        adapter.close()
+
+
+@pytest.mark.integration
+def test_a_robot_without_its_can_device_exits_2(router):
+    from protege.agents.robot_node import main as robot_main
+    from protege.runtime.zconfig import client_settings
+
+    config = {"team": "nocan", "robot": "r1", "body": "wheeled", "adapter": "socketcan",
+              "adapter_options": {"channel": "can7"}}
+    assert robot_main(config, zenoh_settings=client_settings(router)) == 2  # CONFIG_ERROR_EXIT: not restarted
