@@ -195,6 +195,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if not Path(args.file).is_file():
         print(f"protege replay: no recording at {args.file}", file=sys.stderr)
         return 2
+    from .record import check_recording
+
+    problem = check_recording(args.file)
+    if problem:
+        print(f"protege replay: {args.file} {problem}", file=sys.stderr)
+        return 2
     sent = replay(_settings(args), args.file, speed=args.speed)
     print(f"protege replay: {sent} messages from {args.file}")
     return 0
@@ -386,6 +392,9 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt:
         return 130
+    except OSError as exc:  # a file or directory that is not there or not writable
+        print(f"protege {args.command}: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

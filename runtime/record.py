@@ -170,6 +170,22 @@ def read(path: str | Path) -> Iterator[Recorded]:
                            message.log_time, message.publish_time)
 
 
+def check_recording(path: str | Path) -> str:
+    """Why `path` is not a protege recording one can replay ("" when it is)."""
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            header = reader.get_header()
+            summary = reader.get_summary()
+    except Exception as exc:  # mcap raises several types for a file that is not MCAP
+        return f"is not an MCAP file ({type(exc).__name__}: {exc})"
+    if header.profile != PROFILE:
+        return f"is an MCAP file of profile {header.profile!r}, not a protege recording"
+    if summary is not None and not summary.channels:
+        return "holds no channels"
+    return ""
+
+
 def replay(settings: ZenohSettings, path: str | Path, *, speed: float | None = None,
            stop: threading.Event | None = None, params: RecordParams = RecordParams()) -> int:
     """Republish a recording onto `settings`' router at `speed` times the recorded pace (0 = as fast as

@@ -103,3 +103,14 @@ def test_replay_paces_at_the_recorded_speed(tmp_path, router):
 def test_replay_of_a_missing_file_is_one_line(capsys):
     assert cli_main(["replay", "/nonexistent/x.mcap", "--router", "tcp/127.0.0.1:9"]) == 2
     assert "no recording at /nonexistent/x.mcap" in capsys.readouterr().err
+
+
+def test_replay_refuses_what_is_not_a_recording_and_record_names_a_bad_path(tmp_path, capsys):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file")
+    assert cli_main(["replay", str(junk), "--router", "tcp/127.0.0.1:9"]) == 2
+    err = capsys.readouterr().err
+    assert "is not an MCAP file" in err and "Traceback" not in err
+    assert cli_main(["record", "-o", str(junk / "x.mcap"), "--router", "tcp/127.0.0.1:9"]) == 1  # under a file
+    err = capsys.readouterr().err
+    assert str(junk) in err.splitlines()[-1] and "Traceback" not in err

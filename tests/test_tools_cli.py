@@ -97,3 +97,12 @@ def test_a_robot_without_its_can_device_exits_2(router):
     config = {"team": "nocan", "robot": "r1", "body": "wheeled", "adapter": "socketcan",
               "adapter_options": {"channel": "can7"}}
     assert robot_main(config, zenoh_settings=client_settings(router)) == 2  # CONFIG_ERROR_EXIT: not restarted
+
+
+@pytest.mark.parametrize("argv", [["spy", "--count", "1"], ["hz", "x/**", "--duration", "1"], ["nodes"], ["keys"],
+                                  ["show", "sim"], ["record", "--count", "1"],
+                                  ["pub", "protege/x/episode", "episode_event", '{"episode": 1, "event": "start", "t": 0}']])
+def test_every_tool_without_a_team_says_so_in_one_line(argv, capsys, unreachable_router):
+    assert cli_main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].endswith(": is it running?") and "no team at" in err[-1], err
