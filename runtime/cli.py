@@ -183,7 +183,8 @@ def cmd_record(args: argparse.Namespace) -> int:
     out = Path(args.out or f"runs/{args.team}-{__import__('time').strftime('%Y%m%d-%H%M%S')}.mcap")
     settings = _settings(args)
     print(f"protege record: to {out} (Ctrl-C stops)", file=sys.stderr, flush=True)
-    stats = record(settings, out, args.keyexpr, team=args.team, camera=args.camera, count=args.count,
+    stats = record(settings, out, args.keyexpr, team=args.team, camera=args.camera, foxglove=args.foxglove,
+                   count=args.count,
                    duration=args.duration, progress=sys.stderr)
     print(f"protege record: {stats.summary()}")
     return 0 if stats.messages else 1
@@ -312,6 +313,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
     p.add_argument("--out", "-o", help="MCAP file (default runs/<team>-<time>.mcap)")
     p.add_argument("--camera", action="store_true", help="camera frames too (2.7 MB each)")
+    p.add_argument("--foxglove", action="store_true",
+                   help="also write camera images (JPEG) and detected robots and ball in Foxglove's schemas")
     p.add_argument("--count", type=int, help="stop after this many messages")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
     _add_zenoh_args(p)

@@ -10,17 +10,20 @@ Camera frames (2.7 MB each at 30 Hz) are left out unless asked for; the file is 
 
 from __future__ import annotations
 
+import base64
+import json
+import math
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Iterator
+from typing import IO, Any, Iterator
 
 import zenoh
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from .messages import Clock, DecodeError
+from .messages import CameraFrame, Clock, DecodeError, DetectionFrame
 from .tools import describe, team_keyexprs
 from .zconfig import ZenohSettings, open_session
 
@@ -50,10 +53,73 @@ class RecordStats:
         return f"{self.messages} messages on {len(self.channels)} keys in {self.path}"
 
 
+# ------------------------------------------------------------------ Foxglove's well-known schemas
+# Written from the field lists of Foxglove's public message reference, so Foxglove Studio shows a recording's
+# camera image and the robots and ball on the field. JSON encoding: bytes as base64, times as {sec, nsec}.
+
+_TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
+_VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
+_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
+_POSE = {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}}
+FOXGLOVE_SCHEMAS: dict[str, dict[str, Any]] = {
+    "foxglove.CompressedImage": {"type": "object", "title": "foxglove.CompressedImage", "properties": {
+        "timestamp": _TIME, "frame_id": {"type": "string"},
+        "data": {"type": "string", "contentEncoding": "base64"}, "format": {"type": "string"}}},
+    "foxglove.PosesInFrame": {"type": "object", "title": "foxglove.PosesInFrame", "properties": {
+        "timestamp": _TIME, "frame_id": {"type": "string"}, "poses": {"type": "array", "items": _POSE}}},
+    "foxglove.PoseInFrame": {"type": "object", "title": "foxglove.PoseInFrame", "properties": {
+        "timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE}},
+}
+FIELD_FRAME = "field"  # the field frame of docs/protocol.md: origin at the centre, +x toward the attacked goal
+
+
+def _stamp(t: float) -> dict[str, int]:
+    ns = int(round(t * NS))
+    return {"sec": ns // NS, "nsec": ns % NS}
+
+
+def _pose(x: float, y: float, theta: float = 0.0) -> dict[str, Any]:
+    return {"position": {"x": x, "y": y, "z": 0.0},
+            "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(theta / 2), "w": math.cos(theta / 2)}}
+
+
+def foxglove_views(key: str, payload: bytes) -> list[tuple[str, str, dict[str, Any]]]:
+    """(topic, schema, message) in Foxglove's schemas for a camera frame or a detection frame; [] for the rest."""
+    kind, _ = describe(payload) if ("/camera/" in key or "/vision/" in key) else ("", None)
+    if kind == "camera_frame":
+        frame = CameraFrame.decode(payload)
+        if frame.format in ("jpeg", "png"):
+            data, fmt = frame.data, frame.format
+        else:
+            import cv2
+            import numpy as np
+
+            channels = 3 if frame.format == "bgr8" else 1
+            pixels = np.frombuffer(frame.data, np.uint8).reshape(frame.height, frame.width, channels)
+            ok, encoded = cv2.imencode(".jpg", pixels)
+            if not ok:
+                return []
+            data, fmt = encoded.tobytes(), "jpeg"
+        return [(f"/foxglove/{frame.camera}/image", "foxglove.CompressedImage",
+                 {"timestamp": _stamp(frame.t_capture), "frame_id": frame.camera,
+                  "data": base64.b64encode(data).decode(), "format": fmt})]
+    if kind == "detection_frame":
+        det = DetectionFrame.decode(payload)
+        out = [(f"/foxglove/{det.camera}/robots", "foxglove.PosesInFrame",
+                {"timestamp": _stamp(det.t_capture), "frame_id": FIELD_FRAME,
+                 "poses": [_pose(r.x, r.y, r.theta) for r in det.robots]})]
+        if det.balls:
+            ball = max(det.balls, key=lambda b: b.confidence)
+            out.append((f"/foxglove/{det.camera}/ball", "foxglove.PoseInFrame",
+                        {"timestamp": _stamp(det.t_capture), "frame_id": FIELD_FRAME, "pose": _pose(ball.x, ball.y)}))
+        return out
+    return []
+
+
 class _McapSink:
     """An MCAP writer fed from zenoh callbacks (any thread): one channel per key."""
 
-    def __init__(self, out: IO[bytes], params: RecordParams, metadata: dict[str, str]) -> None:
+    def __init__(self, out: IO[bytes], params: RecordParams, metadata: dict[str, str], foxglove: bool = False) -> None:
         self.writer = Writer(out, chunk_size=params.chunk_size, compression=CompressionType.ZSTD)
         self.writer.start(profile=PROFILE, library="protege")
         self.writer.add_metadata("protege", metadata)
@@ -62,6 +128,9 @@ class _McapSink:
         self.counts: dict[str, int] = {}
         self.last_log = 0
         self.sim_t: float | None = None
+        self.foxglove = foxglove
+        self.schemas: dict[str, int] = {}
+        self.derived: dict[str, int] = {}  # Foxglove topic -> channel
 
     def clock(self, t: float) -> None:
         with self.lock:
@@ -83,6 +152,24 @@ class _McapSink:
             self.writer.add_message(channel, log_time=now, data=payload, publish_time=publish,
                                     sequence=self.counts[key])
             self.counts[key] += 1
+            if self.foxglove:
+                self._add_foxglove(key, payload, now, publish)
+
+    def _add_foxglove(self, key: str, payload: bytes, log_time: int, publish: int) -> None:
+        try:
+            views = foxglove_views(key, payload)
+        except (DecodeError, ValueError):
+            return
+        for topic, schema, message in views:
+            if schema not in self.schemas:
+                self.schemas[schema] = self.writer.register_schema(
+                    name=schema, encoding="jsonschema", data=json.dumps(FOXGLOVE_SCHEMAS[schema]).encode())
+            if topic not in self.derived:
+                self.derived[topic] = self.writer.register_channel(
+                    topic=topic, message_encoding="json", schema_id=self.schemas[schema],
+                    metadata={"protege.from": key})
+            self.writer.add_message(self.derived[topic], log_time=log_time, data=json.dumps(message).encode(),
+                                    publish_time=publish)
 
     def finish(self) -> None:
         with self.lock:
@@ -90,11 +177,14 @@ class _McapSink:
 
 
 def record(settings: ZenohSettings, path: str | Path, keyexpr: str | list[str] | None = None, *,
-           team: str = "soccer", camera: bool = False, count: int | None = None, duration: float | None = None,
+           team: str = "soccer", camera: bool = False, foxglove: bool = False, count: int | None = None,
+           duration: float | None = None,
            stop: threading.Event | None = None, progress: IO[str] | None = None,
            params: RecordParams = RecordParams()) -> RecordStats:
     """Record `keyexpr` (default: every key of `team`, camera frames only with `camera`) until `count`
-    messages, `duration` s or `stop`; a line on `progress` every few seconds. Returns what was written."""
+    messages, `duration` s or `stop`; a line on `progress` every few seconds. With `foxglove`, camera frames
+    and detections are also written in Foxglove's schemas (``/foxglove/...`` channels, not replayed).
+    Returns what was written."""
     prefix = f"protege/{team}"
     keyexprs = ([keyexpr] if isinstance(keyexpr, str) else list(keyexpr)) if keyexpr else \
         team_keyexprs(prefix, camera=camera)
@@ -105,7 +195,7 @@ def record(settings: ZenohSettings, path: str | Path, keyexpr: str | list[str] |
     with open(path, "wb") as out:
         sink = _McapSink(out, params, {"team": team, "keyexprs": " ".join(keyexprs), "camera": str(camera),
                                        "publish_time": "sim time (ns) at reception; wall time before any clock",
-                                       "log_time": "wall time (ns) at reception"})
+                                       "log_time": "wall time (ns) at reception"}, foxglove=foxglove)
 
         def on_sample(sample: zenoh.Sample) -> None:
             if stop.is_set():
@@ -166,6 +256,8 @@ def read(path: str | Path) -> Iterator[Recorded]:
         reader = make_reader(f)
         for _schema, channel, message in reader.iter_messages(log_time_order=True):
             meta = channel.metadata
+            if "zenoh.key" not in meta:  # a Foxglove view of a recorded key, not traffic
+                continue
             yield Recorded(meta.get("zenoh.key", channel.topic), meta.get("zenoh.encoding", ""), bytes(message.data),
                            message.log_time, message.publish_time)
 

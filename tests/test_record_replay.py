@@ -114,3 +114,58 @@ def test_replay_refuses_what_is_not_a_recording_and_record_names_a_bad_path(tmp_
     assert cli_main(["record", "-o", str(junk / "x.mcap"), "--router", "tcp/127.0.0.1:9"]) == 1  # under a file
     err = capsys.readouterr().err
     assert str(junk) in err.splitlines()[-1] and "Traceback" not in err
+
+
+def test_foxglove_views_of_camera_frames_and_detections(tmp_path, router):
+    """--foxglove: a camera frame as foxglove.CompressedImage (JPEG), the detections as robot poses and the ball
+    in the field frame; replay still republishes only the recorded traffic."""
+    import base64
+    import json
+    import math
+
+    import cv2
+    import numpy as np
+
+    from protege.runtime.messages import BallDetection, CameraFrame, DetectionFrame, RobotDetection
+
+    settings = client_settings(router)
+    pixels = np.zeros((48, 64), np.uint8)
+    pixels[10:20, 30:40] = 255
+    frame = CameraFrame(seq=1, t_capture=2.5, camera="main", width=64, height=48, format="gray8",
+                        data=pixels.tobytes())
+    det = DetectionFrame(seq=1, t_capture=2.5, t_sent=2.51, camera="main",
+                         robots=[RobotDetection("tank", 2, 0.5, -0.25, math.pi / 2, 0.9, 10.0, 20.0)],
+                         balls=[BallDetection(0.1, 0.2, 0.8)])
+    path = tmp_path / "fox.mcap"
+    stop = threading.Event()
+    thread = threading.Thread(target=lambda: record(settings, path, "protege/fox/**", team="fox", camera=True,
+                                                    foxglove=True, count=2, duration=30, stop=stop))
+    thread.start()
+    with open_session(settings) as session:
+        sent = [False]
+
+        def send() -> bool:
+            if stop.is_set():
+                return True
+            if not sent[0] or stop.wait(0.2) is False:  # resend until the recorder has heard both
+                session.put("protege/fox/camera/main/frame", frame.encode())
+                session.put("protege/fox/vision/main/detections", det.encode())
+                sent[0] = True
+            return stop.is_set()
+        assert wait_until(send, 30)
+    thread.join(timeout=30)
+    with open(path, "rb") as f:
+        messages = {c.topic: (s, json.loads(m.data)) for s, c, m in make_reader(f).iter_messages()
+                    if c.topic.startswith("/foxglove/")}
+    schema, image = messages["/foxglove/main/image"]
+    assert schema.name == "foxglove.CompressedImage" and schema.encoding == "jsonschema" and image["format"] == "jpeg"
+    decoded = cv2.imdecode(np.frombuffer(base64.b64decode(image["data"]), np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert decoded.shape == (48, 64) and decoded[15, 35] > 200 and decoded[40, 5] < 50
+    assert image["timestamp"] == {"sec": 2, "nsec": 500_000_000}
+    schema, robots = messages["/foxglove/main/robots"]
+    assert schema.name == "foxglove.PosesInFrame" and robots["frame_id"] == "field"
+    pose = robots["poses"][0]
+    assert (pose["position"]["x"], pose["position"]["y"]) == (0.5, -0.25)
+    assert math.isclose(2 * math.atan2(pose["orientation"]["z"], pose["orientation"]["w"]), math.pi / 2)
+    assert messages["/foxglove/main/ball"][1]["pose"]["position"]["x"] == 0.1
+    assert {r.key for r in read(path)} == {"protege/fox/camera/main/frame", "protege/fox/vision/main/detections"}
