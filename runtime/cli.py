@@ -106,6 +106,11 @@ def cmd_check(args: argparse.Namespace) -> int:
         flags = " ".join(f for f, on in (("lockstep", spec.lockstep), ("main", spec.main)) if on)
         print(f"{spec.name:16s} python -m {spec.module:34s} restart={spec.policy.restart} "
               f"max={spec.policy.max_restarts} required={spec.policy.required} {flags}")
+    for rid, robot in team.robots.items():  # after every --set: what each robot will be
+        options = f" {json.dumps(robot.adapter_options, sort_keys=True)}" if robot.adapter_options else ""
+        skill = "(learns by watching)" if robot.role == "imitator" else robot.skill
+        print(f"robot {rid:10s} body={robot.body:9s} hat={robot.hat:<3d} adapter={robot.adapter}{options} "
+              f"skill={skill}")
     print(f"team {team.name}: {len(team.robots)} robots, clock {team.clock.mode}, OK")
     return 0
 

@@ -106,3 +106,11 @@ def test_every_tool_without_a_team_says_so_in_one_line(argv, capsys, unreachable
     assert cli_main(argv) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].endswith(": is it running?") and "no team at" in err[-1], err
+
+
+def test_check_prints_each_robot_after_the_overrides(capsys):
+    assert cli_main(["check", str(TEAMS / "soccer.toml"), "--set", "robots.tank.adapter=sim-can",
+                     "--set", "robots.clumsy.skill=expert"]) == 0
+    lines = {line.split()[1]: line for line in capsys.readouterr().out.splitlines() if line.startswith("robot ")}
+    assert "body=tank" in lines["tank"] and "adapter=sim-can" in lines["tank"] and "hat=2" in lines["tank"]
+    assert "skill=expert" in lines["clumsy"] and "learns by watching" in lines["imitator"]
