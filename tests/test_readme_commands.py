@@ -23,6 +23,8 @@ from protege.runtime.zconfig import LOOPBACK, free_port
 
 from conftest import PACKAGE, wait_until
 
+pytestmark = pytest.mark.source_tree  # the README is not in the wheel
+
 README = PACKAGE / "README.md"
 VENV = Path(sys.prefix)
 

@@ -105,6 +105,7 @@ def _episode_json() -> str:
     return json.dumps(required)
 
 
+@pytest.mark.source_tree
 def test_the_readme_pub_example_answers_what_it_says(capsys):
     import re
     import shlex
