@@ -1,6 +1,6 @@
 """The ``protege`` command line.
 
-Subcommands: launch, check, router, spy, hz, nodes, keys, show, pub, record, replay, secure, learn-self, model, experiment, calibrate, calibrate-intrinsics,
+Subcommands: launch, check, router, spy, hz, nodes, keys, show, pub, record, replay, view, secure, learn-self, model, experiment, calibrate, calibrate-intrinsics,
 vision.
 Tools that talk to a running team find its router like every protege client
 (:func:`protege.runtime.zconfig.find_router`): ``--router``, else a zenoh config
@@ -182,6 +182,13 @@ def cmd_show(args: argparse.Namespace) -> int:
     return 0 if info else 1
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    from .view import ViewParams, serve
+
+    serve(_settings(args), _team_prefix(args), params=ViewParams(port=args.port))
+    return 0
+
+
 def cmd_record(args: argparse.Namespace) -> int:
     from .record import record
 
@@ -312,6 +319,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", type=float, default=2.0, help="s to wait for its heartbeat")
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_show)
+
+    p = sub.add_parser("view", help="a live web page of the team on loopback: field, robots, ball, camera, LPs")
+    p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
+    p.add_argument("--port", type=int, default=0, help="HTTP port on 127.0.0.1 (default: any free one, printed)")
+    _add_zenoh_args(p)
+    p.set_defaults(fn=cmd_view)
 
     p = sub.add_parser("record", help="record a team's traffic to an MCAP file, like `ros2 bag record`")
     p.add_argument("keyexpr", nargs="?", help="key expression (default: every key of the team but camera frames)")
