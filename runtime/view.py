@@ -37,6 +37,7 @@ class ViewParams:
     jpeg_quality: int = 70
     scale: float = 300.0  # SVG pixels per metre of field
     margin: float = 30.0  # SVG pixels around the field
+    episode_query_timeout: float = 2.0  # s to wait for the sim's answer about the running episode at start
 
 
 class FieldState:
@@ -186,7 +187,7 @@ function draw(s) {
   el("line", {x1: X(f, 0), y1: MARGIN, x2: X(f, 0), y2: MARGIN + f.width * SCALE, stroke: "white"}, svg);
   for (const side of [-1, 1]) {
     el("rect", {x: side < 0 ? MARGIN - 12 : MARGIN + f.length * SCALE, y: Y(f, f.goal_width / 2), width: 12,
-                height: f.goal_width * SCALE, fill: side < 0 ? "#c62828" : "#fdd835"}, svg);
+                height: f.goal_width * SCALE, fill: side < 0 ? "#1565c0" : "#fdd835"}, svg);
   }
   for (const id in s.robots) {
     const r = s.robots[id];
@@ -285,6 +286,12 @@ class ViewServer:
         keys = [f"{prefix}/vision/*/detections", f"{prefix}/imitator/*/recognized", f"{prefix}/imitator/*/prediction",
                 f"{prefix}/imitator/*/lp", f"{prefix}/episode", f"{prefix}/camera/*/frame"]
         self.subs = [self.session.declare_subscriber(k, self.state.on_sample) for k in keys]
+        try:  # the running episode's events, from the sim's episode queryable (a view started mid-episode)
+            for reply in self.session.get(f"{prefix}/episode", timeout=params.episode_query_timeout):
+                if reply.ok is not None:
+                    self.state.on_sample(reply.ok)
+        except zenoh.ZError:
+            pass
         self.thread = threading.Thread(target=self.httpd.serve_forever, name="view-http", daemon=True)
 
     @property

@@ -45,6 +45,7 @@ WATCHERS = {
     "protege spy 'protege/soccer/robot/*/pose'": r"protege/soccer/robot/clumsy/pose robot_pose .*'x': ",
     "protege hz 'protege/soccer/**'": r"^protege/soccer/clock +[0-9.]+ +0\.0[0-9]+ ",
     "python watch.py": r"protege/soccer/clock clock \{",
+    "protege view": r"^protege view: http://127\.0\.0\.1:\d+/ ",
     "python -m can.logger -i protege -c soccer/clumsy": r"ID: *0*[0-9a-f]+",
 }
 
@@ -142,6 +143,14 @@ class _Shell:
         return "".join(self.out) + "".join(self.err)
 
 
+def _state(url: str) -> dict:
+    import json
+    import urllib.request
+
+    with urllib.request.urlopen(url + "state", timeout=5) as reply:
+        return json.loads(reply.read())
+
+
 def _clean_env() -> dict[str, str]:
     """The reader's environment: nothing that points at a router already (the tools must find the launch)."""
     env = {k: v for k, v in os.environ.items() if k not in ("PROTEGE_ROUTER", "ZENOH_CONFIG", "PROTEGE_TEAM")}
@@ -211,6 +220,9 @@ def test_readme_watching_commands_work_on_a_launched_team(checkout):
             try:
                 seen = wait_until(lambda: shell.shows(WATCHERS[command]) or shell.proc.poll() is not None, 90)
                 assert seen and shell.shows(WATCHERS[command]), f"{command}:\n{shell.text()[-3000:]}"
+                if command == "protege view":  # the page's state holds the launched team's robots, where seen
+                    url = re.search(r"http://\S+/", "".join(shell.out)).group(0)
+                    assert wait_until(lambda: "clumsy" in _state(url)["robots"], 60), _state(url)
             finally:
                 code = shell.interrupt()
             assert "Traceback" not in "".join(shell.err) or command.startswith("python "), shell.text()[-3000:]
