@@ -114,3 +114,23 @@ def test_check_prints_each_robot_after_the_overrides(capsys):
     lines = {line.split()[1]: line for line in capsys.readouterr().out.splitlines() if line.startswith("robot ")}
     assert "body=tank" in lines["tank"] and "adapter=sim-can" in lines["tank"] and "hat=2" in lines["tank"]
     assert "skill=expert" in lines["clumsy"] and "learns by watching" in lines["imitator"]
+
+
+def test_a_failed_launch_leaves_runs_latest_alone(tmp_path):
+    """runs/latest moves only once a launch's router is up, so the tools keep finding the team that runs."""
+    import socket
+
+    from protege.runtime.launcher import LaunchError, Launcher
+    from protege.runtime.team import load_team
+
+    runs = tmp_path / "runs"
+    (runs / "running").mkdir(parents=True)
+    (runs / "running" / "endpoint").write_text("tcp/127.0.0.1:1234\n")
+    (runs / "latest").symlink_to("running")
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        team = load_team(TEAMS / "soccer.toml", [f"zenoh.port={busy.getsockname()[1]}"])
+        with pytest.raises(LaunchError, match="in use"):
+            Launcher(team, runs / "failed", echo=io.StringIO()).start()
+    assert (runs / "latest" / "endpoint").read_text() == "tcp/127.0.0.1:1234\n"
