@@ -189,6 +189,18 @@ def cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_can_dbc(args: argparse.Namespace) -> int:
+    from .tools import can_dbc
+
+    text = can_dbc(args.node or None)
+    if args.out:
+        Path(args.out).write_text(text)
+        print(f"protege can-dbc: {args.out}", file=sys.stderr)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
 def cmd_record(args: argparse.Namespace) -> int:
     from .record import record
 
@@ -325,6 +337,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=0, help="HTTP port on 127.0.0.1 (default: any free one, printed)")
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_view)
+
+    p = sub.add_parser("can-dbc", help="the robots' CAN protocol as a DBC file (cantools, SavvyCAN, analysers)")
+    p.add_argument("--node", type=int, action="append", help="CAN node id to cover (repeatable; default all)")
+    p.add_argument("--out", "-o", help="write here instead of stdout")
+    p.set_defaults(fn=cmd_can_dbc)
 
     p = sub.add_parser("record", help="record a team's traffic to an MCAP file, like `ros2 bag record`")
     p.add_argument("keyexpr", nargs="?", help="key expression (default: every key of the team but camera frames)")

@@ -101,3 +101,18 @@ def test_spy_flags_parse(capsys, unreachable_router):
     assert cli_main(["spy", "--json", "--fields", "x,y", "--count", "1", "--camera"]) == 1
     err = capsys.readouterr().err
     assert "no team at the endpoints of" in err and "Traceback" not in err
+
+
+def test_the_dbc_file_decodes_what_the_protocol_encodes(tmp_path):
+    cantools = pytest.importorskip("cantools", reason="cantools (a test extra) reads the DBC file")
+    assert cli_main(["can-dbc", "-o", str(tmp_path / "protege.dbc")]) == 0
+    db = cantools.database.load_file(str(tmp_path / "protege.dbc"))
+    cases = [(5, "set_input_vel", {"vel": 1.5, "torque_ff": -0.25}),
+             (63, "heartbeat", {"axis_error": 3, "axis_state": 8, "flags": 2, "action": 1}),
+             (0, "get_encoder_estimates", {"pos": -2.0, "vel": 0.5}), (9, "action", {"code": 0x81, "seq": 7}),
+             (9, "set_axis_state", {"requested_state": 8})]
+    for node, name, values in cases:
+        frame = can_protocol.encode(node, name, **values)
+        message = db.get_message_by_frame_id(frame.arbitration_id)
+        assert message.name == f"{name}_{node}" and message.length == frame.dlc
+        assert db.decode_message(frame.arbitration_id, bytes(frame.data)) == pytest.approx(values)
