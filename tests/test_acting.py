@@ -204,3 +204,16 @@ def test_low_weight_demonstrator_counts_less():
     pooled = Policy(options(), usefulness, memory=good, weights={"saboteur": 1.0, "expert": 1.0})
     v = View(0.0, 0.0, 0.0, (0.3, 0.0))
     assert trusting.value(v) > pooled.value(v) + 0.2
+
+
+def test_a_stuck_policy_tries_something_else():
+    params = ActingParams(stall_decisions=4)
+    policy = Policy(options(), usefulness, params=params, rng=np.random.default_rng(0))
+    v = View(0.0, 0.0, 0.0, (0.5, 0.0))  # the same view every time: nothing it does changes anything
+    names = [policy.choose(v).option.name for _ in range(40)]
+    assert policy.stalls >= 5
+    assert len(set(names)) > 1  # without the stall rule it would drive "forward" forever
+    moving = Policy(options(), usefulness, params=params)
+    for i in range(20):
+        moving.choose(View(0.05 * i, 0.0, 0.0, (1.5, 0.0)))
+    assert moving.stalls == 0

@@ -65,6 +65,11 @@ class ActingParams:
     max_distance: float = 3.0  # ... and experiences farther than this (scaled units) do not count
     advantage_temperature: float = 1.0  # usefulness; a choice that went this much better than usual weighs e times more
     beam: int = 4  # first options expanded for the second step
+    model_weight: float = 0.0  # s/usefulness; how much the model's predicted gain per second weighs against the
+    # log share of the demonstrators' votes (0: the votes alone)
+    stall_decisions: int = 5  # this many decisions in a row that moved neither the robot nor the ball ...
+    stall_distance: float = 0.03  # m (robot and ball within this of where they were) ...
+    stall_turn: float = 0.6  # rad (heading within this) ... mean the policy is stuck: it tries a random option
 
     def __post_init__(self) -> None:
         for name in ("discount_half_life", "range_scale", "bearing_scale", "alignment_scale", "goal_distance_scale",
@@ -73,6 +78,8 @@ class ActingParams:
                 raise ValueError(f"acting.{name} must be > 0")
         if self.prior_weight < 0 or self.failure_penalty < 0 or self.min_evidence < 0:
             raise ValueError("acting.prior_weight, failure_penalty and min_evidence must be >= 0")
+        if self.stall_decisions < 0 or self.stall_distance < 0 or self.stall_turn < 0:
+            raise ValueError("acting.stall_decisions, stall_distance and stall_turn must be >= 0 (0 decisions: off)")
         if self.lookahead not in (1, 2) or self.beam < 1 or self.advantage_temperature <= 0:
             raise ValueError("acting.lookahead must be 1 or 2, beam >= 1, advantage_temperature > 0")
         if self.max_repeat < 1 or self.failure_memory < 0 or self.max_experiences < 1 or self.neighbours < 1:
@@ -370,6 +377,8 @@ class Policy:
         self._penalties: dict[str, int] = {}
         self._prefix: dict[tuple[str, ...], int | None] = {}
         self._lam = math.log(2.0) / params.discount_half_life
+        self._recent: list[View] = []  # the views of the last decisions, to notice being stuck
+        self.stalls = 0  # decisions that found the policy stuck and tried a random option
 
     @property
     def learned(self) -> bool:
@@ -397,10 +406,13 @@ class Policy:
         out[ok] = (k @ rets) / (k.sum(axis=1) + self.params.prior_weight)
         return out
 
-    def _vote(self, here: np.ndarray) -> Choice | None:
+    def _vote(self, here: np.ndarray, model_gain: np.ndarray) -> Choice | None:
         """What demonstrators did near here, each weighted by how much better than usual it went for them.
 
-        None where too little was seen near here (the model then decides).
+        The share of the votes an option got is weighed (``model_weight``) against the model's estimate of
+        its gain per second, so a choice demonstrators made in other circumstances nearby is not followed
+        where the imitator's own prediction says it harms. None where too little was seen near here (the
+        model then decides alone).
         """
         p = self.params
         feats, rets, w, by_item, _ = self.memory._arrays(self.weights)
@@ -420,8 +432,10 @@ class Policy:
         self._tick_penalties()
         if not np.isfinite(scores).any() or scores.max() <= 0:
             return None
-        i = int(np.argmax(scores))
-        return Choice(self.options[i], float(scores[i] / votes.sum()), 0.0, len(self.options))
+        share = np.where(np.isfinite(scores), scores, 0.0) / max(float(votes.sum()), 1e-12)
+        combined = np.where(share > 0, np.log(np.maximum(share, 1e-12)) + p.model_weight * model_gain, -np.inf)
+        i = int(np.argmax(combined))
+        return Choice(self.options[i], float(share[i]), 0.0, len(self.options))
 
     def _option_for(self, item: tuple[str, ...]) -> int | None:
         """The option an experience of `item` votes for: the item itself, else its longest prefix that is one
@@ -480,9 +494,34 @@ class Policy:
     def _features(self, states: np.ndarray) -> np.ndarray:
         return features_of(states, self.field)
 
+    def stalled(self, view: View) -> bool:
+        """Have the last decisions moved neither the robot nor the ball? (Then what was learned does not
+        apply here, e.g. against a wall: the policy tries something else.)"""
+        p = self.params
+        if not p.stall_decisions:
+            return False
+        self._recent.append(view)
+        if len(self._recent) <= p.stall_decisions:
+            return False
+        del self._recent[: len(self._recent) - p.stall_decisions - 1]
+        first = self._recent[0]
+        for v in self._recent[1:]:
+            if math.hypot(v.x - first.x, v.y - first.y) > p.stall_distance \
+                    or abs(wrap_angle(v.theta - first.theta)) > p.stall_turn or (v.ball is None) != (first.ball is None):
+                return False
+            if v.ball is not None and first.ball is not None and \
+                    math.hypot(v.ball[0] - first.ball[0], v.ball[1] - first.ball[1]) > p.stall_distance:
+                return False
+        self._recent.clear()
+        return True
+
     def choose(self, view: View) -> Choice:
         """The option to execute now (always one: with no ball in view, the one predicted to help most anyway)."""
         p = self.params
+        if self.stalled(view):
+            self.stalls += 1
+            i = int(self.rng.integers(len(self.options)))
+            return Choice(self.options[i], 0.0, 0.0, len(self.options))
         opts = self.options
         m = len(opts)
         ball = view.ball if view.ball is not None else (math.nan, math.nan)
@@ -491,10 +530,6 @@ class Policy:
         here = self._features(start)
         shifts = self._ball_shifts(here[0]) if learned else {}
         durations = np.array([max(o.duration, 1e-3) for o in opts])
-        if learned:
-            voted = self._vote(here[0])
-            if voted is not None:
-                return voted
         u1, s1 = self._expand(start, shifts)
         u1 = u1[0]
         v_here = float(self._values(here)[0]) if learned else 0.0
@@ -504,6 +539,10 @@ class Policy:
         else:
             q1 = u1
         gain = (q1 - v_here) / durations
+        if learned:
+            voted = self._vote(here[0], gain)
+            if voted is not None:
+                return voted
         if learned and p.lookahead > 1:
             beam = np.argsort(-gain)[: p.beam]
             u2, s2 = self._expand(s1[beam], shifts)
