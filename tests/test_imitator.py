@@ -25,6 +25,7 @@ from protege.runtime.messages import DetectionFrame, EpisodeEvent, Recognized, R
 from protege.runtime.modelfile import ModelFileError
 from protege.runtime.team import load_team, parse_team
 from protege.runtime.zconfig import client_settings, open_session
+from support.spy_session import SpySession
 
 from conftest import TEAMS, run_to_end, start_router, wait_until
 
@@ -79,36 +80,6 @@ def test_observe_without_a_model_on_hardware_fails_with_the_command_to_run(tmp_p
 
 
 # ------------------------------------------------------------------ what it subscribes to
-
-
-class _SpyLiveliness:
-    def __init__(self, inner, seen):
-        self._inner, self._seen = inner, seen
-
-    def declare_subscriber(self, key, *args, **kwargs):
-        self._seen.append(str(key))
-        return self._inner.declare_subscriber(key, *args, **kwargs)
-
-    def __getattr__(self, name):
-        return getattr(self._inner, name)
-
-
-class SpySession:
-    """A zenoh session that records every key expression a subscriber is declared on (data and liveliness)."""
-
-    def __init__(self, inner: zenoh.Session) -> None:
-        self._inner = inner
-        self.subscribed: list[str] = []
-
-    def declare_subscriber(self, key, *args, **kwargs):
-        self.subscribed.append(str(key))
-        return self._inner.declare_subscriber(key, *args, **kwargs)
-
-    def liveliness(self):
-        return _SpyLiveliness(self._inner.liveliness(), self.subscribed)
-
-    def __getattr__(self, name):
-        return getattr(self._inner, name)
 
 
 def forbidden_keys(team: str, demonstrators) -> list[str]:

@@ -30,6 +30,7 @@ from protege.runtime.messages import (BallDetection, DetectionFrame, EpisodeEven
 from protege.runtime.modelfile import load as load_modelfile
 from protege.runtime.team import parse_team
 from protege.runtime.zconfig import client_settings, open_session
+from support.spy_session import SpySession
 
 from conftest import run_to_end, start_router, wait_until
 
@@ -48,41 +49,6 @@ def forbidden_keys(team: str, demonstrators) -> list[str]:
         out += [f"{k.prefix}/robot/{d}/{what}" for what in DEMO_ROBOT_KEYS]
         out += [f"{k.prefix}/{what}/{d}" for what in DEMO_NODE_KEYS]
     return out
-
-
-class _SpyLiveliness:
-    def __init__(self, inner, seen):
-        self._inner, self._seen = inner, seen
-
-    def declare_subscriber(self, key, *args, **kwargs):
-        self._seen.append(str(key))
-        return self._inner.declare_subscriber(key, *args, **kwargs)
-
-    def __getattr__(self, name):
-        return getattr(self._inner, name)
-
-
-class SpySession:
-    """A zenoh session recording every key a subscriber (data or liveliness) and a queryable is declared on."""
-
-    def __init__(self, inner: zenoh.Session) -> None:
-        self._inner = inner
-        self.subscribed: list[str] = []
-        self.queryables: list[str] = []
-
-    def declare_subscriber(self, key, *args, **kwargs):
-        self.subscribed.append(str(key))
-        return self._inner.declare_subscriber(key, *args, **kwargs)
-
-    def declare_queryable(self, key, *args, **kwargs):
-        self.queryables.append(str(key))
-        return self._inner.declare_queryable(key, *args, **kwargs)
-
-    def liveliness(self):
-        return _SpyLiveliness(self._inner.liveliness(), self.subscribed)
-
-    def __getattr__(self, name):
-        return getattr(self._inner, name)
 
 
 @pytest.fixture(scope="module")
