@@ -34,13 +34,24 @@ def start_router(port: int | None = None) -> tuple[subprocess.Popen, str]:
     return proc, endpoint
 
 
+def stop_process(proc: subprocess.Popen, timeout: float = 15.0) -> None:
+    """SIGTERM, then SIGKILL if it has not gone within `timeout` s (a loaded machine can be slow to stop a router)."""
+    if proc.poll() is not None:
+        return
+    proc.terminate()
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=timeout)
+
+
 @pytest.fixture(scope="session")
 def router_endpoint():
     """A zenoh router in its own process, for the whole test session."""
     proc, endpoint = start_router()
     yield endpoint
-    proc.terminate()
-    proc.wait(timeout=5)
+    stop_process(proc)
 
 
 @pytest.fixture(scope="module")

@@ -27,7 +27,7 @@ from protege.runtime.team import load_team, parse_team
 from protege.runtime.zconfig import client_settings, open_session
 from support.spy_session import SpySession
 
-from conftest import TEAMS, run_to_end, start_router, wait_until
+from conftest import TEAMS, run_to_end, start_router, stop_process, wait_until
 
 SOCCER = TEAMS / "soccer.toml"
 LEARN_SELF = TEAMS / "learn-self.toml"
@@ -272,8 +272,7 @@ def test_a_launched_team_publishes_recognized_segments_seen_by_plain_zenoh(tmp_p
             launcher.stop()
         sub.terminate()
         sub.wait(timeout=10)
-        router.terminate()
-        router.wait(timeout=5)
+        stop_process(router)
     everything = read_samples(samples_path)
     samples = [s for s in everything if s["key"] == key]
     final = final_status()

@@ -32,7 +32,7 @@ from protege.runtime.team import parse_team
 from protege.runtime.zconfig import client_settings, open_session
 from support.spy_session import SpySession
 
-from conftest import run_to_end, start_router, wait_until
+from conftest import run_to_end, start_router, stop_process, wait_until
 
 WHEELED = profile("wheeled")
 #: What a demonstrator's process publishes (robot/<id>/<what>, and its presence and lockstep keys).
@@ -378,8 +378,7 @@ def test_a_launched_imitator_learns_then_plays_through_its_adapter_and_resumes(t
     finally:
         watcher.terminate()
         watcher.wait(timeout=10)
-        router.terminate()
-        router.wait(timeout=5)
+        stop_process(router)
 
     # it learned from its demonstrators: predictions of both and LPs, published while they played
     predictions = [s["msg"] for s in run1 if s["key"] == keys.prediction("imitator")]

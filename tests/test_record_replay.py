@@ -13,7 +13,7 @@ from protege.runtime.record import read, record, replay
 from protege.runtime.team import load_team
 from protege.runtime.zconfig import client_settings, open_session
 
-from conftest import TEAMS, start_router, wait_until
+from conftest import TEAMS, start_router, stop_process, wait_until
 
 #: the small team's sim and one robot, on the sim clock (2 shared CPU cores): clock, truth, CAN, IR, statuses
 PART = ["sim", "tank", "imitator"]
@@ -69,8 +69,7 @@ def test_record_a_launched_team_and_replay_it_in_order(tmp_path):
                 sub.undeclare()
         assert heard == [(r.key, r.encoding, r.payload) for r in recorded]
     finally:
-        router.terminate()
-        router.wait(timeout=5)
+        stop_process(router)
 
 
 def test_replay_paces_at_the_recorded_speed(tmp_path, router):

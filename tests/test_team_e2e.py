@@ -19,7 +19,7 @@ from protege.runtime.geometry import wrap_angle
 from protege.runtime.launcher import Launcher
 from protege.runtime.team import parse_team
 
-from conftest import run_to_end, start_router, wait_until
+from conftest import run_to_end, start_router, stop_process, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -100,8 +100,7 @@ def test_launched_team_moves_robots_over_ir_and_can_and_is_readable_with_plain_t
         plain.send_signal(signal.SIGINT)
         plain.communicate(timeout=10)
         guard.cancel()
-        router.terminate()
-        router.wait(timeout=5)
+        stop_process(router)
     samples = [json.loads(line) for line in received.read_text().splitlines() if line.endswith("}")]
     by_kind: dict[str, list] = {}
     for s in samples:
@@ -166,8 +165,7 @@ def test_launched_team_in_real_time_mode(tmp_path):
             launcher.stop()
         plain.send_signal(signal.SIGINT)
         plain.communicate(timeout=10)
-        router.terminate()
-        router.wait(timeout=5)
+        stop_process(router)
     samples = [json.loads(line)["msg"] for line in received.read_text().splitlines() if line.endswith("}")]
     frames = [m for m in samples if m["kind"] == "detection_frame"]
     truths = [m for m in samples if m["kind"] == "truth"]

@@ -9,7 +9,7 @@ import pytest
 from protege.runtime.cli import main as cli_main
 from protege.runtime.tools import describe, hz, nodes, spy
 
-from conftest import TEAMS, node_env, wait_until
+from conftest import TEAMS, node_env, stop_process, wait_until
 
 pytestmark = pytest.mark.installed  # also run against the wheel (make test-wheel)
 
@@ -21,8 +21,7 @@ def ticker(router_endpoint, tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "support.ticker_node", "--config", str(config)],
                             env=node_env(router_endpoint), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     yield proc
-    proc.terminate()
-    proc.wait(timeout=5)
+    stop_process(proc)
 
 
 @pytest.mark.integration

@@ -14,7 +14,7 @@ from protege.runtime.messages import EpisodeEvent
 from protege.runtime.tools import PubError, build_message, keys, pub, show
 from protege.runtime.zconfig import open_session
 
-from conftest import node_env, wait_until
+from conftest import node_env, stop_process, wait_until
 
 
 @pytest.fixture
@@ -24,8 +24,7 @@ def ticker(router_endpoint, tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "support.ticker_node", "--config", str(config)],
                             env=node_env(router_endpoint), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     yield proc
-    proc.terminate()
-    proc.wait(timeout=5)
+    stop_process(proc)
 
 
 @pytest.mark.integration

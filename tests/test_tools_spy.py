@@ -66,8 +66,8 @@ def test_spy_json_fields_and_hz_in_sim_time(router):
     publisher.start()
     try:
         out = io.StringIO()
-        assert spy(settings, team_keyexprs("protege/hzt"), count=4, duration=20, out=out, as_json=True,
-                   fields=["x", "seq"]) == 4
+        assert spy(settings, team_keyexprs("protege/hzt"), count=40, duration=20, out=out, as_json=True,
+                   fields=["x", "seq"]) == 40  # clocks and poses interleave: 40 samples hold poses
         lines = [json.loads(line) for line in out.getvalue().splitlines()]
         poses = [line for line in lines if line["kind"] == "robot_pose"]
         assert poses and set(poses[0]["fields"]) == {"x", "seq"} and poses[0]["key"] == "protege/hzt/robot/a/pose"
