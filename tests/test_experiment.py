@@ -117,6 +117,18 @@ def test_in_process_on_truth_with_everyone_at_once_is_repeatable(model, tmp_path
     assert first.lp == second.lp
     write_experiment(first, tmp_path / "a", params)
     assert validate_results(json.loads((tmp_path / "a" / "results.json").read_text())) == []
+    # a finished seed is kept: the same run in the same folder resumes it instead of playing it again
+    lines: list[str] = []
+    resumed = run_experiment(_team(), params, out=lines.append, folder=tmp_path / "a")
+    assert any("resumed from" in s for s in lines) and not any("episode 1/" in s for s in lines)
+    assert [(r.agent, r.seed, r.outcome, r.time, r.trajectory) for r in resumed.episodes] == \
+        [(r.agent, r.seed, r.outcome, r.time, r.trajectory) for r in first.episodes]
+    assert resumed.lp == first.lp and resumed.agents == first.agents
+    # ... but not with other settings
+    lines.clear()
+    run_experiment(_team(), _short(model, in_process=True, truth=True, together=True, eval_episodes=1), out=lines.append,
+                   folder=tmp_path / "a")
+    assert not any("resumed from" in s for s in lines)
 
 
 def test_the_command_prints_the_table_and_where_the_report_is(model, tmp_path, capsys):

@@ -87,6 +87,10 @@ POLICY_BASELINES: tuple[str, ...] = ("primitives_only", "pooled")
 #: Skills whose demonstrator should end with the lowest LPs, and skills that drive pointless loops.
 LOW_LP_SKILLS: tuple[str, ...] = ("saboteur", "clumsy")
 LOOP_SKILLS: tuple[str, ...] = ("looping",)
+#: The repertoire entries' model for behaviours still in the main model's candidate buffer.
+CANDIDATE_MODEL = "main (candidate)"
+#: Version of the seed outcome files (seed-<s>/outcome.json) a run resumes from.
+OUTCOME_VERSION = 1
 #: Version of the self-model cache key (bump when what the key covers changes).
 SELF_MODEL_KEY_VERSION = 1
 #: [sim] fields that change what the camera shows of the imitator (they go into self-observation).
@@ -312,6 +316,71 @@ class SeedOutcome:
     drawn: int = 0  # ... placed by their own draw from the same seed
 
 
+@dataclass
+class SeedSummary:
+    """What the report needs of one seed, as plain values: written to ``seed-<s>/outcome.json`` when the seed is
+    done, so a long run that was stopped resumes from its finished seeds (same folder, same settings)."""
+
+    seed: int
+    records: list[EpisodeRecord]
+    modes: dict[str, str]
+    pairs: list[LabelPair]
+    demonstrations: list[tuple[str, int, str, float]]  # (robot or "", placement seed, outcome, time)
+    lp: dict[str, float]
+    lp_history: list[tuple[float, dict[str, float]]]
+    summary: dict[str, Any]  # the learner's summary()
+    repertoire: list[RepertoireEntry]  # primitives, main behaviours, then the candidates
+    loops: list[str]
+    best_demonstrator: str
+    bc_samples: int
+    mimic_demonstrations: dict[str, int]
+    seconds: dict[str, float]
+    pinned: int = 0
+    drawn: int = 0
+
+    @classmethod
+    def of(cls, o: SeedOutcome, plan: Plan, params: ExperimentParams) -> "SeedSummary":
+        return cls(seed=o.seed, records=list(o.records), modes=dict(o.modes),
+                   pairs=recognition_pairs(o.watched, plan.bodies, params.recognition_latency),
+                   demonstrations=[(w.robot, int(w.seed), w.outcome, float(w.time)) for w in o.watched],
+                   lp={d: float(v) for d, v in o.learning.learner.lp.items()},
+                   lp_history=[(float(t), {d: float(v) for d, v in lp.items()}) for t, lp in o.lp_history],
+                   summary=o.learning.learner.summary(),
+                   repertoire=repertoire_entries(o.learning, with_candidates=True),
+                   loops=loops_in(o.learning, params.loop_turn), best_demonstrator=o.best_demonstrator,
+                   bc_samples=len(o.training.samples),
+                   mimic_demonstrations={k: len(v) for k, v in o.training.demonstrations.items()},
+                   seconds=dict(o.seconds), pinned=o.pinned, drawn=o.drawn)
+
+    def kept(self) -> list[RepertoireEntry]:
+        """The repertoire without the candidate buffer."""
+        return [e for e in self.repertoire if e.model != CANDIDATE_MODEL]
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        d["records"] = [r.to_dict(with_trajectory=True) for r in self.records]
+        d["pairs"] = [dataclasses.asdict(p) for p in self.pairs]
+        d["repertoire"] = [e.to_dict() for e in self.repertoire]
+        d["demonstrations"] = [list(x) for x in self.demonstrations]
+        d["lp_history"] = [[t, lp] for t, lp in self.lp_history]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "SeedSummary":
+        from .report import repertoire_from
+
+        return cls(seed=int(d["seed"]), records=[EpisodeRecord.from_dict(r) for r in d["records"]],
+                   modes=dict(d["modes"]), pairs=[LabelPair(**p) for p in d["pairs"]],
+                   demonstrations=[(str(a), int(b), str(c), float(e)) for a, b, c, e in d["demonstrations"]],
+                   lp={k: float(v) for k, v in d["lp"].items()},
+                   lp_history=[(float(t), {k: float(v) for k, v in lp.items()}) for t, lp in d["lp_history"]],
+                   summary=dict(d["summary"]), repertoire=repertoire_from(d["repertoire"]), loops=list(d["loops"]),
+                   best_demonstrator=str(d["best_demonstrator"]), bc_samples=int(d["bc_samples"]),
+                   mimic_demonstrations={k: int(v) for k, v in d["mimic_demonstrations"].items()},
+                   seconds={k: float(v) for k, v in d["seconds"].items()}, pinned=int(d.get("pinned", 0)),
+                   drawn=int(d.get("drawn", 0)))
+
+
 def recognition_pairs(watched: Iterable[Watched], bodies: Mapping[str, str], latency: float,
                       mapping: Mapping[str, str] = PRIMITIVE_MAP) -> list[LabelPair]:
     """Every recognised piece beside the command its demonstrator was running at the piece's midpoint (in the
@@ -365,7 +434,7 @@ def repertoire_entries(learning: LearningPart, *, with_candidates: bool = False)
             continue
         k = max(b.ks, key=lambda k: b.ks[k]) if b.repeat and b.ks else (b.min_k if b.repeat else 1)
         out.append(RepertoireEntry(b.name, tuple(b.primitives(k)), float(b.permanency),
-                                   "main (candidate)" if b.candidate else "main", b.source or "?"))
+                                   CANDIDATE_MODEL if b.candidate else "main", b.source or "?"))
     return out
 
 
@@ -877,6 +946,34 @@ def _episode_total(plan: Plan, params: ExperimentParams) -> int:
     return len(params.seeds) * (demo + params.eval_episodes * (1 + len(plan.demonstrators) + len(params.baselines)))
 
 
+def run_key(plan: Plan, params: ExperimentParams, model: str) -> str:
+    """What a finished seed's figures depend on (team file, self-model, every setting but the seed list and the
+    folder): a seed is resumed only when its key matches."""
+    fields = {k: v for k, v in params_to_dict(params).items() if k not in ("seeds", "out", "lp_history_seed")}
+    blob = {"version": OUTCOME_VERSION, "team": plan.team.raw, "model": model, "params": fields,
+            "together": plan.together}
+    return hashlib.sha1(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def save_outcome(path: Path, key: str, summary: SeedSummary) -> None:
+    """Write a finished seed (atomically: a stopped run never leaves half a file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"version": OUTCOME_VERSION, "key": key, "seed": summary.to_dict()}))
+    tmp.replace(path)
+
+
+def load_outcome(path: Path, key: str) -> SeedSummary | None:
+    """A finished seed of the same run (same key), else None (missing, another run's, or unreadable)."""
+    try:
+        data = json.loads(path.read_text())
+        if data.get("version") != OUTCOME_VERSION or data.get("key") != key:
+            return None
+        return SeedSummary.from_dict(data["seed"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def run_experiment(team: Team, params: ExperimentParams = ExperimentParams(), *,
                    out: Callable[[str], None] | None = print, folder: str | Path | None = None) -> ExperimentResults:
     """Run the protocol (module docstring) on `team`; every figure, ready for :func:`write_experiment`.
@@ -893,52 +990,59 @@ def run_experiment(team: Team, params: ExperimentParams = ExperimentParams(), *,
     t0 = time.monotonic()
     rec, model, source = self_model(plan, params, progress.say)
     progress.say(f"self-model: {source}")
-    outcomes = []
+    key = run_key(plan, params, self_model_key(plan)[1] if not params.self_model else str(model))
+    done: list[SeedSummary] = []
     for seed in params.seeds:
-        if params.in_process:
-            outcomes.append(_seed_in_process(plan, params, seed, rec, progress))
+        path = folder / f"seed-{seed}" / "outcome.json"
+        summary = load_outcome(path, key)
+        if summary is not None:
+            progress.say(f"seed {seed}: resumed from {path} (a finished seed of this run, same settings)")
+            progress.total = max(1, progress.total - _episode_total(plan, params) // len(params.seeds))
         else:
-            outcomes.append(_seed_multi_process(plan, params, seed, rec, model, folder, progress))
-    results = combine(plan, params, outcomes, self_model_source=source)
+            if params.in_process:
+                outcome = _seed_in_process(plan, params, seed, rec, progress)
+            else:
+                outcome = _seed_multi_process(plan, params, seed, rec, model, folder, progress)
+            summary = SeedSummary.of(outcome, plan, params)
+            save_outcome(path, key, summary)
+        done.append(summary)
+    results = combine(plan, params, done, self_model_source=source)
     results.extra["wall_seconds"] = round(time.monotonic() - t0, 1)
     return results
 
 
-def combine(plan: Plan, params: ExperimentParams, outcomes: Sequence[SeedOutcome], *,
+def combine(plan: Plan, params: ExperimentParams, seeds: Sequence[SeedSummary], *,
             self_model_source: str = "") -> ExperimentResults:
-    """Fold every seed's outcome into the report's results: stats, LPs, recognition, goals and what each row is."""
+    """Fold every seed into the report's results: stats, LPs, recognition, goals and what each row is."""
     demos = list(plan.demonstrators)
     order = ["imitator", *demos, *params.baselines]
-    records = sorted((r for o in outcomes for r in o.records), key=lambda r: order.index(r.agent)
+    records = sorted((r for o in seeds for r in o.records), key=lambda r: order.index(r.agent)
                      if r.agent in order else len(order))
     roles = {"imitator": "imitator", **{d: "demonstrator" for d in demos}, **{b: "baseline" for b in params.baselines}}
-    shown = next((o for o in outcomes if o.seed == params.lp_history_seed), outcomes[0])
-    lp_by_seed = {o.seed: dict(o.learning.learner.lp) for o in outcomes}
-    lp = {d: float(statistics.fmean(s.get(d, 0.0) for s in lp_by_seed.values())) for d in demos}
+    shown = next((o for o in seeds if o.seed == params.lp_history_seed), seeds[0])
+    lp = {d: float(statistics.fmean(o.lp.get(d, 0.0) for o in seeds)) for d in demos}
     history: dict[str, list[tuple[float, float]]] = {d: [] for d in demos}
     for t, values in shown.lp_history:
         for d, v in values.items():
             if d in history:
-                history[d].append((float(t), float(v)))
-    summaries = {o.seed: o.learning.learner.summary() for o in outcomes}
+                history[d].append((t, v))
     acc: dict[str, float] = {}
     for d in demos:
-        rates = [s["accuracy"][d]["rate"] for s in summaries.values()
-                 if d in s["accuracy"] and s["accuracy"][d]["rate"] is not None]
+        rates = [o.summary["accuracy"][d]["rate"] for o in seeds
+                 if d in o.summary["accuracy"] and o.summary["accuracy"][d]["rate"] is not None]
         if rates:
             acc[d] = float(statistics.fmean(rates))
-    pairs = [p for o in outcomes for p in recognition_pairs(o.watched, plan.bodies, params.recognition_latency)]
-    recognition = confusion_by_body(pairs, params.metrics)
+    recognition = confusion_by_body([p for o in seeds for p in o.pairs], params.metrics)
     stats = ExperimentResults.from_records(params.mode, records).agents
     low = [d for d in demos if plan.skills[d] in LOW_LP_SKILLS]
     goals = experiment_goals(stats, demos, lp, low_lp=low)
-    goals += _seed_goals(plan, params, outcomes, low)
+    goals += _seed_goals(plan, seeds, low)
     modes: dict[str, str] = {}
-    for o in outcomes:
+    for o in seeds:
         modes.update(o.modes)
     gaps: dict[str, Any] = {"by": {}}
-    for s in summaries.values():
-        for k, v in s["gaps"].items():
+    for o in seeds:
+        for k, v in o.summary["gaps"].items():
             if k == "by":
                 for m, n in v.items():
                     gaps["by"][m] = gaps["by"].get(m, 0) + int(n)
@@ -946,28 +1050,27 @@ def combine(plan: Plan, params: ExperimentParams, outcomes: Sequence[SeedOutcome
                 gaps[k] = gaps.get(k, 0) + int(v)
     demo_stats = {}
     for d in demos:
-        mine = [w for o in outcomes for w in o.watched if w.robot in (d, "")]
-        recs = [EpisodeRecord(d, w.seed, Start((0.0, 0.0, 0.0), (0.0, 0.0)), w.outcome, w.time) for w in mine]
+        recs = [EpisodeRecord(d, s, Start((0.0, 0.0, 0.0), (0.0, 0.0)), outcome, t)
+                for o in seeds for robot, s, outcome, t in o.demonstrations if robot in (d, "")]
         demo_stats[d] = agent_stats(recs).to_dict()
     per_seed = {str(o.seed): {
-        "lp": {d: round(float(v), 4) for d, v in lp_by_seed[o.seed].items()},
-        "ranking": Ranking(lp_by_seed[o.seed]).order(),
-        "repertoire": [e.name for e in repertoire_entries(o.learning) if e.source != "self"],
-        "candidates": [e.name for e in repertoire_entries(o.learning, with_candidates=True)
-                       if e.model == "main (candidate)"],
-        "loops_in_main_repertoire": loops_in(o.learning, params.loop_turn),
+        "lp": {d: round(v, 4) for d, v in o.lp.items()},
+        "ranking": Ranking(o.lp).order(),
+        "repertoire": [e.name for e in o.kept() if e.source != "self"],
+        "candidates": [e.name for e in o.repertoire if e.model == CANDIDATE_MODEL],
+        "loops_in_main_repertoire": list(o.loops),
         "imitator": agent_stats(r for r in o.records if r.agent == "imitator").to_dict(),
         "best_demonstrator": o.best_demonstrator,
-        "bc_samples": len(o.training.samples),
-        "mimic_demonstrations": {k: len(v) for k, v in o.training.demonstrations.items()},
-        "gaps": summaries[o.seed]["gaps"],
+        "bc_samples": o.bc_samples,
+        "mimic_demonstrations": dict(o.mimic_demonstrations),
+        "gaps": o.summary["gaps"],
         "wall_seconds": {k: round(v, 1) for k, v in o.seconds.items()},
-    } for o in outcomes}
+    } for o in seeds}
     extra = {
-        "experiment_seeds": list(params.seeds), "demo_episodes": params.demo_episodes,
+        "experiment_seeds": [o.seed for o in seeds], "demo_episodes": params.demo_episodes,
         "eval_episodes": params.eval_episodes, "time_limit": plan.time_limit, "together": plan.together,
         "truth": params.truth, "self_model": self_model_source, "modes": modes,
-        "starts": {"pinned": sum(o.pinned for o in outcomes), "drawn": sum(o.drawn for o in outcomes),
+        "starts": {"pinned": sum(o.pinned for o in seeds), "drawn": sum(o.drawn for o in seeds),
                    **start_offsets(records),
                    "note": ("demonstrators placed exactly at the imitator's starts" if params.in_process else
                             "demonstrators placed by the sim from the same seeds (same draw for their body)")},
@@ -976,7 +1079,7 @@ def combine(plan: Plan, params: ExperimentParams, outcomes: Sequence[SeedOutcome
                               "imitator's vocabulary (gap: a primitive its body cannot do; idle: no command)",
     }
     return ExperimentResults(mode=params.mode, seeds=sorted({r.seed for r in records}), agents=stats, lp=lp,
-                             repertoire=repertoire_entries(shown.learning), roles=roles, lp_history=history,
+                             repertoire=shown.kept(), roles=roles, lp_history=history,
                              prediction_accuracy=acc, recognition=recognition, goals=goals, episodes=records,
                              team=plan.team.name, extra=extra)
 
@@ -994,21 +1097,18 @@ def start_offsets(records: Sequence[EpisodeRecord], reference: str = "imitator")
     return {"max_robot_offset_m": round(robot, 4), "max_ball_offset_m": round(ball, 4)}
 
 
-def _seed_goals(plan: Plan, params: ExperimentParams, outcomes: Sequence[SeedOutcome],
-                low: Sequence[str]) -> list[GoalCheck]:
+def _seed_goals(plan: Plan, seeds: Sequence[SeedSummary], low: Sequence[str]) -> list[GoalCheck]:
     out = []
     if low and len(plan.demonstrators) > len(low):
-        held = [o.seed for o in outcomes if set(Ranking(dict(o.learning.learner.lp)).lowest(len(low))) == set(low)]
+        held = [o.seed for o in seeds if set(Ranking(o.lp).lowest(len(low))) == set(low)]
         out.append(GoalCheck(f"{' and '.join(low)} end with the lowest LPs in every seed", float(len(held)),
-                             float(len(outcomes)), len(held) == len(outcomes),
-                             f"held in seeds {held or 'none'}"))
+                             float(len(seeds)), len(held) == len(seeds), f"held in seeds {held or 'none'}"))
     loopers = [d for d in plan.demonstrators if plan.skills[d] in LOOP_SKILLS]
     if loopers:
-        bad = {o.seed: loops_in(o.learning, params.loop_turn) for o in outcomes}
-        n = sum(bool(v) for v in bad.values())
+        n = sum(bool(o.loops) for o in seeds)
         out.append(GoalCheck(f"{', '.join(loopers)}'s loop never enters the main repertoire", float(n), 0.0, n == 0,
-                             "seeds with a loop: " + (", ".join(f"{s} ({', '.join(v)})" for s, v in bad.items() if v)
-                                                      or "none")))
+                             "seeds with a loop: " + (", ".join(f"{o.seed} ({', '.join(o.loops)})" for o in seeds
+                                                               if o.loops) or "none")))
     return out
 
 
