@@ -77,12 +77,25 @@ def test_spy_json_fields_and_hz_in_sim_time(router):
                    stop=_after_reports(out, 3))
         text = out.getvalue()
         assert "s of sim time (clock protege/hzt/clock)" in text and "min s" in text and "std s" in text
-        assert 8.0 < rates["protege/hzt/robot/a/pose"] < 12.0, text  # 10 Hz of sim time, whatever the wall rate
+        assert rates["protege/hzt/robot/a/pose"] > 0
+        full = _full_window_rates(text, "protege/hzt/robot/a/pose", 0.4)  # a report cut short by the stop is noisier
+        assert full and all(8.0 < hz_ < 12.0 for hz_ in full), text  # 10 Hz of sim time, whatever the wall rate
         row = next(line for line in text.splitlines()[::-1] if line.startswith("protege/hzt/robot/a/pose"))
         assert abs(float(row.split()[2]) - 0.1) < 0.02 or float(row.split()[2]) == 0.0, row  # min gap ~ one tick
     finally:
         stop.set()
         publisher.join(timeout=10)
+
+
+def _full_window_rates(text: str, key: str, min_window: float) -> list[float]:
+    """The Hz of `key` in every report of `hz` that covered at least `min_window` s."""
+    rates, window = [], 0.0
+    for line in text.splitlines():
+        if line.startswith("---"):
+            window = float(line.split()[1])
+        elif line.startswith(key) and window >= min_window:
+            rates.append(float(line.split()[1]))
+    return rates
 
 
 def _after_reports(out: io.StringIO, n: int) -> threading.Event:
