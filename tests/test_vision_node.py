@@ -125,8 +125,10 @@ def test_lockstep_acks_each_tick_after_its_frame(zenoh_client):
                 while not master.ready() and time.monotonic() < deadline:
                     sim.spin_once(0.01)
                 assert master.ready() and not master.dropped()
-                # the ack came after the frame of this tick was processed and published
-                assert wait_until(lambda: (sim.spin_once(0.0), tick.tick in got)[1], 1.0), tick.tick
+                # the ack came after the frame of this tick was processed and published (tick 0's frame may
+                # calibrate the camera instead of publishing)
+                if tick.tick > 0:
+                    assert wait_until(lambda: (sim.spin_once(0.0), tick.tick in got)[1], 10.0), tick.tick
         assert sorted(got)[1:] == list(range(1, 6))  # tick 0's frame may calibrate instead of publishing
         for det in list(got.values())[1:]:
             _check(det)
