@@ -124,6 +124,16 @@ def test_in_process_on_truth_with_everyone_at_once_is_repeatable(model, tmp_path
     assert [(r.agent, r.seed, r.outcome, r.time, r.trajectory) for r in resumed.episodes] == \
         [(r.agent, r.seed, r.outcome, r.time, r.trajectory) for r in first.episodes]
     assert resumed.lp == first.lp and resumed.agents == first.agents
+    # a seed stopped in its evaluation resumes at the agent it was playing
+    seed_dir = tmp_path / "a" / "seed-3"
+    (seed_dir / "outcome.json").unlink()
+    (seed_dir / "eval-bc.json").unlink()
+    lines.clear()
+    again = run_experiment(_team(), params, out=lines.append, folder=tmp_path / "a")
+    played = {s.split("evaluation of ")[1].split(" ")[0] for s in lines if "episode 1/" in s and "evaluation of" in s}
+    assert played == {"bc"} and any("demonstrations: resumed from" in s for s in lines)
+    assert [(r.agent, r.seed, r.outcome, r.time) for r in again.episodes] == \
+        [(r.agent, r.seed, r.outcome, r.time) for r in first.episodes]
     # ... but not with other settings
     lines.clear()
     run_experiment(_team(), _short(model, in_process=True, truth=True, together=True, eval_episodes=1), out=lines.append,

@@ -266,6 +266,11 @@ class Progress:
         self.phase, self.phase_total, self.phase_done, self.phase_goals = phase, episodes, 0, 0
         self.say(f"{phase}: {episodes} episodes")
 
+    def skip(self, episodes: int, what: str, path: Path) -> None:
+        """A finished part read back instead of played: it no longer counts toward what remains."""
+        self.total = max(1, self.total - episodes)
+        self.say(f"{what}: resumed from {path} (finished earlier by this run, same settings)")
+
     def episode(self, who: str, outcome: str, seconds: float) -> None:
         self.done += 1
         self.phase_done += 1
@@ -514,6 +519,85 @@ def self_model(plan: Plan, params: ExperimentParams, say: Callable[[str], None])
                        f"saved as {path}")
 
 
+# ====================================================================== checkpoints
+
+
+def watched_to_dict(w: Watched) -> dict[str, Any]:
+    return {"robot": w.robot, "seed": int(w.seed), "outcome": w.outcome, "time": float(w.time),
+            "pieces": {d: [dataclasses.asdict(m) for m in ps] for d, ps in w.pieces.items()},
+            "poses": {d: np.asarray(v, dtype=float).tolist() for d, v in w.poses.items()},
+            "ball": np.asarray(w.ball, dtype=float).tolist(),
+            "commands": {d: [list(c) for c in cs] for d, cs in w.commands.items()}}
+
+
+def watched_from_dict(d: Mapping[str, Any]) -> Watched:
+    return Watched(str(d["robot"]), int(d["seed"]), str(d["outcome"]), float(d["time"]),
+                   {k: [Recognized(**m) for m in v] for k, v in d["pieces"].items()},
+                   {k: np.asarray(v, dtype=float).reshape(-1, 4) for k, v in d["poses"].items()},
+                   np.asarray(d["ball"], dtype=float).reshape(-1, 3),
+                   {k: [LoggedCommand(str(c[0]), float(c[1]), float(c[2])) for c in v] for k, v in d["commands"].items()})
+
+
+class Checkpoints:
+    """The finished parts of one seed under ``seed-<s>/``: the demonstrations (what was watched, the LPs over
+    time, and the imitator's learned state as its own state file) and each agent's evaluation, every part
+    stamped with the run's key. A stopped run resumes at the part it was in; everything downstream of the
+    demonstrations always starts from the saved state, so a resumed seed and an uninterrupted one agree."""
+
+    def __init__(self, folder: Path, seed: int, key: str) -> None:
+        self.dir = folder / f"seed-{seed}"
+        self.key = key
+        self.state = self.dir / "imitator-state.npz"
+
+    def path(self, part: str) -> Path:
+        return self.dir / f"{part}.json"
+
+    def load(self, part: str) -> dict[str, Any] | None:
+        try:
+            data = json.loads(self.path(part).read_text())
+        except (OSError, ValueError):
+            return None
+        if not isinstance(data, dict) or data.get("version") != OUTCOME_VERSION or data.get("key") != self.key:
+            return None
+        return data.get("part")
+
+    def save(self, part: str, payload: Mapping[str, Any]) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        tmp = self.path(part).with_suffix(".tmp")
+        tmp.write_text(json.dumps({"version": OUTCOME_VERSION, "key": self.key, "part": payload}))
+        tmp.replace(self.path(part))
+
+    def save_demonstrations(self, learning: LearningPart | None, watched: Sequence[Watched],
+                            lp_history: Sequence[tuple[float, Mapping[str, float]]], *, robot: str = "",
+                            body: str = "", t: float = 0.0, seconds: float = 0.0) -> None:
+        """The demonstrations' part; `learning` (in-process) is written to the state file first (a launched
+        imitator wrote its own)."""
+        from ..learning_store import save_learning
+
+        if learning is not None:
+            save_learning(self.state, learning, robot=robot, body=body, t=t if math.isfinite(t) else 0.0)
+        self.save("demonstrations", {"watched": [watched_to_dict(w) for w in watched],
+                                     "lp_history": [[float(t), dict(v)] for t, v in lp_history],
+                                     "seconds": seconds})
+
+    def demonstrations(self) -> tuple[list[Watched], list[tuple[float, dict[str, float]]]] | None:
+        """What the finished demonstrations left (None: not finished, or its state file is gone)."""
+        part = self.load("demonstrations")
+        if part is None or not self.state.exists():
+            return None
+        return ([watched_from_dict(w) for w in part["watched"]],
+                [(float(t), {k: float(v) for k, v in lp.items()}) for t, lp in part["lp_history"]])
+
+    def learning(self, plan: Plan, rec: PrimitiveRecognizer) -> LearningPart:
+        """A fresh copy of what the imitator learned in this seed's demonstrations."""
+        from ..learning_store import learning_part
+
+        ip = plan.imitator_params
+        part, _info = learning_part(self.state, effects_from(rec), plan.demonstrators, ip.learning, ip.acting,
+                                    plan.field, body=plan.body)
+        return part
+
+
 # ====================================================================== in-process
 
 
@@ -647,9 +731,10 @@ def _evaluate_in_process(plan: Plan, params: ExperimentParams, seed: int, agent:
     return records
 
 
-def _baseline_brain(plan: Plan, name: str, rec: PrimitiveRecognizer, learning: LearningPart, training: Training,
-                    best: str, cfg_seed: int, params: ExperimentParams) -> Any:
+def _baseline_brain(plan: Plan, name: str, rec: PrimitiveRecognizer, learning: LearningPart | None,
+                    training: Training, best: str, cfg_seed: int, params: ExperimentParams) -> Any:
     if name in POLICY_BASELINES:
+        assert learning is not None, "the imitator's own policy needs what it learned"
         cfg = plan.sim_config(robot=plan.imitator, count=1, seed=cfg_seed)
         return _imitator_brain(plan, rec, cfg, learning=learning, repertoire=name, learn=False)
     skill = make_baseline(name, samples=training.samples, demonstrations=training.demonstrations.get(best, []),
@@ -658,48 +743,82 @@ def _baseline_brain(plan: Plan, name: str, rec: PrimitiveRecognizer, learning: L
                       view=WorldView(field_spec=plan.field))
 
 
-def _baselines_in_process(plan: Plan, params: ExperimentParams, seed: int, rec: PrimitiveRecognizer,
-                          learning: LearningPart, training: Training, best: str, starts: Mapping[int, Start],
-                          progress: Progress, counts: dict[str, int]) -> tuple[list[EpisodeRecord], dict[str, str]]:
+def _evaluate_parts(plan: Plan, params: ExperimentParams, seed: int, ck: "Checkpoints", progress: Progress,
+                    agents: Sequence[tuple[str, str, Callable[[], Any], bool, str]]) -> tuple[list[EpisodeRecord],
+                                                                                          dict[str, str], int, int]:
+    """Evaluate each (agent, robot, make brain, vision, mode) in turn, or take its finished part from the checkpoints;
+    the records, each agent's mode, and how many demonstrator episodes were pinned / drawn."""
+    starts = dict(evaluation_starts(plan, params, seed))
     records: list[EpisodeRecord] = []
     modes: dict[str, str] = {}
+    pinned = drawn = 0
+    for agent, robot, make, vision, mode in agents:
+        part = ck.load(f"eval-{agent}")
+        if part is None:
+            counts = {"pinned": 0, "drawn": 0}
+            t0 = time.monotonic()
+            recs = _evaluate_in_process(plan, params, seed, agent, robot, make(), vision=vision, starts=starts,
+                                        progress=progress, counts=counts)
+            part = {"records": [r.to_dict(with_trajectory=True) for r in recs], "mode": mode, **counts,
+                    "seconds": time.monotonic() - t0}
+            ck.save(f"eval-{agent}", part)
+        else:
+            progress.skip(params.eval_episodes, f"seed {seed}: evaluation of {agent}", ck.path(f"eval-{agent}"))
+        records += [EpisodeRecord.from_dict(r) for r in part["records"]]
+        modes[agent] = part["mode"]
+        if agent in plan.demonstrators:
+            pinned += int(part["pinned"])
+            drawn += int(part["drawn"])
+    return records, modes, pinned, drawn
+
+
+def _baseline_parts(plan: Plan, params: ExperimentParams, seed: int, rec: PrimitiveRecognizer, ck: "Checkpoints",
+                    watched: Sequence[Watched], best: str) -> list[tuple[str, str, Callable[[], Any], bool, str]]:
+    """The baselines as evaluation parts: each built from a fresh copy of what was learned (so none depends on
+    what another did with it) and the demonstrations."""
+    training = training_from(watched, plan.field, params.baseline)
+    out = []
     for name in params.baselines:
         truth = params.truth or name == "oracle"
-        brain = _baseline_brain(plan, name, rec, learning, training, best, seed, params)
-        records += _evaluate_in_process(plan, params, seed, name, plan.imitator, brain, vision=not truth,
-                                        starts=starts, progress=progress, counts=counts)
-        modes[name] = "in-process" + (", truth poses" if truth else "")
-    return records, modes
+
+        def make(name: str = name) -> Any:
+            learning = ck.learning(plan, rec) if name in POLICY_BASELINES else None
+            return _baseline_brain(plan, name, rec, learning, training, best, seed, params)
+
+        out.append((name, plan.imitator, make, not truth, "in-process" + (", truth poses" if truth else "")))
+    return out
 
 
 def _seed_in_process(plan: Plan, params: ExperimentParams, seed: int, rec: PrimitiveRecognizer,
-                     progress: Progress) -> SeedOutcome:
+                     progress: Progress, ck: "Checkpoints") -> SeedOutcome:
     t0 = time.monotonic()
-    brain, watched = _demonstrations_in_process(plan, params, seed, rec, progress)
-    learning = brain.learning
-    assert learning is not None
+    demo = ck.demonstrations()
+    if demo is None:
+        brain, watched = _demonstrations_in_process(plan, params, seed, rec, progress)
+        assert brain.learning is not None
+        ck.save_demonstrations(brain.learning, watched, list(brain.learning.lp_history), robot=plan.imitator,
+                               body=plan.body, t=brain.now, seconds=time.monotonic() - t0)
+        demo = ck.demonstrations()
+        assert demo is not None
+    else:
+        progress.skip(len(demo[0]), f"seed {seed}: demonstrations", ck.path("demonstrations"))
+    watched, lp_history = demo
     t1 = time.monotonic()
-    training = training_from(watched, plan.field, params.baseline)
     best = best_demonstrator(watched, plan.demonstrators)
-    starts = dict(evaluation_starts(plan, params, seed))
-    counts = {"pinned": 0, "drawn": 0}
     vision = not params.truth
     tag = "in-process" + ("" if vision else ", truth poses")
     ev_cfg = plan.sim_config(robot=plan.imitator, count=1, seed=params.eval_seed(seed))
-    me = _imitator_brain(plan, rec, ev_cfg, learning=learning, learn=False)
-    records = _evaluate_in_process(plan, params, seed, "imitator", plan.imitator, me, vision=vision, starts=starts,
-                                   progress=progress, counts=counts)
-    modes = {"imitator": tag}
-    demo_counts = {"pinned": 0, "drawn": 0}
+    parts: list[tuple[str, str, Callable[[], Any], bool, str]] = [
+        ("imitator", plan.imitator,
+         lambda: _imitator_brain(plan, rec, ev_cfg, learning=ck.learning(plan, rec), learn=False), vision, tag)]
     for d in plan.demonstrators:
-        records += _evaluate_in_process(plan, params, seed, d, d, _demonstrator_brain(plan, d, seed), vision=vision,
-                                        starts=starts, progress=progress, counts=demo_counts)
-        modes[d] = tag
-    more, bmodes = _baselines_in_process(plan, params, seed, rec, learning, training, best, starts, progress, counts)
+        parts.append((d, d, lambda d=d: _demonstrator_brain(plan, d, seed), vision, tag))
+    parts += _baseline_parts(plan, params, seed, rec, ck, watched, best)
+    records, modes, pinned, drawn = _evaluate_parts(plan, params, seed, ck, progress, parts)
     t2 = time.monotonic()
-    return SeedOutcome(seed, records + more, {**modes, **bmodes}, watched, learning, list(learning.lp_history),
-                       training, best, {"demonstrations": t1 - t0, "evaluation": t2 - t1},
-                       pinned=demo_counts["pinned"], drawn=demo_counts["drawn"])
+    return SeedOutcome(seed, records, modes, watched, ck.learning(plan, rec), lp_history,
+                       training_from(watched, plan.field, params.baseline), best,
+                       {"demonstrations": t1 - t0, "evaluation": t2 - t1}, pinned=pinned, drawn=drawn)
 
 
 # ====================================================================== multi-process
@@ -889,52 +1008,61 @@ def _mp_watched(ev: _Evaluator, plan: Plan) -> list[Watched]:
 
 
 def _seed_multi_process(plan: Plan, params: ExperimentParams, seed: int, rec: PrimitiveRecognizer, model: Path,
-                        folder: Path, progress: Progress) -> SeedOutcome:
-    from ..learning_store import learning_part
-
+                        folder: Path, progress: Progress, ck: "Checkpoints") -> SeedOutcome:
     here = folder / f"seed-{seed}"
     here.mkdir(parents=True, exist_ok=True)
-    state = (here / "imitator-state.npz").resolve()
-    if state.exists():
-        state.unlink()  # every seed learns from scratch
+    state = ck.state.resolve()
     demos = plan.demonstrators
     t0 = time.monotonic()
-    if plan.together:
-        n = params.demo_episodes
-        team = _mp_team(plan, rotation=(), count=n, seed=params.demo_seed(seed), state=state, model=model.resolve(),
-                        learn=True, starts={plan.imitator: plan.parked()})
+    demo = ck.demonstrations()
+    if demo is None:
+        if state.exists():
+            state.unlink()  # every seed learns from scratch
+        if plan.together:
+            n = params.demo_episodes
+            team = _mp_team(plan, rotation=(), count=n, seed=params.demo_seed(seed), state=state,
+                            model=model.resolve(), learn=True, starts={plan.imitator: plan.parked()})
+        else:
+            n = params.demo_episodes * len(demos)
+            team = _mp_team(plan, rotation=demos, count=n, seed=params.demo_seed(seed), state=state,
+                            model=model.resolve(), learn=True)
+        progress.begin(f"seed {seed}: demonstrations, launched team "
+                       f"({'all at once' if plan.together else 'one at a time'})", n)
+        ev = _launch(team, here / "demonstrations", plan.imitator, n, n * plan.time_limit, params, progress)
+        if not state.exists():
+            raise ExperimentError(f"the imitator saved no learned state at {state}; see {here / 'demonstrations'}")
+        ck.save_demonstrations(None, _mp_watched(ev, plan), list(ev.lp), seconds=time.monotonic() - t0)
+        demo = ck.demonstrations()
+        assert demo is not None
     else:
-        n = params.demo_episodes * len(demos)
-        team = _mp_team(plan, rotation=demos, count=n, seed=params.demo_seed(seed), state=state, model=model.resolve(),
-                        learn=True)
-    progress.begin(f"seed {seed}: demonstrations, launched team "
-                   f"({'all at once' if plan.together else 'one at a time'})", n)
-    ev = _launch(team, here / "demonstrations", plan.imitator, n, n * plan.time_limit, params, progress)
-    watched = _mp_watched(ev, plan)
-    lp_history = list(ev.lp)
-    if not state.exists():
-        raise ExperimentError(f"the imitator saved no learned state at {state}; see {here / 'demonstrations'}")
-    ip = plan.imitator_params
-    learning, _info = learning_part(state, effects_from(rec), demos, ip.learning, ip.acting, plan.field, body=plan.body)
+        progress.skip(len(demo[0]), f"seed {seed}: demonstrations", ck.path("demonstrations"))
+    watched, lp_history = demo
     t1 = time.monotonic()
     # evaluation: the imitator and every demonstrator, in rotation on the same seeds, learning frozen
+    part = ck.load("eval-launch")
     rotation = (plan.imitator, *demos)
     n = params.eval_episodes * len(rotation)
-    team = _mp_team(plan, rotation=rotation, count=n, seed=params.eval_seed(seed), state=state, model=model.resolve(),
-                    learn=False)
-    progress.begin(f"seed {seed}: evaluation of the imitator and every demonstrator, launched team", n)
-    ev = _launch(team, here / "evaluation", plan.imitator, n, n * plan.time_limit, params, progress)
-    records = _mp_records(ev, plan, lambda r: "imitator" if r == plan.imitator else r, params.trajectory_every)
-    modes = {a: "multi-process" for a in ("imitator", *demos)}
+    if part is None:
+        team = _mp_team(plan, rotation=rotation, count=n, seed=params.eval_seed(seed), state=state,
+                        model=model.resolve(), learn=False)
+        progress.begin(f"seed {seed}: evaluation of the imitator and every demonstrator, launched team", n)
+        ev = _launch(team, here / "evaluation", plan.imitator, n, n * plan.time_limit, params, progress)
+        recs = _mp_records(ev, plan, lambda r: "imitator" if r == plan.imitator else r, params.trajectory_every)
+        part = {"records": [r.to_dict(with_trajectory=True) for r in recs], "seconds": time.monotonic() - t1}
+        ck.save("eval-launch", part)
+    else:
+        progress.skip(n, f"seed {seed}: evaluation of the imitator and every demonstrator", ck.path("eval-launch"))
+    records = [EpisodeRecord.from_dict(r) for r in part["records"]]
+    modes = {a: "multi-process" for a in rotation}
+    modes["imitator"] = modes.pop(plan.imitator)
     t2 = time.monotonic()
-    training = training_from(watched, plan.field, params.baseline)
     best = best_demonstrator(watched, demos)
-    starts = dict(evaluation_starts(plan, params, seed))
-    counts = {"pinned": 0, "drawn": 0}
-    more, bmodes = _baselines_in_process(plan, params, seed, rec, learning, training, best, starts, progress, counts)
+    more, bmodes, _, _ = _evaluate_parts(plan, params, seed, ck, progress,
+                                         _baseline_parts(plan, params, seed, rec, ck, watched, best))
     t3 = time.monotonic()
     drawn = sum(r.agent in demos for r in records)
-    return SeedOutcome(seed, records + more, {**modes, **bmodes}, watched, learning, lp_history, training, best,
+    return SeedOutcome(seed, records + more, {**modes, **bmodes}, watched, ck.learning(plan, rec), lp_history,
+                       training_from(watched, plan.field, params.baseline), best,
                        {"demonstrations": t1 - t0, "evaluation": t2 - t1, "baselines": t3 - t2}, pinned=0, drawn=drawn)
 
 
@@ -996,13 +1124,13 @@ def run_experiment(team: Team, params: ExperimentParams = ExperimentParams(), *,
         path = folder / f"seed-{seed}" / "outcome.json"
         summary = load_outcome(path, key)
         if summary is not None:
-            progress.say(f"seed {seed}: resumed from {path} (a finished seed of this run, same settings)")
-            progress.total = max(1, progress.total - _episode_total(plan, params) // len(params.seeds))
+            progress.skip(_episode_total(plan, params) // len(params.seeds), f"seed {seed}", path)
         else:
+            ck = Checkpoints(folder, seed, key)
             if params.in_process:
-                outcome = _seed_in_process(plan, params, seed, rec, progress)
+                outcome = _seed_in_process(plan, params, seed, rec, progress, ck)
             else:
-                outcome = _seed_multi_process(plan, params, seed, rec, model, folder, progress)
+                outcome = _seed_multi_process(plan, params, seed, rec, model, folder, progress, ck)
             summary = SeedSummary.of(outcome, plan, params)
             save_outcome(path, key, summary)
         done.append(summary)
