@@ -19,21 +19,30 @@ STAMP  := $(VENV)/.installed
 WHEEL_TESTS ?= (integration or installed) and not source_tree
 
 REPORT := $(VENV)/.installed-report
+
+# Installs are quiet: pip's output goes to a log, printed whole (with its path) only when an install fails.
+#   $(call quiet_install,PYTHON,PIP ARGS,LOG)
+define quiet_install
+	@echo 'installing $(2) (pip log: $(3))'
+	@mkdir -p "$$(dirname "$(3)")"
+	@$(1) -m pip install $(2) >>"$(3)" 2>&1 || { cat "$(3)"; echo 'install failed: pip install $(2); log in $(3)' >&2; exit 1; }
+endef
+
 # `protege experiment` options for the demo targets, e.g. make demo EXPERIMENT_ARGS=--in-process
 EXPERIMENT_ARGS ?=
 
 .PHONY: demo demo-full team test test-wheel bench clean
 
 $(STAMP): pyproject.toml
-	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e ".[test]"
-	touch $(STAMP)
+	@$(PYTHON) -m venv $(VENV) || { echo "cannot create $(VENV) with $(PYTHON) -m venv (Debian: apt-get install python3-venv)" >&2; exit 1; }
+	$(call quiet_install,$(BIN)/python,--upgrade pip,$(VENV)/install.log)
+	$(call quiet_install,$(BIN)/python,-e ".[test]",$(VENV)/install.log)
+	@touch $(STAMP)
 
 # the experiment's pictures need matplotlib: the report extra (the test extras include it too)
 $(REPORT): $(STAMP)
-	$(BIN)/python -m pip install --quiet -e ".[report]"
-	touch $(REPORT)
+	$(call quiet_install,$(BIN)/python,-e ".[report]",$(VENV)/install.log)
+	@touch $(REPORT)
 
 demo: $(REPORT)
 	$(BIN)/protege experiment deploy/teams/soccer.toml --quick $(EXPERIMENT_ARGS)
@@ -53,13 +62,17 @@ test: $(STAMP)
 # to the installed copy and not to this tree.
 test-wheel: $(STAMP)
 	rm -rf build dist
-	$(BIN)/python -m pip wheel --quiet --no-deps . -w dist/
+	@$(BIN)/python -m pip wheel --no-deps . -w dist/ >dist.log 2>&1 || { cat dist.log; echo "building the wheel failed" >&2; exit 1; }
+	@rm -f dist.log
 	rm -rf build
 	@set -e; tmp=$$(mktemp -d); trap 'rm -rf "$$tmp"' EXIT; \
 	wheel=$$(ls "$(CURDIR)"/dist/protege-*.whl); \
 	$(PYTHON) -m venv "$$tmp/venv"; \
-	"$$tmp/venv/bin/python" -m pip install --quiet --upgrade pip; \
-	"$$tmp/venv/bin/python" -m pip install --quiet "$$wheel[test]"; \
+	pip_quiet() { "$$tmp/venv/bin/python" -m pip install "$$@" >>"$$tmp/pip.log" 2>&1 \
+	    || { cat "$$tmp/pip.log"; echo "install failed: pip install $$*" >&2; exit 1; }; }; \
+	echo "installing $$wheel[test] into a fresh venv"; \
+	pip_quiet --upgrade pip; \
+	pip_quiet "$$wheel[test]"; \
 	cp -r "$(CURDIR)/tests" "$$tmp/tests"; \
 	cd "$$tmp"; \
 	"$$tmp/venv/bin/python" -c "import protege, sys; f = protege.__file__; print('testing', f); \
