@@ -226,7 +226,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if problem:
         print(f"protege replay: {args.file} {problem}", file=sys.stderr)
         return 2
-    sent = replay(_settings(args), args.file, speed=args.speed)
+    sent = replay(_settings(args), args.file, speed=args.speed, step=sys.stdin if args.step else None,
+                  report=sys.stdout)
     print(f"protege replay: {sent} messages from {args.file}")
     return 0
 
@@ -357,7 +358,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("replay", help="republish an MCAP recording, like `ros2 bag play`")
     p.add_argument("file")
-    p.add_argument("--speed", type=float, default=1.0, help="times the recorded pace (0 = as fast as possible)")
+    p.add_argument("--speed", type=float, help="times the recorded pace (default 1; 0 = as fast as possible)")
+    p.add_argument("--step", action="store_true",
+                   help="paused; each line on stdin advances: Enter = one sim tick, N = N ticks, "
+                        "t SEC = up to sim time SEC, c = continue at --speed, q = quit")
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_replay)
 

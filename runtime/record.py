@@ -6,18 +6,21 @@ so a replay republishes byte for byte what was heard. Every message has two stam
 wall clock at reception (strictly increasing, so the file's order is the order heard), ``publish_time``
 the team's sim time at reception (the last ``clock`` sample), or the wall clock before any clock.
 Camera frames (2.7 MB each at 30 Hz) are left out unless asked for; the file is zstd-compressed.
+Replay runs at the recorded pace (or faster), or stepped (``--step``): one sim tick per line typed, like a
+debugger's step, so a node under test can be watched on recorded traffic one frame at a time.
 """
 
 from __future__ import annotations
 
 import base64
+import io
 import json
 import math
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Iterator
+from typing import IO, Any, Iterable, Iterator
 
 import zenoh
 from mcap.reader import make_reader
@@ -38,6 +41,7 @@ class RecordParams:
 
     chunk_size: int = 4 * 1024 * 1024  # bytes per compressed MCAP chunk
     speed: float = 1.0  # replay: 1 = as recorded, 2 = twice as fast, 0 = as fast as possible
+    step_ticks: int = 1  # replay --step: ticks an empty line (Enter) advances
     progress_period: float = 5.0  # s of wall time between progress lines while recording
 
 
@@ -249,6 +253,12 @@ class Recorded:
     log_time: int  # ns, wall clock at reception
     publish_time: int  # ns, sim time at reception (wall time before any clock)
 
+    @property
+    def sim_time(self) -> float | None:
+        """Sim time (s) at reception; None for a sample heard before any clock (record stamps it with
+        the wall clock, so both stamps are equal)."""
+        return None if self.publish_time == self.log_time else self.publish_time / NS
+
 
 def read(path: str | Path) -> Iterator[Recorded]:
     """The samples of a recording, in the order they were heard."""
@@ -278,33 +288,233 @@ def check_recording(path: str | Path) -> str:
     return ""
 
 
+def recorded_count(path: str | Path) -> int | None:
+    """How many replayable samples a recording holds, from its summary (None when it has none)."""
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    if summary is None or summary.statistics is None:
+        return None
+    counts = summary.statistics.channel_message_counts
+    return sum(n for cid, n in counts.items()
+               if cid in summary.channels and "zenoh.key" in summary.channels[cid].metadata)
+
+
+# ------------------------------------------------------------------ stepping (replay --step)
+STEP_HELP = ("Enter = one tick, N = N ticks, t SEC = up to sim time SEC, c = continue at --speed, q = quit "
+             "(a tick: the samples that share the next sim-time stamp; one sample where there is no sim time)")
+
+
+@dataclass(frozen=True)
+class StepCommand:
+    """One line of `replay --step`'s input, parsed."""
+
+    action: str  # "ticks", "until", "continue" or "quit"
+    count: int = 0  # ticks, for "ticks"
+    until: float = 0.0  # s, for "until"
+
+
+def parse_step(line: str, params: RecordParams = RecordParams()) -> StepCommand:
+    """A line typed at `replay --step`: "" (Enter), "N", "t SEC", "c" or "q". ValueError says what is accepted."""
+    words = line.split()
+    if not words:
+        return StepCommand("ticks", params.step_ticks)
+    head = words[0].lower()
+    if len(words) == 1 and head.isdigit() and int(head) > 0:
+        return StepCommand("ticks", int(head))
+    if len(words) == 1 and head in ("c", "continue"):
+        return StepCommand("continue")
+    if len(words) == 1 and head in ("q", "quit"):
+        return StepCommand("quit")
+    if head == "t" and len(words) == 2:
+        try:
+            t = float(words[1])
+        except ValueError:
+            pass
+        else:
+            if math.isfinite(t):
+                return StepCommand("until", until=t)
+    raise ValueError(f"not a step: {line.strip()!r}; {STEP_HELP}")
+
+
+class ReplayCursor:
+    """A position in a recording's samples that hands them out by ticks or up to a sim time.
+
+    Kept apart from zenoh so the stepping of `replay --step` is tested on its own. A tick is the run of
+    consecutive samples that share the next sample's sim-time stamp (everything heard during one sim step);
+    a sample heard before any clock is a tick by itself. For `until`, a sample without sim time counts at
+    its recorded offset, in s since the recording's first sample.
+    """
+
+    def __init__(self, samples: Iterable[Recorded], total: int | None = None) -> None:
+        self._samples = iter(samples)
+        self._next: Recorded | None = None
+        self._ended = False
+        self.total = total
+        self.done = 0  # samples handed out
+        self.last: Recorded | None = None  # the last one handed out
+        self._t0: int | None = None  # log_time of the first sample
+        self._peek()
+
+    def _peek(self) -> Recorded | None:
+        if self._next is None and not self._ended:
+            try:
+                self._next = next(self._samples)
+                if self._t0 is None:
+                    self._t0 = self._next.log_time
+            except StopIteration:
+                self._ended = True
+        return self._next
+
+    def _take(self) -> Recorded:
+        sample = self._peek()
+        assert sample is not None
+        self._next = None
+        self.done += 1
+        self.last = sample
+        return sample
+
+    @property
+    def finished(self) -> bool:
+        return self._peek() is None
+
+    def time_of(self, sample: Recorded) -> float:
+        """Sim time (s), or for a sample heard before any clock its offset (s) from the first sample."""
+        t = sample.sim_time
+        return t if t is not None else (sample.log_time - (self._t0 or sample.log_time)) / NS
+
+    def tick(self) -> list[Recorded]:
+        """The next tick's samples ([] at the end)."""
+        first = self._peek()
+        if first is None:
+            return []
+        out = [self._take()]
+        stamp = first.sim_time
+        if stamp is None:
+            return out
+        while (nxt := self._peek()) is not None and nxt.sim_time == stamp:
+            out.append(self._take())
+        return out
+
+    def ticks(self, count: int) -> list[Recorded]:
+        """The next `count` ticks' samples (fewer at the end)."""
+        out: list[Recorded] = []
+        for _ in range(count):
+            batch = self.tick()
+            if not batch:
+                break
+            out.extend(batch)
+        return out
+
+    def until(self, t: float) -> list[Recorded]:
+        """Every sample up to and including time `t` (s; see time_of)."""
+        out: list[Recorded] = []
+        while (nxt := self._peek()) is not None and self.time_of(nxt) <= t:
+            out.append(self._take())
+        return out
+
+    def rest(self) -> Iterator[Recorded]:
+        """The samples left, one by one as they are taken."""
+        while self._peek() is not None:
+            yield self._take()
+
+    def where(self) -> str:
+        """Where the cursor is: the sim time of the last sample handed out and samples so far / total."""
+        total = "?" if self.total is None else str(self.total)
+        if self.last is None:
+            at = "at the start"
+        elif self.last.sim_time is not None:
+            at = f"sim {self.last.sim_time:.3f} s"
+        else:
+            at = f"{self.time_of(self.last):.3f} s into the recording (no sim time yet)"
+        end = ", end of recording" if self.finished else ""
+        return f"{at}, {self.done}/{total} samples{end}"
+
+
+class _Republisher:
+    """Puts recorded samples on a session, one publisher per key with the recorded zenoh encoding."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self.publishers: dict[str, zenoh.Publisher] = {}
+        self.sent = 0
+
+    def put(self, sample: Recorded) -> None:
+        pub = self.publishers.get(sample.key)
+        if pub is None:
+            encoding = zenoh.Encoding(sample.encoding or "application/msgpack")
+            pub = self.publishers[sample.key] = self.session.declare_publisher(sample.key, encoding=encoding)
+        pub.put(sample.payload)
+        self.sent += 1
+
+    def close(self) -> None:
+        for pub in self.publishers.values():
+            pub.undeclare()
+
+
+def _paced(samples: Iterable[Recorded], speed: float, stop: threading.Event, out: _Republisher) -> bool:
+    """Publish `samples` at `speed` times their recorded pace from now (0 = at once); False when stopped."""
+    t0_rec: int | None = None
+    t0_wall = time.monotonic()
+    for sample in samples:
+        if stop.is_set():
+            return False
+        if t0_rec is None:
+            t0_rec = sample.log_time
+        if speed > 0:
+            delay = t0_wall + (sample.log_time - t0_rec) / NS / speed - time.monotonic()
+            if delay > 0 and stop.wait(delay):
+                return False
+        out.put(sample)
+    return True
+
+
+def _stepped(cursor: ReplayCursor, speed: float, stop: threading.Event, out: _Republisher,
+             commands: IO[str], report: IO[str], params: RecordParams) -> None:
+    """Read step commands from `commands` until q, EOF or the end, publishing each step's samples."""
+
+    def say(text: str) -> None:
+        report.write(text + "\n")
+        report.flush()
+
+    say(f"protege replay --step: {cursor.where()}; {STEP_HELP}")
+    while not stop.is_set() and not cursor.finished:
+        line = commands.readline()
+        if not line:  # EOF: the user (or a pipe) is done
+            break
+        try:
+            command = parse_step(line, params)
+        except ValueError as exc:
+            say(f"protege replay --step: {exc}")
+            continue
+        if command.action == "quit":
+            break
+        if command.action == "continue":
+            _paced(cursor.rest(), speed, stop, out)
+        else:
+            batch = cursor.ticks(command.count) if command.action == "ticks" else cursor.until(command.until)
+            for sample in batch:
+                out.put(sample)
+        say(f"protege replay --step: {cursor.where()}")
+
+
 def replay(settings: ZenohSettings, path: str | Path, *, speed: float | None = None,
-           stop: threading.Event | None = None, params: RecordParams = RecordParams()) -> int:
+           stop: threading.Event | None = None, step: IO[str] | None = None, report: IO[str] | None = None,
+           params: RecordParams = RecordParams()) -> int:
     """Republish a recording onto `settings`' router at `speed` times the recorded pace (0 = as fast as
-    possible), each sample with its key and zenoh encoding; returns how many were published."""
+    possible), each sample with its key and zenoh encoding; returns how many were published.
+
+    With `step` (a text stream, e.g. stdin), replay pauses and each line read from it advances it (see
+    parse_step and ReplayCursor); where it is goes to `report` after each step; EOF ends it."""
     speed = params.speed if speed is None else speed
     stop = stop or threading.Event()
-    sent = 0
     with open_session(settings) as session:
-        publishers: dict[str, zenoh.Publisher] = {}
-        t0_rec: int | None = None
-        t0_wall = time.monotonic()
-        for sample in read(path):
-            if stop.is_set():
-                break
-            if t0_rec is None:
-                t0_rec = sample.log_time
-            if speed > 0:
-                due = t0_wall + (sample.log_time - t0_rec) / NS / speed
-                delay = due - time.monotonic()
-                if delay > 0 and stop.wait(delay):
-                    break
-            pub = publishers.get(sample.key)
-            if pub is None:
-                encoding = zenoh.Encoding(sample.encoding or "application/msgpack")
-                pub = publishers[sample.key] = session.declare_publisher(sample.key, encoding=encoding)
-            pub.put(sample.payload)
-            sent += 1
-        for pub in publishers.values():
-            pub.undeclare()
-    return sent
+        out = _Republisher(session)
+        try:
+            if step is None:
+                _paced(read(path), speed, stop, out)
+            else:
+                cursor = ReplayCursor(read(path), recorded_count(path))
+                _stepped(cursor, speed, stop, out, step, report or io.StringIO(), params)
+        finally:
+            out.close()
+    return out.sent

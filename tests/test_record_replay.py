@@ -1,6 +1,9 @@
 """protege record -> MCAP -> protege replay onto a fresh router: a subscriber hears the same samples in order."""
 
 import io
+import os
+import subprocess
+import sys
 import threading
 
 import pytest
@@ -9,7 +12,9 @@ from mcap.reader import make_reader
 
 from protege.runtime.cli import main as cli_main
 from protege.runtime.launcher import Launcher
-from protege.runtime.record import read, record, replay
+from protege.runtime.messages import Clock
+from protege.runtime.record import (RecordParams, ReplayCursor, StepCommand, _McapSink, _stepped, parse_step, read,
+                                    record, recorded_count, replay)
 from protege.runtime.team import load_team
 from protege.runtime.zconfig import client_settings, open_session
 
@@ -168,3 +173,136 @@ def test_foxglove_views_of_camera_frames_and_detections(tmp_path, router):
     assert math.isclose(2 * math.atan2(pose["orientation"]["z"], pose["orientation"]["w"]), math.pi / 2)
     assert messages["/foxglove/main/ball"][1]["pose"]["position"]["x"] == 0.1
     assert {r.key for r in read(path)} == {"protege/fox/camera/main/frame", "protege/fox/vision/main/detections"}
+
+
+# ------------------------------------------------------------------ replay --step
+
+#: (sim time or None before any clock, samples heard at it): a recording's ticks
+STEPPED = [(None, 1), (None, 1), (0.1, 3), (0.2, 2), (0.3, 1), (0.4, 2), (0.5, 1)]
+
+
+def _stepped_recording(path) -> list:
+    """A recording written by record's own MCAP sink, with known sim-time stamps: STEPPED's ticks on two keys."""
+    with open(path, "wb") as out:
+        sink = _McapSink(out, RecordParams(), {"team": "stept"})
+        n = 0
+        for tick, (t, count) in enumerate(STEPPED):
+            if t is not None:
+                sink.clock(t)
+            for _ in range(count):
+                key = "protege/stept/clock" if n % 2 else "protege/stept/robot/a/status"
+                sink.add(key, "application/msgpack;protege.clock/1", Clock(tick=n, t=t or 0.0, dt=0.1).encode())
+                n += 1
+        sink.finish()
+    return list(read(path))
+
+
+def test_a_cursor_steps_by_tick_and_up_to_a_sim_time(tmp_path):
+    samples = _stepped_recording(tmp_path / "s.mcap")
+    assert recorded_count(tmp_path / "s.mcap") == len(samples) == 11
+    assert [s.sim_time for s in samples[:3]] == [None, None, 0.1]
+    cursor = ReplayCursor(samples, len(samples))
+    assert cursor.where() == "at the start, 0/11 samples"
+    assert cursor.tick() == samples[0:1] and cursor.tick() == samples[1:2]  # no sim time: one sample a tick
+    assert "(no sim time yet), 2/11 samples" in cursor.where()
+    assert cursor.tick() == samples[2:5]  # the three heard at sim time 0.1
+    assert cursor.where() == "sim 0.100 s, 5/11 samples"
+    assert cursor.ticks(2) == samples[5:8]  # 0.2 and 0.3
+    assert cursor.until(0.35) == [] and cursor.until(0.4) == samples[8:10]
+    assert cursor.ticks(5) == samples[10:] and cursor.finished
+    assert cursor.where() == "sim 0.500 s, 11/11 samples, end of recording"
+    assert cursor.tick() == [] and cursor.until(99) == []
+    # before any clock, `t` counts s from the first sample
+    fresh = ReplayCursor(samples)
+    assert fresh.until(0.0)[0] == samples[0] and fresh.total is None and "/? samples" in fresh.where()
+
+
+def test_step_lines_parse_and_bad_ones_say_what_is_accepted():
+    assert parse_step("\n") == StepCommand("ticks", 1)
+    assert parse_step("12") == StepCommand("ticks", 12)
+    assert parse_step("t 12.5") == StepCommand("until", until=12.5)
+    assert parse_step(" c ") == StepCommand("continue") and parse_step("q") == StepCommand("quit")
+    for bad in ("0", "-3", "t", "t x", "t nan", "go", "2 3"):
+        with pytest.raises(ValueError, match="Enter = one tick"):
+            parse_step(bad)
+
+
+class _Sent:
+    def __init__(self) -> None:
+        self.samples: list = []
+
+    def put(self, sample) -> None:
+        self.samples.append(sample)
+
+
+def test_stepping_continues_quits_and_ends_at_eof(tmp_path):
+    samples = _stepped_recording(tmp_path / "s.mcap")
+    reports = {}
+    for lines, sent in (("\n3\nc\n", 11), ("\nq\n\n", 1), ("\nbogus\n", 1), ("", 0), ("t 0.2\n", 7)):
+        out, report = _Sent(), io.StringIO()
+        _stepped(ReplayCursor(samples, 11), 0.0, threading.Event(), out, io.StringIO(lines), report, RecordParams())
+        assert out.samples == samples[:sent], (lines, report.getvalue())
+        reports[lines] = report.getvalue().splitlines()
+    assert reports["\n3\nc\n"][-1].endswith("sim 0.500 s, 11/11 samples, end of recording")
+    assert "not a step: 'bogus'" in reports["\nbogus\n"][-1] and len(reports[""]) == 1
+
+
+@pytest.mark.integration
+def test_replay_step_publishes_each_step_and_waits_for_the_next_line(tmp_path):
+    """`protege replay --step` on a fresh router: after each line the subscriber has heard exactly that step's
+    samples, in order, and the replay says where it is; EOF ends it, the rest unsent."""
+    path = tmp_path / "stepped.mcap"
+    samples = _stepped_recording(path)
+    expected = [(s.key, s.encoding, s.payload) for s in samples]
+    router, endpoint = start_router()
+    proc = None
+    try:
+        settings = client_settings(endpoint)
+        heard: list[tuple[str, str, bytes]] = []
+        ready = threading.Event()
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if str(sample.key_expr) == "probe/ready":
+                ready.set()
+                return
+            heard.append((str(sample.key_expr), str(sample.encoding), sample.payload.to_bytes()))
+
+        with open_session(settings) as session:
+            subs = [session.declare_subscriber("protege/stept/**", on_sample),
+                    session.declare_subscriber("probe/ready", on_sample)]
+            with open_session(settings) as probe:  # the router routes to the subscriber: replay may start
+                assert wait_until(lambda: probe.put("probe/ready", b"") or ready.is_set(), 10)
+            env = {k: v for k, v in os.environ.items() if k not in ("PROTEGE_ROUTER", "ZENOH_CONFIG")}
+            proc = subprocess.Popen([sys.executable, "-m", "protege.runtime.cli", "replay", str(path), "--step",
+                                     "--router", endpoint], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True, env=env)
+            first = proc.stdout.readline()
+            assert first.startswith("protege replay --step: at the start, 0/11 samples"), \
+                first + proc.stderr.read() if proc.poll() is not None else first
+            assert heard == []  # paused: nothing before the first line
+            steps = [("\n", 1, "0.000 s into the recording (no sim time yet), 1/11 samples"),
+                     ("\n", 2, "(no sim time yet), 2/11 samples"),
+                     ("2\n", 7, "sim 0.200 s, 7/11 samples"),
+                     ("t 0.4\n", 10, "sim 0.400 s, 10/11 samples")]
+            for line, total, where in steps:
+                proc.stdin.write(line)
+                proc.stdin.flush()
+                said = proc.stdout.readline()
+                assert where in said, said
+                assert wait_until(lambda: len(heard) >= total, 10), (line, heard)
+                assert heard == expected[:total], line  # that step's samples, in order, and no more
+            rest, err = proc.communicate(timeout=30)  # closes stdin, EOF: it ends cleanly without the last tick
+            assert proc.returncode == 0, err
+            assert "protege replay: 10 messages from" in rest and "Traceback" not in err
+            # the last tick was not sent: a probe put after the replay's end arrives with nothing before it
+            with open_session(settings) as probe:
+                ready.clear()
+                assert wait_until(lambda: probe.put("probe/ready", b"") or ready.is_set(), 10)
+            assert heard == expected[:10]
+            for sub in subs:
+                sub.undeclare()
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        stop_process(router)
