@@ -66,7 +66,8 @@ def test_frames_cross_between_buses_and_a_bus_does_not_hear_itself(router):
         assert bytes(got.data) == bytes(sent.data) and got.dlc == 8 and not got.is_extended_id
         heard = _recv(team)
         assert heard is not None and heard.arbitration_id == sent.arbitration_id
-        assert heard.channel == Keys("zc").can("alpha")
+        assert heard.channel == team.robot_channels["alpha"] == 0  # the team's first robot heard
+        assert got.channel == "zc/alpha"  # a single-robot bus keeps its channel string
         assert a.recv(0.2) is None  # no echo of its own frame
         with pytest.raises(can.CanOperationError, match="cannot send"):
             team.send(sent)
@@ -108,9 +109,9 @@ def test_python_can_bus_factory_after_in_process_registration(router):
         assert isinstance(bus, ZenohCanBus)
 
 
-def test_python_can_logger_watches_a_robot(router, tmp_path):
-    # register the `can.interface` entry point the way an installed protege does, without reinstalling:
-    # a dist-info directory on the logger's PYTHONPATH
+def _logger_env(tmp_path) -> dict[str, str]:
+    """python-can's tools find `-i protege` through the `can.interface` entry point an installed protege
+    declares; declare the same one, without reinstalling, in a dist-info directory on their PYTHONPATH."""
     dist = tmp_path / "protege_can_entry-0.dist-info"
     dist.mkdir()
     (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: protege-can-entry\nVersion: 0\n")
@@ -120,6 +121,11 @@ def test_python_can_logger_watches_a_robot(router, tmp_path):
     """))
     env = {**os.environ, "PYTHONPATH": str(tmp_path), "PYTHONUNBUFFERED": "1"}
     env.pop("PROTEGE_ROUTER", None)
+    return env
+
+
+def test_python_can_logger_watches_a_robot(router, tmp_path):
+    env = _logger_env(tmp_path)
     # its output goes to a file: a pipe read only at the end would fill up and stall the logger
     log_path = tmp_path / "can-logger.txt"
     expected = {0x00D, 0x02D, 0x007, 0x001, 0x009}
@@ -161,3 +167,102 @@ def test_python_can_logger_watches_a_robot(router, tmp_path):
         guard.cancel()
     # the robot's set-points for both wheels and the controller's heartbeats and encoder estimates
     assert expected <= logged_ids(), log_path.read_text()[-2000:]
+
+
+# ------------------------------------------------------------------ one ASC channel per robot
+
+#: An ASC frame line: time, channel, id, Rx/Tx, d, dlc, data
+ASC_LINE = re.compile(r"^\s*[\d.]+\s+(\d+)\s+([0-9A-Fa-f]+)x?\s+Rx\s+d\s+(\d)", re.M)
+LEFT_ID, RIGHT_ID = 0x101, 0x202
+
+
+def _asc_channels(text: str) -> dict[int, set[int]]:
+    """Frame id -> the ASC channels it was logged on (probe frames left out)."""
+    out: dict[int, set[int]] = {}
+    for channel, frame_id, _dlc in ASC_LINE.findall(text):
+        if int(frame_id, 16) != PROBE_ID:
+            out.setdefault(int(frame_id, 16), set()).add(int(channel))
+    return out
+
+
+def test_a_team_bus_gives_each_robot_its_own_asc_channel(router, tmp_path, caplog):
+    """robots= fixes the numbering; without it, the order the robots are first heard. The ASC writer logs
+    each robot's frames on its channel + 1, and each robot's channel is logged once at INFO."""
+    import logging
+
+    caplog.set_level(logging.INFO, logger="protege.hardware.zenoh_can")
+    with ZenohCanBus("zasc/left", router=router) as left, ZenohCanBus("zasc/right", router=router) as right, \
+            ZenohCanBus("zasc/*", router=router, robots="left,right") as listed, \
+            ZenohCanBus("zasc/*", router=router) as heard_first:
+        assert "ASC channels left=1, right=2" in listed.channel_info
+        assert _until_heard(right, [listed, heard_first]) and _until_heard(left, [listed, heard_first])
+        assert listed.robot_channels == {"left": 0, "right": 1}
+        assert heard_first.robot_channels == {"right": 0, "left": 1}  # right was heard first
+        for i in range(3):
+            left.send(can.Message(arbitration_id=LEFT_ID, is_extended_id=False, data=bytes([i])))
+            right.send(can.Message(arbitration_id=RIGHT_ID, is_extended_id=False, data=bytes([i, i])))
+        files = {}
+        for name, bus in (("listed", listed), ("heard_first", heard_first)):
+            path = tmp_path / f"{name}.asc"
+            writer = can.ASCWriter(path)
+            got = [m for m in (_recv(bus) for _ in range(6)) if m is not None]
+            for msg in got:
+                writer.on_message_received(msg)
+            writer.stop()
+            assert len(got) == 6, (name, got)
+            files[name] = _asc_channels(path.read_text())
+    assert files["listed"] == {LEFT_ID: {1}, RIGHT_ID: {2}}
+    assert files["heard_first"] == {LEFT_ID: {2}, RIGHT_ID: {1}}
+    said = [r.getMessage() for r in caplog.records if "is CAN channel" in r.getMessage()]
+    assert sorted(said) == sorted(["zasc/*: robot left is CAN channel 0 (ASC/BLF channel 1)",
+                                   "zasc/*: robot right is CAN channel 1 (ASC/BLF channel 2)",
+                                   "zasc/*: robot right is CAN channel 0 (ASC/BLF channel 1)",
+                                   "zasc/*: robot left is CAN channel 1 (ASC/BLF channel 2)"])  # once each
+
+
+def test_robots_kwarg_errors(router):
+    with pytest.raises(can.CanInitializationError, match="team-wide"):
+        ZenohCanBus("zasc/left", router=router, robots="left")
+    with pytest.raises(can.CanInitializationError, match="twice"):
+        ZenohCanBus("zasc/*", router=router, robots="a,b,a")
+    with pytest.raises(can.CanInitializationError, match="Bad"):
+        ZenohCanBus("zasc/*", router=router, robots="ok,Bad")
+    with ZenohCanBus("zasc/*", router=router, robots=7) as bus:  # python-can casts a lone numeric name to int
+        assert bus.robot_channels == {"7": 0}
+
+
+def test_python_can_logger_writes_each_robot_on_its_own_asc_channel(router, tmp_path):
+    """The user's command: python-can's logger on a whole team to an ASC file, robots numbered by --bus-kwargs."""
+    env = _logger_env(tmp_path)
+    asc, out_path = tmp_path / "team.asc", tmp_path / "logger.txt"
+    with open(out_path, "w") as out:
+        logger = subprocess.Popen(
+            [sys.executable, "-m", "can.logger", "-i", "protege", "-c", "zasc/*", "-f", str(asc),
+             "--bus-kwargs", f"router={router}", "robots=right,left"],
+            stdout=out, stderr=subprocess.STDOUT, text=True, env=env)
+    guard = threading.Timer(60.0, logger.kill)  # never hang the suite on a stuck logger
+    guard.start()
+    try:
+        with ZenohCanBus("zasc/left", router=router) as left, ZenohCanBus("zasc/right", router=router) as right:
+            # the logger's subscription is in the router once a frame of each robot is in its file: ASC text is
+            # written through a buffer, so frames go until the file shows both (a wait on the file, no delay)
+            n = [0]
+
+            def both_logged() -> bool:
+                n[0] += 1
+                left.send(can.Message(arbitration_id=LEFT_ID, is_extended_id=False, data=n[0].to_bytes(4, "big")))
+                right.send(can.Message(arbitration_id=RIGHT_ID, is_extended_id=False, data=bytes(2)))
+                return logger.poll() is not None or (asc.exists() and
+                                                     {LEFT_ID, RIGHT_ID} <= set(_asc_channels(asc.read_text())))
+            assert wait_until(both_logged, 40, interval=0.002), out_path.read_text()
+            assert logger.poll() is None, out_path.read_text()
+    finally:
+        logger.send_signal(signal.SIGINT)
+        logger.wait(timeout=10)
+        guard.cancel()
+    text = out_path.read_text()
+    assert "(ASC channels right=1, left=2)" in text, text
+    assert "robot right is CAN channel 0 (ASC/BLF channel 1)" in text, text
+    assert "robot left is CAN channel 1 (ASC/BLF channel 2)" in text, text
+    assert text.count("is CAN channel") == 2, text  # once per robot
+    assert _asc_channels(asc.read_text()) == {LEFT_ID: {2}, RIGHT_ID: {1}}

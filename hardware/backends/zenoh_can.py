@@ -18,16 +18,29 @@ to every robot of a team (receive only). Every bus instance stamps its frames
 with a random sender id, so it does not hear its own frames (unless
 ``receive_own_messages``) while every other bus on the key does: the key acts
 like one shared CAN segment.
+
+A team-wide bus gives each robot its own integer channel (``msg.channel``), so python-can's ASC and
+BLF writers log each robot on its own channel (they write ``msg.channel + 1``): numbered in the order of
+the ``robots="a,b,c"`` bus kwarg when given, else in the order the robots are first heard (a robot the
+kwarg does not name comes after the named ones). :attr:`ZenohCanBus.robot_channels` holds the mapping;
+each robot's channel is logged once, at INFO, when its first frame arrives::
+
+    python -m can.logger -i protege -c 'soccer/*' -f soccer.asc --bus-kwargs robots=tank,twin,imitator
+
+A single-robot bus keeps the channel string ``"<team>/<robot>"`` (ASC writers put it on their default
+channel, 1).
 """
 
 from __future__ import annotations
 
 import logging
 import queue
+import sys
+import threading
 import time
 import uuid
 from dataclasses import dataclass
-from typing import Any, ClassVar, Optional
+from typing import Any, ClassVar, Optional, Sequence
 
 import can
 import zenoh
@@ -84,6 +97,33 @@ def parse_channel(channel: Any, root: str = DEFAULT_ROOT) -> tuple[Keys, str | N
         raise ValueError(str(exc)) from None
 
 
+def parse_robots(robots: str | int | Sequence[str | int] | None) -> list[str]:
+    """The robots of a ``robots=`` bus kwarg, in order: ``"a,b,c"`` (python-can's ``--bus-kwargs
+    robots=a,b,c``; a lone numeric name arrives as an int) or a sequence. ValueError names a bad one."""
+    if robots is None:
+        return []
+    names = [str(r).strip() for r in (str(robots).split(",") if isinstance(robots, (str, int)) else robots)]
+    names = [n for n in names if n]
+    for name in names:
+        try:
+            check_chunk("robot", name)
+        except KeyNameError as exc:
+            raise ValueError(f"robots=: {exc}") from None
+    if len(set(names)) != len(names):
+        raise ValueError(f"robots= names a robot twice: {','.join(names)}")
+    return names
+
+
+def _show_info(logger: logging.Logger) -> None:
+    """Make this module's INFO lines visible where nothing configured logging (python-can's can.logger
+    configures none): the robot -> channel mapping is what makes a team-wide ASC log readable."""
+    if not logger.hasHandlers():
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(name)s: %(message)s"))
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+
+
 class ZenohCanBus(can.BusABC):
     """CAN frames over zenoh. Thread-safe send; frames are received through a bounded queue."""
 
@@ -98,16 +138,29 @@ class ZenohCanBus(can.BusABC):
         receive_own_messages: bool = False,
         rx_queue_size: int = RX_QUEUE_SIZE,
         preserve_timestamps: bool = False,
+        robots: str | int | Sequence[str | int] | None = None,
         **kwargs: Any,
     ) -> None:
         try:
             keys, robot = parse_channel(channel, root)
+            listed = parse_robots(robots)
         except ValueError as exc:
             raise can.CanInitializationError(str(exc)) from None
+        if robot is not None and listed:
+            raise can.CanInitializationError(
+                f"robots= numbers the robots of a team-wide channel ('{keys.team}/*'), not of {channel!r}")
         self.channel = str(channel)
-        self.channel_info = f"protege zenoh CAN {channel}"
         self.key = keys.can(robot) if robot else f"{keys.prefix}/robot/*/can"
         self.listen_only = robot is None
+        self._robot_key = (f"{keys.prefix}/robot/", "/can")  # a team-wide key's robot sits between these
+        #: robot -> integer channel of its frames (team-wide bus only): the robots= order, then first heard
+        self.robot_channels: dict[str, int] = {name: i for i, name in enumerate(listed)}
+        self._announced: set[str] = set()
+        self._channels_lock = threading.Lock()
+        mapping = ", ".join(f"{name}={i + 1}" for name, i in self.robot_channels.items())
+        self.channel_info = f"protege zenoh CAN {channel}" + (f" (ASC channels {mapping})" if mapping else "")
+        if self.listen_only:
+            _show_info(log)
         self.sender_id = uuid.uuid4().hex[:12]
         self.receive_own_messages = receive_own_messages
         self.preserve_timestamps = preserve_timestamps
@@ -148,7 +201,7 @@ class ZenohCanBus(can.BusABC):
         if frame.sender == self.sender_id and not self.receive_own_messages:
             return
         try:
-            msg = frame.to_can(self.channel if not self.listen_only else str(sample.key_expr))
+            msg = frame.to_can(self.channel if not self.listen_only else self.channel_of(str(sample.key_expr)))
         except (TypeError, ValueError):
             self.dropped += 1
             return
@@ -164,6 +217,20 @@ class ZenohCanBus(can.BusABC):
                     self.overflows += 1
                 except queue.Empty:
                     pass
+
+    def channel_of(self, key: str) -> int:
+        """The integer channel of the robot whose CAN key is `key` (team-wide bus), numbered on first sight."""
+        head, tail = self._robot_key
+        robot = key[len(head):-len(tail)] if key.startswith(head) and key.endswith(tail) else key
+        with self._channels_lock:
+            channel = self.robot_channels.get(robot)
+            if channel is None:
+                channel = self.robot_channels[robot] = max(self.robot_channels.values(), default=-1) + 1
+            if robot in self._announced:
+                return channel
+            self._announced.add(robot)
+        log.info("%s: robot %s is CAN channel %d (ASC/BLF channel %d)", self.channel, robot, channel, channel + 1)
+        return channel
 
     # ---------------------------------------------------------- python-can API
     def _recv_internal(self, timeout: Optional[float]) -> tuple[Optional[can.Message], bool]:
