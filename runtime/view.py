@@ -84,8 +84,10 @@ class FieldState:
             return  # not what this key carries: the page keeps what it had
 
     def _detections(self, det: DetectionFrame) -> None:
+        # t: the frame's capture time, so a drawn robot can be matched to the robot/<id>/pose of the same frame
         robots = {(r.id or f"hat{r.hat}"): {"hat": r.hat, "x": round(r.x, 3), "y": round(r.y, 3),
-                                             "theta": round(r.theta, 3), "confidence": round(r.confidence, 2)}
+                                             "theta": round(r.theta, 3), "confidence": round(r.confidence, 2),
+                                             "t": det.t_capture}
                   for r in det.robots}
         ball = max(det.balls, key=lambda b: b.confidence, default=None)
         with self.lock:
@@ -192,7 +194,7 @@ function draw(s) {
   for (const id in s.robots) {
     const r = s.robots[id];
     const g = el("g", {id: "robot-" + id, class: "robot", "data-x": r.x, "data-y": r.y, "data-theta": r.theta,
-                       "data-hat": r.hat, transform: "translate(" + X(f, r.x) + "," + Y(f, r.y) + ")"}, svg);
+                       "data-hat": r.hat, "data-t": r.t, transform: "translate(" + X(f, r.x) + "," + Y(f, r.y) + ")"}, svg);
     el("circle", {r: 0.06 * SCALE, fill: "#263238", stroke: "white"}, g);
     el("line", {x1: 0, y1: 0, x2: Math.cos(r.theta) * 0.08 * SCALE, y2: -Math.sin(r.theta) * 0.08 * SCALE,
                 stroke: "yellow", "stroke-width": 3}, g);

@@ -1,23 +1,29 @@
 """protege view: the state it serves follows the team's keys, and a real headless browser draws each robot
-where its pose says (Debian's chromium; skipped with the reason when it is not installed)."""
+where its pose says (Debian's chromium; skipped with the reason when it is not installed), also for a
+launched team's robots seen through its camera and vision server."""
 
+import io
 import json
 import math
 import re
 import shutil
 import subprocess
+import threading
+import time
 import urllib.request
 
 import numpy as np
 import pytest
 
 from protege.runtime.geometry import DEFAULT_FIELD
+from protege.runtime.launcher import Launcher
 from protege.runtime.messages import (BallDetection, CameraFrame, DetectionFrame, EpisodeEvent, LearningPreference,
-                                      Prediction, RobotDetection)
+                                      Prediction, RobotDetection, RobotPose)
+from protege.runtime.team import load_team
 from protege.runtime.view import ViewParams, ViewServer
 from protege.runtime.zconfig import client_settings, open_session
 
-from conftest import wait_until
+from conftest import TEAMS, wait_until
 
 ROBOTS = [RobotDetection("tank", 2, 0.5, -0.25, math.pi / 2, 0.9, 100.0, 80.0),
           RobotDetection("imitator", 0, -0.8, 0.4, 0.0, 0.95, 40.0, 30.0)]
@@ -60,7 +66,7 @@ def view(router):
 def test_the_view_serves_the_state_and_a_camera_image(view):
     state = json.loads(_get(view.url + "state"))
     assert state["robots"]["tank"] == {"hat": 2, "x": 0.5, "y": -0.25, "theta": round(math.pi / 2, 3),
-                                       "confidence": 0.9}
+                                       "confidence": 0.9, "t": 3.0}
     assert state["ball"] == {"x": 0.1, "y": 0.2} and state["lp"]["tank"] == 0.7
     assert state["prediction"]["tank"]["item"] == "forward"
     assert state["episode"]["episode"] == 4 and state["score"]["goal"] == 1
@@ -81,20 +87,92 @@ def _chromium() -> str:
     pytest.skip("no headless browser: install Debian's chromium (apt-get install chromium) to run this test")
 
 
+def _dump_dom(browser: str, url: str, profile) -> str:
+    """The page's DOM after its script ran for 3 s of (virtual) time, from headless chromium."""
+    return subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", f"--user-data-dir={profile}",
+                           "--virtual-time-budget=3000", "--dump-dom", url],
+                          capture_output=True, text=True, timeout=120).stdout
+
+
+#: a drawn robot: its id, capture time (data-t) and SVG translation
+DRAWN = re.compile(r'<g id="robot-([\w-]+)"[^>]*?data-t="([-\d.e]+)"[^>]*transform="translate\(([-\d.]+),([-\d.]+)\)"')
+
+
+def _drawn(dom: str, params: ViewParams = ViewParams()) -> dict[str, tuple[float, float, float]]:
+    """robot -> (capture time, x, y in field metres) of each robot the page drew, read back from its SVG pixels."""
+    out = {}
+    for robot, t, x_px, y_px in DRAWN.findall(dom):
+        x = (float(x_px) - params.margin) / params.scale - DEFAULT_FIELD.length / 2
+        y = DEFAULT_FIELD.width / 2 - (float(y_px) - params.margin) / params.scale
+        out[robot] = (float(t), x, y)
+    return out
+
+
 @pytest.mark.integration
 def test_a_headless_browser_draws_each_robot_where_its_pose_says(view, tmp_path):
     browser = _chromium()
-    dom = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", f"--user-data-dir={tmp_path}",
-                          "--virtual-time-budget=3000", "--dump-dom", view.url],
-                         capture_output=True, text=True, timeout=120).stdout
-    params = ViewParams()
+    dom = _dump_dom(browser, view.url, tmp_path)
+    drawn = _drawn(dom)
     for robot in ROBOTS:
-        m = re.search(rf'<g id="robot-{robot.id}"[^>]*transform="translate\(([-\d.]+),([-\d.]+)\)"', dom)
-        assert m, f"robot {robot.id} not drawn:\n{dom[:3000]}"
-        x_px = params.margin + (robot.x + DEFAULT_FIELD.length / 2) * params.scale
-        y_px = params.margin + (DEFAULT_FIELD.width / 2 - robot.y) * params.scale
-        assert abs(float(m.group(1)) - x_px) < 0.5 and abs(float(m.group(2)) - y_px) < 0.5
+        assert robot.id in drawn, f"robot {robot.id} not drawn:\n{dom[:3000]}"
+        t, x, y = drawn[robot.id]
+        assert t == 3.0 and abs(x - robot.x) < 0.5 / ViewParams().scale and abs(y - robot.y) < 0.5 / ViewParams().scale
         assert f"{robot.id} #{robot.hat}" in dom
     assert re.search(r'id="ball"[^>]*data-x="0.1"', dom) or re.search(r'data-x="0.1"[^>]*id="ball"', dom)
     assert 'id="lp-tank" data-lp="0.7"' in dom and "tank #2 -&gt; forward" in dom
     assert "episode 4 tank: goal at 26.6 s" in dom and "goals 1" in dom
+
+
+#: Drawn within this of the pose the vision server reported for the same camera frame (the state rounds to
+#: 1 mm, the SVG to a fraction of a pixel at 300 px/m).
+TOLERANCE_MM = 5.0
+
+
+@pytest.mark.integration
+def test_a_headless_browser_draws_a_launched_teams_robots_where_their_poses_say(tmp_path):
+    """The small team's sim, vision server and two demonstrators on the sim clock: the page (headless chromium)
+    draws every robot the team's robot/<id>/pose keys report, each where the pose of the same camera frame says."""
+    browser = _chromium()  # skips before the launch where there is no browser
+    team = load_team(TEAMS / "small.toml", ["clock.mode=sim", "clock.join_timeout=1"])
+    launcher = Launcher(team, tmp_path / "run", echo=io.StringIO(), only=["sim", "vision-main", "tank", "saboteur"])
+    launcher.start()
+    try:
+        settings = client_settings(launcher.endpoint)
+        poses: dict[str, dict[float, RobotPose]] = {}  # robot -> capture time -> its pose from that frame
+        lock = threading.Lock()
+
+        def on_pose(sample) -> None:
+            pose = RobotPose.decode(sample.payload.to_bytes())
+            with lock:
+                poses.setdefault(pose.robot, {})[pose.t_capture] = pose
+
+        with open_session(settings) as session, ViewServer(settings, "protege/small") as view:
+            sub = session.declare_subscriber("protege/small/robot/*/pose", on_pose)
+            assert wait_until(lambda: {"tank", "saboteur"} <= set(json.loads(_get(view.url + "state"))["robots"]),
+                              90), launcher.run_dir
+            failures: list[str] = []
+
+            def drawn_where_posed() -> bool:
+                """One page load: every robot with poses is drawn, at the pose of the frame it was drawn from."""
+                t_load = time.monotonic()
+                drawn = _drawn(_dump_dom(browser, view.url, tmp_path / "profile"))
+                with lock:
+                    reported = {r for r, by_t in poses.items() if by_t}
+                problems = [f"{r} not drawn" for r in sorted(reported - set(drawn))]
+                for robot, (t, x, y) in drawn.items():
+                    # the pose of that frame reaches this subscriber about when the detections reach the view
+                    wait_until(lambda: t in poses.get(robot, {}), 5)
+                    with lock:
+                        pose = poses.get(robot, {}).get(t)
+                    if pose is None:
+                        problems.append(f"{robot}: no robot/{robot}/pose for the frame of t={t}")
+                    elif math.hypot(x - pose.x, y - pose.y) * 1000 > TOLERANCE_MM:
+                        problems.append(f"{robot}: drawn at ({x:.4f}, {y:.4f}), posed at ({pose.x:.4f}, {pose.y:.4f})")
+                failures.append(f"load at {t_load:.1f}: {problems or 'ok'}; drawn {drawn}")
+                return not problems and reported <= set(drawn) and len(drawn) >= 2
+
+            # a frame in which the vision server misses a hat draws one robot fewer: another page load then
+            assert wait_until(drawn_where_posed, 60, interval=0.0), "\n".join(failures)
+            sub.undeclare()
+    finally:
+        launcher.stop()
