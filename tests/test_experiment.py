@@ -149,11 +149,46 @@ def test_the_command_prints_the_table_and_where_the_report_is(model, tmp_path, c
     text = captured.out
     assert code == 0, captured.err
     assert "| imitator | imitator | 1 |" in text and "## Goals" in text
-    assert f"report: {out / 'results.md'}" in text
+    assert f"report: {out / 'results.md'}" in text and f"summary: {out / 'summary.json'}" in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "complete" and summary["evaluation"]["imitator"]["episodes"] == 1
+    assert summary["report"]["results"] == str(out / "results.json")
     assert validate_results(json.loads((out / "results.json").read_text())) == []
     assert main([str(SMALL), "--in-process", "--baselines", "bogus"]) == 2
     assert main([str(SMALL), "--truth"]) == 2  # a launched team sees through its vision server
     assert "add --in-process" in capsys.readouterr().err
+
+
+def test_a_stopped_command_prints_and_writes_what_it_played_and_how_to_resume(model, tmp_path, capsys, monkeypatch):
+    from protege.agents.experiment import experiment as exp
+
+    out = tmp_path / "stopped"
+    args = [str(SMALL), "--in-process", "--truth", "--seeds", "2", "--demos", "1", "--evals", "2",
+            "--time-limit", "6", "--baselines", "random", "--self-model", str(model), "--out", str(out)]
+    real_episode = exp.Progress.episode
+
+    def ctrl_c_after_the_imitators_first(self, who, outcome, seconds):  # as if Ctrl-C came right then
+        real_episode(self, who, outcome, seconds)
+        if "evaluation of imitator" in self.phase:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(exp.Progress, "episode", ctrl_c_after_the_imitators_first)
+    assert main(args) == 130
+    text = capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted"
+    assert summary["evaluation"] == {"imitator": {**summary["evaluation"]["imitator"], "episodes": 1}}
+    assert set(summary["demonstrations"]) == {"tank", "saboteur"}
+    assert [e["agent"] for e in summary["episodes"]] == ["tank", "saboteur", "imitator"]
+    assert summary["episodes_done"] == 3 and summary["episodes_planned"] == 2 + 2 * 4  # 4 agents evaluated
+    assert "interrupted: 3 of 10 episodes played" in text and f"summary: {out / 'summary.json'}" in text
+    assert "  imitator " in text and summary["resume"] in text
+    # the printed command resumes the run where it stopped
+    monkeypatch.setattr(exp.Progress, "episode", real_episode)
+    resume = summary["resume"].split()[2:]
+    assert main(resume) == 0
+    assert "demonstrations: resumed from" in capsys.readouterr().out
+    assert json.loads((out / "summary.json").read_text())["status"] == "complete"
 
 
 @pytest.mark.integration

@@ -42,6 +42,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import shlex
 import statistics
 import sys
 import threading
@@ -257,6 +258,7 @@ class Progress:
         self.phase_total = 0
         self.phase_done = 0
         self.phase_goals = 0
+        self.played: list[dict[str, Any]] = []  # every finished episode: phase, agent, outcome, seconds
 
     def say(self, text: str) -> None:
         if self.out is not None:
@@ -275,11 +277,71 @@ class Progress:
         self.done += 1
         self.phase_done += 1
         self.phase_goals += outcome == "goal"
+        self.played.append({"phase": self.phase, "agent": who, "outcome": outcome, "seconds": round(seconds, 1)})
         elapsed = time.monotonic() - self.t0
         left = elapsed / self.done * max(0, self.total - self.done)
         self.say(f"{self.phase} | episode {self.phase_done}/{self.phase_total} ({who}: {outcome.replace('_', ' ')}"
                  f" after {seconds:.1f} s) | goals so far {self.phase_goals}/{self.phase_done} | elapsed "
                  f"{_clock(elapsed)}, remaining ~{_clock(left)} ({self.done}/{self.total} episodes)")
+
+
+def tally(played: Iterable[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per agent: episodes, goals, own goals, timeouts and the median time to goal (s, 0.1 s) of `played`."""
+    by: dict[str, dict[str, Any]] = {}
+    times: dict[str, list[float]] = {}
+    for e in played:
+        row = by.setdefault(e["agent"], {"episodes": 0, "goals": 0, "own_goals": 0, "timeouts": 0,
+                                         "median_time_to_goal": None})
+        row["episodes"] += 1
+        if e["outcome"] == "goal":
+            row["goals"] += 1
+            times.setdefault(e["agent"], []).append(float(e["seconds"]))
+        elif e["outcome"] == "own_goal":
+            row["own_goals"] += 1
+        elif e["outcome"] == "timeout":
+            row["timeouts"] += 1
+    for agent, ts in times.items():
+        by[agent]["median_time_to_goal"] = round(statistics.median(ts), 1)
+    return by
+
+
+SUMMARY_NAME = "summary.json"
+
+
+def write_summary(folder: Path, status: str, progress: Progress, *, command: str = "",
+                  report: Mapping[str, str] | None = None) -> tuple[Path, list[str]]:
+    """`folder`/summary.json (written then renamed) and the lines that say it: the evaluation so far per agent.
+
+    Fields: status ("complete" or "interrupted"), folder, episodes_done, episodes_planned, evaluation and
+    demonstrations (per agent: episodes, goals, own_goals, timeouts, median_time_to_goal in s), episodes (each
+    finished one: phase, agent, outcome, seconds), resume (the command that continues an interrupted run) and
+    report (the report's files, once written).
+    """
+    evaluation = tally(e for e in progress.played if ": evaluation" in e["phase"])
+    demonstrations = tally(e for e in progress.played if ": demonstrations" in e["phase"])
+    data: dict[str, Any] = {"status": status, "folder": str(folder), "episodes_done": progress.done,
+                            "episodes_planned": progress.total, "evaluation": evaluation,
+                            "demonstrations": demonstrations, "episodes": progress.played}
+    if command:
+        data["resume"] = command
+    if report:
+        data["report"] = dict(report)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / SUMMARY_NAME
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    tmp.replace(path)
+    lines = [f"{status}: {progress.done} of {progress.total} episodes played"]
+    for agent, row in evaluation.items():
+        median = "-" if row["median_time_to_goal"] is None else f"{row['median_time_to_goal']:.1f} s"
+        lines.append(f"  {agent:<16} {row['goals']}/{row['episodes']} goals, median {median}, "
+                     f"own goals {row['own_goals']}, timeouts {row['timeouts']}")
+    if not evaluation:
+        lines.append("  no evaluation episode finished yet")
+    if command:
+        lines.append(f"to resume: {command}")
+    lines.append(f"summary: {path}")
+    return path, lines
 
 
 def _clock(seconds: float) -> str:
@@ -1103,14 +1165,18 @@ def load_outcome(path: Path, key: str) -> SeedSummary | None:
 
 
 def run_experiment(team: Team, params: ExperimentParams = ExperimentParams(), *,
-                   out: Callable[[str], None] | None = print, folder: str | Path | None = None) -> ExperimentResults:
+                   out: Callable[[str], None] | None = print, folder: str | Path | None = None,
+                   progress: Progress | None = None) -> ExperimentResults:
     """Run the protocol (module docstring) on `team`; every figure, ready for :func:`write_experiment`.
 
     `folder` holds what the phases write (multi-process: each launch's logs and the imitator's state).
+    `progress` (made here if not given) keeps every finished episode, for a summary if the run is stopped.
     """
     plan = plan_team(team, params)
     folder = Path(folder or params.out or default_folder(team, params))
-    progress = Progress(_episode_total(plan, params), out)
+    if progress is None:
+        progress = Progress(0, out)
+    progress.total = max(1, _episode_total(plan, params))
     progress.say(f"team {team.name}: imitator {plan.imitator} ({plan.body}); demonstrators "
                  f"{', '.join(f'{d} ({plan.bodies[d]}, {plan.skills[d]})' for d in plan.demonstrators)}; "
                  f"{params.mode}{', truth poses' if params.truth else ''}; seeds {list(params.seeds)}; "
@@ -1348,19 +1414,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"protege experiment: {exc}", file=sys.stderr)
         return 2
     folder = Path(params.out) if params.out else default_folder(team, params)
+    progress = Progress(0)
     try:
-        results = run_experiment(team, params, folder=folder)
+        results = run_experiment(team, params, folder=folder, progress=progress)
     except ExperimentError as exc:
         print(f"protege experiment: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("protege experiment: interrupted", file=sys.stderr)
+        print("\nprotege experiment: interrupted", file=sys.stderr)
+        argv_list = list(sys.argv[1:] if argv is None else argv)
+        again = shlex.join(["protege", "experiment", *argv_list] + ([] if params.out else ["--out", str(folder)]))
+        _, lines = write_summary(folder, "interrupted", progress, command=again)
+        print("\n".join(lines))
         return 130
     files = write_experiment(results, folder, params)
     print()
     print(table(results))
+    write_summary(folder, "complete", progress,
+                  report={"markdown": str(files.markdown), "results": str(files.folder / "results.json"),
+                          "pictures": ", ".join(str(p) for p in files.pictures)})
     print(f"\nreport: {files.markdown} (results.json, pictures: "
-          f"{', '.join(p.name for p in files.pictures)}) in {files.folder}")
+          f"{', '.join(p.name for p in files.pictures)}) in {files.folder}; summary: {folder / SUMMARY_NAME}")
     return 0
 
 
