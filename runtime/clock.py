@@ -391,6 +391,8 @@ class ClockMaster:
         self._warned: set[tuple[str, str]] = set()
         self._waiting_since: float | None = None
         self._last_wait_report = -math.inf
+        self._ended = False
+        self._departed: list[str] = []  # members whose token vanished, not yet reported
 
         def on_token(sample: "zenoh.Sample") -> None:
             key = str(sample.key_expr)
@@ -401,7 +403,7 @@ class ClockMaster:
                 else:
                     joined = True
                     if member in self.barrier.members:
-                        log.warning("lockstep: %s went away", member)
+                        self._departed.append(member)  # judged on the node's thread (_report_departures)
                     self.barrier.leave(member, time.monotonic())
             if not joined:
                 self._reject(key, "unexpected", f"{member} is not a lockstep node of this team; its token is ignored")
@@ -409,6 +411,29 @@ class ClockMaster:
 
         node._declared.append(node.session.liveliness().declare_subscriber(
             node.keys.all_lockstep(), on_token, history=True))
+
+    def end(self) -> None:
+        """No more ticks: the members that leave from now on are expected to."""
+        self._ended = True
+        self._report_departures()
+
+    def _report_departures(self) -> None:
+        """Log the members that went away: a warning while the clock runs, DEBUG once the team is stopping.
+
+        Why here and not in the token callback: when the team stops, members' tokens can vanish while this
+        node's own SIGTERM is still pending; on the node's thread its handler runs first, so ``ending`` is
+        already true (the launcher also signals the sim before the others)."""
+        if not self._departed:  # the hot path (every ready()): no lock when nobody left
+            return
+        with self._lock:
+            gone, self._departed = self._departed, []
+        for member in gone:
+            log.log(logging.DEBUG if self.ending else logging.WARNING, "lockstep: %s went away", member)
+
+    @property
+    def ending(self) -> bool:
+        """The clock is over or its node is stopping (a member going away then is no warning)."""
+        return self._ended or bool(getattr(self.node, "stopping", False))
 
     def _reject(self, key: str, reason: str, text: str) -> None:
         self.node.counters.add(f"rejected/{key}/{reason}")
@@ -454,6 +479,7 @@ class ClockMaster:
 
     def ready(self) -> bool:
         """May the next tick be published? (Always, outside lockstep.)"""
+        self._report_departures()
         if not self.lockstep or self.tick < 0:
             return True
         now = time.monotonic()

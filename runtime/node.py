@@ -88,6 +88,22 @@ class Counters:
             return dict(self._values)
 
 
+#: Counter prefixes that mean a sample or a call was lost, refused or failed (the stop line names them).
+PROBLEM_COUNTERS = ("dropped/", "rejected/", "overflow/", "handler_errors/")
+
+
+def problem_summary(counters: dict[str, int]) -> str:
+    """One short line of what went wrong, by kind: ``rejected 3, overflow 12`` ("" when nothing did).
+
+    Why not the whole counter dict: it is dozens of keys, mostly sent/ counts; the dict goes to DEBUG."""
+    totals = {prefix: 0 for prefix in PROBLEM_COUNTERS}
+    for name, value in counters.items():
+        for prefix in PROBLEM_COUNTERS:
+            if name.startswith(prefix):
+                totals[prefix] += value
+    return ", ".join(f"{prefix[:-1].replace('_', ' ')} {n}" for prefix, n in totals.items() if n)
+
+
 class TypedPublisher(Generic[M]):
     """A zenoh publisher that only takes one message type and sets its encoding."""
 
@@ -229,6 +245,11 @@ class Node:
             self.publish_status()
         except Exception:
             pass
+        counters = self.counters.snapshot()
+        self.log.debug("stopped: %s", counters)
+        problems = problem_summary(counters)
+        if problems:  # what a person should know at the end: samples this node refused or lost
+            self.log.info("stopped; %s", problems)
         for sub in self._subs:
             if sub.zsub is not None:
                 _undeclare(sub.zsub)
@@ -244,7 +265,8 @@ class Node:
         """Make SIGINT and SIGTERM end :meth:`spin` (main thread only)."""
 
         def _handler(signum: int, _frame: object) -> None:
-            self.log.info("received %s, stopping", signal.Signals(signum).name)
+            # every node gets one when the team stops: news only when debugging
+            self.log.debug("received %s, stopping", signal.Signals(signum).name)
             self.stop()
 
         signal.signal(signal.SIGINT, _handler)

@@ -297,7 +297,7 @@ def _serve(config: VisionConfig, settings: ZenohSettings, duration: float | None
     except Exception as exc:  # a calibration file or source that cannot be opened, a file with nothing in it
         log.error("vision node failed: %s", exc)
         return 1
-    log.info("stopped: %s", counters)
+    log.debug("stopped: %s", counters)  # the node's own stop line names what was dropped or rejected
     return 0
 
 
