@@ -16,6 +16,7 @@ import json
 import os
 import signal
 import socket
+import statistics
 import subprocess
 import sys
 import threading
@@ -23,7 +24,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import IO, Callable
+from typing import IO, Any, Callable
 
 from .bounds import FIELD_ENV, field_env
 from .node import CONFIG_ERROR_EXIT, HEARTBEAT_DIR_ENV, PARENT_ENV
@@ -38,6 +39,14 @@ GRACE_PERIOD = 3.0
 ROUTER_READY_TIMEOUT = 10.0
 #: First restart delay; doubles with each restart of the same node.
 RESTART_BACKOFF = 0.5
+#: The sim's schedule journal in the run's state directory (sim/referee.py Journal): the summary's episodes.
+SIM_JOURNAL = "sim-episodes.jsonl"
+#: What a launch leaves at its end, in the run directory (see :func:`write_summary`).
+SUMMARY_NAME = "summary.json"
+SUMMARY_FORMAT = "protege-launch-summary"
+SUMMARY_VERSION = 1
+#: The journal's outcome events (sim/referee.py OUTCOMES), and how the summary counts them per robot.
+OUTCOMES = {"goal": "goals", "own_goal": "own_goals", "timeout": "timeouts"}
 
 
 class LaunchError(RuntimeError):
@@ -57,6 +66,8 @@ class _Child:
     done: bool = False  # exited for good (cleanly, or failed past its policy)
     hung: bool = False  # killed by the launcher for a stopped heartbeat
     reader: threading.Thread | None = None
+    end_state: str = ""  # how it ended, for the summary: finished | failed | stopped | killed | exited
+    exit_code: int | None = None
 
 
 @dataclass
@@ -65,6 +76,7 @@ class LaunchResult:
     reason: str
     run_dir: Path
     restarts: dict[str, int] = field(default_factory=dict)
+    summary: Path | None = None  # runs/<run>/summary.json (write_summary)
 
 
 def _describe_exit(code: int) -> str:
@@ -101,6 +113,144 @@ def select_specs(specs: list[NodeSpec], only: list[str] | None = None, exclude: 
     return chosen
 
 
+def read_journal(path: Path) -> list[dict[str, Any]]:
+    """The sim's journal records (header left out), read without importing sim/: [] for a missing file.
+
+    Tolerant on purpose: the summary is written while a sim may have been killed mid-line, and a summary
+    with one episode missing beats none; a file of another format gives []."""
+    try:
+        lines = path.read_bytes().split(b"\n")
+    except OSError:
+        return []
+    records: list[dict[str, Any]] = []
+    for i, line in enumerate(lines):
+        try:
+            record = json.loads(line)
+        except ValueError:
+            continue  # a blank or torn line
+        if i == 0:
+            if not isinstance(record, dict) or record.get("format") != "protege-sim-journal":
+                return []
+            continue
+        if isinstance(record, dict) and isinstance(record.get("event"), str) and isinstance(record.get("episode"), int):
+            records.append(record)
+    return records
+
+
+def summarize_episodes(records: list[dict[str, Any]], planned: int = 0) -> dict[str, Any]:
+    """The episodes of a sim journal, for summary.json: each with its robot and outcome, and counts per robot.
+
+    An episode started but with no outcome is ``unfinished`` (the launch was cut short in it); one the
+    journal marks ``interrupted`` (a sim restart) and then played again counts once, with ``replays``."""
+    episodes: dict[int, dict[str, Any]] = {}
+    complete = False
+    for r in records:
+        event, index = r["event"], r["episode"]
+        if event == "start":
+            previous = episodes.get(index, {})
+            episodes[index] = {"episode": index, "robot": str(r.get("robot", "")), "seed": r.get("seed"),
+                               "outcome": "unfinished", "time_s": None, "replays": previous.get("replays", 0)}
+        elif event == "interrupted" and index in episodes:
+            episodes[index]["replays"] += 1
+        elif event in OUTCOMES and index in episodes:
+            episodes[index]["outcome"] = event
+            episodes[index]["time_s"] = round(float(r.get("episode_t", 0.0)), 3)
+        elif event == "end":
+            complete = True
+    listed = [episodes[i] for i in sorted(episodes)]
+    robots: dict[str, dict[str, Any]] = {}
+    for e in listed:
+        row = robots.setdefault(e["robot"] or "everyone", {"episodes": 0, "goals": 0, "own_goals": 0, "timeouts": 0,
+                                                           "unfinished": 0, "median_time_to_goal_s": None})
+        row["episodes"] += 1
+        row[OUTCOMES.get(e["outcome"], "unfinished")] += 1
+    for name, row in robots.items():
+        goals = [e["time_s"] for e in listed if (e["robot"] or "everyone") == name and e["outcome"] == "goal"]
+        row["median_time_to_goal_s"] = round(statistics.median(goals), 3) if goals else None
+    return {"schedule": {"planned": planned, "finished": sum(e["outcome"] != "unfinished" for e in listed),
+                         "complete": complete},
+            "episodes": listed, "robots": robots}
+
+
+def write_summary(path: Path, summary: dict[str, Any]) -> Path:
+    """Write a launch's summary.json atomically (a reader never sees half a file). Its fields:
+
+    - ``format`` ("protege-launch-summary"), ``version`` (1)
+    - ``team``, ``team_file`` (or null), ``run_dir`` (absolute), ``endpoint`` (the router the nodes used)
+    - ``result``: completed (the main node finished the schedule) | interrupted (SIGINT/SIGTERM to the
+      launcher) | failed (a required node failed for good, or the router exited) | duration (--duration
+      passed) | stopped (a caller stopped the launcher); ``reason`` (the launcher's words), ``signal``
+      (SIGINT, SIGTERM or null), ``exit_code`` (the launcher's; null when a caller stopped it)
+    - ``started_at``, ``ended_at`` (local ISO 8601, seconds), ``duration_s`` (wall, 0.1 s)
+    - ``nodes``: per node ``state`` (finished: exited 0 on its own; stopped: ended on the launcher's
+      SIGTERM; killed: SIGKILLed after the grace period; failed: failed for good or awaiting a restart;
+      exited: ended between two checks), ``exit_code``, ``restarts`` (in total), ``log`` (relative path)
+
+    From the sim's journal (state/sim-episodes.jsonl; nothing when this launcher runs no sim):
+
+    - ``schedule``: ``planned`` (0 = no fixed count), ``finished``, ``complete`` (the sim sent ``end``),
+      ``journal`` (relative path, or null when there is none)
+    - ``episodes``: per episode ``episode`` (the protocol's index, from 0; printed lines count from 1),
+      ``robot`` ("" = everyone played), ``seed``, ``outcome`` (goal | own_goal | timeout | unfinished),
+      ``time_s`` (sim s from its start to its outcome; null when unfinished), ``replays`` (sim restarts in it)
+    - ``robots``: per robot ("everyone" for "") ``episodes``, ``goals``, ``own_goals``, ``timeouts``,
+      ``unfinished``, ``median_time_to_goal_s`` (null without a goal)
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as f:
+        json.dump(summary, f, indent=2)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
+def summary_lines(summary: dict[str, Any]) -> list[str]:
+    """What the launcher prints of a summary: a few lines (the episodes one by one are in the file and were
+    the sim's progress lines; here only the unfinished ones)."""
+    code = summary["exit_code"]
+    why = summary["reason"] + (f", {summary['signal']}" if summary.get("signal") else "")
+    lines = [f"done: {why} (exit {'-' if code is None else code}) after {summary['duration_s']:.1f} s"]
+    schedule = summary["schedule"]
+    if not summary["episodes"]:
+        where = "no episode started" if schedule["journal"] else "no sim journal in this run (the sim runs elsewhere)"
+        lines.append(f"episodes: {where}")
+    else:
+        of = f"/{schedule['planned']}" if schedule["planned"] else ""
+        lines.append(f"episodes: {schedule['finished']}{of} finished" +
+                     ("" if schedule["complete"] else ", the schedule did not complete"))
+        for robot, row in summary["robots"].items():
+            median = row["median_time_to_goal_s"]
+            text = (f"  {robot}: {_plural(row['episodes'], 'episode')}, goals {row['goals']}, own goals "
+                    f"{row['own_goals']}, timeouts {row['timeouts']}")
+            if row["unfinished"]:
+                text += f", unfinished {row['unfinished']}"
+            lines.append(text + (f", median time to goal {median:.1f} s" if median is not None else ""))
+        for e in summary["episodes"]:
+            if e["outcome"] == "unfinished":
+                lines.append(f"  episode {e['episode'] + 1}{of} {e['robot'] or 'everyone'}: unfinished")
+    by_state: dict[str, list[str]] = {}
+    for name, node in summary["nodes"].items():
+        label = node["state"] or "not started"
+        if node["state"] in ("failed", "exited") and node["exit_code"] not in (None, 0):
+            label += f" ({_describe_exit(node['exit_code'])})"
+        by_state.setdefault(label, []).append(name)
+    restarts = [f"{name} {node['restarts']}" for name, node in summary["nodes"].items() if node["restarts"]]
+    lines.append("nodes: " + "; ".join(f"{', '.join(names)} {label}" for label, names in by_state.items()) +
+                 ("; restarts: " + ", ".join(restarts) if restarts else "; no restarts"))
+    return lines
+
+
+def _iso(t: float) -> str:
+    return datetime.fromtimestamp(t).astimezone().isoformat(timespec="seconds")
+
+
 class Launcher:
     """Runs one team. Use :meth:`run` (blocking) or :meth:`start` / :meth:`poll` / :meth:`stop`."""
 
@@ -123,6 +273,12 @@ class Launcher:
         self._echo_lock = threading.Lock()
         self._stop_requested = threading.Event()
         self._stop_reason = ""
+        self._stop_result = ""  # the summary's `result` of a requested stop: interrupted | duration | stopped
+        self._signal = ""  # the signal that stopped the launch, for the summary
+        self._end: tuple[int | None, str, str] | None = None  # (exit code, reason, result) once the run is over
+        self.summary_path: Path | None = None  # written once, when the launch ends
+        self.started_wall = time.time()
+        self._started = time.monotonic()
         self._secure_configs: dict[str, Path] = {}  # identity -> its zenoh config (a secure team)
 
     # ------------------------------------------------------------ output
@@ -187,6 +343,7 @@ class Launcher:
         return [self.python, "-m", spec.module, "--config", str(path)]
 
     def start(self) -> None:
+        self.started_wall, self._started = time.time(), time.monotonic()
         (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
         (self.run_dir / "config").mkdir(parents=True, exist_ok=True)
         self._beats.mkdir(parents=True, exist_ok=True)
@@ -242,7 +399,7 @@ class Launcher:
         now = time.monotonic()
         if self._router is not None and self._router.process and self._router.process.poll() is not None:
             code = self._router.process.returncode
-            return self._finish(1, f"the zenoh router exited ({_describe_exit(code)})")
+            return self._finish(1, f"the zenoh router exited ({_describe_exit(code)})", "failed")
         for child in self.children.values():
             if child.done:
                 continue
@@ -262,14 +419,16 @@ class Launcher:
                 self.say(f"{spec.name} was hung; killed")
             elif code == 0:
                 child.done = True
+                child.end_state, child.exit_code = "finished", 0
                 self.say(f"{spec.name} finished")
                 if spec.main:
-                    return self._finish(0, f"{spec.name} finished the run")
+                    return self._finish(0, f"{spec.name} finished the run", "completed")
                 continue
             self.say(f"{spec.name} failed: {_describe_exit(code)}; log: {child.log_path}")
             if code == CONFIG_ERROR_EXIT and not child.hung:
                 self.say(f"{spec.name} rejected its configuration; not restarting it")
             elif spec.policy.restart == "on-failure" and child.restarts < spec.policy.max_restarts:
+                child.exit_code = code  # the last failure, should the run end before the restart
                 child.restarts += 1
                 child.total_restarts += 1
                 delay = RESTART_BACKOFF * (2 ** (child.restarts - 1))
@@ -277,11 +436,13 @@ class Launcher:
                 self.say(f"restarting {spec.name} in {delay:.1f} s")
                 continue
             child.done = True
+            child.end_state, child.exit_code = "failed", code
             if spec.policy.required or spec.main:
-                return self._finish(1, f"required node {spec.name} failed ({_describe_exit(code)})")
+                return self._finish(1, f"required node {spec.name} failed ({_describe_exit(code)})", "failed")
             self.say(f"{spec.name} is not required; the team goes on without it")
         if self._stop_requested.is_set():
-            return self._finish(130 if self._stop_reason == "interrupted" else 0, self._stop_reason)
+            code = 130 if self._stop_result == "interrupted" else 0
+            return self._finish(code, self._stop_reason, self._stop_result)
         return None
 
     def _watch(self, child: _Child, now: float) -> None:
@@ -306,42 +467,92 @@ class Launcher:
         child.hung = True
         _signal_group(child.process, signal.SIGKILL)  # SIGTERM would wait behind a stopped or stuck process
 
-    def request_stop(self, reason: str = "interrupted") -> None:
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        self._signal = self._signal or signal.Signals(signum).name
+        self.request_stop("interrupted")
+
+    def request_stop(self, reason: str = "interrupted", result: str = "") -> None:
+        """End the run at the next :meth:`poll`; `result` names the end in summary.json (default: interrupted
+        for the reason "interrupted", exit 130; else stopped, exit 0)."""
         self._stop_reason = reason
+        self._stop_result = result or ("interrupted" if reason == "interrupted" else "stopped")
         self._stop_requested.set()
 
-    def _finish(self, code: int, reason: str) -> LaunchResult:
+    def _finish(self, code: int, reason: str, result: str) -> LaunchResult:
+        if self._end is None:
+            self._end = (code, reason, result)
         self.stop(reason)
-        return LaunchResult(code, reason, self.run_dir, {n: c.total_restarts for n, c in self.children.items()})
+        return LaunchResult(code, reason, self.run_dir, {n: c.total_restarts for n, c in self.children.items()},
+                            self.summary_path)
 
     def stop(self, reason: str = "") -> None:
-        """SIGTERM every process (nodes first, router last), SIGKILL what is left after the grace period."""
+        """SIGTERM every process (the sim, the other nodes, the router last), SIGKILL what is left after the
+        grace period; then, once per launch, write runs/<run>/summary.json and print its short form."""
         if reason:
             self.say(f"stopping: {reason}")
-        procs = [c.process for c in reversed(list(self.children.values())) if c.process is not None]
+        children = [c for c in reversed(list(self.children.values())) if c.process is not None]
+        # the sim (the clock master) first: it stops ticking before its lockstep members leave, so their
+        # leaving is no news to it even when this launcher is descheduled between two signals
+        children.sort(key=lambda c: c.spec.kind != "sim")
         if self._router is not None and self._router.process is not None:
-            procs.append(self._router.process)
-        for p in procs:
-            if p.poll() is None:
-                _signal_group(p, signal.SIGTERM)
+            children.append(self._router)
+        signalled = set()
+        for c in children:
+            if c.process.poll() is None:
+                _signal_group(c.process, signal.SIGTERM)
+                signalled.add(c.spec.name)
         deadline = time.monotonic() + self.grace_period
-        for p in procs:
+        for c in children:
+            p = c.process
             try:
                 p.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 self.say(f"pid {p.pid} ignored SIGTERM; killing it")
                 _signal_group(p, signal.SIGKILL)
                 p.wait()
+                c.end_state = "killed"
+            if not c.end_state:
+                c.end_state = "stopped" if c.spec.name in signalled else "failed" if c.next_start else "exited"
+            if c.exit_code is None or c.spec.name in signalled:
+                c.exit_code = p.returncode
         for c in list(self.children.values()) + ([self._router] if self._router else []):
             if c.reader is not None:
                 c.reader.join(timeout=1.0)
+        if self.children and self.summary_path is None:
+            self._summarize(*(self._end or (None, reason or "stopped", "stopped")))
+
+    def summary(self, code: int | None, reason: str, result: str) -> dict[str, Any]:
+        """What :func:`write_summary` writes for this launch, as it stands now."""
+        now = time.time()
+        journal = self.run_dir / "state" / SIM_JOURNAL
+        episodes = summarize_episodes(read_journal(journal), self.team.episodes.count)
+        episodes["schedule"]["journal"] = str(journal.relative_to(self.run_dir)) if journal.is_file() else None
+        nodes = {name: {"state": c.end_state, "exit_code": c.exit_code, "restarts": c.total_restarts,
+                        "log": str(c.log_path.relative_to(self.run_dir))} for name, c in self.children.items()}
+        return {"format": SUMMARY_FORMAT, "version": SUMMARY_VERSION, "team": self.team.name,
+                "team_file": str(Path(self.team.source).resolve()) if self.team.source else None,
+                "run_dir": str(self.run_dir.resolve()), "endpoint": self.endpoint, "result": result,
+                "reason": reason, "signal": self._signal or None, "exit_code": code,
+                "started_at": _iso(self.started_wall), "ended_at": _iso(now),
+                "duration_s": round(time.monotonic() - self._started, 1), "nodes": nodes, **episodes}
+
+    def _summarize(self, code: int | None, reason: str, result: str) -> None:
+        summary = self.summary(code, reason, result)
+        try:
+            self.summary_path = write_summary(self.run_dir / SUMMARY_NAME, summary)
+        except OSError as exc:  # a full disk or a removed run folder: say so, the launch still ends
+            self.say(f"could not write {self.run_dir / SUMMARY_NAME}: {exc}")
+        for line in summary_lines(summary):
+            self.say(line)
+        if self.summary_path is not None:
+            self.say(f"summary: {self.summary_path}")
 
     def run(self, duration: float | None = None, install_signals: bool = True,
             on_poll: Callable[["Launcher"], None] | None = None) -> LaunchResult:
         """Start the team and supervise it until it ends, fails, is interrupted or `duration` passes."""
         if install_signals:
-            signal.signal(signal.SIGINT, lambda *_: self.request_stop("interrupted"))
-            signal.signal(signal.SIGTERM, lambda *_: self.request_stop("interrupted"))
+            signal.signal(signal.SIGINT, self._on_signal)
+            signal.signal(signal.SIGTERM, self._on_signal)
         try:
             self.start()
         except Exception:
@@ -351,12 +562,11 @@ class Launcher:
         while True:
             result = self.poll()
             if result is not None:
-                self.say(f"done: {result.reason} (exit {result.exit_code})")
-                return result
+                return result  # the summary's first line said how it ended
             if on_poll is not None:
                 on_poll(self)
             if deadline is not None and time.monotonic() >= deadline:
-                self.request_stop(f"--duration {duration:g} s elapsed")
+                self.request_stop(f"--duration {duration:g} s elapsed", "duration")
             self._stop_requested.wait(0.1)
 
 
