@@ -17,7 +17,9 @@ sim/config.py and docs/protocol.md, "Simulator node", for the JSON).
 from __future__ import annotations
 
 import logging
+import math
 import os
+import statistics
 import sys
 import threading
 import time
@@ -36,8 +38,9 @@ from ..hardware.can_protocol import MotorControllerParams
 from ..hardware.profiles import Actuation, profile
 from ..runtime.clock import ClockMaster
 from ..runtime.keys import Keys
+from ..runtime.launcher import SIM_JOURNAL
 from ..runtime.messages import CameraFrame, EpisodeEvent, Truth, TruthRobot, TruthView
-from ..runtime.node import Node, configure_logging, run_node_cli
+from ..runtime.node import PARENT_ENV, Node, configure_logging, run_node_cli
 from ..runtime.zconfig import ZenohSettings
 from .bodies import DifferentialBody
 from ..runtime.config import build_params
@@ -54,8 +57,42 @@ log = logging.getLogger("protege.sim")
 LINGER = 0.5
 #: Environment variable naming the run's state directory (the launcher sets it): the schedule journal goes there.
 STATE_DIR_ENV = "PROTEGE_STATE_DIR"
-#: The schedule journal's file name in the state directory (sim/referee.py, Journal).
-JOURNAL_NAME = "sim-episodes.jsonl"
+#: The schedule journal's file name in the state directory (sim/referee.py, Journal); the launcher reads it
+#: for the run's summary (runtime/launcher.py SIM_JOURNAL).
+JOURNAL_NAME = SIM_JOURNAL
+#: How the progress lines name an outcome and the word before its time.
+_OUTCOME_WORDS = {"goal": ("goal", "in"), "own_goal": ("own goal", "in"), "timeout": ("timeout", "after")}
+
+
+def episode_line(event: EpisodeEvent, count: int) -> str:
+    """The one INFO line a person reads for an episode event: ``episode 3/8 clumsy: goal in 26.6 s``.
+
+    Numbered from 1 out of the schedule's `count` (0 = no fixed count: ``episode 3 clumsy: ...``); positions
+    in mm and headings in degrees, times to 0.1 s. The full event goes to the DEBUG log."""
+    robot = event.robot or "everyone"
+    head = f"episode {event.episode + 1}/{count}" if count else f"episode {event.episode + 1}"
+    detail = event.detail or {}
+    if event.event in _OUTCOME_WORDS:
+        word, prep = _OUTCOME_WORDS[event.event]
+        return f"{head} {robot}: {word} {prep} {float(detail.get('episode_t', 0.0)):.1f} s"
+    if event.event == "start":
+        parts = []
+        pose = (detail.get("robots") or {}).get(event.robot)
+        if pose is not None and len(pose) >= 3:
+            parts.append(f"{event.robot} at {_mm(pose[0], pose[1])} heading {math.degrees(pose[2]):.0f} deg")
+        ball = detail.get("ball")
+        if ball is not None and len(ball) >= 2:
+            parts.append(f"ball at {_mm(ball[0], ball[1])}")
+        if detail.get("time_limit"):
+            parts.append(f"{float(detail['time_limit']):.0f} s limit")
+        return f"{head} {robot}: start" + (f", {', '.join(parts)}" if parts else "")
+    if event.event == "end":
+        return f"schedule done: {detail.get('episodes', event.episode + 1)} episodes"
+    return f"{head} {robot}: {event.event}"
+
+
+def _mm(x: float, y: float) -> str:
+    return f"({1000 * float(x):.0f}, {1000 * float(y):.0f}) mm"
 
 
 class ActuationHost(Protocol):
@@ -220,16 +257,20 @@ class SimNode:
         return self.referee.done
 
     def log_outcomes(self) -> None:
-        """One line per robot the episodes were about: goals, own goals, timeouts, median time to goal."""
+        """One line per robot the episodes were about: goals, own goals, timeouts, median time to goal.
+
+        At DEBUG under a launcher, which prints the run's summary itself (runtime/launcher.py): the same
+        numbers twice in a row would only bury it."""
+        level = logging.DEBUG if os.environ.get(PARENT_ENV) else logging.INFO
         by_robot: dict[str, list[tuple[str, float]]] = {}
         for o in self.referee.outcomes:
             by_robot.setdefault(o.robot or "everyone", []).append((o.kind, o.episode_t))
         for robot, results in sorted(by_robot.items()):
-            goals = sorted(t for kind, t in results if kind == "goal")
+            goals = [t for kind, t in results if kind == "goal"]
             own = sum(kind == "own_goal" for kind, _ in results)
-            median = f"{goals[len(goals) // 2]:.1f} s" if goals else "-"
-            log.info("episodes about %s: %d, goals %d, own goals %d, timeouts %d, median time to goal %s",
-                     robot, len(results), len(goals), own, sum(kind == "timeout" for kind, _ in results), median)
+            median = f"{statistics.median(goals):.1f} s" if goals else "-"
+            log.log(level, "episodes about %s: %d, goals %d, own goals %d, timeouts %d, median time to goal %s",
+                    robot, len(results), len(goals), own, sum(kind == "timeout" for kind, _ in results), median)
 
     def _place(self, seed: int, scenario: Scenario) -> Placement:
         placement = self.world.reset(seed, scenario)
@@ -247,7 +288,9 @@ class SimNode:
                     self._current = []
                 self._current.append(msg)
             self.episode_pub.put(msg)
-            log.info("episode %d: %s %s", msg.episode, msg.event, msg.detail or "")
+            log.debug("episode %d: %s %s", msg.episode, msg.event, msg.detail or "")
+            if msg.event != "reset":  # the start line that follows says where everything is
+                log.info("%s", episode_line(msg, self.config.episodes.count))
 
     def _on_episode_query(self, query: Any) -> None:
         """Zenoh thread: answer with the events of the running episode since its reset (nothing before the first)."""
@@ -360,6 +403,7 @@ class SimNode:
                 node.spin_once(0.0)
             else:
                 node.spin_once(0.002)
+        self.master.end()
         self.log_outcomes()
         if self.frames:
             log.info("published %d frames: %.1f ms render+encode, %.1f ms publish, %.0f kB each",
@@ -368,7 +412,7 @@ class SimNode:
         for host in self.hosts:
             stats = getattr(host, "stats", None)
             if stats is not None:
-                log.info("%s stats: %s", type(host).__name__, stats())
+                log.debug("%s stats: %s", type(host).__name__, stats())
         return 0
 
 
