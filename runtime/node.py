@@ -92,16 +92,31 @@ class Counters:
 PROBLEM_COUNTERS = ("dropped/", "rejected/", "overflow/", "handler_errors/")
 
 
-def problem_summary(counters: dict[str, int]) -> str:
-    """One short line of what went wrong, by kind: ``rejected 3, overflow 12`` ("" when nothing did).
+def problem_summary(counters: dict[str, int], prefix: str = "", top: int = 2) -> str:
+    """One short line of what went wrong, by kind, with the biggest counters of each:
+    ``rejected 3 (vision/main/detections/too_fast 3), overflow 12 (clock 12)``; "" when nothing did.
 
-    Why not the whole counter dict: it is dozens of keys, mostly sent/ counts; the dict goes to DEBUG."""
-    totals = {prefix: 0 for prefix in PROBLEM_COUNTERS}
-    for name, value in counters.items():
-        for prefix in PROBLEM_COUNTERS:
-            if name.startswith(prefix):
-                totals[prefix] += value
-    return ", ".join(f"{prefix[:-1].replace('_', ' ')} {n}" for prefix, n in totals.items() if n)
+    With `prefix` (the team's key prefix) only samples on the team's keys count, shown without it, and
+    handler errors: a node's own routine filtering (e.g. ``rejected/worldview/unusable``, low-confidence
+    poses) is no news at the end of every run. Why not the whole dict: dozens of keys; it goes to DEBUG."""
+    parts = []
+    for kind in PROBLEM_COUNTERS:
+        named = []
+        for key, value in counters.items():
+            if not key.startswith(kind) or not value:
+                continue
+            name = key[len(kind):]
+            if prefix and kind != "handler_errors/":
+                if not name.startswith(prefix + "/"):
+                    continue
+                name = name[len(prefix) + 1:]
+            named.append((value, name))
+        if not named:
+            continue
+        named.sort(key=lambda vn: (-vn[0], vn[1]))
+        biggest = ", ".join(f"{name} {value}" for value, name in named[:top]) + (", ..." if len(named) > top else "")
+        parts.append(f"{kind[:-1].replace('_', ' ')} {sum(v for v, _ in named)} ({biggest})")
+    return ", ".join(parts)
 
 
 class TypedPublisher(Generic[M]):
@@ -247,7 +262,7 @@ class Node:
             pass
         counters = self.counters.snapshot()
         self.log.debug("stopped: %s", counters)
-        problems = problem_summary(counters)
+        problems = problem_summary(counters, self.keys.prefix)
         if problems:  # what a person should know at the end: samples this node refused or lost
             self.log.info("stopped; %s", problems)
         for sub in self._subs:

@@ -96,9 +96,14 @@ def test_the_sim_s_progress_lines_round_to_what_they_mean():
 
 
 def test_a_node_s_stop_line_names_only_what_went_wrong():
-    assert problem_summary({"sent/a": 300, "frames_in": 10}) == ""
-    assert problem_summary({"sent/a": 3, "rejected/k/too_fast": 2, "rejected/j/stale": 1, "overflow/k": 7,
-                            "handler_errors/f": 1}) == "rejected 3, overflow 7, handler errors 1"
+    assert problem_summary({"sent/a": 300, "frames_in": 10, "dropped/x": 0}) == ""
+    counters = {"sent/a": 3, "rejected/protege/t/k/too_fast": 2, "rejected/protege/t/j/stale": 1,
+                "rejected/worldview/unusable": 5, "overflow/protege/t/clock": 7, "handler_errors/f": 1}
+    assert problem_summary(counters) == ("rejected 8 (worldview/unusable 5, protege/t/k/too_fast 2, ...), "
+                                         "overflow 7 (protege/t/clock 7), handler errors 1 (f 1)")
+    # a node's stop line: only the team's samples (not its own filtering of poses), named without the prefix
+    assert problem_summary(counters, "protege/t") == \
+        "rejected 3 (k/too_fast 2, j/stale 1), overflow 7 (clock 7), handler errors 1 (f 1)"
 
 
 class _Launch:
