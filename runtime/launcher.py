@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import IO, Any, Callable
+from typing import IO, Any, Callable, Iterable, Mapping
 
 from .bounds import FIELD_ENV, field_env
 from .node import CONFIG_ERROR_EXIT, HEARTBEAT_DIR_ENV, PARENT_ENV
@@ -158,18 +158,29 @@ def summarize_episodes(records: list[dict[str, Any]], planned: int = 0) -> dict[
         elif event == "end":
             complete = True
     listed = [episodes[i] for i in sorted(episodes)]
-    robots: dict[str, dict[str, Any]] = {}
-    for e in listed:
-        row = robots.setdefault(e["robot"] or "everyone", {"episodes": 0, "goals": 0, "own_goals": 0, "timeouts": 0,
-                                                           "unfinished": 0, "median_time_to_goal_s": None})
-        row["episodes"] += 1
-        row[OUTCOMES.get(e["outcome"], "unfinished")] += 1
-    for name, row in robots.items():
-        goals = [e["time_s"] for e in listed if (e["robot"] or "everyone") == name and e["outcome"] == "goal"]
-        row["median_time_to_goal_s"] = round(statistics.median(goals), 3) if goals else None
     return {"schedule": {"planned": planned, "finished": sum(e["outcome"] != "unfinished" for e in listed),
                          "complete": complete},
-            "episodes": listed, "robots": robots}
+            "episodes": listed, "robots": count_outcomes(listed)}
+
+
+def count_outcomes(episodes: Iterable[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per robot ("everyone" for ""): episodes, goals, own_goals, timeouts, unfinished, median_time_to_goal_s.
+
+    Each episode is a mapping with ``robot``, ``outcome`` (goal | own_goal | timeout | anything else =
+    unfinished) and ``time_s``; the launcher's and the experiment's summaries count alike."""
+    robots: dict[str, dict[str, Any]] = {}
+    goals: dict[str, list[float]] = {}
+    for e in episodes:
+        name = e["robot"] or "everyone"
+        row = robots.setdefault(name, {"episodes": 0, "goals": 0, "own_goals": 0, "timeouts": 0,
+                                       "unfinished": 0, "median_time_to_goal_s": None})
+        row["episodes"] += 1
+        row[OUTCOMES.get(e["outcome"], "unfinished")] += 1
+        if e["outcome"] == "goal":
+            goals.setdefault(name, []).append(float(e["time_s"]))
+    for name, times in goals.items():
+        robots[name]["median_time_to_goal_s"] = round(statistics.median(times), 3)
+    return robots
 
 
 def write_summary(path: Path, summary: dict[str, Any]) -> Path:

@@ -58,6 +58,8 @@ import numpy as np
 from ...hardware.profiles import profile as body_profile
 from ...runtime.config import ConfigError, build_params, params_to_dict
 from ...runtime.geometry import FieldSpec, Pose2D
+from ...runtime.launcher import count_outcomes
+from ...runtime.launcher import write_summary as write_json_summary
 from ...runtime.messages import (
     CommandRecord, DetectionFrame, EpisodeEvent, LearningPreference, Message, Recognized, Truth, decode_any,
 )
@@ -286,23 +288,9 @@ class Progress:
 
 
 def tally(played: Iterable[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
-    """Per agent: episodes, goals, own goals, timeouts and the median time to goal (s, 0.1 s) of `played`."""
-    by: dict[str, dict[str, Any]] = {}
-    times: dict[str, list[float]] = {}
-    for e in played:
-        row = by.setdefault(e["agent"], {"episodes": 0, "goals": 0, "own_goals": 0, "timeouts": 0,
-                                         "median_time_to_goal": None})
-        row["episodes"] += 1
-        if e["outcome"] == "goal":
-            row["goals"] += 1
-            times.setdefault(e["agent"], []).append(float(e["seconds"]))
-        elif e["outcome"] == "own_goal":
-            row["own_goals"] += 1
-        elif e["outcome"] == "timeout":
-            row["timeouts"] += 1
-    for agent, ts in times.items():
-        by[agent]["median_time_to_goal"] = round(statistics.median(ts), 1)
-    return by
+    """Per agent: episodes, goals, own goals, timeouts and the median time to goal of `played` (Progress's
+    records), counted as a launch's summary counts them."""
+    return count_outcomes({"robot": e["agent"], "outcome": e["outcome"], "time_s": e["seconds"]} for e in played)
 
 
 SUMMARY_NAME = "summary.json"
@@ -312,28 +300,26 @@ def write_summary(folder: Path, status: str, progress: Progress, *, command: str
                   report: Mapping[str, str] | None = None) -> tuple[Path, list[str]]:
     """`folder`/summary.json (written then renamed) and the lines that say it: the evaluation so far per agent.
 
-    Fields: status ("complete" or "interrupted"), folder, episodes_done, episodes_planned, evaluation and
-    demonstrations (per agent: episodes, goals, own_goals, timeouts, median_time_to_goal in s), episodes (each
-    finished one: phase, agent, outcome, seconds), resume (the command that continues an interrupted run) and
-    report (the report's files, once written).
+    Fields: format ("protege-experiment-summary"), version (1), status ("complete" or "interrupted"), folder,
+    episodes_done, episodes_planned, evaluation and demonstrations (per agent, counted as a launch's
+    summary.json counts robots: episodes, goals, own_goals, timeouts, unfinished, median_time_to_goal_s),
+    episodes (each finished one: phase, agent, outcome, seconds), resume (the command that continues an
+    interrupted run) and report (the report's files, once written).
     """
     evaluation = tally(e for e in progress.played if ": evaluation" in e["phase"])
     demonstrations = tally(e for e in progress.played if ": demonstrations" in e["phase"])
-    data: dict[str, Any] = {"status": status, "folder": str(folder), "episodes_done": progress.done,
+    data: dict[str, Any] = {"format": "protege-experiment-summary", "version": 1, "status": status,
+                            "folder": str(folder), "episodes_done": progress.done,
                             "episodes_planned": progress.total, "evaluation": evaluation,
                             "demonstrations": demonstrations, "episodes": progress.played}
     if command:
         data["resume"] = command
     if report:
         data["report"] = dict(report)
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / SUMMARY_NAME
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    tmp.replace(path)
+    path = write_json_summary(folder / SUMMARY_NAME, data)
     lines = [f"{status}: {progress.done} of {progress.total} episodes played"]
     for agent, row in evaluation.items():
-        median = "-" if row["median_time_to_goal"] is None else f"{row['median_time_to_goal']:.1f} s"
+        median = "-" if row["median_time_to_goal_s"] is None else f"{row['median_time_to_goal_s']:.1f} s"
         lines.append(f"  {agent:<16} {row['goals']}/{row['episodes']} goals, median {median}, "
                      f"own goals {row['own_goals']}, timeouts {row['timeouts']}")
     if not evaluation:
