@@ -47,6 +47,9 @@ WATCHERS = {
     "python watch.py": r"protege/soccer/clock clock \{",
     "protege view": r"^protege view: http://127\.0\.0\.1:\d+/ ",
     "python -m can.logger -i protege -c soccer/clumsy": r"ID: *0*[0-9a-f]+",
+    # on stderr: the team-wide bus names each robot's channel as it first hears it
+    "python -m can.logger -i protege -c 'soccer/*' -f runs/soccer.asc --bus-kwargs robots=clumsy,imitator":
+        r"robot clumsy is CAN channel 0 \(ASC/BLF channel 1\)",
 }
 
 #: Commands that end by themselves: what their output shows.
@@ -218,14 +221,19 @@ def test_readme_watching_commands_work_on_a_launched_team(checkout):
                 continue
             shell = _Shell(checkout, command)
             try:
-                seen = wait_until(lambda: shell.shows(WATCHERS[command]) or shell.proc.poll() is not None, 90)
-                assert seen and shell.shows(WATCHERS[command]), f"{command}:\n{shell.text()[-3000:]}"
+                def shows() -> bool:
+                    return shell.shows(WATCHERS[command]) or shell.shows(WATCHERS[command], err=True)
+                seen = wait_until(lambda: shows() or shell.proc.poll() is not None, 90)
+                assert seen and shows(), f"{command}:\n{shell.text()[-3000:]}"
                 if command == "protege view":  # the page's state holds the launched team's robots, where seen
                     url = re.search(r"http://\S+/", "".join(shell.out)).group(0)
                     assert wait_until(lambda: "clumsy" in _state(url)["robots"], 60), _state(url)
             finally:
                 code = shell.interrupt()
             assert "Traceback" not in "".join(shell.err) or command.startswith("python "), shell.text()[-3000:]
+            if "-f runs/soccer.asc" in command:  # clumsy's frames on ASC channel 1
+                asc = (checkout / "runs" / "soccer.asc").read_text()
+                assert re.search(r"^\s*[0-9.]+ 1 +[0-9A-Fa-f]+x? +Rx", asc, re.M), asc[:2000]
             if command.startswith("protege "):
                 assert code in (0, 130), f"{command}: exit {code}\n{shell.text()[-2000:]}"
                 assert any("the newest run's, from runs/latest/endpoint" in line for line in shell.err)
