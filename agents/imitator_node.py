@@ -240,7 +240,8 @@ class ImitatorNode(Node):
             self._on_episode(event, self.keys.episode())
         if events:
             self.counters.add("episodes_resumed")
-            self.log.info("joined the running episode %d (last event %s)", events[-1].episode, events[-1].event)
+            self.log.info("joined the running episode %d (last event %s)", events[-1].episode + 1,  # from 1, as the sim
+                          events[-1].event)
         return bool(events)
 
     def _on_clock_reset(self, run: str) -> None:

@@ -402,8 +402,8 @@ class RobotNode(Node):
         if events:
             last = events[-1]
             self.counters.add("episodes_resumed")
-            self.log.info("joined the running episode %d (last event %s): %s", last.episode, last.event,
-                          self.brain.state)
+            self.log.info("joined the running episode %d (last event %s): %s", last.episode + 1, last.event,
+                          self.brain.state)  # counted from 1, as the sim's lines count them
         return bool(events)
 
     # -------------------------------------------------- handlers
@@ -417,7 +417,7 @@ class RobotNode(Node):
         now = self.now()
         was_playing = self.brain.playing
         if self.brain.on_episode(event, now):
-            self.log.info("episode %d %s: %s", event.episode, event.event, self.brain.state)
+            self.log.info("episode %d %s: %s", event.episode + 1, event.event, self.brain.state)  # from 1, as the sim
             if was_playing and not self.brain.playing:
                 self._stop_motors()
             self.publish_robot_status()

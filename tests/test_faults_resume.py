@@ -202,5 +202,5 @@ def test_a_robot_killed_while_it_plays_is_restarted_and_plays_its_episode(tmp_pa
     finally:
         launcher.stop()
     log = (tmp_path / "run" / "logs" / "tank.log").read_text()
-    assert "joined the running episode 0 (last event start): playing" in log and "episode 0 goal" in log
+    assert "joined the running episode 1 (last event start): playing" in log and "episode 1 goal" in log
     assert "lockstep: the clock waits at tick" in (tmp_path / "run" / "logs" / "sim.log").read_text()
