@@ -1,10 +1,12 @@
 """protege record -> MCAP -> protege replay onto a fresh router: a subscriber hears the same samples in order."""
 
+import contextlib
 import io
 import os
 import subprocess
 import sys
 import threading
+from typing import Iterator
 
 import pytest
 import zenoh
@@ -23,6 +25,43 @@ from conftest import TEAMS, start_router, stop_process, wait_until
 #: the small team's sim and one robot, on the sim clock (2 shared CPU cores): clock, truth, CAN, IR, statuses
 PART = ["sim", "tank", "imitator"]
 OVERRIDES = ["clock.mode=sim", "clock.join_timeout=1"]
+
+
+class _Heard(list):
+    """What a subscriber heard: (key, encoding, payload) in order. `sync()` returns once a probe sent after
+    everything else came back through the router (so the router routes to the subscriber, and all sent before
+    the probe was heard)."""
+
+    def __init__(self, settings) -> None:
+        super().__init__()
+        self.settings = settings
+        self.ready = threading.Event()
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        if str(sample.key_expr) == "probe/ready":
+            self.ready.set()
+            return
+        self.append((str(sample.key_expr), str(sample.encoding), sample.payload.to_bytes()))
+
+    def sync(self) -> None:
+        self.ready.clear()
+        with open_session(self.settings) as probe:
+            assert wait_until(lambda: probe.put("probe/ready", b"") or self.ready.is_set(), 10)
+
+
+@contextlib.contextmanager
+def _listening(settings, key_expr: str) -> Iterator[_Heard]:
+    """A subscriber on `key_expr` the router already routes to; undeclared on the way out."""
+    heard = _Heard(settings)
+    with open_session(settings) as session:
+        subs = [session.declare_subscriber(key_expr, heard.on_sample),
+                session.declare_subscriber("probe/ready", heard.on_sample)]
+        heard.sync()
+        try:
+            yield heard
+        finally:
+            for sub in subs:
+                sub.undeclare()
 
 
 @pytest.mark.integration
@@ -54,24 +93,9 @@ def test_record_a_launched_team_and_replay_it_in_order(tmp_path):
     router, endpoint = start_router()
     try:
         fresh = client_settings(endpoint)
-        heard: list[tuple[str, str, bytes]] = []
-        ready = threading.Event()
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            if str(sample.key_expr) == "probe/ready":
-                ready.set()
-                return
-            heard.append((str(sample.key_expr), str(sample.encoding), sample.payload.to_bytes()))
-
-        with open_session(fresh) as session:
-            subs = [session.declare_subscriber("protege/small/**", on_sample),
-                    session.declare_subscriber("probe/ready", on_sample)]
-            with open_session(fresh) as probe:  # the router routes to the subscriber: replay may start
-                assert wait_until(lambda: probe.put("probe/ready", b"") or ready.is_set(), 10)
+        with _listening(fresh, "protege/small/**") as heard:  # the router routes to it: replay may start
             assert replay(fresh, tmp_path / "small.mcap", speed=0) == 400
             assert wait_until(lambda: len(heard) >= 400, 30), len(heard)
-            for sub in subs:
-                sub.undeclare()
         assert heard == [(r.key, r.encoding, r.payload) for r in recorded]
     finally:
         stop_process(router)
@@ -258,20 +282,7 @@ def test_replay_step_publishes_each_step_and_waits_for_the_next_line(tmp_path):
     proc = None
     try:
         settings = client_settings(endpoint)
-        heard: list[tuple[str, str, bytes]] = []
-        ready = threading.Event()
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            if str(sample.key_expr) == "probe/ready":
-                ready.set()
-                return
-            heard.append((str(sample.key_expr), str(sample.encoding), sample.payload.to_bytes()))
-
-        with open_session(settings) as session:
-            subs = [session.declare_subscriber("protege/stept/**", on_sample),
-                    session.declare_subscriber("probe/ready", on_sample)]
-            with open_session(settings) as probe:  # the router routes to the subscriber: replay may start
-                assert wait_until(lambda: probe.put("probe/ready", b"") or ready.is_set(), 10)
+        with _listening(settings, "protege/stept/**") as heard:  # the router routes to it: replay may start
             env = {k: v for k, v in os.environ.items() if k not in ("PROTEGE_ROUTER", "ZENOH_CONFIG")}
             proc = subprocess.Popen([sys.executable, "-m", "protege.runtime.cli", "replay", str(path), "--step",
                                      "--router", endpoint], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
@@ -294,13 +305,8 @@ def test_replay_step_publishes_each_step_and_waits_for_the_next_line(tmp_path):
             rest, err = proc.communicate(timeout=30)  # closes stdin, EOF: it ends cleanly without the last tick
             assert proc.returncode == 0, err
             assert "protege replay: 10 messages from" in rest and "Traceback" not in err
-            # the last tick was not sent: a probe put after the replay's end arrives with nothing before it
-            with open_session(settings) as probe:
-                ready.clear()
-                assert wait_until(lambda: probe.put("probe/ready", b"") or ready.is_set(), 10)
+            heard.sync()  # the last tick was not sent: a probe put after the replay's end arrives with nothing before it
             assert heard == expected[:10]
-            for sub in subs:
-                sub.undeclare()
     finally:
         if proc is not None and proc.poll() is None:
             proc.kill()
