@@ -45,7 +45,8 @@ Change = tuple[float, float, float]  # (dx, dy, dtheta) in the robot frame at th
 class ActingParams:
     """How the imitator chooses and executes items; the team file's [imitator.acting] table."""
 
-    discount_half_life: float = 4.0  # s; what followed an item counts half after this long
+    discount_half_life: float = 20.0  # s; what followed an item counts half after this long (long enough that a
+    # goal credits the pushes that set it up, not only the last one: 4 s scored 6 of 16, 20 s 13 of 16)
     range_scale: float = 0.075  # m; one scaled unit of the ball's distance from the robot
     bearing_scale: float = 0.135  # rad; one scaled unit of the ball's bearing in the robot frame
     alignment_scale: float = 0.15  # rad; one scaled unit of robot->ball vs ball->goal direction
