@@ -182,7 +182,7 @@ def test_a_stopped_command_prints_and_writes_what_it_played_and_how_to_resume(mo
     assert [e["agent"] for e in summary["episodes"]] == ["tank", "saboteur", "imitator"]
     assert summary["episodes_done"] == 3 and summary["episodes_planned"] == 2 + 2 * 4  # 4 agents evaluated
     assert "interrupted: 3 of 10 episodes played" in text and f"summary: {out / 'summary.json'}" in text
-    assert "  imitator " in text and summary["resume"] in text
+    assert "  imitator " in text and summary["resume"] in text and "  demonstrations: tank " in text
     # the printed command resumes the run where it stopped
     monkeypatch.setattr(exp.Progress, "episode", real_episode)
     resume = summary["resume"].split()[2:]

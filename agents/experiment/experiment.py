@@ -318,6 +318,9 @@ def write_summary(folder: Path, status: str, progress: Progress, *, command: str
         data["report"] = dict(report)
     path = write_json_summary(folder / SUMMARY_NAME, data)
     lines = [f"{status}: {progress.done} of {progress.total} episodes played"]
+    if demonstrations:
+        lines.append("  demonstrations: " + ", ".join(f"{agent} {row['goals']}/{row['episodes']} goals"
+                                                      for agent, row in demonstrations.items()))
     for agent, row in evaluation.items():
         median = "-" if row["median_time_to_goal_s"] is None else f"{row['median_time_to_goal_s']:.1f} s"
         lines.append(f"  {agent:<16} {row['goals']}/{row['episodes']} goals, median {median}, "
