@@ -2,6 +2,7 @@
 #   make demo   - install into .venv (with the report extra) and run a short experiment on the default team:
 #                 it watches, learns, plays, compares against every baseline and ends with the table
 #   make test   - install into .venv (with test extras) and run the test suite
+#   make demo-quick - the same protocol in about a minute: in one process, on truth poses, K=2, E=2
 #   make demo-full - the full experiment (5 seeds x 10 evaluation starts; hours on 2 cores)
 #   make team   - launch the default team and let it play (Ctrl-C stops every process)
 #   make test-wheel - build the wheel, install it (no -e) in a fresh venv, run the tests against it
@@ -31,7 +32,7 @@ endef
 # `protege experiment` options for the demo targets, e.g. make demo EXPERIMENT_ARGS=--in-process
 EXPERIMENT_ARGS ?=
 
-.PHONY: demo demo-full team test test-wheel bench clean
+.PHONY: demo demo-quick demo-full team test test-wheel bench clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -m venv $(VENV) || { echo "cannot create $(VENV) with $(PYTHON) -m venv (Debian: apt-get install python3-venv)" >&2; exit 1; }
@@ -46,6 +47,9 @@ $(REPORT): $(STAMP)
 
 demo: $(REPORT)
 	$(BIN)/protege experiment deploy/teams/soccer.toml --quick $(EXPERIMENT_ARGS)
+
+demo-quick: $(REPORT)
+	$(BIN)/protege experiment deploy/teams/soccer.toml --quick --in-process --truth $(EXPERIMENT_ARGS)
 
 demo-full: $(REPORT)
 	$(BIN)/protege experiment deploy/teams/soccer.toml --seeds 1,2,3,4,5 --evals 10 $(EXPERIMENT_ARGS)

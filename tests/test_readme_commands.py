@@ -8,8 +8,10 @@ file does not know fails the test, so the README cannot drift from what is teste
 
 from __future__ import annotations
 
+import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -170,6 +172,7 @@ def checkout(tmp_path_factory):
     root = tmp_path_factory.mktemp("checkout")
     (root / "deploy").symlink_to(PACKAGE / "deploy")
     (root / ".venv").symlink_to(VENV)
+    (root / "Makefile").symlink_to(PACKAGE / "Makefile")
     snippet = next(b for b in blocks(README.read_text(), "python") if b.startswith("# watch.py"))
     (root / "watch.py").write_text(snippet)
     return root
@@ -241,3 +244,18 @@ def test_readme_watching_commands_work_on_a_launched_team(checkout):
         for shell in background:
             shell.interrupt()
         assert launch.interrupt(60) in (0, 130), launch.text()[-3000:]
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="make is not installed")
+def test_make_demo_quick_ends_with_the_table_and_its_summary(checkout):
+    """The README's minute-long version of the main job, as a reader runs it (the install stamps already made)."""
+    done = subprocess.run(["make", "-s", "-o", ".venv/.installed", "-o", ".venv/.installed-report", "demo-quick"],
+                          cwd=checkout, capture_output=True, text=True, timeout=900, env=_clean_env())
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert re.search(r"^\| imitator \| imitator \| 2 \| [0-2]/2 ", done.stdout, re.M), done.stdout[-3000:]
+    assert "| oracle | baseline | 2 |" in done.stdout and "## Goals" in done.stdout
+    summary = re.search(r"summary: (\S+summary\.json)$", done.stdout, re.M)
+    assert summary, done.stdout[-2000:]
+    data = json.loads((checkout / summary.group(1)).read_text())
+    assert data["status"] == "complete" and data["evaluation"]["imitator"]["episodes"] == 2
+
