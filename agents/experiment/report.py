@@ -334,7 +334,7 @@ def markdown(results: ExperimentResults) -> str:
         for g in results.goals:
             mark = "met" if g.met else "**missed**"
             detail = f" ({g.detail})" if g.detail else ""
-            lines.append(f"| {g.name}{detail} | {_cell(g.measured, '.3g')} | {_cell(g.target, '.3g')} | {mark} |")
+            lines.append(f"| {g.name}{detail} | {_cell(g.measured, '.4g')} | {_cell(g.target, '.4g')} | {mark} |")
     return "\n".join(lines) + "\n"
 
 
