@@ -217,3 +217,28 @@ def test_a_stuck_policy_tries_something_else():
     for i in range(20):
         moving.choose(View(0.05 * i, 0.0, 0.0, (1.5, 0.0)))
     assert moving.stalls == 0
+
+
+def _credit_memory(params: ActingParams) -> ExperienceMemory:
+    """Two episodes from the same situation: "forward" set up a goal 12 s later after slow progress; "turn_left"
+    pushed the ball quickly toward the goal but into a corner, where it stayed (no goal)."""
+    mem = ExperienceMemory(params)
+    here = situation_features(0.0, 0.0, 0.0, (0.3, 0.0))
+    far = situation_features(0.0, 0.0, 0.0, (2.0, 0.0))  # later items: nowhere near `here`
+    slow = [EpisodeItem(("forward",), far, t, 1.0, 0.1) for t in (2.0, 4.0, 6.0, 8.0, 10.0)]
+    mem.add_episode("d", [EpisodeItem(("forward",), here, 0.0, 1.0, 0.1), *slow,
+                          EpisodeItem(("forward",), far, 12.0, 0.5, 1.0)])  # the goal
+    fast = [EpisodeItem(("forward",), far, t, 1.0, 0.4) for t in (1.0, 2.0)]
+    mem.add_episode("d", [EpisodeItem(("turn_left",), here, 0.0, 1.0, 0.1), *fast])
+    return mem
+
+
+def test_credit_reaches_the_goal_a_push_set_up():
+    # the default half-life credits a goal to the choices that set it up, seconds before
+    params = ActingParams()
+    policy = Policy(options(), usefulness, memory=_credit_memory(params), weights={"d": 1.0}, params=params)
+    assert policy.choose(View(0.0, 0.0, 0.0, (0.3, 0.0))).option.name == "forward"
+    # a short one (the former 4 s) prefers the quick progress into the corner
+    short = ActingParams(discount_half_life=4.0)
+    policy = Policy(options(), usefulness, memory=_credit_memory(short), weights={"d": 1.0}, params=short)
+    assert policy.choose(View(0.0, 0.0, 0.0, (0.3, 0.0))).option.name == "turn_left"
