@@ -359,7 +359,7 @@ class RobotNode(Node):
         self.mode = config.clock.mode
         self.adapter: HardwareAdapter | None = adapter  # None: opened (and closed) by the node
         self.bounds.field = config.field  # poses and balls beyond the team's field (plus a margin) are refused
-        self._view_rejected = (id(None), 0)  # (world view, its rejections already counted)
+        self._view_ignored: tuple[int, dict[str, int]] = (id(None), {})  # (world view, its filtering already counted)
 
     # -------------------------------------------------- lifecycle
     def open(self) -> None:
@@ -484,12 +484,13 @@ class RobotNode(Node):
     def status(self) -> NodeStatus:
         """The heartbeat, with the live rejections of the world view and the wire's own drops counted in."""
         view = self.brain.view
-        seen_view, seen = self._view_rejected
+        seen_view, seen = self._view_ignored
         if id(view) != seen_view:
-            seen = 0
-        if view.rejected > seen:
-            self.counters.add("rejected/worldview/unusable", view.rejected - seen)  # low confidence, NaN, old
-        self._view_rejected = (id(view), view.rejected)
+            seen = {}
+        for why, count in view.ignored.items():  # routine filtering, not bad input: "filtered", not "rejected"
+            if count > seen.get(why, 0):
+                self.counters.add(f"filtered/worldview/{why}", count - seen.get(why, 0))
+        self._view_ignored = (id(view), dict(view.ignored))
         bus = getattr(self.adapter, "bus", None)
         for name in ("dropped", "overflows"):
             value = getattr(bus, name, None)

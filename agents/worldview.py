@@ -118,7 +118,8 @@ class WorldView:
     robots: dict[str, Observation] = field(default_factory=dict)
     now: float = 0.0
     frames: int = 0  # detection frames folded in
-    rejected: int = 0  # observations ignored (low confidence, out of order, unnamed)
+    rejected: int = 0  # observations ignored, in all (``ignored`` says why)
+    ignored: dict[str, int] = field(default_factory=dict)  # why -> count: low_confidence/<robot>, stale/<robot>, ...
     radii: dict[str, float] = field(default_factory=dict)  # robot id -> footprint radius (m), when known
     track: "BallTrack | None" = None  # the ball's track (None until the ball is first seen)
 
@@ -130,29 +131,36 @@ class WorldView:
     def observe_robot(self, robot_id: str, x: float, y: float, theta: float, t: float,
                       confidence: float = 1.0, camera: str = "") -> bool:
         """Fold in one robot observation; an older or unsure one than what we have is ignored."""
-        if not robot_id or confidence < self.params.min_robot_confidence or not _finite(x, y, theta, t):
-            self.rejected += 1
-            return False
+        if not robot_id:
+            return self._ignore("unnamed")
+        if not _finite(x, y, theta, t):
+            return self._ignore(f"not_finite/{robot_id}")
+        if confidence < self.params.min_robot_confidence:
+            return self._ignore(f"low_confidence/{robot_id}")
         old = self.robots.get(robot_id)
         if old is not None and t < old.t:
-            self.rejected += 1
-            return False
+            return self._ignore(f"out_of_order/{robot_id}")
         self.robots[robot_id] = Observation(x, y, wrap_angle(theta), t, confidence, camera)
         self.advance(t)
         return True
 
     def observe_ball(self, x: float, y: float, t: float, confidence: float = 1.0, camera: str = "") -> bool:
         """Fold in one ball sighting; an older one than the last sighting, or an unsure one, is ignored."""
-        if confidence < self.params.min_ball_confidence or not _finite(x, y, t):
-            self.rejected += 1
-            return False
+        if not _finite(x, y, t):
+            return self._ignore("not_finite/ball")
+        if confidence < self.params.min_ball_confidence:
+            return self._ignore("low_confidence/ball")
         if self.track is None:
             self.track = BallTrack(self.params)
         if not self.track.see(x, y, t, confidence, camera, self._pushers(t), self.field_spec):
-            self.rejected += 1
-            return False
+            return self._ignore("implausible/ball")  # older than the track, or a jump it cannot have made
         self.advance(t)
         return True
+
+    def _ignore(self, why: str) -> bool:
+        self.rejected += 1
+        self.ignored[why] = self.ignored.get(why, 0) + 1
+        return False
 
     @property
     def ball(self) -> Observation | None:

@@ -181,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
             growths.append(growth)
         print(f"{row.name:14s} {row.rss_start / 1024:12.1f} {row.rss_end / 1024:10.1f} {100 * growth:6.1f}% "
               f"{row.total('sent/'):9d} {row.total('dropped/'):7d} {row.total('rejected/protege/'):8d} "
-              f"{row.total('rejected/worldview/'):7d} {row.total('overflow/'):8d} {row.total('handler_errors/'):6d}")
+              f"{row.total('filtered/worldview/'):7d} {row.total('overflow/'):8d} {row.total('handler_errors/'):6d}")
     crashes = len(watch.failures)
     worst = max(growths) if growths else float("nan")
     ok = crashes == 0 and growths and worst <= GOAL_GROWTH
@@ -194,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         "worst_rss_growth": round(worst, 4), "goal_met": bool(ok),
         "nodes": {r.name: {"rss_start_kb": r.rss_start, "rss_end_kb": r.rss_end, "sent": r.total("sent/"),
                            "dropped": r.total("dropped/"), "rejected": r.total("rejected/protege/"),
-                           "ignored_by_view": r.total("rejected/worldview/"),
+                           "ignored_by_view": r.total("filtered/worldview/"),
                            "overflow": r.total("overflow/"), "handler_errors": r.total("handler_errors/")}
                   for r in rows.values()},
     }))

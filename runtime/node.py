@@ -97,7 +97,7 @@ def problem_summary(counters: dict[str, int], prefix: str = "", top: int = 2) ->
     ``rejected 3 (vision/main/detections/too_fast 3), overflow 12 (clock 12)``; "" when nothing did.
 
     With `prefix` (the team's key prefix) only samples on the team's keys count, shown without it, and
-    handler errors: a node's own routine filtering (e.g. ``rejected/worldview/unusable``, low-confidence
+    handler errors: a node's own routine filtering (``filtered/worldview/low_confidence/tank``, low-confidence
     poses) is no news at the end of every run. Why not the whole dict: dozens of keys; it goes to DEBUG."""
     parts = []
     for kind in PROBLEM_COUNTERS:

@@ -190,3 +190,23 @@ def test_robot_process_in_lockstep_with_sim_ir(router_endpoint, zenoh_client, tm
         proc.terminate()
         proc.wait(timeout=10)
     assert proc.returncode == 0, log_path.read_text(errors="replace")[-2000:]
+
+
+def test_the_world_view_s_routine_filtering_is_counted_by_reason_not_as_rejections(zenoh_client):
+    """A far small hat under the world view's confidence floor is filtering, named by robot; not bad input."""
+    cfg = RobotConfig.from_dict({"team": "rn-filter", "robot": "twin", "body": "wheeled", "clock": "sim"})
+    robot = RobotNode(cfg, zenoh_settings=zenoh_client)
+    robot.adapter = RecordingAdapter("twin", profile("wheeled"), clock=robot.now)
+    with robot:
+        view = robot.brain.view
+        floor = view.params.min_robot_confidence
+        for t in (1.0, 2.0, 3.0):
+            view.observe_robot("tank", 0.5, 0.6, 0.0, t, confidence=floor / 2)
+        robot.status()
+        view.observe_robot("tank", 0.5, 0.6, 0.0, 4.0, confidence=floor / 2)
+        view.observe_robot("tank", 0.5, 0.6, 0.0, 5.0, confidence=floor * 2)
+        view.observe_robot("tank", 0.5, 0.6, 0.0, 4.5, confidence=floor * 2)
+        counters = robot.status().counters
+    assert counters["filtered/worldview/low_confidence/tank"] == 4  # counted once each, across two statuses
+    assert counters["filtered/worldview/out_of_order/tank"] == 1
+    assert not any(k.startswith("rejected/worldview") for k in counters)

@@ -55,6 +55,11 @@ def test_view_folds_detection_frames_and_skips_unnamed_and_unsure_robots():
     assert v.robots["tank"].x == pytest.approx(0.1) and v.robots["tank"].t == 2.0
     assert v.ball is not None and (v.ball.x, v.ball.y) == (0.5, -0.1)
     assert v.now == 2.0 and v.frames == 1 and v.rejected == 2
+    assert v.ignored == {"unnamed": 1, "low_confidence/twin": 1}  # why, by robot: what `protege show` lists
+    v.observe_robot("tank", 0.1, 0.2, 0.3, 1.0)  # older than what the view holds
+    v.observe_ball(float("nan"), 0.0, 2.1)
+    assert v.ignored == {"unnamed": 1, "low_confidence/twin": 1, "out_of_order/tank": 1, "not_finite/ball": 1}
+    assert v.rejected == sum(v.ignored.values())
 
 
 def test_view_keeps_the_newest_observation_and_reports_staleness():
