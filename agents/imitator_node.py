@@ -457,7 +457,8 @@ def load_or_learn(config: ImitatorConfig) -> PrimitiveRecognizer:
             raise ModelFileError(path, f"{exc.reason}. Train one first: `protege learn-self --out {path}` (or "
                                  "--in-process), or set imitator.if_missing = \"learn-in-process\" for a simulated "
                                  "imitator") from None
-    log.warning("no model at %s: learning in-process (the imitator's adapter %s is simulated)", path, config.adapter)
+    log.info("no model at %s yet: learning in-process (the imitator's adapter %s is simulated), then saving it there",
+             path, config.adapter)
     obs = observe_in_process(p.self_observation, body=config.body, robot=config.robot,
                              sim={"field": params_to_dict(config.field)},  # on the team's field
                              progress=lambda s: log.info("%s", s))
@@ -554,10 +555,17 @@ def _rate(right: int, total: int) -> str:
     return f"{right}/{total} ({100.0 * right / total:.0f}%)" if total else "-"
 
 
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def format_model(m: ImitatorModel, key: str = "") -> str:
     """A short readable dump of one imitator's repertoire (like ``ros2 param dump``)."""
+    main = next((t for t in m.models if t.name == "main"), None)
+    held = "" if main is None else f", {_count(len(main.items), 'behaviour')}{' yet' if not main.items else ''}"
     lines = [f"{key or m.imitator}:",
-             f"  mode {m.mode}, repertoire {m.repertoire}, t {m.t:.1f} s, {m.episodes_played} episodes played",
+             f"  mode {m.mode}, repertoire mode {m.repertoire}{held}, t {m.t:.1f} s, "
+             f"{_count(m.episodes_played, 'episode')} played",
              f"  primitives: {', '.join(m.primitives) or '-'}"]
     state = m.state_path or "not saved"
     if m.state_path:
@@ -577,7 +585,7 @@ def format_model(m: ImitatorModel, key: str = "") -> str:
                  f"{m.gaps.unbridged} unbridged; {m.experiences} experiences")
     for table in m.models:
         lines.append(f"  model {table.name}: {table.matrix_size}x{table.matrix_size} matrix, "
-                     f"{len(table.items)} behaviours")
+                     f"{_count(len(table.items), 'behaviour')}")
         if not table.items:
             continue
         width = max(len(i.name) for i in table.items)

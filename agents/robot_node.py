@@ -417,7 +417,9 @@ class RobotNode(Node):
         now = self.now()
         was_playing = self.brain.playing
         if self.brain.on_episode(event, now):
-            self.log.info("episode %d %s: %s", event.episode + 1, event.event, self.brain.state)  # from 1, as the sim
+            # from 1, as the sim's lines; INFO only for the robot that plays it (the others' lines would bury them)
+            self.log.log(logging.INFO if was_playing or self.brain.playing else logging.DEBUG,
+                         "episode %d %s: %s", event.episode + 1, event.event, self.brain.state)
             if was_playing and not self.brain.playing:
                 self._stop_motors()
             self.publish_robot_status()

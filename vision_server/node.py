@@ -189,7 +189,11 @@ def run(config: VisionConfig, zenoh_settings: ZenohSettings | None = None, *, du
             node.detail = "" if calibrated else pipeline.reason
             if not calibrated and pipeline.counters["frames"] == 0:
                 node.detail = f"no frames yet from {source_name}"
-                log.warning("uncalibrated, publishing nothing: no frames yet from %s", source_name)
+                reports[0] += 1  # the first report comes before any camera could send: no news yet
+                log.log(logging.INFO if reports[0] == 1 else logging.WARNING,
+                        "uncalibrated, publishing nothing: no frames yet from %s", source_name)
+
+        reports = [0]
 
         source_name = v.source if v.source != "zenoh" else f"zenoh {keys.camera_frame(v.camera)}"
         node.every(max(v.calibration_publish_period, 0.1), lambda: publish_calibration(force=True))

@@ -10,6 +10,8 @@ first frame that shows it after the start, and the timeout ends the episode.
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 import time
 from typing import Any, Callable, Mapping
@@ -56,7 +58,8 @@ def observe_in_process(params: SelfObservationParams = SelfObservationParams(), 
     """
     cfg = self_observation_config(params, body=body, robot=robot, hat=hat, camera=camera, ir=ir, sim=sim)
     prof = body_profile(body)
-    brain = ImitatorBrain(robot, prof, ImitatorParams(mode="self-observe", self_observation=params),
+    quiet = dataclasses.replace(params, progress_every=0)  # the progress lines are this function's (per episode)
+    brain = ImitatorBrain(robot, prof, ImitatorParams(mode="self-observe", self_observation=quiet),
                           frame_period=cfg.clock.dt, field_spec=cfg.sim.field)
     mode = brain.mode
     assert isinstance(mode, SelfObserveMode)
