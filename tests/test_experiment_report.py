@@ -195,3 +195,10 @@ def test_markdown_lists_imitator_then_demonstrators_then_baselines():
     rows = [line.split("|")[1].strip() for line in md.splitlines() if line.startswith("| ") and "role" not in line]
     table = rows[:6]
     assert table[0] == "imitator" and set(table[1:3]) == {"tank", "saboteur"}
+
+
+def test_results_json_holds_no_float_noise():
+    from protege.agents.experiment.report import rounded
+
+    assert rounded({"t": 16.199999983799998, "xs": [0.1 + 0.2, 3], "n": 2, "s": "a"}) == \
+        {"t": 16.2, "xs": [0.3, 3], "n": 2, "s": "a"}

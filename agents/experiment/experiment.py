@@ -279,7 +279,7 @@ class Progress:
         self.done += 1
         self.phase_done += 1
         self.phase_goals += outcome == "goal"
-        self.played.append({"phase": self.phase, "agent": who, "outcome": outcome, "seconds": round(seconds, 1)})
+        self.played.append({"phase": self.phase, "agent": who, "outcome": outcome, "seconds": round(seconds, 3)})
         elapsed = time.monotonic() - self.t0
         left = elapsed / self.done * max(0, self.total - self.done)
         self.say(f"{self.phase} | episode {self.phase_done}/{self.phase_total} ({who}: {outcome.replace('_', ' ')}"

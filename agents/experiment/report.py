@@ -299,7 +299,10 @@ def _ordered_agents(results: ExperimentResults) -> list[str]:
 def markdown(results: ExperimentResults) -> str:
     """The results table, the goals met or missed, and how the figures were produced."""
     lines = [f"# Experiment results{' — ' + results.team if results.team else ''}", ""]
-    lines.append(f"Produced by the **{results.mode}** run, seeds {', '.join(str(s) for s in results.seeds)}. "
+    run_seeds = results.extra.get("experiment_seeds")
+    lines.append(f"Produced by the **{results.mode}** run"
+                 f"{f', experiment seeds {run_seeds}' if run_seeds else ''}: evaluation starts from placement seeds "
+                 f"{', '.join(str(s) for s in results.seeds)}. "
                  "Median and mean times to goal use successful episodes only (– when there were none).")
     lines += ["", "| agent | role | episodes | success | median time (s) | mean time (s) | own goals | path length (m) |",
               "|---|---|---:|---:|---:|---:|---:|---:|"]
@@ -508,6 +511,17 @@ def plot_repertoire(results: ExperimentResults, path: Path, params: ReportParams
 # ---------------------------------------------------------------- writing
 
 
+def rounded(value: Any, digits: int = 6) -> Any:
+    """`value` with every float rounded to `digits` decimals (µm, µs): 16.2, not 16.199999983799998."""
+    if isinstance(value, float):
+        return round(value, digits)
+    if isinstance(value, dict):
+        return {k: rounded(v, digits) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [rounded(v, digits) for v in value]
+    return value
+
+
 def write_report(results: ExperimentResults, folder: str | Path, params: ReportParams = ReportParams(),
                  spec: FieldSpec = DEFAULT_FIELD) -> ReportFiles:
     """Write results.json, results.md and the pictures under `folder` (created); refuse invalid results."""
@@ -518,7 +532,7 @@ def write_report(results: ExperimentResults, folder: str | Path, params: ReportP
     if problems:
         raise ValueError("results do not match the schema: " + "; ".join(problems))
     jpath = out / params.json_name
-    jpath.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
+    jpath.write_text(json.dumps(rounded(data), indent=2, allow_nan=False) + "\n")
     mpath = out / params.markdown_name
     mpath.write_text(markdown(results))
     pictures = (
