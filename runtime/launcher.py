@@ -437,7 +437,8 @@ class Launcher:
                 continue
             self.say(f"{spec.name} failed: {_describe_exit(code)}; log: {child.log_path}")
             if code == CONFIG_ERROR_EXIT and not child.hung:
-                self.say(f"{spec.name} rejected its configuration; not restarting it")
+                self.say(f"{spec.name} cannot run as configured (a bad setting, or a device it names is missing: "
+                         "its last lines say which); not restarting it")
             elif spec.policy.restart == "on-failure" and child.restarts < spec.policy.max_restarts:
                 child.exit_code = code  # the last failure, should the run end before the restart
                 child.restarts += 1

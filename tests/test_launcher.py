@@ -129,4 +129,4 @@ def test_a_node_rejecting_its_configuration_is_not_restarted(tmp_path):
     launcher, out = make_launcher(tmp_path, [bad])
     result = launcher.run(duration=30, install_signals=False)
     assert result.exit_code == 1 and result.restarts["badconf"] == 0
-    assert "rejected its configuration; not restarting it" in out.getvalue()
+    assert "cannot run as configured" in out.getvalue() and "not restarting it" in out.getvalue()
