@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import json
+import re
 import tomllib
 import types
 import typing
@@ -38,6 +39,38 @@ class ConfigError(ValueError):
     def moved(self, path: str) -> "ConfigError":
         """The same error about the field at `path` (e.g. where the team file set what a node was given)."""
         return ConfigError(path, self.problem, self.allowed, self.hint)
+
+    def with_value_hint(self, data: Mapping[str, Any]) -> "ConfigError":
+        """This error with a did-you-mean for its value, looked up at its path in `data` (a team file), when it
+        lists what is allowed and has no hint yet: one place for every loader's "not a known ..." errors."""
+        if self.hint or not self.allowed:
+            return self
+        node: Any = data
+        for part in self.path.split("."):
+            if not isinstance(node, Mapping) or part not in node:
+                return self
+            node = node[part]
+        hint = value_hint(node, self.allowed)
+        return ConfigError(self.path, self.problem, self.allowed, hint) if hint else self
+
+
+def allowed_values(allowed: str) -> list[str]:
+    """The values an "allowed" text lists ("a, b, or 'module:Class'" -> a, b, module:Class), quotes stripped."""
+    out = []
+    for item in re.split(r",\s*(?:or\s+)?|\s+or\s+", allowed):
+        item = item.strip().strip("'\"")
+        if item and item != "or":
+            out.append(item)
+    return out
+
+
+def value_hint(value: Any, allowed: str | Iterable[str]) -> str | None:
+    """"did you mean 'expert'?" for a misspelt string value, when one allowed value is close enough."""
+    if not isinstance(value, str) or not value:
+        return None
+    choices = allowed_values(allowed) if isinstance(allowed, str) else [str(a) for a in allowed]
+    close = difflib.get_close_matches(value, [c for c in choices if c != value], n=1, cutoff=0.6)
+    return f"did you mean {close[0]!r}?" if close else None
 
 
 def typo_hint(name: str, value: Any, allowed: Iterable[str]) -> str | None:
@@ -121,7 +154,8 @@ def coerce(value: Any, hint: Any, path: str) -> Any:
     if origin is Literal:
         allowed = typing.get_args(hint)
         if value not in allowed:
-            raise ConfigError(path, f"{value!r} is not allowed", ", ".join(repr(a) for a in allowed))
+            raise ConfigError(path, f"{value!r} is not allowed", ", ".join(repr(a) for a in allowed),
+                              value_hint(value, [str(a) for a in allowed]))
         return value
     if origin in (Union, types.UnionType):
         args = typing.get_args(hint)

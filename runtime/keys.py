@@ -133,3 +133,46 @@ class Keys:
     def node_of(self, key: str) -> str:
         """The last chunk of a per-node key such as alive/<node> or ack/<node>."""
         return key.rsplit("/", 1)[-1]
+
+
+#: A key that carries no message: a liveliness token (presence), declared, never put.
+LIVELINESS = "liveliness token"
+
+#: What each key of a team carries, as docs/protocol.md's key table says (tests/test_keys_config.py holds the
+#: two together): the key below ``<root>/<team>/``, one ``*`` per name chunk, and its message kind (or
+#: LIVELINESS). ``imitator/*/model`` is a queryable whose replies are ``imitator_model`` messages.
+KEY_KINDS: tuple[tuple[str, str], ...] = (
+    ("clock", "clock"),
+    ("ack/*", "ack"),
+    ("lockstep/*", LIVELINESS),
+    ("camera/*/frame", "camera_frame"),
+    ("camera/*/calibration", "camera_calibration"),
+    ("vision/*/detections", "detection_frame"),
+    ("robot/*/pose", "robot_pose"),
+    ("robot/*/ir", "ir_packet"),
+    ("robot/*/can", "can_frame"),
+    ("robot/*/status", "robot_status"),
+    ("imitator/*/recognized", "recognized"),
+    ("imitator/*/prediction", "prediction"),
+    ("imitator/*/lp", "learning_preference"),
+    ("imitator/*/model", "imitator_model"),
+    ("episode", "episode_event"),
+    ("truth/world", "truth"),
+    ("truth/commands", "command_record"),
+    ("alive/*", LIVELINESS),
+    ("status/*", "node_status"),
+)
+
+
+def key_kind(key: str) -> tuple[str, str] | None:
+    """(pattern, kind) the protocol gives a full key ``<root>/<team>/...`` (see KEY_KINDS); None for a key it
+    does not know (another root's layout, a key of the user's, a mistyped one), so a tool can say so."""
+    chunks = key.strip("/").split("/")
+    if len(chunks) < 3:
+        return None
+    rest = chunks[2:]
+    for pattern, kind in KEY_KINDS:
+        parts = pattern.split("/")
+        if len(parts) == len(rest) and all(p == "*" and _CHUNK.match(c) or p == c for p, c in zip(parts, rest)):
+            return pattern, kind
+    return None

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from .clock import ClockParams, clock_params
-from .config import ConfigError, apply_override, build_params, parse_override, params_to_dict
+from .config import ConfigError, apply_override, build_params, parse_override, params_to_dict, value_hint
 from .geometry import DEFAULT_FIELD, FIELD_MARKER_ID_BASE, CameraSpec, FieldSpec
 from .keys import check_chunk
 from .nodekinds import check_module, check_node_config, node_kind
@@ -122,8 +122,9 @@ class Team:
         return _node_specs(self)
 
     def check(self) -> list[ConfigError]:
-        """Every problem the nodes' own config loaders find in what the launcher would hand them."""
-        return check_node_specs(self.node_specs())
+        """Every problem the nodes' own config loaders find in what the launcher would hand them (a misspelt
+        value with a did-you-mean from the team file's value at the problem's path)."""
+        return [problem.with_value_hint(self.raw) for problem in check_node_specs(self.node_specs())]
 
 
 _TOP_LEVEL = ("team", "field", "zenoh", "clock", "episodes", "camera", "robots", "sim", "vision", "imitator", "nodes")
@@ -185,9 +186,11 @@ def parse_robots(table: Any, where: str = "robots") -> dict[str, RobotEntry]:
                 raise ConfigError(f"{at}.{required}", "missing")
         entry = build_params(RobotEntry, entry_table, at)
         if entry.body not in bodies:
-            raise ConfigError(f"{at}.body", f"{entry.body!r} is not a known body", ", ".join(bodies))
+            raise ConfigError(f"{at}.body", f"{entry.body!r} is not a known body", ", ".join(bodies),
+                              value_hint(entry.body, bodies))
         if entry.adapter not in adapters:
-            raise ConfigError(f"{at}.adapter", f"{entry.adapter!r} is not a known adapter", ", ".join(adapters))
+            raise ConfigError(f"{at}.adapter", f"{entry.adapter!r} is not a known adapter", ", ".join(adapters),
+                              value_hint(entry.adapter, adapters))
         # the skill and its skill_params are the robot node's to check (check_node_specs runs its loader)
         _check_adapter_options(entry, at)
         if not 0 <= entry.hat < FIELD_MARKER_ID_BASE:
@@ -278,7 +281,13 @@ def load_team(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> 
     for text in overrides:
         parts, value = parse_override(text)
         apply_override(data, parts, value)
-    return parse_team(data, path)
+    try:
+        return parse_team(data, path)
+    except ConfigError as exc:  # e.g. clock.mode = "lockstpe": a did-you-mean from the value the file gave
+        hinted = exc.with_value_hint(data)
+        if hinted is exc:
+            raise
+        raise hinted from None
 
 
 # ------------------------------------------------------------------ nodes

@@ -77,3 +77,45 @@ def test_shipped_zenoh_configs_keep_multicast_off():
     for path in files:
         conf = build_config(ZenohSettings(config_file=str(path)))
         assert _json(conf, "scouting/multicast/enabled") is False, path.name
+
+
+def test_key_kind_knows_what_each_key_carries():
+    from protege.runtime.keys import LIVELINESS, key_kind
+
+    k = Keys("soccer")
+    expected = {k.clock(): "clock", k.ack("vision-main"): "ack", k.lockstep("sim"): LIVELINESS,
+                k.camera_frame("main"): "camera_frame", k.camera_calibration("main"): "camera_calibration",
+                k.detections("main"): "detection_frame", k.pose("tank"): "robot_pose", k.ir("tank"): "ir_packet",
+                k.can("tank"): "can_frame", k.robot_status("tank"): "robot_status",
+                k.recognized("imitator"): "recognized", k.prediction("imitator"): "prediction",
+                k.lp("imitator"): "learning_preference", k.model("imitator"): "imitator_model",
+                k.episode(): "episode_event", k.truth("world"): "truth", k.truth("commands"): "command_record",
+                k.alive("sim"): LIVELINESS, k.status("sim"): "node_status"}
+    assert {key: (key_kind(key) or ("", None))[1] for key in expected} == expected
+    for unknown in ("protege/soccer/truth/other", "protege/soccer/robot/Tank/pose", "protege/soccer",
+                    "protege/soccer/robot/tank/pose/extra", "protege/soccer/mine"):
+        assert key_kind(unknown) is None, unknown
+
+
+@pytest.mark.source_tree  # docs/ is not in the wheel
+def test_the_key_kinds_are_the_protocol_docs_key_table():
+    """runtime/keys.py KEY_KINDS and docs/protocol.md's key table say the same: each key, its kind."""
+    import re
+    from pathlib import Path
+
+    from protege.runtime.keys import KEY_KINDS, LIVELINESS
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    table = text.split("\n## Keys\n", 1)[1].split("\n## ", 1)[0]
+    documented = {}
+    for line in table.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) < 3 or not cells[0].startswith("`"):
+            continue
+        key = re.sub(r"<[a-z]+>", "*", cells[0].strip("`"))
+        kinds = re.findall(r"`([a-z_]+)`", cells[2])
+        if "liveliness token" in cells[2]:
+            documented[key] = LIVELINESS
+        elif kinds:
+            documented[key] = kinds[-1]  # "queryable → `imitator_model`": its replies' kind
+    assert documented and documented == dict(KEY_KINDS)

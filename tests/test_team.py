@@ -123,3 +123,35 @@ def test_robots_know_teammates_only_by_name_and_hat():
     imitator = next(s for s in team.node_specs() if s.name == "imitator")
     assert imitator.config["robots"] == {rid: {"hat": e.hat} for rid, e in team.robots.items()}
     assert imitator.config["adapter"] == team.robots["imitator"].adapter  # its own wire, and only its own
+
+
+@pytest.mark.parametrize("override, path, meant", [
+    ("robots.tank.adapter=sim-cam", "robots.tank.adapter", "sim-can"),  # the team file's own check
+    ("robots.tank.body=tnak", "robots.tank.body", "tank"),
+    ("robots.tank.role=imitatr", "robots.tank.role", "imitator"),  # a Literal field
+    ("clock.mode=lockstpe", "clock.mode", "lockstep"),  # clock.py's check, hinted by load_team
+    ("robots.tank.restart.restart=onfailure", "robots.tank.restart.restart", "on-failure"),
+])
+def test_a_misspelt_value_gets_a_did_you_mean_at_load(override, path, meant):
+    with pytest.raises(ConfigError) as info:
+        load_team(SOCCER, [override])
+    assert info.value.path == path and info.value.allowed
+    assert str(info.value).endswith(f"; did you mean {meant!r}?"), str(info.value)
+
+
+def test_a_misspelt_value_a_node_refuses_gets_a_did_you_mean_from_the_team_file():
+    (problem,) = load_team(SOCCER, ["robots.tank.skill=expret"]).check()  # the robot node's own loader's error
+    assert problem.path == "robots.tank.skill" and "not a known skill" in str(problem)
+    assert problem.hint == "did you mean 'expert'?"
+    (problem,) = load_team(SOCCER, ["robots.tank.skill=zzz"]).check()  # nothing close: only what is allowed
+    assert problem.hint is None and "expert" in problem.allowed
+
+
+def test_value_hints_read_the_allowed_text():
+    from protege.runtime.config import allowed_values, value_hint
+
+    assert allowed_values("clumsy, expert, or 'module:Class'") == ["clumsy", "expert", "module:Class"]
+    assert allowed_values("'embedded' or 'tcp/<host>:<port>'") == ["embedded", "tcp/<host>:<port>"]
+    assert value_hint("embeded", "'embedded' or 'tcp/<host>:<port>'") == "did you mean 'embedded'?"
+    assert value_hint("sim-cam", ["serial-ir", "sim-can", "sim-ir"]) == "did you mean 'sim-can'?"
+    assert value_hint(3, "0..63") is None and value_hint("far off", "a, b") is None
