@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import sys
 import threading
+import time
 from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import IO, Any
@@ -38,14 +39,23 @@ class ViewParams:
     scale: float = 300.0  # SVG pixels per metre of field
     margin: float = 30.0  # SVG pixels around the field
     episode_query_timeout: float = 2.0  # s to wait for the sim's answer about the running episode at start
+    stale_after: float = 3.0  # s (wall) without any sample before the page and the terminal say the team is quiet
+    watch_period: float = 0.5  # s between the terminal's looks at whether the team went quiet
+    # what the state's numbers are rounded to (the wire's floats carry 17 digits no one reads)
+    position_digits: int = 4  # m: 0.1 mm
+    time_digits: int = 3  # s: 1 ms
+    angle_digits: int = 3  # rad: 0.001 rad
 
 
 class FieldState:
     """The newest of everything the page shows, fed from zenoh callbacks (any thread)."""
 
-    def __init__(self, field: FieldSpec = DEFAULT_FIELD) -> None:
+    def __init__(self, field: FieldSpec = DEFAULT_FIELD, params: ViewParams = ViewParams()) -> None:
         self.field = field
+        self.params = params
         self.lock = threading.Lock()
+        self.started = time.monotonic()
+        self.last_sample: float | None = None  # time.monotonic() of the newest sample, None before any
         self.robots: dict[str, dict[str, Any]] = {}
         self.ball: dict[str, float] | None = None
         self.recognized: dict[str, dict[str, Any]] = {}
@@ -57,9 +67,31 @@ class FieldState:
         self.detections: dict[str, DetectionFrame] = {}
         self._counted: set[tuple[int, str, float]] = set()
 
+    def _pos(self, v: float) -> float:
+        return round(v, self.params.position_digits)
+
+    def _time(self, v: float) -> float:
+        return round(v, self.params.time_digits)
+
+    def heard(self) -> None:
+        """A sample came (whatever it holds): the team is there."""
+        with self.lock:
+            self.last_sample = time.monotonic()
+
+    def quiet_for(self) -> float:
+        """s (wall) since the newest sample on any of the view's keys (since the view started, before any)."""
+        with self.lock:
+            last = self.started if self.last_sample is None else self.last_sample
+        return time.monotonic() - last
+
+    def stale(self) -> bool:
+        """Nothing heard for ``params.stale_after`` s: the team stopped, or is not there."""
+        return self.quiet_for() >= self.params.stale_after
+
     def on_sample(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         payload = sample.payload.to_bytes()
+        self.heard()
         try:
             if key.endswith("/frame") and "/camera/" in key:
                 with self.lock:
@@ -69,7 +101,8 @@ class FieldState:
             elif key.endswith("/recognized"):
                 r = Recognized.decode(payload)
                 with self.lock:
-                    self.recognized[r.demonstrator] = {"label": r.label, "start_t": r.start_t, "end_t": r.end_t}
+                    self.recognized[r.demonstrator] = {"label": r.label, "start_t": self._time(r.start_t),
+                                                       "end_t": self._time(r.end_t)}
             elif key.endswith("/prediction"):
                 p = Prediction.decode(payload)
                 with self.lock:
@@ -85,27 +118,30 @@ class FieldState:
 
     def _detections(self, det: DetectionFrame) -> None:
         # t: the frame's capture time, so a drawn robot can be matched to the robot/<id>/pose of the same frame
-        robots = {(r.id or f"hat{r.hat}"): {"hat": r.hat, "x": round(r.x, 3), "y": round(r.y, 3),
-                                             "theta": round(r.theta, 3), "confidence": round(r.confidence, 2),
-                                             "t": det.t_capture}
+        robots = {(r.id or f"hat{r.hat}"): {"hat": r.hat, "x": self._pos(r.x), "y": self._pos(r.y),
+                                             "theta": round(r.theta, self.params.angle_digits),
+                                             "confidence": round(r.confidence, 2), "t": self._time(det.t_capture)}
                   for r in det.robots}
         ball = max(det.balls, key=lambda b: b.confidence, default=None)
         with self.lock:
             self.detections[det.camera] = det
             self.robots = robots
-            self.ball = None if ball is None else {"x": round(ball.x, 3), "y": round(ball.y, 3)}
+            self.ball = None if ball is None else {"x": self._pos(ball.x), "y": self._pos(ball.y)}
 
     def _episode(self, ev: EpisodeEvent) -> None:
         with self.lock:
-            self.episode = {"episode": ev.episode, "event": ev.event, "robot": ev.robot, "t": round(ev.t, 1)}
+            # episode: as on the wire (from 0); the page shows it counted from 1, as the sim's and launcher's lines
+            self.episode = {"episode": ev.episode, "event": ev.event, "robot": ev.robot, "t": self._time(ev.t)}
             mark = (ev.episode, ev.event, ev.t)
             if ev.event in self.score and mark not in self._counted:  # an event heard twice counts once
                 self._counted.add(mark)
                 self.score[ev.event] += 1
 
     def snapshot(self) -> dict[str, Any]:
+        quiet = self.quiet_for()
         with self.lock:
-            return {"field": {"length": self.field.length, "width": self.field.width,
+            return {"quiet_for": round(quiet, 1), "stale": quiet >= self.params.stale_after,
+                    "field": {"length": self.field.length, "width": self.field.width,
                               "goal_width": self.field.goal_width},
                     "robots": dict(self.robots), "ball": self.ball, "recognized": dict(self.recognized),
                     "prediction": dict(self.prediction), "lp": dict(self.lp), "episode": dict(self.episode),
@@ -163,6 +199,7 @@ svg { background: #2e7d32; }
 </style></head>
 <body>
 <h3 id="episode">waiting for the team...</h3>
+<p id="stale" style="color: #b71c1c; font-weight: bold"></p>
 <div id="top">
   <svg id="field" xmlns="http://www.w3.org/2000/svg"></svg>
   <div id="side"><h4>learning preference</h4><div id="lps"></div><h4>recognised / predicted</h4><div id="pieces"></div></div>
@@ -224,10 +261,14 @@ function draw(s) {
     pieces.appendChild(row);
   }
   const e = s.episode, h = document.getElementById("episode");
-  h.textContent = (e.episode !== undefined ? "episode " + e.episode + " " + (e.robot || "") + ": " + e.event +
+  // the wire counts episodes from 0; the page from 1, as the sim's and the launcher's lines do
+  h.textContent = (e.episode !== undefined ? "episode " + (e.episode + 1) + (e.robot ? " " + e.robot : "") + ": " + e.event +
                    " at " + e.t + " s" : "no episode yet") +
                   " | goals " + s.score.goal + ", own goals " + s.score.own_goal;
   h.dataset.goals = s.score.goal;
+  const stale = document.getElementById("stale");
+  stale.textContent = s.stale ? "no data for " + Math.round(s.quiet_for) + " s: is the team running?" : "";
+  stale.dataset.stale = s.stale;
   if (s.cameras.length && !window.cameraTimer) {
     const img = document.getElementById("camera");
     const reload = () => { img.src = "/camera/" + s.cameras[0] + ".jpg?" + Date.now(); };
@@ -279,7 +320,7 @@ class ViewServer:
 
     def __init__(self, settings: ZenohSettings, prefix: str, params: ViewParams = ViewParams(),
                  field: FieldSpec = DEFAULT_FIELD) -> None:
-        self.state = FieldState(field)
+        self.state = FieldState(field, params)
         self.params = params
         handler = type("Handler", (_Handler,), {"state": self.state, "params": params})
         self.httpd = ThreadingHTTPServer((params.host, params.port), handler)
@@ -324,9 +365,24 @@ def serve(settings: ZenohSettings, prefix: str, *, params: ViewParams = ViewPara
     """Serve the view until `stop` (or Ctrl-C), printing its address."""
     stop = stop or threading.Event()
     with ViewServer(settings, prefix, params) as view:
-        out.write(f"protege view: {view.url} (Ctrl-C stops)\n")
-        out.flush()
+        say(out, f"protege view: {view.url} (Ctrl-C stops)")
         try:
-            stop.wait()
+            watch_quiet(view.state, stop, out, params)
         except KeyboardInterrupt:
             pass
+
+
+def say(out: IO[str], line: str) -> None:
+    out.write(line + "\n")
+    out.flush()
+
+
+def watch_quiet(state: FieldState, stop: threading.Event, out: IO[str], params: ViewParams = ViewParams()) -> None:
+    """Until `stop`: say once on `out` when the team goes quiet (no sample for ``stale_after`` s), and once
+    when it is heard again, as the page does, so a terminal left open tells it too."""
+    quiet = False
+    while not stop.wait(params.watch_period):
+        if state.stale() != quiet:
+            quiet = not quiet
+            say(out, f"protege view: no data for {params.stale_after:g} s: is the team running?" if quiet
+                else "protege view: hearing the team again")

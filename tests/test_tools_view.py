@@ -120,11 +120,74 @@ def test_a_headless_browser_draws_each_robot_where_its_pose_says(view, tmp_path)
         assert f"{robot.id} #{robot.hat}" in dom
     assert re.search(r'id="ball"[^>]*data-x="0.1"', dom) or re.search(r'data-x="0.1"[^>]*id="ball"', dom)
     assert 'id="lp-tank" data-lp="0.7"' in dom and "tank #2 -&gt; forward" in dom
-    assert "episode 4 tank: goal at 26.6 s" in dom and "goals 1" in dom
+    assert "episode 5 tank: goal at 26.6 s" in dom and "goals 1" in dom  # the wire's episode 4, counted from 1
+
+
+@pytest.mark.integration
+def test_the_page_says_when_the_team_is_quiet(router, tmp_path):
+    browser = _chromium()
+    settings = client_settings(router)
+    with ViewServer(settings, "protege/quiet", ViewParams(stale_after=0.5)) as server:
+        assert wait_until(lambda: json.loads(_get(server.url + "state"))["stale"], 10)
+        dom = _dump_dom(browser, server.url, tmp_path)
+        notice = re.compile(r'<p id="stale"[^>]*>no data for \d+ s: is the team running\?</p>')
+        assert notice.search(dom) and 'data-stale="true"' in dom, dom[:3000]
+        stop = threading.Event()
+
+        def talk() -> None:  # the team is back: an event every 0.1 s
+            with open_session(settings) as session:
+                while not stop.wait(0.1):
+                    session.put("protege/quiet/episode", EpisodeEvent(episode=0, event="start", t=1.0).encode())
+        talker = threading.Thread(target=talk)
+        talker.start()
+        try:
+            assert wait_until(lambda: not json.loads(_get(server.url + "state"))["stale"], 10)
+            dom = _dump_dom(browser, server.url, tmp_path)
+        finally:
+            stop.set()
+            talker.join(timeout=10)
+    assert not notice.search(dom) and 'data-stale="false"' in dom and "episode 1: start at 1 s" in dom, dom[:3000]
+
+
+def test_the_state_rounds_what_no_one_reads():
+    from protege.runtime.view import FieldState
+
+    state = FieldState()
+    robot = RobotDetection("tank", 2, 0.123456789012, -0.98765432101, 1.23456789, 0.912345, 100.0, 80.0)
+    state._detections(DetectionFrame(seq=1, t_capture=54.199999945799995, t_sent=54.2, camera="main",
+                                     robots=[robot], balls=[BallDetection(0.11111111, -0.2222222, 0.8)]))
+    state._episode(EpisodeEvent(episode=2, event="goal", t=26.600000000000001234, robot="tank"))
+    snap = state.snapshot()
+    assert snap["robots"]["tank"] == {"hat": 2, "x": 0.1235, "y": -0.9877, "theta": 1.235, "confidence": 0.91,
+                                      "t": 54.2}  # 0.1 mm, 0.001 rad, 1 ms
+    assert snap["ball"] == {"x": 0.1111, "y": -0.2222} and snap["episode"]["t"] == 26.6
+    assert snap["episode"]["episode"] == 2  # as on the wire; the page adds 1
+    assert len(json.dumps(snap)) < 700
+
+
+def test_the_view_says_once_when_the_team_goes_quiet_and_when_it_is_back():
+    from protege.runtime.view import FieldState, watch_quiet
+
+    params = ViewParams(stale_after=0.3, watch_period=0.05)
+    state, out, stop = FieldState(params=params), io.StringIO(), threading.Event()
+    assert not state.stale() and not state.snapshot()["stale"]
+    watcher = threading.Thread(target=watch_quiet, args=(state, stop, out, params))
+    watcher.start()
+    try:
+        assert wait_until(lambda: "no data for 0.3 s: is the team running?" in out.getvalue(), 10)
+        assert state.snapshot()["stale"] and state.snapshot()["quiet_for"] >= 0.3
+        state.heard()
+        assert wait_until(lambda: "hearing the team again" in out.getvalue(), 10)
+        assert not state.snapshot()["stale"]
+        assert wait_until(lambda: out.getvalue().count("no data for") == 2, 10)  # quiet again: said again, once
+    finally:
+        stop.set()
+        watcher.join(timeout=10)
+    assert out.getvalue().count("hearing the team again") == 1
 
 
 #: Drawn within this of the pose the vision server reported for the same camera frame (the state rounds to
-#: 1 mm, the SVG to a fraction of a pixel at 300 px/m).
+#: 0.1 mm, the SVG to a fraction of a pixel at 300 px/m).
 TOLERANCE_MM = 5.0
 
 
@@ -143,8 +206,8 @@ def test_a_headless_browser_draws_a_launched_teams_robots_where_their_poses_say(
 
         def on_pose(sample) -> None:
             pose = RobotPose.decode(sample.payload.to_bytes())
-            with lock:
-                poses.setdefault(pose.robot, {})[pose.t_capture] = pose
+            with lock:  # by its capture time to 1 ms, as the view's state gives it
+                poses.setdefault(pose.robot, {})[round(pose.t_capture, 3)] = pose
 
         with open_session(settings) as session, ViewServer(settings, "protege/small") as view:
             sub = session.declare_subscriber("protege/small/robot/*/pose", on_pose)
