@@ -15,6 +15,7 @@ import argparse
 import json
 import os
 import sys
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -53,6 +54,11 @@ def _no_team(settings: ZenohSettings | None) -> str:
 def _add_zenoh_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--router", help="router endpoint, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--zenoh-config", help=f"a zenoh config file (replaces the defaults; also ${CONFIG_ENV})")
+
+
+def _add_team_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"),
+                   help="the team's name, its keys' second chunk (default $PROTEGE_TEAM, else soccer)")
 
 
 def _team_prefix(args: argparse.Namespace) -> str:
@@ -125,9 +131,7 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def cmd_spy(args: argparse.Namespace) -> int:
-    from .tools import spy
-
-    from .tools import team_keyexprs
+    from .tools import spy, team_keyexprs
 
     keyexpr = args.keyexpr or team_keyexprs(_team_prefix(args), camera=args.camera)
     fields = [f for v in args.fields or [] for f in v.split(",") if f] or None
@@ -139,10 +143,11 @@ def cmd_spy(args: argparse.Namespace) -> int:
 
 
 def cmd_hz(args: argparse.Namespace) -> int:
-    from .tools import hz
+    from .tools import hz, team_keyexprs
 
+    keyexpr = args.keyexpr or team_keyexprs(_team_prefix(args), camera=args.camera)
     try:
-        hz(_settings(args), args.keyexpr, window=args.window, duration=args.duration, wall=args.wall)
+        hz(_settings(args), keyexpr, window=args.window, duration=args.duration, wall=args.wall)
     except KeyboardInterrupt:
         pass
     return 0
@@ -156,13 +161,17 @@ def cmd_nodes(args: argparse.Namespace) -> int:
 
 
 def cmd_pub(args: argparse.Namespace) -> int:
-    from .tools import PubError, build_message, pub
+    from .tools import PubError, build_message, check_key, kind_type, pub
 
-    try:
+    try:  # the kind, then whether the key carries it, then the fields
+        kind_type(args.kind)
+        note = check_key(args.key, args.kind)
         message = build_message(args.kind, args.fields)
     except PubError as exc:
         print(f"protege pub: {exc}", file=sys.stderr)
         return 2
+    if note:
+        print(f"protege pub: {note}", file=sys.stderr)
     sent = pub(_settings(args), args.key, message, count=args.count, rate=args.rate)
     print(f"protege pub: {sent} x {message.KIND} on {args.key}", file=sys.stderr)
     return 0
@@ -204,7 +213,7 @@ def cmd_can_dbc(args: argparse.Namespace) -> int:
 def cmd_record(args: argparse.Namespace) -> int:
     from .record import record
 
-    out = Path(args.out or f"runs/{args.team}-{__import__('time').strftime('%Y%m%d-%H%M%S')}.mcap")
+    out = Path(args.out or f"runs/{args.team}-{time.strftime('%Y%m%d-%H%M%S')}.mcap")
     settings = _settings(args)
     print(f"protege record: to {out} (Ctrl-C stops)", file=sys.stderr, flush=True)
     stats = record(settings, out, args.keyexpr, team=args.team, camera=args.camera, foxglove=args.foxglove,
@@ -215,20 +224,27 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from .record import replay
+    from .record import RecordParams, check_recording, recorded_count, replay
 
     if not Path(args.file).is_file():
         print(f"protege replay: no recording at {args.file}", file=sys.stderr)
         return 2
-    from .record import check_recording
-
     problem = check_recording(args.file)
     if problem:
         print(f"protege replay: {args.file} {problem}", file=sys.stderr)
         return 2
-    sent = replay(_settings(args), args.file, speed=args.speed, step=sys.stdin if args.step else None,
-                  report=sys.stdout)
-    print(f"protege replay: {sent} messages from {args.file}")
+    settings = _settings(args)
+    total = recorded_count(args.file)
+    speed = RecordParams.speed if args.speed is None else args.speed
+    pace = "as fast as possible" if speed <= 0 else f"at {speed:g}x the recorded pace"
+    if not args.step:
+        print(f"protege replay: {args.file}, {'?' if total is None else total} messages, {pace} (Ctrl-C stops)",
+              file=sys.stderr, flush=True)
+    t0 = time.monotonic()
+    sent = replay(settings, args.file, speed=speed, step=sys.stdin if args.step else None, report=sys.stdout,
+                  progress=sys.stderr)
+    of = "" if total is None or sent == total else f" ({total} recorded)"
+    print(f"protege replay: {sent} messages from {args.file}{of} in {time.monotonic() - t0:.1f} s")
     return 0
 
 
@@ -255,7 +271,10 @@ def cmd_learn_self(args: argparse.Namespace) -> int:
 
 def cmd_model(args: argparse.Namespace) -> int:
     from protege.agents.imitator_node import model_command  # lazy, like learn-self
+    from .zconfig import client_settings_for
 
+    # the same router model_command picks: kept for main's one-line "no team at ..., found in ..." message
+    args.zenoh_settings = client_settings_for(args.router, getattr(args, "zenoh_config", None))
     return model_command(args)
 
 
@@ -264,7 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("launch", help="run a team: router, sim, vision, robots, each its own process")
-    p.add_argument("team_file")
+    p.add_argument("team_file", help="a team file (TOML), e.g. deploy/teams/soccer.toml")
     p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override a team-file field")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--run-dir", help="where logs and node configs go (default runs/<team>-<time>)")
@@ -277,36 +296,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_launch)
 
     p = sub.add_parser("check", help="validate a team file and list the nodes it would start")
-    p.add_argument("team_file")
-    p.add_argument("--set", action="append", metavar="PATH=VALUE")
+    p.add_argument("team_file", help="a team file (TOML), e.g. deploy/teams/soccer.toml")
+    p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override a team-file field")
     p.set_defaults(fn=cmd_check)
 
     p = sub.add_parser("router", help="run a zenoh router (for a multi-host team)")
-    p.add_argument("--listen", action="append")
-    p.add_argument("--zenoh-config")
+    p.add_argument("--listen", action="append", help="endpoint to listen on, e.g. tcp/127.0.0.1:7500 (repeatable)")
+    p.add_argument("--zenoh-config", help="a zenoh config file for the router (replaces the defaults)")
     p.set_defaults(fn=cmd_router)
 
     p = sub.add_parser("spy", help="print decoded samples, like `ros2 topic echo`")
     p.add_argument("keyexpr", nargs="?", help="key expression (default: every key of the team but camera frames)")
-    p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
-    p.add_argument("--count", type=int)
-    p.add_argument("--duration", type=float)
+    _add_team_arg(p)
+    p.add_argument("--count", type=int, help="stop after this many samples (default: Ctrl-C)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
     p.add_argument("--camera", action="store_true", help="with no key expression: camera frames too (summarised)")
     p.add_argument("--fields", action="append", metavar="F[,F]", help="show only these fields")
     p.add_argument("--json", action="store_true", help="one JSON object a line: t, key, kind, fields")
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_spy)
 
-    p = sub.add_parser("hz", help="print the rate of each key")
-    p.add_argument("keyexpr")
+    p = sub.add_parser("hz", help="print the rate of each key, like `ros2 topic hz` (sim time under a sim clock)")
+    p.add_argument("keyexpr", nargs="?", help="key expression (default: every key of the team but camera frames)")
+    _add_team_arg(p)
+    p.add_argument("--camera", action="store_true", help="with no key expression: camera frames too")
     p.add_argument("--window", type=float, default=1.0, help="s of wall time between reports")
-    p.add_argument("--duration", type=float)
+    p.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
     p.add_argument("--wall", action="store_true", help="wall-clock rates even under a sim clock")
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_hz)
 
     p = sub.add_parser("nodes", help="list live nodes of a team")
-    p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
+    _add_team_arg(p)
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_nodes)
 
@@ -314,27 +335,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("key", help="the zenoh key, e.g. protege/soccer/episode")
     p.add_argument("kind", help="the message kind, e.g. episode_event (protege spy shows each key's kind)")
     p.add_argument("fields", help="its fields as a JSON object (bytes as hex); v and kind are filled in")
-    p.add_argument("--count", type=int, default=1)
-    p.add_argument("--rate", type=float, default=1.0, help="Hz between repeats")
+    p.add_argument("--count", type=int, default=1, help="publish it this many times")
+    p.add_argument("--rate", type=float, default=1.0, help="repeats per second (wall time)")
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_pub)
 
     p = sub.add_parser("keys", help="live keys with kind, rate, publishers and subscribers, like `ros2 topic list -t`")
-    p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
-    p.add_argument("--listen", type=float, default=2.0, help="s to listen (the rates are over this)")
-    p.add_argument("--camera", action="store_true", help="pull camera frames too, for their rate")
+    _add_team_arg(p)
+    p.add_argument("--listen", type=float, default=2.0, help="s of wall time to listen (the rates are over this)")
+    p.add_argument("--camera", action="store_true", help="pull camera frames too, for their rate (2.7 MB each)")
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_keys)
 
     p = sub.add_parser("show", help="a node's state, counters, keys and resolved config, like `ros2 node info`")
-    p.add_argument("node")
-    p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
+    p.add_argument("node", help="the node's name, as `protege nodes` lists it")
+    _add_team_arg(p)
     p.add_argument("--listen", type=float, default=2.0, help="s to wait for its heartbeat")
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_show)
 
     p = sub.add_parser("view", help="a live web page of the team on loopback: field, robots, ball, camera, LPs")
-    p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
+    _add_team_arg(p)
     p.add_argument("--port", type=int, default=0, help="HTTP port on 127.0.0.1 (default: any free one, printed)")
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_view)
@@ -346,7 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("record", help="record a team's traffic to an MCAP file, like `ros2 bag record`")
     p.add_argument("keyexpr", nargs="?", help="key expression (default: every key of the team but camera frames)")
-    p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
+    _add_team_arg(p)
     p.add_argument("--out", "-o", help="MCAP file (default runs/<team>-<time>.mcap)")
     p.add_argument("--camera", action="store_true", help="camera frames too (2.7 MB each)")
     p.add_argument("--foxglove", action="store_true",
@@ -357,7 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_record)
 
     p = sub.add_parser("replay", help="republish an MCAP recording, like `ros2 bag play`")
-    p.add_argument("file")
+    p.add_argument("file", help="an MCAP file written by protege record")
     p.add_argument("--speed", type=float, help="times the recorded pace (default 1; 0 = as fast as possible)")
     p.add_argument("--step", action="store_true",
                    help="paused; each line on stdin advances: Enter = one sim tick, N = N ticks, "
@@ -367,11 +388,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("secure", help="TLS + per-node credentials + per-identity ACL for a team (test certificates)")
     p.add_argument("action", choices=("init", "acl"), help="init: make them in --out; acl: print the ACL")
-    p.add_argument("team_file")
+    p.add_argument("team_file", help="a team file (TOML): its nodes get the identities")
     p.add_argument("--out", default="secure", help="directory for the CA, certificates and credentials")
     p.add_argument("--host", action="append", help="a name or address the router is reached at (repeatable)")
     p.add_argument("--force", action="store_true", help="replace existing credentials")
-    p.add_argument("--set", action="append", metavar="PATH=VALUE")
+    p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override a team-file field")
     p.set_defaults(fn=cmd_secure)
 
     p = sub.add_parser("learn-self", help="self-observation: execute random primitives, train the HMMs")
@@ -379,8 +400,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--executions", type=int, help="usable executions per primitive (default: SelfObservationParams)")
     p.add_argument("--seed", type=int, help="seed (default: SelfObservationParams)")
     p.add_argument("--in-process", action="store_true", help="use the in-process harness instead of a team")
-    p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"))
-    p.add_argument("--robot", default="imitator")
+    _add_team_arg(p)
+    p.add_argument("--robot", default="imitator", help="the robot that executes the primitives (default imitator)")
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_learn_self)
 

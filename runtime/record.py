@@ -16,6 +16,7 @@ import base64
 import io
 import json
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -42,7 +43,7 @@ class RecordParams:
     chunk_size: int = 4 * 1024 * 1024  # bytes per compressed MCAP chunk
     speed: float = 1.0  # replay: 1 = as recorded, 2 = twice as fast, 0 = as fast as possible
     step_ticks: int = 1  # replay --step: ticks an empty line (Enter) advances
-    progress_period: float = 5.0  # s of wall time between progress lines while recording
+    progress_period: float = 5.0  # s of wall time between progress lines while recording or replaying
 
 
 @dataclass
@@ -195,6 +196,22 @@ def record(settings: ZenohSettings, path: str | Path, keyexpr: str | list[str] |
     stop = stop or threading.Event()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    # written beside `path` and moved there once finished: a recording that never reached a router leaves no
+    # file (a previous one at `path` stays), and a half-written one never has the final name
+    part = path.with_name(f".{path.name}.{os.getpid()}.part")
+    try:
+        stats = _record_to(settings, part, keyexprs, prefix, team, camera, foxglove, count, duration, stop, progress,
+                           params)
+    except BaseException:
+        part.unlink(missing_ok=True)
+        raise
+    os.replace(part, path)
+    return RecordStats(path, stats.messages, stats.channels)
+
+
+def _record_to(settings: ZenohSettings, path: Path, keyexprs: list[str], prefix: str, team: str, camera: bool,
+               foxglove: bool, count: int | None, duration: float | None, stop: threading.Event,
+               progress: IO[str] | None, params: RecordParams) -> RecordStats:
     total = [0]
     with open(path, "wb") as out:
         sink = _McapSink(out, params, {"team": team, "keyexprs": " ".join(keyexprs), "camera": str(camera),
@@ -451,8 +468,34 @@ class _Republisher:
             pub.undeclare()
 
 
-def _paced(samples: Iterable[Recorded], speed: float, stop: threading.Event, out: _Republisher) -> bool:
-    """Publish `samples` at `speed` times their recorded pace from now (0 = at once); False when stopped."""
+class _Progress:
+    """Where a paced replay is, on a text stream every `period` s of wall time (like record's lines)."""
+
+    def __init__(self, stream: IO[str] | None, total: int | None, period: float) -> None:
+        self.stream, self.total, self.period = stream, total, period
+        self.due = time.monotonic() + period
+        self.sim_t: float | None = None  # sim time of the last sample sent
+
+    def sent(self, sample: Recorded) -> None:
+        if sample.sim_time is not None:
+            self.sim_t = sample.sim_time
+
+    def where(self, sent: int) -> str:
+        of = "" if self.total is None else f"/{self.total}"
+        return f"{sent}{of} messages" + ("" if self.sim_t is None else f", sim {self.sim_t:.1f} s")
+
+    def tick(self, sent: int) -> None:
+        if self.stream is None or time.monotonic() < self.due:
+            return
+        self.due = time.monotonic() + self.period
+        self.stream.write(f"protege replay: {self.where(sent)} so far\n")
+        self.stream.flush()
+
+
+def _paced(samples: Iterable[Recorded], speed: float, stop: threading.Event, out: _Republisher,
+           progress: _Progress | None = None) -> bool:
+    """Publish `samples` at `speed` times their recorded pace from now (0 = at once); False when stopped.
+    A long pause between samples is waited in pieces, so `progress` still reports on time."""
     t0_rec: int | None = None
     t0_wall = time.monotonic()
     for sample in samples:
@@ -461,10 +504,16 @@ def _paced(samples: Iterable[Recorded], speed: float, stop: threading.Event, out
         if t0_rec is None:
             t0_rec = sample.log_time
         if speed > 0:
-            delay = t0_wall + (sample.log_time - t0_rec) / NS / speed - time.monotonic()
-            if delay > 0 and stop.wait(delay):
-                return False
+            due = t0_wall + (sample.log_time - t0_rec) / NS / speed
+            while (delay := due - time.monotonic()) > 0:
+                if stop.wait(delay if progress is None else min(delay, progress.period)):
+                    return False
+                if progress is not None:
+                    progress.tick(out.sent)
         out.put(sample)
+        if progress is not None:
+            progress.sent(sample)
+            progress.tick(out.sent)
     return True
 
 
@@ -499,22 +548,29 @@ def _stepped(cursor: ReplayCursor, speed: float, stop: threading.Event, out: _Re
 
 def replay(settings: ZenohSettings, path: str | Path, *, speed: float | None = None,
            stop: threading.Event | None = None, step: IO[str] | None = None, report: IO[str] | None = None,
-           params: RecordParams = RecordParams()) -> int:
+           progress: IO[str] | None = None, params: RecordParams = RecordParams()) -> int:
     """Republish a recording onto `settings`' router at `speed` times the recorded pace (0 = as fast as
     possible), each sample with its key and zenoh encoding; returns how many were published.
 
-    With `step` (a text stream, e.g. stdin), replay pauses and each line read from it advances it (see
-    parse_step and ReplayCursor); where it is goes to `report` after each step; EOF ends it."""
+    Paced, a line on `progress` every few seconds says how far it is (messages sent of the recording's, its
+    sim time); Ctrl-C ends it there (said on `progress`), not with a traceback. With `step` (a text
+    stream, e.g. stdin), replay pauses and each line read from it advances it (see parse_step and
+    ReplayCursor); where it is goes to `report` after each step; EOF ends it."""
     speed = params.speed if speed is None else speed
     stop = stop or threading.Event()
     with open_session(settings) as session:
         out = _Republisher(session)
+        ticker = _Progress(progress, recorded_count(path), params.progress_period)
         try:
             if step is None:
-                _paced(read(path), speed, stop, out)
+                _paced(read(path), speed, stop, out, ticker)
             else:
                 cursor = ReplayCursor(read(path), recorded_count(path))
                 _stepped(cursor, speed, stop, out, step, report or io.StringIO(), params)
+        except KeyboardInterrupt:
+            if progress is not None:
+                progress.write(f"protege replay: interrupted after {ticker.where(out.sent)}\n")
+                progress.flush()
         finally:
             out.close()
     return out.sent

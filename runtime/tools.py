@@ -7,6 +7,7 @@ and other programs can call them; the CLI only parses arguments.
 from __future__ import annotations
 
 import collections
+import difflib
 import inspect
 import json
 import sys
@@ -32,6 +33,7 @@ class ToolParams:
     window: float = 1.0  # s between hz reports (wall time; the rates are in sim time under a sim clock)
     bulky: int = _BULKY  # bytes fields longer than this are shown by length
     digits: int = 4  # floats are rounded to this many decimals for display
+    stamp_head: int = 4096  # bytes of a payload read for the sim time it carries (hz's gaps)
 
 
 def register_kinds() -> None:
@@ -209,37 +211,91 @@ class KeyRate:
     max: float
     std: float
     size: float  # mean bytes per sample
+    stamped: bool = False  # the gaps are between the sim times the samples carry, not the times they were heard
 
 
-def _rates(stamps: dict[str, list[float]], sizes: dict[str, int], span: float) -> dict[str, KeyRate]:
+#: The field holding the sim time (under a sim clock) a sample of each kind is about: the gaps hz shows are
+#: between these where a sample has one. Reception can only be stamped with the last clock tick heard, and a
+#: sample published just before or just after its tick's clock (the sim puts frames and truth first, a vision
+#: server's detections come later) lands on one tick or the next: 30 Hz keys then show gaps of 0 and 2 ticks.
+#: (node_status's t_wall and can_frame's timestamp are wall time; camera_calibration's t is a translation.)
+SIM_STAMP = {"clock": "t", "camera_frame": "t_capture", "detection_frame": "t_capture", "robot_pose": "t_capture",
+             "truth": "t", "episode_event": "t", "recognized": "t", "prediction": "t", "learning_preference": "t",
+             "imitator_model": "t", "robot_status": "t", "ir_packet": "t_sent", "command_record": "t_start"}
+
+
+def sample_stamp(payload: bytes, params: ToolParams = ToolParams()) -> float | None:
+    """The sim time a protege payload carries (its kind's SIM_STAMP field), reading the msgpack map only up to
+    that field, in its first ``params.stamp_head`` bytes (every kind puts it before any bulk: a camera frame's pixels are not
+    copied); None without one."""
+    unpacker = msgpack.Unpacker(raw=False)
+    unpacker.feed(memoryview(payload)[:params.stamp_head])
+    try:
+        n = unpacker.read_map_header()
+        kind, stamp_field = None, None
+        for _ in range(n):
+            name = unpacker.unpack()
+            if name == "kind":
+                kind = unpacker.unpack()
+                stamp_field = SIM_STAMP.get(kind) if isinstance(kind, str) else None
+                if stamp_field is None:
+                    return None
+            elif stamp_field is not None and name == stamp_field:
+                value = unpacker.unpack()
+                return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
+            else:
+                unpacker.skip()
+    except (msgpack.UnpackException, ValueError, TypeError):  # not a msgpack map: no stamp
+        return None
+    return None
+
+
+def _rates(stamps: dict[str, list[float]], sizes: dict[str, int], span: float,
+           own: dict[str, list[float]] | None = None) -> dict[str, KeyRate]:
+    """Each key's rate over `span` and its gaps: between the stamps its samples carry (`own`, in the order
+    heard) when every sample of the window had one, else between the times they were heard (`stamps`)."""
     table = {}
     for key, ts in stamps.items():
-        gaps = [b - a for a, b in zip(ts, ts[1:])]
+        carried = (own or {}).get(key, [])
+        stamped = len(carried) == len(ts)
+        gaps = [b - a for a, b in zip(*(carried, carried[1:]) if stamped else (ts, ts[1:]))]
         mean = sum(gaps) / len(gaps) if gaps else 0.0
         std = (sum((g - mean) ** 2 for g in gaps) / len(gaps)) ** 0.5 if gaps else 0.0
         table[key] = KeyRate(len(ts), len(ts) / span if span > 0 else 0.0, min(gaps, default=0.0),
-                             max(gaps, default=0.0), std, sizes[key] / len(ts))
+                             max(gaps, default=0.0), std, sizes[key] / len(ts), stamped and bool(gaps))
     return table
 
 
-def hz(settings: ZenohSettings, keyexpr: str, *, window: float | None = None, duration: float | None = None,
-       out: IO[str] = sys.stdout, stop: threading.Event | None = None, clock_key: str | None = None,
-       wall: bool = False, params: ToolParams = ToolParams()) -> dict[str, float]:
-    """Print each key's rate, gaps (min/max/std) and mean size every `window` seconds.
+def clock_key_of(keyexprs: list[str]) -> str | None:
+    """The team clock key of key expressions under one team (``protege/<team>/...``), or None."""
+    for expr in keyexprs:
+        parts = expr.split("/")
+        if len(parts) > 2 and "*" not in parts[0] + parts[1]:
+            return f"{parts[0]}/{parts[1]}/clock"
+    return None
+
+
+def hz(settings: ZenohSettings, keyexpr: str | list[str], *, window: float | None = None,
+       duration: float | None = None, out: IO[str] = sys.stdout, stop: threading.Event | None = None,
+       clock_key: str | None = None, wall: bool = False, params: ToolParams = ToolParams()) -> dict[str, float]:
+    """Print each key's rate, gaps (min/max/std) and mean size every `window` seconds, for `keyexpr` (one or
+    several, e.g. :func:`team_keyexprs`).
 
     Under a sim clock (samples on `clock_key`, by default the team's ``clock`` key) the figures are in sim
-    time: under lockstep the sim runs slower than the wall clock and a wall-clock rate would mislead.
-    `wall` forces wall time. Returns the last rate of each key."""
+    time: under lockstep the sim runs slower than the wall clock and a wall-clock rate would mislead. The gaps
+    are then between the sim times the samples carry (see SIM_STAMP), a key without them marked ``~`` (its gaps
+    are between the ticks it was heard at, to a tick). `wall` forces wall time. Returns the last rate of each key."""
     window = params.window if window is None else window
+    keyexprs = [keyexpr] if isinstance(keyexpr, str) else list(keyexpr)
     stop = stop or threading.Event()
     lock = threading.Lock()
     stamps: dict[str, list[float]] = collections.defaultdict(list)
+    own: dict[str, list[float]] = collections.defaultdict(list)
     sizes: collections.Counter[str] = collections.Counter()
     sim_t: list[float | None] = [None]
     rates: dict[str, float] = {}
     if clock_key is None:
-        parts = keyexpr.split("/")
-        clock_key = f"{parts[0]}/{parts[1]}/clock" if len(parts) > 2 and "*" not in parts[1] else None
+        clock_key = clock_key_of(keyexprs)
 
     def now() -> float:
         return time.monotonic() if wall or sim_t[0] is None else sim_t[0]
@@ -254,14 +310,17 @@ def hz(settings: ZenohSettings, keyexpr: str, *, window: float | None = None, du
 
     def on_sample(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
+        carried = None if wall else sample_stamp(sample.payload.to_bytes())
         with lock:
             stamps[key].append(now())
+            if carried is not None and sim_t[0] is not None:
+                own[key].append(carried)
             sizes[key] += len(sample.payload)
 
     t_end = None if duration is None else time.monotonic() + duration
     with open_session(settings) as session:
         clock_sub = session.declare_subscriber(clock_key, on_clock) if clock_key and not wall else None
-        sub = session.declare_subscriber(keyexpr, on_sample)
+        subs = [session.declare_subscriber(k, on_sample) for k in keyexprs]
         with lock:
             last, last_base = now(), "wall" if wall or sim_t[0] is None else "sim"
         while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
@@ -269,27 +328,34 @@ def hz(settings: ZenohSettings, keyexpr: str, *, window: float | None = None, du
             with lock:
                 t = now()
                 base = "wall" if wall or sim_t[0] is None else "sim"
-                snapshot, sz = dict(stamps), dict(sizes)
+                snapshot, carried, sz = dict(stamps), dict(own), dict(sizes)
                 stamps.clear()
+                own.clear()
                 sizes.clear()
             span, last = t - last, t
             changed, last_base = base != last_base, base
             if changed or span < 0:  # the first sim tick came in this window, or a new sim run restarted time
                 continue
-            table = _rates(snapshot, sz, span)
+            table = _rates(snapshot, sz, span, carried if base == "sim" else None)
             out.write(f"--- {span:.2f} s of {base} time"
                       + (f" (clock {clock_key})" if base == "sim" else "") + f", {len(table)} keys\n")
             if table:
                 width = max(len(k) for k in table)
-                out.write(f"{'key':{width}s} {'Hz':>8s} {'min s':>8s} {'max s':>8s} {'std s':>8s} {'B/msg':>10s}\n")
+                out.write(f"{'key':{width}s} {f'Hz ({base})':>10s} {'min s':>8s} {'max s':>8s} {'std s':>8s} "
+                          f"{'B/msg':>10s}\n")
             for key in sorted(table):
                 r = table[key]
                 rates[key] = r.rate
-                out.write(f"{key:{width}s} {r.rate:8.1f} {r.min:8.3f} {r.max:8.3f} {r.std:8.3f} {r.size:10.0f}\n")
+                mark = "~" if base == "sim" and not r.stamped and r.count > 1 else " "
+                out.write(f"{key:{width}s} {r.rate:10.1f} {r.min:8.3f}{mark}{r.max:8.3f} {r.std:8.3f} "
+                          f"{r.size:10.0f}\n")
+            if base == "sim" and any(not r.stamped and r.count > 1 for r in table.values()):
+                out.write("(~ no sim time in its samples: gaps between the clock ticks they were heard at)\n")
             if not table:
-                out.write(f"(no samples on {keyexpr})\n")
+                out.write(f"(no samples on {' '.join(keyexprs)})\n")
             out.flush()
-        sub.undeclare()
+        for sub in subs:
+            sub.undeclare()
         if clock_sub is not None:
             clock_sub.undeclare()
     return rates
@@ -347,6 +413,26 @@ class PubError(ValueError):
     """A `protege pub` request that does not make a valid message (the text names the field)."""
 
 
+def kind_type(kind: str) -> type[Message]:
+    """The message class registered as `kind`; a PubError with a did-you-mean and the known kinds if none."""
+    from .messages import BY_KIND
+
+    register_kinds()
+    cls = BY_KIND.get(kind)
+    if cls is None:
+        close = difflib.get_close_matches(kind, list(BY_KIND), n=1, cutoff=0.6)
+        if not close:  # a word of one kind's name ("posee" -> robot_pose), when only one kind has it
+            words: dict[str, set[str]] = collections.defaultdict(set)
+            for name in BY_KIND:
+                for word in name.split("_"):
+                    words[word].add(name)
+            near = difflib.get_close_matches(kind, list(words), n=1, cutoff=0.75)
+            close = sorted(words[near[0]]) if near and len(words[near[0]]) == 1 else []
+        raise PubError(f"unknown kind {kind!r}" + (f"; did you mean {close[0]!r}?" if close else "")
+                       + f" (known: {', '.join(sorted(BY_KIND))})")
+    return cls
+
+
 def build_message(kind: str, text: str) -> Message:
     """The `kind` message described by the JSON object `text`, validated by the message type's own decoder
     (so an error names the field, e.g. ``robot_pose.x: expected a number, got 'a'``). ``v`` and ``kind`` are
@@ -356,10 +442,7 @@ def build_message(kind: str, text: str) -> Message:
 
     from .messages import BY_KIND
 
-    register_kinds()
-    cls = BY_KIND.get(kind)
-    if cls is None:
-        raise PubError(f"unknown kind {kind!r}; known: {', '.join(sorted(BY_KIND))}")
+    cls = kind_type(kind)
     try:
         obj = json.loads(text)
     except json.JSONDecodeError as exc:
@@ -386,6 +469,27 @@ def build_message(kind: str, text: str) -> Message:
         if "missing field" in str(exc) and missing:
             raise PubError(f"{kind}.{missing[0]}: missing (required: {', '.join(required)})") from None
         raise PubError(str(exc)) from None
+
+
+def check_key(key: str, kind: str) -> str:
+    """Check that `key` is one the protocol lets carry `kind` (runtime/keys.py KEY_KINDS, docs/protocol.md):
+    a PubError naming the kind the key carries when it is another; for a key the protocol does not know, a
+    one-line note (it may still be published: a key of the user's); "" when they match."""
+    from .keys import KEY_KINDS, LIVELINESS, key_kind
+
+    if any(c in key for c in "*$?#") or not key.strip("/"):
+        raise PubError(f"{key!r} is not a key one can publish on (no wildcards)")
+    known = key_kind(key)
+    if known is None:
+        return f"{key} is not a key of the protocol (docs/protocol.md, Keys): published as given"
+    pattern, carried = known
+    if carried == LIVELINESS:
+        raise PubError(f"{key} ({pattern}) is a liveliness token, not a message key: nothing is published there")
+    if carried != kind:
+        homes = [p for p, k in KEY_KINDS if k == kind]
+        where = f"{kind} goes on {' or '.join(homes)}" if homes else f"no key of the protocol carries {kind}"
+        raise PubError(f"{key} carries {carried} ({pattern} in docs/protocol.md), not {kind} ({where})")
+    return ""
 
 
 def pub(settings: ZenohSettings, key: str, message: Message, *, count: int = 1, rate: float = 1.0,
@@ -524,42 +628,70 @@ def _statuses(session: zenoh.Session, prefix: str, listen: float) -> dict[str, N
 def keys(settings: ZenohSettings, prefix: str, *, listen: float = 2.0, camera: bool = False,
          out: IO[str] = sys.stdout) -> dict[str, dict[str, Any]]:
     """Live keys of a team, like `ros2 topic list -t` + `info`: kind, rate over `listen` s, publishers and
-    subscribers (node names). Camera frames are not pulled unless `camera`: their rate shows as '-'."""
+    subscribers (node names). Under a sim clock (the team's ``clock`` key ticking while it listens) the rates
+    are in sim time, as `hz` gives them, else wall time; the column says which. Camera frames are not pulled
+    unless `camera`: their row says so instead of a rate."""
     register_kinds()
     heard: dict[str, list[Any]] = {}
     lock = threading.Lock()
+    sim: list[float | None] = [None, None]  # sim time of the first and the last clock tick heard
 
     def on_sample(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
         kind = str(sample.encoding).rsplit("protege.", 1)[-1].split("/")[0] if "protege." in str(sample.encoding) \
             else describe(sample.payload.to_bytes())[0]
         with lock:
-            row = heard.setdefault(key, [kind, 0])
+            row = heard.setdefault(key, [kind, 0, 0])  # kind, samples, samples while the sim clock ran
             row[1] += 1
+            if sim[0] is not None:
+                row[2] += 1
+
+    def on_clock(sample: zenoh.Sample) -> None:
+        try:
+            t = Clock.decode(sample.payload.to_bytes()).t
+        except DecodeError:
+            return
+        with lock:
+            if sim[0] is None or (sim[1] is not None and t < sim[1]):  # the first tick, or a new run from 0
+                sim[0] = t
+                for row in heard.values():
+                    row[2] = 0
+            sim[1] = t
 
     with open_session(settings) as session:
+        clock_sub = session.declare_subscriber(f"{prefix}/clock", on_clock)
         subs = [session.declare_subscriber(k, on_sample) for k in team_keyexprs(prefix, camera=camera)]
         t0 = time.monotonic()
         status = _statuses(session, prefix, listen)
         span = time.monotonic() - t0
-        for sub in subs:
+        for sub in subs + [clock_sub]:
             sub.undeclare()
         g = graph(session, {st.pid: st.node for st in status.values()})
-    names = set(heard) | {k for k in g.publishers if k.startswith(prefix + "/") and "*" not in k}
+    with lock:
+        sim_span = 0.0 if sim[0] is None or sim[1] is None else sim[1] - sim[0]
+        base = "sim" if sim_span > 0 else "wall"
+        counted = {k: (row[0], row[2] if base == "sim" else row[1]) for k, row in heard.items()}
+    names = set(counted) | {k for k in g.publishers if k.startswith(prefix + "/") and "*" not in k}
     table: dict[str, dict[str, Any]] = {}
     for key in sorted(names):
-        silent = "camera_frame" if key.endswith("/frame") and "/camera/" in key else "(silent)"
-        kind, n = heard.get(key, [silent, None])
-        table[key] = {"kind": kind, "hz": None if n is None else round(n / span, 1),
+        is_frame = key.endswith("/frame") and "/camera/" in key
+        kind, n = counted.get(key, ["camera_frame" if is_frame else "(silent)", None])
+        table[key] = {"kind": kind, "hz": None if n is None else round(n / (sim_span if base == "sim" else span), 1),
+                      "base": base, "sampled": camera or not is_frame,
                       "publishers": g.who(g.publishers, key),
                       "subscribers": [w for w in g.who(g.subscribers, key) if w != "(this tool)"]}
     if table:
         width = max(len(k) for k in table)
-        out.write(f"{'key':{width}s} {'kind':20s} {'Hz':>7s}  publishers -> subscribers\n")
+        head = f"Hz ({base})"
+        kind_w = max(20, *(len(row["kind"]) for row in table.values()))
+        out.write(f"{'key':{width}s} {'kind':{kind_w}s} {head:>9s}  publishers -> subscribers\n")
         for key, row in table.items():
             rate = "-" if row["hz"] is None else f"{row['hz']:.1f}"
-            out.write(f"{key:{width}s} {row['kind']:20s} {rate:>7s}  {','.join(row['publishers']) or '?'} -> "
-                      f"{','.join(row['subscribers']) or '(none)'}\n")
+            note = "" if row["sampled"] else "  (camera, not sampled: --camera)"
+            out.write(f"{key:{width}s} {row['kind']:{kind_w}s} {rate:>9s}  {','.join(row['publishers']) or '?'} -> "
+                      f"{','.join(row['subscribers']) or '(none)'}{note}\n")
+        if base == "sim":
+            out.write(f"(rates over {sim_span:.2f} s of sim time, clock {prefix}/clock; {span:.2f} s of wall time)\n")
     else:
         out.write(f"(no keys under {prefix})\n")
     out.flush()

@@ -128,6 +128,40 @@ def test_replay_paces_at_the_recorded_speed(tmp_path, router):
     assert time.monotonic() - t0 >= gap * 0.9
 
 
+def test_record_without_a_router_leaves_no_file_and_keeps_the_previous(tmp_path, capsys, unreachable_router):
+    fresh, previous = tmp_path / "new.mcap", tmp_path / "old.mcap"
+    previous.write_bytes(b"an earlier recording")
+    for path in (fresh, previous):
+        assert cli_main(["record", "-o", str(path), "--count", "1"]) == 1
+        assert capsys.readouterr().err.strip().splitlines()[-1].endswith("is it running?")
+    assert not fresh.exists() and previous.read_bytes() == b"an earlier recording"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old.mcap", "unreachable.json5"]  # no part file left
+
+
+def test_replay_says_how_far_it_is_while_it_runs_and_how_it_ended(tmp_path, router, capsys):
+    """A paced replay: a progress line every progress_period s (here 0.05 s, across a 0.3 s pause between two
+    samples), and on the command line a first line on stderr and a closing one."""
+    from protege.runtime.record import _McapSink
+
+    path = tmp_path / "paused.mcap"
+    with open(path, "wb") as out:
+        sink = _McapSink(out, RecordParams(), {"team": "prog"})
+        sink.clock(1.5)
+        sink.add("protege/prog/clock", "application/msgpack;protege.clock/1", Clock(tick=15, t=1.5, dt=0.1).encode())
+        sink.last_log += 300_000_000  # the second sample heard 0.3 s of wall time later
+        sink.add("protege/prog/clock", "application/msgpack;protege.clock/1", Clock(tick=16, t=1.6, dt=0.1).encode())
+        sink.finish()
+    settings = client_settings(router)
+    progress = io.StringIO()
+    assert replay(settings, path, speed=1.0, progress=progress, params=RecordParams(progress_period=0.05)) == 2
+    lines = progress.getvalue().splitlines()
+    assert len(lines) >= 2 and all(line == "protege replay: 1/2 messages, sim 1.5 s so far" for line in lines), lines
+    assert cli_main(["replay", str(path), "--speed", "0", "--router", router]) == 0
+    captured = capsys.readouterr()
+    assert f"protege replay: {path}, 2 messages, as fast as possible (Ctrl-C stops)" in captured.err
+    assert captured.out.startswith(f"protege replay: 2 messages from {path} in ")
+
+
 def test_replay_of_a_missing_file_is_one_line(capsys):
     assert cli_main(["replay", "/nonexistent/x.mcap", "--router", "tcp/127.0.0.1:9"]) == 2
     assert "no recording at /nonexistent/x.mcap" in capsys.readouterr().err

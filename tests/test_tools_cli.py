@@ -99,7 +99,7 @@ def test_a_robot_without_its_can_device_exits_2(router):
 
 
 @pytest.mark.parametrize("argv", [["spy", "--count", "1"], ["hz", "x/**", "--duration", "1"], ["nodes"], ["keys"],
-                                  ["show", "sim"], ["record", "--count", "1"],
+                                  ["show", "sim"], ["record", "--count", "1"], ["model", "--timeout", "0.5"],
                                   ["pub", "protege/x/episode", "episode_event", '{"episode": 1, "event": "start", "t": 0}']])
 def test_every_tool_without_a_team_says_so_in_one_line(argv, capsys, unreachable_router):
     assert cli_main(argv) == 1
@@ -133,3 +133,62 @@ def test_a_failed_launch_leaves_runs_latest_alone(tmp_path):
         with pytest.raises(LaunchError, match="in use"):
             Launcher(team, runs / "failed", echo=io.StringIO()).start()
     assert (runs / "latest" / "endpoint").read_text() == "tcp/127.0.0.1:1234\n"
+
+
+def test_model_without_a_team_says_where_it_looked(tmp_path, monkeypatch, capsys):
+    """protege model's no-team line is the other tools': the endpoint and the rule that chose it."""
+    import zenoh
+
+    import protege.agents.imitator_node as imitator_node
+
+    def no_router(args) -> int:
+        raise zenoh.ZError("Unable to connect")  # what open_session raises when nothing listens there
+
+    monkeypatch.setattr(imitator_node, "model_command", no_router)
+    monkeypatch.delenv("PROTEGE_ROUTER", raising=False)
+    monkeypatch.delenv("ZENOH_CONFIG", raising=False)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "runs" / "latest").mkdir(parents=True)
+    (tmp_path / "runs" / "latest" / "endpoint").write_text("tcp/127.0.0.1:1234\n")
+    assert cli_main(["model"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == "protege model: no team at tcp/127.0.0.1:1234, found in runs/latest/endpoint: is it running?"
+
+
+def test_model_printout_counts_right_and_says_what_the_main_model_holds():
+    from protege.agents.imitator_node import format_model
+    from protege.runtime.messages import ImitatorModel, ModelItem, ModelTable
+
+    item = ModelItem(name="b1", primitives=["forward", "turn_left"], repeat=False, permanency=0.4, permanent=False,
+                     candidate=False, source="tank", uses=0, usefulness=0.0)
+    m = ImitatorModel(t=3.0, imitator="imitator", mode="observe", repertoire="learned", learning=True,
+                      primitives=["forward", "turn_left"], episodes_played=1,
+                      models=[ModelTable("main", 2), ModelTable("tank", 3, [item])])
+    text = format_model(m)
+    assert "repertoire mode learned, 0 behaviours yet" in text and "1 episode played" in text
+    assert "model main: 2x2 matrix, 0 behaviours\n" in text + "\n" and "model tank: 3x3 matrix, 1 behaviour\n" in text
+    assert "1 behaviours" not in text and "1 episodes" not in text
+    m.models[0].items.append(item)
+    m.episodes_played = 2
+    assert "repertoire mode learned, 1 behaviour, " in format_model(m) and "2 episodes played" in format_model(m)
+
+
+def test_every_flag_of_every_subcommand_says_what_it_does():
+    from protege.runtime.cli import build_parser
+
+    parser = build_parser()
+    (sub,) = [a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction"]
+    bare = {f"{name} {a.option_strings[0] if a.option_strings else a.dest}"
+            for name, p in sub.choices.items() for a in p._actions if not a.help and a.dest != "help"}
+    assert not bare, f"flags without help text: {sorted(bare)}"
+
+
+def test_hz_defaults_to_the_teams_keys_as_spy_does(monkeypatch, capsys):
+    import protege.runtime.tools as tools
+
+    asked = []
+    monkeypatch.setattr(tools, "hz", lambda settings, keyexpr, **kw: asked.append(keyexpr) or {})
+    assert cli_main(["hz", "--team", "zz", "--router", "tcp/127.0.0.1:9"]) == 0
+    assert cli_main(["hz", "--team", "zz", "--camera", "--router", "tcp/127.0.0.1:9"]) == 0
+    assert cli_main(["hz", "protege/zz/clock", "--router", "tcp/127.0.0.1:9"]) == 0
+    assert asked == [tools.team_keyexprs("protege/zz"), ["protege/zz/**"], "protege/zz/clock"]

@@ -77,11 +77,13 @@ def test_spy_json_fields_and_hz_in_sim_time(router):
                    stop=_after_reports(out, 3))
         text = out.getvalue()
         assert "s of sim time (clock protege/hzt/clock)" in text and "min s" in text and "std s" in text
+        assert "Hz (sim)" in text and "Hz (wall)" not in text
         assert rates["protege/hzt/robot/a/pose"] > 0
         full = _full_window_rates(text, "protege/hzt/robot/a/pose", 0.4)  # a report cut short by the stop is noisier
         assert full and all(8.0 < hz_ < 12.0 for hz_ in full), text  # 10 Hz of sim time, whatever the wall rate
         row = next(line for line in text.splitlines()[::-1] if line.startswith("protege/hzt/robot/a/pose"))
-        assert abs(float(row.split()[2]) - 0.1) < 0.02 or float(row.split()[2]) == 0.0, row  # min gap ~ one tick
+        # the gaps between the t_capture stamps the poses carry: one tick exactly, never 0 for a same-tick arrival
+        assert abs(float(row.split()[2]) - 0.1) < 1e-3 and abs(float(row.split()[3]) - 0.1) < 1e-3, row
     finally:
         stop.set()
         publisher.join(timeout=10)
@@ -129,3 +131,66 @@ def test_the_dbc_file_decodes_what_the_protocol_encodes(tmp_path):
         message = db.get_message_by_frame_id(frame.arbitration_id)
         assert message.name == f"{name}_{node}" and message.length == frame.dlc
         assert db.decode_message(frame.arbitration_id, bytes(frame.data)) == pytest.approx(values)
+
+
+def test_hz_gaps_come_from_the_sim_time_samples_carry():
+    """A sample heard just before or after its tick's clock is stamped, at reception, with one tick or the next:
+    hz's gaps use the time each sample carries (t_capture, t, ...) instead, and mark a key whose samples carry
+    none. Here two poses a tick, 0.05 s of sim time apart, all heard within one tick: reception says 0 and 0.1."""
+    from protege.runtime.messages import NodeStatus
+    from protege.runtime.tools import SIM_STAMP, _rates, sample_stamp
+    from protege.runtime.messages import BY_KIND
+    import dataclasses
+
+    for kind, name in SIM_STAMP.items():  # each stamp field is a field of its kind
+        if kind in BY_KIND:
+            assert name in {f.name for f in dataclasses.fields(BY_KIND[kind])}, kind
+    pose = lambda t: RobotPose(robot="a", seq=1, t_capture=t, x=0.0, y=0.0, theta=0.0, confidence=1.0).encode()
+    assert sample_stamp(pose(2.5)) == 2.5 and sample_stamp(Clock(tick=3, t=0.3, dt=0.1).encode()) == 0.3
+    status = NodeStatus(node="n", role="node", state="running", pid=1, t_wall=1e9, uptime=1.0, counters={})
+    assert sample_stamp(status.encode()) is None  # t_wall is wall time: not a sim stamp
+    assert sample_stamp(b"\xc1") is None and sample_stamp(b"") is None and sample_stamp(b"\x93\x01\x02\x03") is None
+    heard = {"p": [0.1, 0.1, 0.2, 0.2, 0.3, 0.3], "s": [0.1, 0.2, 0.2]}
+    carried = {"p": [0.05, 0.1, 0.15, 0.2, 0.25, 0.3]}
+    table = _rates(heard, {"p": 60, "s": 30}, 0.3, carried)
+    assert table["p"].stamped and abs(table["p"].min - 0.05) < 1e-9 and abs(table["p"].max - 0.05) < 1e-9
+    assert not table["s"].stamped and table["s"].min == 0.0  # no stamps: the reception ticks, as they are
+    unstamped = _rates(heard, {"p": 60, "s": 30}, 0.3)
+    assert unstamped["p"].min == 0.0 and abs(unstamped["p"].max - 0.1) < 1e-9  # what hz showed before
+
+
+@pytest.mark.integration
+def test_hz_marks_a_key_without_sim_stamps(router):
+    from protege.runtime.messages import NodeStatus
+
+    settings = client_settings(router)
+    stop = threading.Event()
+
+    def publish() -> None:  # per tick: the clock, then two poses 0.05 s apart and a heartbeat without sim time
+        with open_session(settings) as session:
+            tick = 0
+            while not stop.is_set():
+                tick += 1
+                t = tick * 0.1
+                session.put("protege/hzm/clock", Clock(tick=tick, t=t, dt=0.1).encode())
+                for dt in (0.05, 0.0):
+                    session.put("protege/hzm/robot/a/pose", RobotPose(robot="a", seq=tick, t_capture=t - dt, x=0.0,
+                                                                      y=0.0, theta=0.0, confidence=1.0).encode())
+                session.put("protege/hzm/status/n", NodeStatus(node="n", role="node", state="running", pid=1,
+                                                               t_wall=1e9, uptime=t, counters={}).encode())
+                stop.wait(0.004)
+
+    publisher = threading.Thread(target=publish, daemon=True)
+    publisher.start()
+    try:
+        out = io.StringIO()
+        hz(settings, team_keyexprs("protege/hzm"), window=0.5, duration=20, out=out, stop=_after_reports(out, 3))
+        text = out.getvalue()
+        rows = [line.split() for line in text.splitlines() if line.startswith("protege/hzm/robot/a/pose")]
+        assert len(rows) >= 2 and all(abs(float(r[2]) - 0.05) < 1e-3 for r in rows[1:]), text  # the carried stamps' gaps
+        status = [line for line in text.splitlines() if line.startswith("protege/hzm/status/n")]
+        assert len(status) >= 2 and all("~" in line for line in status[1:]), text
+        assert "(~ no sim time in its samples" in text and "Hz (sim)" in text
+    finally:
+        stop.set()
+        publisher.join(timeout=10)
