@@ -81,23 +81,29 @@ def test_spy_json_fields_and_hz_in_sim_time(router):
         assert rates["protege/hzt/robot/a/pose"] > 0
         full = _full_window_rates(text, "protege/hzt/robot/a/pose", 0.4)  # a report cut short by the stop is noisier
         assert full and all(8.0 < hz_ < 12.0 for hz_ in full), text  # 10 Hz of sim time, whatever the wall rate
-        row = next(line for line in text.splitlines()[::-1] if line.startswith("protege/hzt/robot/a/pose"))
+        row = _full_window_rows(text, "protege/hzt/robot/a/pose", 0.4)[-1]
         # the gaps between the t_capture stamps the poses carry: one tick exactly, never 0 for a same-tick arrival
-        assert abs(float(row.split()[2]) - 0.1) < 1e-3 and abs(float(row.split()[3]) - 0.1) < 1e-3, row
+        assert abs(float(row[2]) - 0.1) < 1e-3 and abs(float(row[3]) - 0.1) < 1e-3, (row, text)
     finally:
         stop.set()
         publisher.join(timeout=10)
 
 
-def _full_window_rates(text: str, key: str, min_window: float) -> list[float]:
-    """The Hz of `key` in every report of `hz` that covered at least `min_window` s."""
-    rates, window = [], 0.0
+def _full_window_rows(text: str, key: str, min_window: float) -> list[list[str]]:
+    """The row of `key` (its columns) in every report of `hz` that covered at least `min_window` s: a report cut
+    short by the stop may hold a single sample, and no gap."""
+    rows, window = [], 0.0
     for line in text.splitlines():
         if line.startswith("---"):
             window = float(line.split()[1])
         elif line.startswith(key) and window >= min_window:
-            rates.append(float(line.split()[1]))
-    return rates
+            rows.append(line.split())
+    return rows
+
+
+def _full_window_rates(text: str, key: str, min_window: float) -> list[float]:
+    """The Hz of `key` in every report of `hz` that covered at least `min_window` s."""
+    return [float(row[1]) for row in _full_window_rows(text, key, min_window)]
 
 
 def _after_reports(out: io.StringIO, n: int) -> threading.Event:
@@ -186,10 +192,10 @@ def test_hz_marks_a_key_without_sim_stamps(router):
         out = io.StringIO()
         hz(settings, team_keyexprs("protege/hzm"), window=0.5, duration=20, out=out, stop=_after_reports(out, 3))
         text = out.getvalue()
-        rows = [line.split() for line in text.splitlines() if line.startswith("protege/hzm/robot/a/pose")]
+        rows = _full_window_rows(text, "protege/hzm/robot/a/pose", 0.4)  # a report cut short may hold one sample
         assert len(rows) >= 2 and all(abs(float(r[2]) - 0.05) < 1e-3 for r in rows[1:]), text  # the carried stamps' gaps
-        status = [line for line in text.splitlines() if line.startswith("protege/hzm/status/n")]
-        assert len(status) >= 2 and all("~" in line for line in status[1:]), text
+        status = _full_window_rows(text, "protege/hzm/status/n", 0.4)
+        assert len(status) >= 2 and all("~" in " ".join(row) for row in status[1:]), text
         assert "(~ no sim time in its samples" in text and "Hz (sim)" in text
     finally:
         stop.set()
