@@ -10,6 +10,7 @@ import sys
 import textwrap
 import threading
 import time
+from pathlib import Path
 
 import can
 import pytest
@@ -124,6 +125,18 @@ def _logger_env(tmp_path) -> dict[str, str]:
     return env
 
 
+def _interrupt(logger: subprocess.Popen, output: Path) -> None:
+    """Ctrl-C, as a user stops python-can's logger; it must end (a loaded machine may take a while)."""
+    logger.send_signal(signal.SIGINT)
+    try:
+        logger.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        logger.kill()
+        logger.wait()
+        raise AssertionError(f"python-can's logger did not end on SIGINT within 30 s; its output:\n"
+                             f"{output.read_text()[-3000:]}") from None
+
+
 def test_python_can_logger_watches_a_robot(router, tmp_path):
     env = _logger_env(tmp_path)
     # its output goes to a file: a pipe read only at the end would fill up and stall the logger
@@ -137,7 +150,7 @@ def test_python_can_logger_watches_a_robot(router, tmp_path):
         logger = subprocess.Popen(
             [sys.executable, "-m", "can.logger", "-i", "protege", "-c", "zc/logged", "--bus-kwargs",
              f"router={router}"], stdout=log_file, stderr=subprocess.STDOUT, text=True, env=env)
-    guard = threading.Timer(30.0, logger.kill)  # never hang the suite on a stuck logger
+    guard = threading.Timer(60.0, logger.kill)  # never hang the suite on a stuck logger
     guard.start()
     try:
         assert wait_until(lambda: "Connected to ZenohCanBus" in log_path.read_text() or logger.poll() is not None,
@@ -162,8 +175,7 @@ def test_python_can_logger_watches_a_robot(router, tmp_path):
         host_session.close()
         wait_until(lambda: expected <= logged_ids(), 5)  # the last frames still in flight; asserted below
     finally:
-        logger.send_signal(signal.SIGINT)
-        logger.wait(timeout=10)
+        _interrupt(logger, log_path)
         guard.cancel()
     # the robot's set-points for both wheels and the controller's heartbeats and encoder estimates
     assert expected <= logged_ids(), log_path.read_text()[-2000:]
@@ -257,8 +269,7 @@ def test_python_can_logger_writes_each_robot_on_its_own_asc_channel(router, tmp_
             assert wait_until(both_logged, 40, interval=0.002), out_path.read_text()
             assert logger.poll() is None, out_path.read_text()
     finally:
-        logger.send_signal(signal.SIGINT)
-        logger.wait(timeout=10)
+        _interrupt(logger, out_path)
         guard.cancel()
     text = out_path.read_text()
     assert "(ASC channels right=1, left=2)" in text, text

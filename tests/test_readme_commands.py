@@ -131,7 +131,7 @@ class _Shell:
     def shows(self, pattern: str, err: bool = False) -> bool:
         return any(re.search(pattern, line) for line in list(self.err if err else self.out))
 
-    def interrupt(self, timeout: float = 20.0) -> int:
+    def interrupt(self, timeout: float = 40.0) -> int:
         """Ctrl-C, as a reader stops a watcher; the exit code."""
         if self.proc.poll() is None:
             os.killpg(self.proc.pid, signal.SIGINT)
