@@ -23,7 +23,7 @@ from protege.hardware.profiles import profile
 from protege.runtime.keys import Keys
 from protege.runtime.zconfig import client_settings, open_session
 
-from conftest import wait_until
+from conftest import start_router, stop_process, wait_until
 
 pytestmark = pytest.mark.integration
 
@@ -137,7 +137,17 @@ def _interrupt(logger: subprocess.Popen, output: Path) -> None:
                              f"{output.read_text()[-3000:]}") from None
 
 
-def test_python_can_logger_watches_a_robot(router, tmp_path):
+@pytest.fixture
+def own_router():
+    """A router in its own process for python-can's logger (a process of its own too): the logger's shutdown
+    then never depends on the test process's zenoh runtime, which earlier tests in the module have used."""
+    proc, endpoint = start_router()
+    yield endpoint
+    stop_process(proc)
+
+
+def test_python_can_logger_watches_a_robot(own_router, tmp_path):
+    router = own_router
     env = _logger_env(tmp_path)
     # its output goes to a file: a pipe read only at the end would fill up and stall the logger
     log_path = tmp_path / "can-logger.txt"
@@ -243,8 +253,9 @@ def test_robots_kwarg_errors(router):
         assert bus.robot_channels == {"7": 0}
 
 
-def test_python_can_logger_writes_each_robot_on_its_own_asc_channel(router, tmp_path):
+def test_python_can_logger_writes_each_robot_on_its_own_asc_channel(own_router, tmp_path):
     """The user's command: python-can's logger on a whole team to an ASC file, robots numbered by --bus-kwargs."""
+    router = own_router
     env = _logger_env(tmp_path)
     asc, out_path = tmp_path / "team.asc", tmp_path / "logger.txt"
     with open(out_path, "w") as out:
