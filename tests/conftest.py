@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -21,6 +22,12 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = Path(protege.__file__).resolve().parent
 TEAMS = PACKAGE / "deploy" / "teams"
 ZENOH_CONFIGS = PACKAGE / "deploy" / "zenoh"
+
+# Many tests stop a tool as a user does, with Ctrl-C (SIGINT). A test run started in the background of a
+# non-interactive shell (`nohup make test &`, some CI runners) inherits SIGINT ignored, and an exec'd child keeps
+# an ignored signal: the tools would never see Ctrl-C. With a handler here, children start with the default.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def start_router(port: int | None = None) -> tuple[subprocess.Popen, str]:
