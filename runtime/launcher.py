@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import IO, Any, Callable, Iterable, Mapping
 
 from .bounds import FIELD_ENV, field_env
+from .modelfile import write_atomically
 from .node import CONFIG_ERROR_EXIT, HEARTBEAT_DIR_ENV, PARENT_ENV
 from .team import NodeSpec, RestartPolicy, Team
 from .zconfig import CONFIG_ENV, LOOPBACK, ROUTER_ENV, free_port, tcp_endpoint
@@ -208,14 +209,7 @@ def write_summary(path: Path, summary: dict[str, Any]) -> Path:
       ``unfinished``, ``median_time_to_goal_s`` (null without a goal)
     """
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(summary, f, indent=2)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    return path
+    return write_atomically(path, json.dumps(summary, indent=2) + "\n")
 
 
 def _plural(n: int, word: str) -> str:

@@ -66,10 +66,20 @@ def save(path: str | os.PathLike, fmt: str, version: int, header: Mapping[str, A
     blob = np.frombuffer(json.dumps(full, sort_keys=True).encode("utf-8"), dtype=np.uint8)
     buf = io.BytesIO()
     np.savez_compressed(buf, header=blob, **arrays)
+    write_atomically(path, buf.getvalue())
+
+
+def write_atomically(path: str | os.PathLike, data: bytes | str) -> Path:
+    """Write `data` to `path` through ``<name>.tmp`` renamed over it: a reader, or a run stopped in the middle,
+    never sees half a file (every file the project keeps: model files, run summaries, experiment checkpoints)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(buf.getvalue())
+    with open(tmp, "wb") as f:
+        f.write(data.encode("utf-8") if isinstance(data, str) else data)
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(tmp, path)
+    return path
 
 
 def load(path: str | os.PathLike, fmt: str, version: int,

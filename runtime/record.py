@@ -560,12 +560,13 @@ def replay(settings: ZenohSettings, path: str | Path, *, speed: float | None = N
     stop = stop or threading.Event()
     with open_session(settings) as session:
         out = _Republisher(session)
-        ticker = _Progress(progress, recorded_count(path), params.progress_period)
+        total = recorded_count(path)
+        ticker = _Progress(progress, total, params.progress_period)
         try:
             if step is None:
                 _paced(read(path), speed, stop, out, ticker)
             else:
-                cursor = ReplayCursor(read(path), recorded_count(path))
+                cursor = ReplayCursor(read(path), total)
                 _stepped(cursor, speed, stop, out, step, report or io.StringIO(), params)
         except KeyboardInterrupt:
             if progress is not None:

@@ -187,7 +187,7 @@ def parse_robots(table: Any, where: str = "robots") -> dict[str, RobotEntry]:
         entry = build_params(RobotEntry, entry_table, at)
         if entry.body not in bodies:
             raise ConfigError(f"{at}.body", f"{entry.body!r} is not a known body", ", ".join(bodies),
-                              value_hint(entry.body, bodies))
+                              value_hint(entry.body, bodies))  # parse_robots also reads the sim's own config
         if entry.adapter not in adapters:
             raise ConfigError(f"{at}.adapter", f"{entry.adapter!r} is not a known adapter", ", ".join(adapters),
                               value_hint(entry.adapter, adapters))
@@ -204,7 +204,18 @@ def parse_robots(table: Any, where: str = "robots") -> dict[str, RobotEntry]:
 
 
 def parse_team(data: dict[str, Any], source: Path | None = None) -> Team:
-    """Validate a team-file mapping (already parsed from TOML) and build a :class:`Team`."""
+    """Validate a team-file mapping (already parsed from TOML) and build a :class:`Team`; an error about a
+    misspelt value (``clock.mode = "lockstpe"``) gets a did-you-mean from the value `data` holds there."""
+    try:
+        return _parse_team(data, source)
+    except ConfigError as exc:
+        hinted = exc.with_value_hint(data)
+        if hinted is exc:
+            raise
+        raise hinted from None
+
+
+def _parse_team(data: dict[str, Any], source: Path | None) -> Team:
     unknown = sorted(set(data) - set(_TOP_LEVEL))
     if unknown:
         raise ConfigError(unknown[0], "unknown table or field", ", ".join(_TOP_LEVEL))
@@ -281,13 +292,7 @@ def load_team(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> 
     for text in overrides:
         parts, value = parse_override(text)
         apply_override(data, parts, value)
-    try:
-        return parse_team(data, path)
-    except ConfigError as exc:  # e.g. clock.mode = "lockstpe": a did-you-mean from the value the file gave
-        hinted = exc.with_value_hint(data)
-        if hinted is exc:
-            raise
-        raise hinted from None
+    return parse_team(data, path)
 
 
 # ------------------------------------------------------------------ nodes

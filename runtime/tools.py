@@ -227,7 +227,7 @@ SIM_STAMP = {"clock": "t", "camera_frame": "t_capture", "detection_frame": "t_ca
 def sample_stamp(payload: bytes, params: ToolParams = ToolParams()) -> float | None:
     """The sim time a protege payload carries (its kind's SIM_STAMP field), reading the msgpack map only up to
     that field, in its first ``params.stamp_head`` bytes (every kind puts it before any bulk: a camera frame's pixels are not
-    copied); None without one."""
+    decoded); None without one."""
     unpacker = msgpack.Unpacker(raw=False)
     unpacker.feed(memoryview(payload)[:params.stamp_head])
     try:

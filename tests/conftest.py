@@ -109,7 +109,7 @@ def unreachable_router(monkeypatch, tmp_path):
 
     A loopback port held bound (never listening) refuses connections and cannot be taken by another
     process; a zenoh config file (ZENOH_CONFIG) points clients at it with a short connect timeout, so
-    "no router" fails fast instead of finding a team on 7447 or in runs/latest/endpoint.
+    "no router" fails fast instead of finding a team on the default port or in runs/latest/endpoint.
     """
     import socket
 

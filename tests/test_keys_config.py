@@ -28,10 +28,10 @@ def _json(conf, key):
 
 
 def test_client_config_is_loopback_and_multicast_off():
-    conf = build_config(client_settings("tcp/127.0.0.1:7447"))
+    conf = build_config(client_settings("tcp/127.0.0.1:7501"))  # a config string only: nothing connects
     assert _json(conf, "mode") == "client"
     assert _json(conf, "scouting/multicast/enabled") is False
-    assert _json(conf, "connect/endpoints") == ["tcp/127.0.0.1:7447"]
+    assert _json(conf, "connect/endpoints") == ["tcp/127.0.0.1:7501"]
 
 
 def test_router_config_listens_on_loopback():

@@ -59,7 +59,7 @@ from ...hardware.profiles import profile as body_profile
 from ...runtime.config import ConfigError, build_params, params_to_dict
 from ...runtime.geometry import FieldSpec, Pose2D
 from ...runtime.launcher import count_outcomes
-from ...runtime.launcher import write_summary as write_json_summary
+from ...runtime.modelfile import write_atomically
 from ...runtime.messages import (
     CommandRecord, DetectionFrame, EpisodeEvent, LearningPreference, Message, Recognized, Truth, decode_any,
 )
@@ -316,7 +316,8 @@ def write_summary(folder: Path, status: str, progress: Progress, *, command: str
         data["resume"] = command
     if report:
         data["report"] = dict(report)
-    path = write_json_summary(folder / SUMMARY_NAME, data)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = write_atomically(folder / SUMMARY_NAME, json.dumps(data, indent=2) + "\n")
     lines = [f"{status}: {progress.done} of {progress.total} episodes played"]
     if demonstrations:
         lines.append("  demonstrations: " + ", ".join(f"{agent} {row['goals']}/{row['episodes']} goals"
@@ -614,9 +615,7 @@ class Checkpoints:
 
     def save(self, part: str, payload: Mapping[str, Any]) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
-        tmp = self.path(part).with_suffix(".tmp")
-        tmp.write_text(json.dumps({"version": OUTCOME_VERSION, "key": self.key, "part": payload}))
-        tmp.replace(self.path(part))
+        write_atomically(self.path(part), json.dumps({"version": OUTCOME_VERSION, "key": self.key, "part": payload}))
 
     def save_demonstrations(self, learning: LearningPart | None, watched: Sequence[Watched],
                             lp_history: Sequence[tuple[float, Mapping[str, float]]], *, robot: str = "",
@@ -1137,9 +1136,7 @@ def run_key(plan: Plan, params: ExperimentParams, model: str) -> str:
 def save_outcome(path: Path, key: str, summary: SeedSummary) -> None:
     """Write a finished seed (atomically: a stopped run never leaves half a file)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"version": OUTCOME_VERSION, "key": key, "seed": summary.to_dict()}))
-    tmp.replace(path)
+    write_atomically(path, json.dumps({"version": OUTCOME_VERSION, "key": key, "seed": summary.to_dict()}))
 
 
 def load_outcome(path: Path, key: str) -> SeedSummary | None:
