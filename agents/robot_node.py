@@ -27,7 +27,7 @@ import sys
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, Mapping
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -37,7 +37,7 @@ from ..runtime.clock import ClockParams, LockstepParticipant, clock_params
 from ..runtime.config import ConfigError, build_params, check_fields, read_config_file
 from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
 from ..runtime.keys import Keys, check_chunk
-from ..runtime.messages import CommandRecord, DetectionFrame, EpisodeEvent, Message, NodeStatus, RobotPose, register
+from ..runtime.messages import CommandRecord, DetectionFrame, EpisodeEvent, Message, NodeStatus, RobotPose, RobotStatus
 from ..runtime.node import Node, configure_logging, run_node_cli
 from ..runtime.zconfig import ZenohSettings
 from .demonstrators.skills import Skill, SkillError, known_skills, make_skill
@@ -51,30 +51,6 @@ STOP_EVENTS = ("goal", "own_goal", "timeout", "reset", "end")
 
 
 # ---------------------------------------------------------------- messages
-
-
-@register
-@dataclass
-class RobotStatus(Message):
-    """A demonstrator's state, on robot/<id>/status (about once a second and on every change of state)."""
-
-    KIND: ClassVar[str] = "robot_status"
-    robot: str
-    t: float  # s, the robot's clock (sim time under a sim clock)
-    state: str  # "waiting" (no episode yet) | "playing" | "paused" (someone else's episode, or it ended)
-    episode: int  # the last episode event's number (-1 before any)
-    body: str
-    skill: str
-    adapter: str
-    phase: str = ""  # what the skill was doing at its last decision (e.g. "approach", "push", "blind")
-    last_primitive: str = ""
-    executed: int = 0  # primitives executed since the process started
-    idle: int = 0  # decisions that chose to stand still (no fresh pose of me or of the ball, or by skill)
-    adapter_errors: int = 0
-    last_error: str = ""
-    adapter_healthy: bool = True
-    pose_age: float = -1.0  # s since my own pose was captured (-1: never seen)
-    ball_age: float = -1.0  # s since the ball was captured (-1: never seen)
 
 
 # ---------------------------------------------------------------- params and config
@@ -195,9 +171,9 @@ def _is_chunk(name: str) -> bool:
 
 def _refuses_body(skill: Skill, body: BodyProfile, spec: FieldSpec) -> str:
     """Why `skill` refuses `body` (its SkillError on a first seeded situation), or "" if it takes it."""
-    from .demonstrators.conformance import ConformanceParams, situations
+    from .demonstrators.conformance import ConformanceParams, seeded_cases
 
-    case = situations(ConformanceParams(situations=1), spec)[0]
+    case = seeded_cases(ConformanceParams(situations=1), spec)[0]
     try:
         skill.decide(case.view("me", spec), "me", body, np.random.default_rng(0))
     except SkillError as exc:
@@ -230,11 +206,11 @@ def episode_rng(seed: int, episode_seed: int, robot: str) -> np.random.Generator
 
 
 class RobotBrain:
-    """When to decide, what the skill said, whether this robot plays: no zenoh, no adapter.
+    """When to decide, what the skill said, whether this robot plays: no zenoh, no adapter (a
+    :class:`~protege.runtime.brain.Brain`).
 
-    The node feeds it vision messages and episode events and calls
-    :meth:`decide` on every tick or control pass; it answers with a primitive
-    to execute now, or None.
+    The node (or the in-process runner) feeds it vision messages and episode events and calls
+    :meth:`control` on every tick or control pass; it answers with the primitive to execute now, if any.
     """
 
     def __init__(self, robot: str, profile: BodyProfile, skill: Skill, params: RobotNodeParams = RobotNodeParams(),
@@ -249,7 +225,7 @@ class RobotBrain:
         self.state = "playing" if params.autostart else "waiting"
         self.episode = -1
         self.busy_until = -math.inf  # the running primitive (or wait) ends then
-        self.executed = 0
+        self.executed_count = 0  # primitives executed
         self.idle = 0
         self.errors = 0
         self.last_error = ""
@@ -267,7 +243,7 @@ class RobotBrain:
     def on_pose(self, pose: RobotPose) -> None:
         self.view.update_pose(pose)
 
-    def on_episode(self, event: EpisodeEvent, now: float) -> bool:
+    def on_episode(self, event: EpisodeEvent) -> bool:
         """Apply a referee event; True when it changed whether this robot plays."""
         before = self.state
         if event.event == "start":
@@ -300,26 +276,36 @@ class RobotBrain:
     def due(self, now: float) -> bool:
         return self.playing and now >= self.busy_until - 1e-9
 
-    def decide(self, now: float) -> str | None:
-        """The primitive to execute now, or None (not playing, still busy, or the skill idles)."""
+    def control(self, now: float) -> list[str]:
+        """The primitive to execute now, if any (none: not playing, still busy, or the skill idles).
+
+        A skill naming a primitive the body lacks raises :class:`SkillError` (the node reports it and goes on).
+        """
         self.view.advance(now)
         if not self.due(now):
-            return None
+            return []
         choice = self.skill.decide(self.view, self.robot, self.profile, self.rng)
         if choice is None:
             self.idle += 1
             self.busy_until = now + self.params.idle_retry
-            return None
+            return []
         if choice not in self.profile.primitives:
             raise SkillError(f"skill {getattr(self.skill, 'name', self.skill)!r} chose {choice!r}, which the "
                              f"{self.profile.kind} body does not have ({', '.join(sorted(self.profile.primitives))})")
-        return choice
+        return [choice]
 
-    def executed_primitive(self, name: str, t_end: float) -> None:
+    def executed(self, name: str, t_sent: float, t_end: float) -> None:
         """The adapter took the primitive; it runs until `t_end` (its clock)."""
-        self.executed += 1
+        self.executed_count += 1
         self.last_primitive = name
         self.busy_until = t_end + self.params.settle
+
+    def take_outputs(self) -> list[Message]:
+        """A demonstrator publishes nothing of its decisions (its status and command log are the node's)."""
+        return []
+
+    def finish(self) -> None:
+        """Nothing is held back."""
 
     def failed(self, now: float, error: BaseException) -> None:
         self.errors += 1
@@ -333,7 +319,7 @@ class RobotBrain:
             robot=self.robot, t=now, state=self.state, episode=self.episode, body=self.profile.kind,
             skill=str(getattr(self.skill, "name", type(self.skill).__name__)), adapter=adapter,
             phase=str(getattr(self.skill, "phase", "")), last_primitive=self.last_primitive,
-            executed=self.executed, idle=self.idle, adapter_errors=self.errors, last_error=self.last_error,
+            executed=self.executed_count, idle=self.idle, adapter_errors=self.errors, last_error=self.last_error,
             adapter_healthy=adapter_healthy,
             pose_age=mine.age(now) if mine is not None else -1.0,
             ball_age=ball.age(now) if ball is not None else -1.0,
@@ -414,9 +400,8 @@ class RobotNode(Node):
         self.brain.on_pose(pose)
 
     def _on_episode(self, event: EpisodeEvent, _key: str) -> None:
-        now = self.now()
         was_playing = self.brain.playing
-        if self.brain.on_episode(event, now):
+        if self.brain.on_episode(event):
             # from 1, as the sim's lines; INFO only for the robot that plays it (the others' lines would bury them)
             self.log.log(logging.INFO if was_playing or self.brain.playing else logging.DEBUG,
                          "episode %d %s: %s", event.episode + 1, event.event, self.brain.state)
@@ -440,12 +425,12 @@ class RobotNode(Node):
         adapter = self.adapter
         assert adapter is not None
         try:
-            choice = self.brain.decide(now)
+            choices = self.brain.control(now)
         except SkillError as exc:  # a custom skill naming a primitive the body lacks: report, keep running
             self.counters.add("skill_errors")
             self.brain.failed(now, exc)
-            choice = None
-        if choice is not None:
+            choices = []
+        for choice in choices:
             self._execute(adapter, choice, now)
         try:
             adapter.poll(now)
@@ -466,7 +451,7 @@ class RobotNode(Node):
             self._commands.put(CommandRecord(robot=self.config.robot, primitive=name, t_start=now,
                                              duration=prim.duration, skill=self.config.skill, delivered=False))
             return
-        self.brain.executed_primitive(name, receipt.t_end)
+        self.brain.executed(name, receipt.t_sent, receipt.t_end)
         self.counters.add("executed")
         self._commands.put(CommandRecord(robot=self.config.robot, primitive=name, t_start=receipt.t_sent,
                                          duration=prim.duration, skill=self.config.skill, delivered=True))

@@ -4,7 +4,7 @@
 
 1. The recogniser: in-process self-observation (rendered frames through the vision pipeline), trained once
    and cached under runs/bench-learning/.
-2. Demonstrations: deploy/teams/soccer.toml's team in the in-process runner (agents/experiment/runner.py):
+2. Demonstrations: deploy/teams/soccer.toml's team in the in-process runner (sim/runner.py):
    tank (expert), twin (looping), humanoid, clumsy, saboteur take turns, N episodes each, with the imitator
    in observe mode recognising every one of them online (truth poses standing in for vision, or with
    ``--vision`` the rendered frames through the real vision pipeline). What the imitator's LearningPart
@@ -38,10 +38,10 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from protege.agents.demonstrators.skills import make_skill
-from protege.agents.experiment.runner import RunnerParams, run_episodes
-from protege.agents.experiment.self_observe import observe_in_process
-from protege.agents.imitator_brain import ImitatorBrain, ImitatorParams, Piece as BrainPiece
-from protege.agents.imitator_parts import LEARNER_EVENTS, effects_from
+from protege.sim.runner import RunnerParams, run_episodes
+from protege.agents.imitator.learn_self import observe_in_process
+from protege.agents.imitator.brain import ImitatorBrain, ImitatorParams
+from protege.agents.imitator.learning import LEARNER_EVENTS, effects_from
 from protege.agents.learning import Behaviour, Learner, LearningParams, Piece, Situation
 from protege.agents.learning.items import PrimitiveEffect
 from protege.agents.recognition.recognizer import PrimitiveRecognizer
@@ -50,7 +50,7 @@ from protege.agents.recognition.training import train
 from protege.agents.robot_node import RobotBrain
 from protege.hardware.profiles import profile
 from protege.runtime.messages import DetectionFrame, EpisodeEvent, Message
-from protege.runtime.team import load_team
+from protege.console.team import load_team
 from protege.sim.config import SimConfig
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -110,12 +110,10 @@ class _Recorder:
         self.demonstrators = sorted(demonstrators)
         self.events: list[list[Any]] = []
 
-    def on_piece(self, piece: BrainPiece, brain: ImitatorBrain) -> None:
-        seg = piece.segment
-        sit = lambda s: None if s.pose is None else [s.pose.x, s.pose.y, s.pose.theta,  # noqa: E731
-                                                     *(s.ball if s.ball is not None else (None, None))]
-        self.events.append(["piece", piece.demonstrator, seg.label, seg.start_t, seg.end_t,
-                            [seg.dx, seg.dy, seg.dtheta], sit(piece.start), sit(piece.end)])
+    def on_piece(self, demonstrator: str, piece: Piece, host: Any) -> None:
+        sit = lambda s: None if s is None else s.to_list()  # noqa: E731
+        self.events.append(["piece", demonstrator, piece.label, piece.start_t, piece.end_t, list(piece.change),
+                            sit(piece.before), sit(piece.after)])
 
     def on_episode(self, event: EpisodeEvent, demonstrators: frozenset[str]) -> None:
         if event.event not in LEARNER_EVENTS:
@@ -129,7 +127,7 @@ class _Recorder:
 
 
 class _RecordingImitator:
-    """The observing imitator as a runner agent; referee events are recorded after the brain flushed."""
+    """The observing imitator (a Brain, by delegation); referee events are recorded after the brain flushed."""
 
     def __init__(self, brain: ImitatorBrain, recorder: _Recorder) -> None:
         self.inner = brain
@@ -144,8 +142,14 @@ class _RecordingImitator:
         self.inner.on_episode(event)  # the segmenters flush first: their pieces precede the event
         self.recorder.on_episode(event, self.inner.demonstrators)
 
-    def act(self, now: float) -> list[str]:
+    def on_pose(self, pose: Any) -> None:
+        self.inner.on_pose(pose)
+
+    def control(self, now: float) -> list[str]:
         return list(self.inner.control(now))
+
+    def clock_reset(self) -> None:
+        self.inner.clock_reset()
 
     def executed(self, name: str, t_sent: float, t_end: float) -> None:
         self.inner.executed(name, t_sent, t_end)

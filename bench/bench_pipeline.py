@@ -2,14 +2,14 @@
 
     .venv/bin/python bench/bench_pipeline.py [--quick] [--seed N] [--link ir|direct]
 
-1. Self-observation in-process (agents/experiment/self_observe.py): the wheeled
+1. Self-observation in-process (agents/imitator/learn_self.py): the wheeled
    imitator's brain executes balanced random primitives from seeded random
    starts; the sim renders each frame, the vision server's pipeline
    calibrates from the field markers and detects the hat; the recogniser is
    trained on that.
 2. Demonstrations: each demonstrator (twin: wheeled "looping", tank
    "expert", humanoid "humanoid", clumsy: wheeled "clumsy") plays seeded
-   episodes alone in the in-process runner (agents/experiment/runner.py),
+   episodes alone in the in-process runner (sim/runner.py),
    its skill deciding from what *vision* reports (the robot node's
    RobotBrain), through the lossy IR link. Its
    command log is the ground truth, as the evaluator sees it: each
@@ -32,8 +32,8 @@ import time
 
 
 from protege.agents.demonstrators.skills import make_skill
-from protege.agents.experiment.runner import RunnerParams, run_episodes
-from protege.agents.experiment.self_observe import observe_in_process
+from protege.sim.runner import RunnerParams, run_episodes
+from protege.agents.imitator.learn_self import observe_in_process
 from protege.agents.recognition.evaluation import score_against_logs
 from protege.agents.recognition.recognizer import RecognizerParams
 from protege.agents.recognition.segmenter import SegmenterParams

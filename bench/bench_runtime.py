@@ -31,7 +31,7 @@ import msgpack
 import zenoh
 
 from protege.runtime.keys import Keys
-from protege.runtime.launcher import wait_for_port
+from protege.runtime.zconfig import wait_for_port
 from protege.runtime.messages import BallDetection, DetectionFrame, RobotDetection
 from protege.runtime.node import Node
 from protege.runtime.zconfig import LOOPBACK, client_settings, free_port, open_session, tcp_endpoint

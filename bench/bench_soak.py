@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(tempfile.mkdtemp(prefix="protege-soak-"))
     team = args.team or team_file(work)
     run_dir = args.run_dir or work / "run"
-    cmd = [sys.executable, "-m", "protege.runtime.cli", "launch", str(team), "--run-dir", str(run_dir)]
+    cmd = [sys.executable, "-m", "protege.console.cli", "launch", str(team), "--run-dir", str(run_dir)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
     watch = Watch(proc, work / "launcher.log")

@@ -514,6 +514,59 @@ class NodeStatus(Message):
     detail: str = ""  # why the node is in that state, when it is not simply running
 
 
+# ---------------------------------------------------------------- robots and their wires
+
+
+@dataclass
+class RobotStatus(Message):
+    """A demonstrator's state, on robot/<id>/status (about once a second and on every change of state)."""
+
+    KIND: ClassVar[str] = "robot_status"
+    robot: str
+    t: float  # s, the robot's clock (sim time under a sim clock)
+    state: str  # "waiting" (no episode yet) | "playing" | "paused" (someone else's episode, or it ended)
+    episode: int  # the last episode event's number (-1 before any)
+    body: str
+    skill: str
+    adapter: str
+    phase: str = ""  # what the skill was doing at its last decision (e.g. "approach", "push", "blind")
+    last_primitive: str = ""
+    executed: int = 0  # primitives executed since the process started
+    idle: int = 0  # decisions that chose to stand still (no fresh pose of me or of the ball, or by skill)
+    adapter_errors: int = 0
+    last_error: str = ""
+    adapter_healthy: bool = True
+    pose_age: float = -1.0  # s since my own pose was captured (-1: never seen)
+    ball_age: float = -1.0  # s since the ball was captured (-1: never seen)
+
+
+@dataclass
+class IRPacket(Message):
+    """One IR transmission as it left the robot's remote (before any loss)."""
+
+    KIND: ClassVar[str] = "ir_packet"
+    robot: str  # the robot the packet is for (also the key's robot chunk)
+    t_sent: float  # s, sender clock (sim time under a sim clock) when it went on the air
+    sender: str  # who transmitted (the robot process' remote); collisions happen between different senders
+    data: bytes  # the 2-byte packet (hardware/ir_protocol.py)
+    repeat: int = 0  # 0 first transmission, 1.. repeats, -1 keep-alive
+
+
+@dataclass
+class CanFrame(Message):
+    """One classic CAN frame on a robot's CAN key (``is_rx`` is the receiver's business and not sent)."""
+
+    KIND: ClassVar[str] = "can_frame"
+    arbitration_id: int
+    is_extended_id: bool
+    dlc: int
+    data: bytes
+    timestamp: float  # s, the sender's clock (epoch seconds, like python-can)
+    is_remote_frame: bool = False
+    is_error_frame: bool = False
+    sender: str = ""  # random id of the sending bus instance
+
+
 CATALOGUE: tuple[type[Message], ...] = (
     Clock,
     Ack,
@@ -529,6 +582,9 @@ CATALOGUE: tuple[type[Message], ...] = (
     LearningPreference,
     ImitatorModel,
     NodeStatus,
+    RobotStatus,
+    IRPacket,
+    CanFrame,
 )
 BY_KIND: dict[str, type[Message]] = {m.KIND: m for m in CATALOGUE}
 

@@ -52,6 +52,11 @@ PARENT_ENV = "PROTEGE_PARENT_PID"
 #: Environment variable naming the directory where each node touches ``<node>`` at every heartbeat: the
 #: launcher (which never opens zenoh) tells a hung node (process alive, heartbeat stopped) from a busy one.
 HEARTBEAT_DIR_ENV = "PROTEGE_HEARTBEAT_DIR"
+#: Environment variable naming the run's state folder (the launcher sets it): what a restarted node resumes
+#: from (the sim's episode journal, the imitator's learned state).
+STATE_DIR_ENV = "PROTEGE_STATE_DIR"
+#: The sim's episode journal in that folder (sim/referee.py Journal): the launcher's summary reads it.
+SIM_JOURNAL = "sim-episodes.jsonl"
 #: Default depth of a subscription's queue; the oldest sample is dropped (and counted) past it.
 QUEUE_DEPTH = 256
 #: Exit status by which a node says its config is wrong: the launcher does not restart it (it cannot help).

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import os
 import socket
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Mapping
@@ -189,3 +190,15 @@ def client_settings(router_endpoint: str) -> ZenohSettings:
 def open_session(settings: ZenohSettings) -> zenoh.Session:
     """Open a zenoh session (a context manager) for `settings`."""
     return zenoh.open(build_config(settings))
+
+
+def wait_for_port(host: str, port: int, timeout: float) -> bool:
+    """True once something accepts TCP connections on host:port (a router that is up), False after `timeout` s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection((host, port), timeout=0.2):
+                return True
+        except OSError:
+            time.sleep(0.05)
+    return False

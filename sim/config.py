@@ -1,6 +1,6 @@
 """The sim node's configuration: what the launcher writes to the sim's ``--config`` JSON file.
 
-The shape follows the launcher (runtime/team.py ``_node_specs``)::
+The shape follows the launcher (console/team.py ``_node_specs``)::
 
     {"team": "demo", "node": "sim",
      "clock":    {ClockParams fields},
@@ -26,6 +26,7 @@ from typing import Any, Mapping
 from ..hardware.can_protocol import MotorControllerParams
 from ..hardware.ir_link import IRLinkParams
 from ..hardware.profiles import PROFILES
+from ..hardware.roster import parse_robots  # the same rules as the launcher's
 from ..runtime.clock import ClockParams, clock_params
 from ..runtime.config import ConfigError, build_params, check_fields, coerce, read_config_file
 from ..runtime.geometry import DEFAULT_FIELD, CameraSpec, FieldSpec, Pose2D
@@ -163,8 +164,6 @@ class SimConfig:
 
     @staticmethod
     def _robots(table: Any, spec: FieldSpec) -> dict[str, SimRobot]:
-        from ..runtime.team import parse_robots  # the same rules as the launcher's
-
         robots: dict[str, SimRobot] = {}
         for rid, entry in parse_robots(dict(table) if isinstance(table, Mapping) else table).items():
             pose = None

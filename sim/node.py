@@ -38,9 +38,8 @@ from ..hardware.can_protocol import MotorControllerParams
 from ..hardware.profiles import Actuation, profile
 from ..runtime.clock import ClockMaster
 from ..runtime.keys import Keys
-from ..runtime.launcher import SIM_JOURNAL
 from ..runtime.messages import CameraFrame, EpisodeEvent, Truth, TruthRobot, TruthView
-from ..runtime.node import PARENT_ENV, Node, configure_logging, run_node_cli
+from ..runtime.node import PARENT_ENV, SIM_JOURNAL, STATE_DIR_ENV, Node, configure_logging, run_node_cli
 from ..runtime.zconfig import ZenohSettings
 from .bodies import DifferentialBody
 from ..runtime.config import build_params
@@ -55,11 +54,6 @@ log = logging.getLogger("protege.sim")
 
 #: Seconds the node waits after its last publication before closing zenoh (so the `end` event gets out).
 LINGER = 0.5
-#: Environment variable naming the run's state directory (the launcher sets it): the schedule journal goes there.
-STATE_DIR_ENV = "PROTEGE_STATE_DIR"
-#: The schedule journal's file name in the state directory (sim/referee.py, Journal); the launcher reads it
-#: for the run's summary (runtime/launcher.py SIM_JOURNAL).
-JOURNAL_NAME = SIM_JOURNAL
 #: How the progress lines name an outcome and the word before its time.
 _OUTCOME_WORDS = {"goal": ("goal", "in"), "own_goal": ("own goal", "in"), "timeout": ("timeout", "after")}
 
@@ -139,7 +133,7 @@ class SimNode:
         self.mode = config.clock.mode
         self.world = World(config.robot_specs(), config.sim.field, config.world_params)
         state_dir = os.environ.get(STATE_DIR_ENV)
-        self.journal = Journal(Path(state_dir) / JOURNAL_NAME) if state_dir else None
+        self.journal = Journal(Path(state_dir) / SIM_JOURNAL) if state_dir else None
         self.referee = Referee(config, self._place, stamp=self.stamp, journal=self.journal)
         # only the team's lockstep nodes count: anyone else's token or ack is logged, counted and ignored
         self.master = ClockMaster(node, config.clock, expected=config.expect_lockstep or None)
@@ -259,7 +253,7 @@ class SimNode:
     def log_outcomes(self) -> None:
         """One line per robot the episodes were about: goals, own goals, timeouts, median time to goal.
 
-        At DEBUG under a launcher, which prints the run's summary itself (runtime/launcher.py): the same
+        At DEBUG under a launcher, which prints the run's summary itself (console/launcher.py): the same
         numbers twice in a row would only bury it."""
         level = logging.DEBUG if os.environ.get(PARENT_ENV) else logging.INFO
         by_robot: dict[str, list[tuple[str, float]]] = {}

@@ -5,7 +5,7 @@ Why apart from the node: which robot an episode is about, how it starts
 timeout: the world's referee sees those), the pause before the next one and
 the ``end`` of the schedule must be the same whether the episodes run in a
 launched team (sim/node.py publishes the events) or in one process
-(agents/experiment/runner.py hands them to the brains directly).
+(sim/runner.py hands them to the brains directly).
 
 :class:`Referee` takes the world's events of each step and answers with the
 :class:`~protege.runtime.messages.EpisodeEvent` messages to send; placing

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 import protege
-from protege.runtime.launcher import wait_for_port
+from protege.runtime.zconfig import wait_for_port
 from protege.runtime.zconfig import LOOPBACK, client_settings, free_port, open_session, router_settings, tcp_endpoint
 
 #: The directory above tests/: the source tree, or the scratch directory `make test-wheel` copies tests/ to.

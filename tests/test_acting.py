@@ -13,8 +13,10 @@ import math
 import numpy as np
 import pytest
 
+from protege.agents.learning.situation import Situation
+
 from protege.agents.acting.policy import (
-    ActingParams, EpisodeItem, Executor, ExperienceMemory, Option, Policy, View, compose, compose_changes, make_option,
+    ActingParams, EpisodeItem, Executor, ExperienceMemory, Option, Policy, compose, compose_changes, make_option,
     situation_features,
 )
 from protege.runtime.geometry import DEFAULT_FIELD, wrap_angle
@@ -64,11 +66,11 @@ class ToyWorld:
         if self.ball[0] > HL - 0.12 and abs(self.ball[1]) < 0.25:  # the toy goal line
             self.outcome = "goal"
 
-    def view(self) -> View:
-        return View(*self.robot, self.ball)
+    def view(self) -> Situation:
+        return Situation(*self.robot, self.ball)
 
 
-def expert(view: View) -> str:
+def expert(view: Situation) -> str:
     """The test's demonstrator: get behind the ball on the goal line, then push."""
     bx, by = view.ball
     gx, gy = HL + 0.1, 0.0
@@ -164,7 +166,7 @@ def test_memory_refuses_non_finite():
 
 def test_primitives_only_approaches_the_ball():
     policy = Policy(options(), usefulness, params=ActingParams())
-    v = View(0.0, 0.0, 0.0, (0.5, 0.0))  # ball straight ahead
+    v = Situation(0.0, 0.0, 0.0, (0.5, 0.0))  # ball straight ahead
     assert policy.choose(v).option.primitives[0] == "forward"
 
 
@@ -172,13 +174,13 @@ def test_executor_departs_when_the_robot_leaves_its_path():
     ex = Executor()
     opt = make_option("forward x3", ("forward",) * 3, EFFECTS)
     policy = Policy([opt], usefulness)
-    v = View(0.0, 0.0, 0.0, (1.0, 0.0))
+    v = Situation(0.0, 0.0, 0.0, (1.0, 0.0))
     ex.begin(policy.choose(v), v)
     assert ex.next_primitive(v) == ("forward", "")
-    assert ex.next_primitive(View(0.045, 0.0, 0.0, (1.0, 0.0))) == ("forward", "")
-    name, why = ex.next_primitive(View(0.045, 0.0, 0.0, (1.0, 0.0)))  # stuck: 4.5 cm short, within tolerance
+    assert ex.next_primitive(Situation(0.045, 0.0, 0.0, (1.0, 0.0))) == ("forward", "")
+    name, why = ex.next_primitive(Situation(0.045, 0.0, 0.0, (1.0, 0.0)))  # stuck: 4.5 cm short, within tolerance
     assert (name, why) == ("forward", "")
-    name, why = ex.next_primitive(View(0.045, 0.0, 0.0, (1.0, 0.0)))  # still stuck: 9 cm short of the prediction
+    name, why = ex.next_primitive(Situation(0.045, 0.0, 0.0, (1.0, 0.0)))  # still stuck: 9 cm short of the prediction
     assert name is None and why == "robot"
 
 
@@ -202,20 +204,20 @@ def test_low_weight_demonstrator_counts_less():
     good.add_episode("expert", [EpisodeItem(("forward",), f, 0.0, 0.3, 1.0)])
     trusting = Policy(options(), usefulness, memory=good, weights={"saboteur": 0.05, "expert": 1.0})
     pooled = Policy(options(), usefulness, memory=good, weights={"saboteur": 1.0, "expert": 1.0})
-    v = View(0.0, 0.0, 0.0, (0.3, 0.0))
+    v = Situation(0.0, 0.0, 0.0, (0.3, 0.0))
     assert trusting.value(v) > pooled.value(v) + 0.2
 
 
 def test_a_stuck_policy_tries_something_else():
     params = ActingParams(stall_decisions=4)
     policy = Policy(options(), usefulness, params=params, rng=np.random.default_rng(0))
-    v = View(0.0, 0.0, 0.0, (0.5, 0.0))  # the same view every time: nothing it does changes anything
+    v = Situation(0.0, 0.0, 0.0, (0.5, 0.0))  # the same view every time: nothing it does changes anything
     names = [policy.choose(v).option.name for _ in range(40)]
     assert policy.stalls >= 5
     assert len(set(names)) > 1  # without the stall rule it would drive "forward" forever
     moving = Policy(options(), usefulness, params=params)
     for i in range(20):
-        moving.choose(View(0.05 * i, 0.0, 0.0, (1.5, 0.0)))
+        moving.choose(Situation(0.05 * i, 0.0, 0.0, (1.5, 0.0)))
     assert moving.stalls == 0
 
 
@@ -237,8 +239,8 @@ def test_credit_reaches_the_goal_a_push_set_up():
     # the default half-life credits a goal to the choices that set it up, seconds before
     params = ActingParams()
     policy = Policy(options(), usefulness, memory=_credit_memory(params), weights={"d": 1.0}, params=params)
-    assert policy.choose(View(0.0, 0.0, 0.0, (0.3, 0.0))).option.name == "forward"
+    assert policy.choose(Situation(0.0, 0.0, 0.0, (0.3, 0.0))).option.name == "forward"
     # a short one (the former 4 s) prefers the quick progress into the corner
     short = ActingParams(discount_half_life=4.0)
     policy = Policy(options(), usefulness, memory=_credit_memory(short), weights={"d": 1.0}, params=short)
-    assert policy.choose(View(0.0, 0.0, 0.0, (0.3, 0.0))).option.name == "turn_left"
+    assert policy.choose(Situation(0.0, 0.0, 0.0, (0.3, 0.0))).option.name == "turn_left"

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from protege.agents.demonstrators.skills import Skill
-from protege.agents.experiment.baselines import (
+from protege.experiment.baselines import (
     BASELINES,
     BaselineParams,
     BehaviouralCloning,

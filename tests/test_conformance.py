@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from protege.agents.demonstrators.conformance import ConformanceParams, check_skill, errors, main
-from protege.runtime.cli import main as cli_main
+from protege.console.cli import main as cli_main
 
 USER_SKILLS = '''
 import random as _random
@@ -229,7 +229,7 @@ def test_a_team_file_loads_the_users_class(user_module, tmp_path, capsys):
 
 
 def test_the_cli_runs_the_check(capsys):
-    from protege.runtime.cli import main
+    from protege.console.cli import main
 
     assert main(["check-skill", "expert"]) == 0
     assert "OK on wheeled, tank, humanoid" in capsys.readouterr().out

@@ -8,12 +8,12 @@ from pathlib import Path
 
 import pytest
 
-from protege.agents.experiment.experiment import (
+from protege.experiment.experiment import (
     BASELINE_NAMES, ExperimentParams, main, plan_team, evaluation_starts, run_experiment, self_model,
     self_model_key, write_experiment,
 )
-from protege.agents.experiment.report import validate_results
-from protege.runtime.team import load_team
+from protege.experiment.report import validate_results
+from protege.console.team import load_team
 
 from conftest import TEAMS
 
@@ -160,7 +160,7 @@ def test_the_command_prints_the_table_and_where_the_report_is(model, tmp_path, c
 
 
 def test_a_stopped_command_prints_and_writes_what_it_played_and_how_to_resume(model, tmp_path, capsys, monkeypatch):
-    from protege.agents.experiment import experiment as exp
+    from protege.experiment import experiment as exp
 
     out = tmp_path / "stopped"
     args = [str(SMALL), "--in-process", "--truth", "--seeds", "2", "--demos", "1", "--evals", "2",

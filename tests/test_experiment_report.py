@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from protege.agents.experiment.metrics import (
+from protege.experiment.metrics import (
     EpisodeRecord,
     LabelPair,
     Start,
@@ -18,7 +18,7 @@ from protege.agents.experiment.metrics import (
     path_length,
     stats_by_agent,
 )
-from protege.agents.experiment.report import (
+from protege.experiment.report import (
     ExperimentResults,
     RepertoireEntry,
     markdown,
@@ -198,7 +198,7 @@ def test_markdown_lists_imitator_then_demonstrators_then_baselines():
 
 
 def test_results_json_holds_no_float_noise():
-    from protege.agents.experiment.report import rounded
+    from protege.experiment.report import rounded
 
     assert rounded({"t": 16.199999983799998, "xs": [0.1 + 0.2, 3], "n": 2, "s": "a"}) == \
         {"t": 16.2, "xs": [0.3, 3], "n": 2, "s": "a"}

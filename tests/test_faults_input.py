@@ -27,7 +27,7 @@ from protege.runtime.messages import (
     RobotPose,
 )
 from protege.runtime.node import Node
-from protege.runtime.tools import nodes
+from protege.console.tools import nodes
 
 from conftest import wait_until
 from test_robot_node_zenoh import RecordingAdapter, detections, routed

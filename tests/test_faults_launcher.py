@@ -13,9 +13,9 @@ import textwrap
 
 import pytest
 
-from protege.runtime.launcher import LaunchError, select_specs
-from protege.runtime.team import RestartPolicy
-from protege.runtime.tools import nodes
+from protege.console.launcher import LaunchError, select_specs
+from protege.console.team import RestartPolicy
+from protege.console.tools import nodes
 from protege.runtime.zconfig import LOOPBACK, client_settings
 
 from conftest import ROOT, wait_until

@@ -149,8 +149,8 @@ def test_a_robot_killed_while_it_plays_is_restarted_and_plays_its_episode(tmp_pa
 
     import msgpack
 
-    from protege.runtime.launcher import Launcher
-    from protege.runtime.team import parse_team
+    from protege.console.launcher import Launcher
+    from protege.console.team import parse_team
     from protege.runtime.zconfig import open_session
 
     team = parse_team({

@@ -14,9 +14,9 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from protege.runtime.launcher import Launcher
+from protege.console.launcher import Launcher
 from protege.runtime.messages import DecodeError, NodeStatus
-from protege.runtime.team import parse_team
+from protege.console.team import parse_team
 from protege.runtime.zconfig import client_settings, open_session
 
 from conftest import wait_until

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from protege.agents.imitator_node import ImitatorConfig, ImitatorNode, load_or_learn
+from protege.agents.imitator.node import ImitatorConfig, ImitatorNode, load_model
+from protege.console.selfmodel import SelfModelError, ensure_self_models
 from protege.agents.recognition import synthetic as syn
 from protege.agents.recognition.evaluation import matches_command
 from protege.agents.recognition.recognizer import PrimitiveRecognizer
@@ -23,7 +24,7 @@ from protege.runtime.config import ConfigError
 from protege.runtime.keys import Keys
 from protege.runtime.messages import DetectionFrame, EpisodeEvent, Recognized, RobotDetection
 from protege.runtime.modelfile import ModelFileError
-from protege.runtime.team import load_team, parse_team
+from protege.console.team import load_team, parse_team
 from protege.runtime.zconfig import client_settings, open_session
 from support.spy_session import SpySession
 
@@ -43,7 +44,7 @@ def recognizer() -> PrimitiveRecognizer:
 
 def imitator_config(team_file, overrides=(), **imitator) -> ImitatorConfig:
     team = load_team(team_file, list(overrides))
-    spec = next(s for s in team.node_specs() if s.module == "protege.agents.imitator_node")
+    spec = next(s for s in team.node_specs() if s.module == "protege.agents.imitator.node")
     data = dict(spec.config)
     data["imitator"] = {**data["imitator"], **imitator}
     return ImitatorConfig.from_dict(data)
@@ -68,15 +69,28 @@ def test_config_errors_name_the_field(patch, field):
     assert info.value.path.startswith(field), str(info.value)
 
 
-def test_observe_without_a_model_on_hardware_fails_with_the_command_to_run(tmp_path):
-    cfg = imitator_config(SOCCER, ["robots.imitator.adapter=socketcan"], model_path=str(tmp_path / "none.npz"))
+def test_observe_without_a_model_fails_with_the_command_to_run(tmp_path):
+    """The node never learns its self-model: a missing or corrupt file is an error naming the fix."""
+    cfg = imitator_config(SOCCER, model_path=str(tmp_path / "none.npz"))
     with pytest.raises(ModelFileError, match="protege learn-self"):
-        load_or_learn(cfg)
+        load_model(cfg)
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a model")
-    cfg = imitator_config(SOCCER, model_path=str(bad))  # sim adapter, but a corrupt file is never replaced
+    cfg = imitator_config(SOCCER, model_path=str(bad))  # a corrupt file is never replaced
     with pytest.raises(ModelFileError, match="corrupt|not a"):
-        load_or_learn(cfg)
+        load_model(cfg)
+
+
+def test_a_launch_refuses_to_stand_a_simulated_self_model_in_for_a_real_imitator(tmp_path):
+    team = load_team(SOCCER, ["robots.imitator.adapter=socketcan", f"imitator.model_path={tmp_path / 'none.npz'}"])
+    said: list[str] = []
+    with pytest.raises(SelfModelError, match="protege learn-self --out"):
+        ensure_self_models(team, team.node_specs(), said.append)
+    assert said == [] and not (tmp_path / "none.npz").exists()
+    present = tmp_path / "there.npz"
+    present.write_bytes(b"whatever it holds: the node judges it")
+    team = load_team(SOCCER, [f"imitator.model_path={present}"])
+    assert ensure_self_models(team, team.node_specs(), said.append) == [] and said == []
 
 
 # ------------------------------------------------------------------ what it subscribes to
@@ -205,7 +219,7 @@ MIN_RECOGNITION_AGREEMENT = 0.75
 
 @pytest.fixture(scope="module")
 def self_model(tmp_path_factory):
-    from protege.agents.experiment.self_observe import observe_in_process
+    from protege.agents.imitator.learn_self import observe_in_process
     from protege.agents.recognition.self_observation import SelfObservationParams
     from protege.agents.recognition.training import train
 
@@ -217,7 +231,7 @@ def self_model(tmp_path_factory):
 
 @pytest.mark.integration
 def test_a_launched_team_publishes_recognized_segments_seen_by_plain_zenoh(tmp_path, self_model):
-    from protege.runtime.launcher import Launcher
+    from protege.console.launcher import Launcher
 
     router, endpoint = start_router()
     team = parse_team({

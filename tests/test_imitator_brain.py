@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from protege.agents.imitator_brain import (Counts, History, ImitatorBrain, ImitatorParams, ObserveMode, Piece,
-                                           SelfObserveMode)
+from protege.agents.imitator.brain import Counts, History, ImitatorBrain, ImitatorParams, ObserveMode
+from protege.agents.imitator.self_observe import SelfObserveMode
+from protege.agents.learning import Piece
 from protege.agents.recognition import synthetic as syn
 from protege.agents.recognition.recognizer import PrimitiveRecognizer
 from protege.agents.recognition.self_observation import SelfObservationParams
@@ -39,9 +40,11 @@ def _ball_at(t: float) -> tuple[float, float]:
 class Recorder:
     def __init__(self) -> None:
         self.pieces: list[Piece] = []
+        self.demonstrators: list[str] = []
 
-    def on_piece(self, piece: Piece, brain: ImitatorBrain) -> None:
+    def on_piece(self, demonstrator: str, piece: Piece, host) -> None:
         self.pieces.append(piece)
+        self.demonstrators.append(demonstrator)
 
 
 def test_observe_mode_recognises_a_demonstrator_and_hands_every_piece_with_its_situation(recognizer):
@@ -72,15 +75,15 @@ def test_observe_mode_recognises_a_demonstrator_and_hands_every_piece_with_its_s
     assert brain.counters.get("frames/twin") == len(stream.poses)
     assert brain.counters.get("ignored_poses") == len(stream.poses)  # the stranger; itself is not counted
     # the hook: the same pieces, each with the demonstrator's pose and the ball at its start and end
-    assert [p.segment.label for p in heard.pieces] == [m.label for m in out]
+    assert [p.label for p in heard.pieces] == [m.label for m in out] and set(heard.demonstrators) == {"twin"}
     times = stream.poses[:, 0]
     for piece in heard.pieces:
-        for sit in (piece.start, piece.end):
+        for sit in (piece.before, piece.after):
+            assert sit is not None and sit.ball is not None
             k = int(np.argmin(np.abs(times - sit.t)))
-            assert sit.pose is not None and sit.ball is not None
-            assert (sit.pose.x, sit.pose.y, sit.pose.theta) == pytest.approx(tuple(stream.poses[k, 1:]), abs=1e-9)
+            assert (sit.x, sit.y, sit.theta) == pytest.approx(tuple(stream.poses[k, 1:]), abs=1e-9)
             assert sit.ball == pytest.approx(_ball_at(times[k]), abs=1e-9)
-        assert piece.start.t == piece.segment.start_t and piece.end.t == piece.segment.end_t
+        assert piece.before.t == piece.start_t and piece.after.t == piece.end_t
 
 
 def _recognized(messages):
@@ -103,7 +106,7 @@ def test_poses_from_before_a_reset_are_stale_and_an_end_flushes_the_stream(recog
     for k, (t, x, y, th) in enumerate(late):
         brain.on_pose(RobotPose("twin", 100 + k, t, x, y, th, 1.0, "main"))
     assert brain.counters.get("stale_poses") == 2
-    assert brain.situation("twin", t_reset - 0.2).pose is None  # the history forgot the old placement too
+    assert brain.situation("twin", t_reset - 0.2) is None  # the history forgot the old placement too
     brain.on_pose(RobotPose("twin", 200, t_reset + DT, 0.0, 0.0, 0.0, 1.0, "main"))
     assert brain.counters.get("frames/twin") == len(stream.poses) + 1
 

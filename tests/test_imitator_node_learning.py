@@ -18,17 +18,18 @@ import numpy as np
 import pytest
 import zenoh
 
-from protege.agents.imitator_node import ImitatorConfig, ImitatorNode, format_model
-from protege.agents.learning_store import FORMAT, VERSION
+from protege.agents.imitator.node import ImitatorConfig, ImitatorNode
+from protege.console.model import format_model
+from protege.agents.imitator.store import FORMAT, VERSION
 from protege.agents.recognition import synthetic as syn
 from protege.agents.recognition.recognizer import PrimitiveRecognizer
 from protege.hardware.profiles import profile
-from protege.runtime import cli
+from protege.console import cli
 from protege.runtime.keys import Keys
 from protege.runtime.messages import (BallDetection, DetectionFrame, EpisodeEvent, ImitatorModel, LearningPreference,
                                       Prediction, RobotDetection)
 from protege.runtime.modelfile import load as load_modelfile
-from protege.runtime.team import parse_team
+from protege.console.team import parse_team
 from protege.runtime.zconfig import client_settings, open_session
 from support.spy_session import SpySession
 
@@ -268,7 +269,7 @@ def read_samples(path) -> list[dict]:
 @pytest.fixture(scope="module")
 def self_model(tmp_path_factory):
     """The imitator's recogniser, from in-process self-observation on the sim (once per module)."""
-    from protege.agents.experiment.self_observe import observe_in_process
+    from protege.agents.imitator.learn_self import observe_in_process
     from protege.agents.recognition.self_observation import SelfObservationParams
     from protege.agents.recognition.training import train
 
@@ -292,7 +293,7 @@ def _team(endpoint: str, model, state, rotation: list[str], time_limit: float):
 
 
 def _launch(team, run_dir, timeout: float):
-    from protege.runtime.launcher import Launcher
+    from protege.console.launcher import Launcher
 
     out = StringIO()
     launcher = Launcher(team, run_dir, echo=out, specs=team.node_specs())

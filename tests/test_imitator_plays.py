@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from protege.agents.demonstrators.skills import make_skill
-from protege.agents.experiment.runner import RunnerParams, run_episodes
-from protege.agents.imitator_brain import ImitatorBrain, ImitatorParams
+from protege.sim.runner import RunnerParams, run_episodes
+from protege.agents.imitator.brain import ImitatorBrain, ImitatorParams
 from protege.agents.recognition import synthetic as syn
 from protege.agents.recognition.recognizer import PrimitiveRecognizer
 from protege.agents.robot_node import RobotBrain

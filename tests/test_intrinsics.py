@@ -8,13 +8,12 @@ import cv2
 import numpy as np
 import pytest
 
-from protege.runtime.cli import main as protege_main
+from protege.console.cli import main as protege_main
 from protege.runtime.geometry import CameraSpec, PinholeModel
 from protege.sim.render import Renderer, RenderParams, Scene, SceneBoard
 from protege.vision_server.calibration import (Calibration, CalibrationError, CalibrationFileError, Intrinsics,
                                                calibrate_from_frames)
-from protege.vision_server.intrinsics import (BoardFinder, BoardParams, IntrinsicsError, IntrinsicsParams,
-                                              board_corners_facing, calibrate_intrinsics, png_dpi, write_board_png,
+from protege.vision_server.intrinsics import (BoardFinder, BoardParams, IntrinsicsError, board_corners_facing, calibrate_intrinsics, png_dpi, write_board_png,
                                               write_team_markers)
 from protege.vision_server.sources import write_video
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from protege.runtime.launcher import read_journal, summarize_episodes, summary_lines, write_summary
+from protege.console.launcher import read_journal, summarize_episodes, summary_lines, write_summary
 from protege.runtime.messages import EpisodeEvent
 from protege.runtime.node import problem_summary
 from protege.sim.node import episode_line
@@ -110,7 +110,7 @@ class _Launch:
     """`protege launch` as a person runs it, in its own process; its output collected line by line."""
 
     def __init__(self, run_dir: Path, *args: str) -> None:
-        argv = [sys.executable, "-m", "protege.runtime.cli", "launch", str(TEAMS / "small.toml"),
+        argv = [sys.executable, "-m", "protege.console.cli", "launch", str(TEAMS / "small.toml"),
                 "--run-dir", str(run_dir), *PART, *args]
         self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                      env=node_env("unused"))
@@ -201,7 +201,7 @@ def test_a_launch_stopped_by_ctrl_c_mid_episode_still_writes_its_summary(tmp_pat
 
 @pytest.mark.integration
 def test_a_node_failing_for_good_ends_the_launch_with_a_summary_naming_it(tmp_path):
-    from protege.runtime.team import RestartPolicy
+    from protege.console.team import RestartPolicy
     from test_launcher import make_launcher, ticker
 
     crash = ticker("crashy", exit_after=0.2, exit_code=3, policy=RestartPolicy("on-failure", 1, True))

@@ -11,9 +11,9 @@ import threading
 
 import pytest
 
-from protege.runtime.launcher import Launcher
-from protege.runtime.team import NodeSpec, RestartPolicy, parse_team
-from protege.runtime.tools import nodes
+from protege.console.launcher import Launcher
+from protege.console.team import NodeSpec, RestartPolicy, parse_team
+from protege.console.tools import nodes
 from protege.runtime.zconfig import client_settings
 
 from conftest import ROOT, node_env, wait_until

@@ -1,4 +1,4 @@
-"""The imitator's learned state file (agents/learning_store.py): what is saved comes back exactly, so a
+"""The imitator's learned state file (agents/imitator/store.py): what is saved comes back exactly, so a
 resumed imitator predicts and chooses as the one that saved it would; a corrupt or foreign file is refused
 with its name, by the store and by the node's start-up (exit 2), never replaced by a fresh start."""
 
@@ -10,11 +10,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from protege.agents.acting.policy import View
-from protege.agents.imitator_brain import ImitatorBrain, ImitatorParams
-from protege.agents.imitator_node import ImitatorConfig, main, resume_learning
-from protege.agents.imitator_parts import effects_from
-from protege.agents.learning_store import FORMAT, learning_part, load_learning, save_learning
+from protege.agents.learning.situation import Situation
+
+from protege.agents.imitator.brain import ImitatorBrain, ImitatorParams
+from protege.agents.imitator.node import ImitatorConfig, main, resume_learning
+from protege.agents.imitator.learning import effects_from
+from protege.agents.imitator.store import FORMAT, learning_part, load_learning, save_learning
 from protege.agents.recognition import synthetic as syn
 from protege.agents.recognition.recognizer import PrimitiveRecognizer
 from protege.hardware.profiles import profile
@@ -79,7 +80,7 @@ def _choices(brain: ImitatorBrain, seed: int = 5) -> list[tuple[str, float, floa
     out = []
     for x, y, th, ball in [(-0.8, 0.0, 0.0, (0.2, 0.1)), (0.3, -0.4, 1.2, (0.1, 0.2)), (1.0, 0.5, -2.0, (0.9, 0.0)),
                            (-1.2, 0.6, 0.4, (-0.5, 0.3))]:
-        c = policy.choose(View(x, y, th, ball))
+        c = policy.choose(Situation(x, y, th, ball))
         out.append((c.option.name, round(float(c.gain), 12), round(float(c.value), 12)))
     return out
 

@@ -33,6 +33,11 @@ def sample_messages():
                         gaps=m.GapBridges(2, 1, 1, {"turn_left": 1}), experiences=12, saves=1),
         m.NodeStatus(node="sim", role="sim", state="running", pid=12, t_wall=1.0, uptime=2.0,
                      counters={"dropped/x": 1}),
+        m.RobotStatus(robot="tank", t=2.0, state="playing", episode=1, body="tank", skill="expert", adapter="sim-can",
+                      phase="push", last_primitive="forward", executed=3, pose_age=0.03, ball_age=0.1),
+        m.IRPacket(robot="twin", t_sent=1.5, sender="remote-1", data=b"\x12\x34", repeat=1),
+        m.CanFrame(arbitration_id=0x0AD, is_extended_id=False, dlc=8, data=bytes(range(8)), timestamp=1.7e9,
+                   sender="bus-1"),
     ]
 
 

@@ -91,7 +91,7 @@ def test_nodes_on_two_hosts_talk_through_the_router(three_hosts, tmp_path):
             env=dict(env, ZENOH_CONFIG=str(configs["a"])), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         procs.append(publisher)
         spy = subprocess.run(
-            ["ip", "netns", "exec", ns["b"], sys.executable, "-m", "protege.runtime.cli", "spy",
+            ["ip", "netns", "exec", ns["b"], sys.executable, "-m", "protege.console.cli", "spy",
              "protege/nettest/status/*", "--count", "2", "--duration", "20", "--zenoh-config", str(configs["b"])],
             env=env, capture_output=True, text=True, timeout=40)
         lines = [l for l in spy.stdout.splitlines() if "node_status" in l]

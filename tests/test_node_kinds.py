@@ -9,10 +9,10 @@ import textwrap
 
 import pytest
 
-from protege.runtime.cli import main as cli_main
+from protege.console.cli import main as cli_main
 from protege.runtime.config import ConfigError
-from protege.runtime.nodekinds import NODE_KINDS, check_node_config, known_kinds, node_kind, team_path
-from protege.runtime.team import check_node_specs, load_team, parse_team
+from protege.console.nodekinds import NODE_KINDS, check_node_config, known_kinds, node_kind, team_path
+from protege.console.team import check_node_specs, load_team, parse_team
 
 from conftest import TEAMS
 
@@ -130,14 +130,15 @@ def test_an_entry_point_node_kind_is_found_and_its_loader_checks_the_extra_node(
 
 def test_a_kind_whose_module_is_missing_is_named():
     with pytest.raises(ConfigError, match=r"node kind 'ghost' \(nowhere_at_all:load\): its module cannot be imported"):
-        from protege.runtime.nodekinds import NodeKind
+        from protege.console.nodekinds import NodeKind
 
         NodeKind("ghost", "nowhere_at_all:load").loader()
 
 
-def test_runtime_does_not_import_the_nodes_packages_at_import_time():
-    code = ("import sys, protege.runtime.cli, protege.runtime.team, protege.runtime.launcher, "
-            "protege.runtime.nodekinds, protege.runtime.tools; "
+def test_the_consoles_tools_load_no_node_code_at_import_time():
+    """A watcher (spy, hz, nodes) or the launcher starts without loading the learning, the sim or vision."""
+    code = ("import sys, protege.console.cli, protege.console.team, protege.console.launcher, "
+            "protege.console.nodekinds, protege.console.tools; "
             "print(sorted(m for m in sys.modules if m.startswith(('protege.agents', 'protege.vision_server', "
             "'protege.sim'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)

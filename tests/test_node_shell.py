@@ -7,7 +7,7 @@ import pytest
 
 from protege.runtime.config import ConfigError, check_fields, read_config_file
 from protege.runtime.keys import Keys
-from protege.runtime.launcher import CONFIG_ERROR_EXIT
+from protege.console.launcher import CONFIG_ERROR_EXIT
 from protege.runtime.node import Node, run_node_cli
 from protege.agents.robot_node import RobotConfig
 

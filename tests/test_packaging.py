@@ -43,7 +43,7 @@ def test_shipped_data_is_in_the_package():
 def test_entry_points_are_registered():
     dist = importlib.metadata.distribution("protege")
     points = {(ep.group, ep.name): ep.value for ep in dist.entry_points}
-    assert points[("console_scripts", "protege")] == "protege.runtime.cli:main"
+    assert points[("console_scripts", "protege")] == "protege.console.cli:main"
     target = points[("can.interface", "protege")]
     module, _, attr = target.partition(":")
     assert getattr(importlib.import_module(module), attr).__name__ == "ZenohCanBus"

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from protege.runtime.launcher import wait_for_port
+from protege.runtime.zconfig import wait_for_port
 from protege.runtime.zconfig import LOOPBACK, free_port
 
 from conftest import PACKAGE, wait_until

@@ -12,12 +12,12 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from protege.runtime.cli import main as cli_main
-from protege.runtime.launcher import Launcher
+from protege.console.cli import main as cli_main
+from protege.console.launcher import Launcher
 from protege.runtime.messages import Clock
-from protege.runtime.record import (RecordParams, ReplayCursor, StepCommand, _McapSink, _stepped, parse_step, read,
+from protege.console.record import (RecordParams, ReplayCursor, StepCommand, _McapSink, _stepped, parse_step, read,
                                     record, recorded_count, replay)
-from protege.runtime.team import load_team
+from protege.console.team import load_team
 from protege.runtime.zconfig import client_settings, open_session
 
 from conftest import TEAMS, start_router, stop_process, wait_until
@@ -141,7 +141,7 @@ def test_record_without_a_router_leaves_no_file_and_keeps_the_previous(tmp_path,
 def test_replay_says_how_far_it_is_while_it_runs_and_how_it_ended(tmp_path, router, capsys):
     """A paced replay: a progress line every progress_period s (here 0.05 s, across a 0.3 s pause between two
     samples), and on the command line a first line on stderr and a closing one."""
-    from protege.runtime.record import _McapSink
+    from protege.console.record import _McapSink
 
     path = tmp_path / "paused.mcap"
     with open(path, "wb") as out:
@@ -318,7 +318,7 @@ def test_replay_step_publishes_each_step_and_waits_for_the_next_line(tmp_path):
         settings = client_settings(endpoint)
         with _listening(settings, "protege/stept/**") as heard:  # the router routes to it: replay may start
             env = {k: v for k, v in os.environ.items() if k not in ("PROTEGE_ROUTER", "ZENOH_CONFIG")}
-            proc = subprocess.Popen([sys.executable, "-m", "protege.runtime.cli", "replay", str(path), "--step",
+            proc = subprocess.Popen([sys.executable, "-m", "protege.console.cli", "replay", str(path), "--step",
                                      "--router", endpoint], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                     stderr=subprocess.PIPE, text=True, env=env)
             first = proc.stdout.readline()

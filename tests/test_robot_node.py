@@ -37,112 +37,112 @@ def brain(skill: str = "expert", **params) -> RobotBrain:
 def test_waits_for_an_episode_start_then_plays():
     b = brain()
     b.on_detections(frame(0.1))
-    assert b.state == "waiting" and b.decide(0.1) is None
-    assert b.on_episode(start(t=0.0), 0.1)
-    assert b.playing and b.decide(0.1) == "forward"
+    assert b.state == "waiting" and b.control(0.1) == []
+    assert b.on_episode(start(t=0.0))
+    assert b.playing and b.control(0.1) == ["forward"]
 
 
 def test_autostart_plays_from_launch():
     b = brain(autostart=True)
     b.on_detections(frame(0.1))
-    assert b.decide(0.1) == "forward"
+    assert b.control(0.1) == ["forward"]
 
 
 def test_only_the_named_robot_plays_an_episode():
     b = brain()
     b.on_detections(frame(0.5))
-    b.on_episode(start(robot="tank"), 0.5)
-    assert b.state == "paused" and b.decide(0.5) is None
-    b.on_episode(start(episode=1, robot="twin"), 0.5)
+    b.on_episode(start(robot="tank"))
+    assert b.state == "paused" and b.control(0.5) == []
+    b.on_episode(start(episode=1, robot="twin"))
     assert b.playing and b.episode == 1
     b.on_detections(frame(0.6))
-    assert b.decide(0.6) is not None
+    assert b.control(0.6) != []
 
 
 @pytest.mark.parametrize("event", ["goal", "own_goal", "timeout", "reset", "end"])
 def test_episode_end_events_pause_the_robot(event):
     b = brain()
-    b.on_episode(start(), 0.0)
+    b.on_episode(start())
     b.on_detections(frame(0.1))
-    assert b.on_episode(EpisodeEvent(episode=0, event=event, t=1.0), 1.0)
-    assert b.state == "paused" and b.decide(1.0) is None
+    assert b.on_episode(EpisodeEvent(episode=0, event=event, t=1.0))
+    assert b.state == "paused" and b.control(1.0) == []
 
 
 def test_unknown_events_are_counted_and_change_nothing():
     b = brain()
-    b.on_episode(start(), 0.0)
-    assert not b.on_episode(EpisodeEvent(episode=0, event="halftime", t=1.0), 1.0)
+    b.on_episode(start())
+    assert not b.on_episode(EpisodeEvent(episode=0, event="halftime", t=1.0))
     assert b.playing and b.ignored_events == 1
 
 
 def test_decides_again_only_when_the_primitive_has_finished():
     b = brain()
-    b.on_episode(start(), 0.0)
+    b.on_episode(start())
     b.on_detections(frame(0.0))
-    assert b.decide(0.0) == "forward"
-    b.executed_primitive("forward", t_end=0.3)
+    assert b.control(0.0) == ["forward"]
+    b.executed("forward", 0.0, 0.3)
     b.on_detections(frame(0.2))
-    assert b.decide(0.2) is None  # still running
+    assert b.control(0.2) == []  # still running
     b.on_detections(frame(0.3))
-    assert b.decide(0.3) == "forward"
-    assert b.executed == 1 and b.last_primitive == "forward"
+    assert b.control(0.3) == ["forward"]
+    assert b.executed_count == 1 and b.last_primitive == "forward"
 
 
 def test_settle_delays_the_next_decision():
     b = brain(settle=0.1)
-    b.on_episode(start(), 0.0)
+    b.on_episode(start())
     b.on_detections(frame(0.0))
-    b.executed_primitive("forward", t_end=0.3)
+    b.executed("forward", 0.0, 0.3)
     b.on_detections(frame(0.35))
-    assert b.decide(0.35) is None and b.decide(0.4) is not None
+    assert b.control(0.35) == [] and b.control(0.4) != []
 
 
 def test_blind_robot_idles_and_retries_later():
     b = brain(idle_retry=0.2)
-    b.on_episode(start(), 0.0)
-    assert b.decide(1.0) is None and b.idle == 1  # no pose of me, no ball
+    b.on_episode(start())
+    assert b.control(1.0) == [] and b.idle == 1  # no pose of me, no ball
     b.on_detections(frame(1.05))
-    assert b.decide(1.1) is None  # still waiting out idle_retry
-    assert b.decide(1.2) == "forward"
+    assert b.control(1.1) == []  # still waiting out idle_retry
+    assert b.control(1.2) == ["forward"]
 
 
 def test_adapter_failure_backs_off_and_is_counted():
     b = brain(error_backoff=0.5)
-    b.on_episode(start(), 0.0)
+    b.on_episode(start())
     b.on_detections(frame(0.0))
-    assert b.decide(0.0) == "forward"
+    assert b.control(0.0) == ["forward"]
     b.failed(0.0, RuntimeError("bus off"))
     assert b.errors == 1 and "bus off" in b.last_error
     b.on_detections(frame(0.3))
-    assert b.decide(0.3) is None and b.decide(0.5) == "forward"
+    assert b.control(0.3) == [] and b.control(0.5) == ["forward"]
 
 
 def test_start_forgets_poses_of_the_previous_placement():
     b = brain()
     b.on_detections(frame(1.0))
-    b.on_episode(start(episode=1, t=2.0), 2.0)
-    assert b.decide(2.0) is None  # the old pose is not trusted
+    b.on_episode(start(episode=1, t=2.0))
+    assert b.control(2.0) == []  # the old pose is not trusted
     b.on_detections(frame(2.05))
-    assert b.decide(2.2) == "forward"
+    assert b.control(2.2) == ["forward"]
 
 
 def test_each_episode_reseeds_the_skill_reproducibly():
     picks = []
     for _ in range(2):
         b = brain("random")
-        b.on_episode(start(seed=11), 0.0)
+        b.on_episode(start(seed=11))
         seq = []
         for i in range(20):
-            seq.append(b.decide(i * 0.3))
-            b.executed_primitive(seq[-1], t_end=i * 0.3 + 0.3)
+            seq += b.control(i * 0.3)
+            b.executed(seq[-1], 0.0, i * 0.3 + 0.3)
         picks.append(seq)
     assert picks[0] == picks[1]
     b = brain("random")
-    b.on_episode(start(seed=12), 0.0)
+    b.on_episode(start(seed=12))
     other = []
     for i in range(20):
-        other.append(b.decide(i * 0.3))
-        b.executed_primitive(other[-1], t_end=i * 0.3 + 0.3)
+        other += b.control(i * 0.3)
+        b.executed(other[-1], 0.0, i * 0.3 + 0.3)
     assert other != picks[0]
 
 
@@ -155,15 +155,15 @@ def test_a_skill_choosing_a_primitive_the_body_lacks_is_an_error():
 
     b = RobotBrain("twin", WHEELED, Bad(), RobotNodeParams(autostart=True))
     with pytest.raises(SkillError, match="kick"):
-        b.decide(0.0)
+        b.control(0.0)
 
 
 def test_status_reports_state_counts_and_ages():
     b = brain()
-    b.on_episode(start(episode=3), 0.0)
+    b.on_episode(start(episode=3))
     b.on_detections(frame(1.0))
-    b.decide(1.0)
-    b.executed_primitive("forward", 1.3)
+    b.control(1.0)
+    b.executed("forward", 1.0, 1.3)
     st = b.status(1.5, "sim-ir")
     assert isinstance(st, RobotStatus)
     assert (st.state, st.episode, st.executed, st.last_primitive, st.adapter) == ("playing", 3, 1, "forward", "sim-ir")
@@ -176,7 +176,7 @@ def test_status_reports_state_counts_and_ages():
 
 def launcher_configs() -> dict[str, dict]:
     """The robot configs the launcher writes for the default team file."""
-    from protege.runtime.team import load_team
+    from protege.console.team import load_team
 
     team = load_team(TEAMS / "soccer.toml")
     return {s.name: s.config for s in team.node_specs() if s.module == "protege.agents.robot_node"}

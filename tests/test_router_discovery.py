@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from protege.runtime.cli import main as cli_main
+from protege.console.cli import main as cli_main
 from protege.runtime.zconfig import ZenohSettings, client_settings_for, find_router
 
 pytestmark = pytest.mark.installed  # also run against the wheel (make test-wheel)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from protege.agents.demonstrators.skills import make_skill
-from protege.agents.experiment.runner import (EpisodeRunner, RunnerParams, _PerRobotLink, mixed_link,
+from protege.sim.runner import (EpisodeRunner, RunnerParams, _PerRobotLink, mixed_link,
                                               run_episodes)
 from protege.agents.robot_node import RobotBrain, RobotNodeParams
 from protege.hardware.profiles import profile

@@ -22,8 +22,8 @@ from protege.hardware.profiles import profile
 from protege.runtime.config import ConfigError
 from protege.runtime.keys import Keys
 from protege.runtime.messages import Clock, Truth
-from protege.runtime.secure import CREDENTIALS, client_config, credentials, init_secure, run_configs, write_json5
-from protege.runtime.team import parse_team
+from protege.console.secure import CREDENTIALS, client_config, credentials, init_secure, run_configs, write_json5
+from protege.console.team import parse_team
 from protege.runtime.zconfig import LOOPBACK, ZenohSettings, free_port, open_session
 
 from conftest import ROOT, wait_until
@@ -147,9 +147,9 @@ def test_a_robot_cannot_drive_another_read_truth_or_publish_the_clock(secure_dir
 def test_the_launcher_gives_each_node_its_own_identity(secure_dir, tmp_path):
     import io
 
-    from protege.runtime.launcher import Launcher
-    from protege.runtime.team import NodeSpec
-    from protege.runtime.tools import nodes
+    from protege.console.launcher import Launcher
+    from protege.console.team import NodeSpec
+    from protege.console.tools import nodes
 
     team = parse_team({**TEAM, "zenoh": {"port": 0, "secure": str(secure_dir)}})
     # a stand-in node under the tank's name: it holds the tank's identity and publishes its heartbeat
@@ -171,8 +171,8 @@ def test_the_launcher_gives_each_node_its_own_identity(secure_dir, tmp_path):
 def test_the_shipped_secure_router_config_is_the_per_identity_acl_of_the_soccer_team():
     from conftest import TEAMS, ZENOH_CONFIGS
 
-    from protege.runtime.secure import acl
-    from protege.runtime.team import load_team
+    from protege.console.secure import acl
+    from protege.console.team import load_team
 
     shipped = json.loads("\n".join(l for l in (ZENOH_CONFIGS / "router-secure.json5").read_text().splitlines()
                                    if not l.startswith("//")))
@@ -184,7 +184,7 @@ def test_the_shipped_secure_router_config_is_the_per_identity_acl_of_the_soccer_
 def test_protege_secure_init_and_acl_on_the_command_line(secure_dir, tmp_path, capsys):
     from conftest import TEAMS
 
-    from protege.runtime.cli import main
+    from protege.console.cli import main
 
     assert main(["secure", "init", str(TEAMS / "small.toml"), "--out", str(tmp_path / "s"), "--host", "10.0.0.5"]) == 0
     assert "6 identities" in capsys.readouterr().out

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from protege.agents.recognition.features import MIN_TRANSLATION
-from protege.agents.experiment.self_observe import observe_in_process
+from protege.agents.imitator.learn_self import observe_in_process
 from protege.agents.recognition.self_observation import SelfObservationParams, SelfObserver, near_wall
 from protege.agents.recognition.training import format_report, train
 
@@ -143,7 +143,7 @@ def _cli_args(tmp_path, **kw):
 
 def test_learn_self_in_process_saves_a_model_and_prints_the_report(tmp_path, capsys):
     from protege.agents.recognition.recognizer import PrimitiveRecognizer
-    from protege.agents.learn_self_cli import learn_self_command
+    from protege.console.learn_self import learn_self_command
 
     assert learn_self_command(_cli_args(tmp_path, executions=4, in_process=True)) == 0
     out = capsys.readouterr().out
@@ -153,7 +153,7 @@ def test_learn_self_in_process_saves_a_model_and_prints_the_report(tmp_path, cap
 
 
 def test_the_learn_self_team_makes_the_imitator_its_main_node():
-    from protege.runtime.team import load_team
+    from protege.console.team import load_team
 
     team = load_team(TEAMS / "learn-self.toml")
     specs = {s.name: s for s in team.node_specs()}
@@ -165,8 +165,8 @@ def test_the_learn_self_team_makes_the_imitator_its_main_node():
 @pytest.mark.integration
 def test_learn_self_trains_and_saves_from_a_launched_team(tmp_path, capsys, monkeypatch):
     from protege.agents.recognition.recognizer import PrimitiveRecognizer
-    from protege.agents.learn_self_cli import learn_self_command
-    from protege.runtime.team import load_team
+    from protege.console.learn_self import learn_self_command
+    from protege.console.team import load_team
     from protege.vision_server.node import config_from_dict
 
     team = load_team(_learn_self_team())

@@ -151,7 +151,7 @@ def test_config_errors_name_the_bad_field(patch, message):
 
 
 def test_the_launchers_sim_node_config_is_accepted():
-    from protege.runtime.team import parse_team
+    from protege.console.team import parse_team
 
     team = parse_team({"team": "demo", "robots": {
         "tank": {"body": "tank", "hat": 3, "adapter": "sim-can", "adapter_options": {"can_node": 1}},
@@ -167,7 +167,7 @@ def test_the_launchers_sim_node_config_is_accepted():
 
 
 def test_the_launcher_passes_a_fixed_start_through():
-    from protege.runtime.team import parse_team
+    from protege.console.team import parse_team
 
     team = parse_team({"team": "demo", "robots": {"me": {"body": "wheeled", "hat": 1, "start": [0.1, 0.2, 0.0]}}})
     spec = next(s for s in team.node_specs() if s.module == "protege.sim.node")

@@ -205,9 +205,9 @@ def test_expert_backs_off_when_driving_gets_it_nowhere():
 def test_expert_aims_straight_in_when_the_ball_sits_between_the_posts_at_the_goal_line():
     spec = DEFAULT_FIELD
     p = sk.ExpertParams()
-    far = sk.situation(view_of((-0.8, 0.4, 0.0), (-0.5, 0.2)), "me", WHEELED, p)
+    far = sk.push_geometry(view_of((-0.8, 0.4, 0.0), (-0.5, 0.2)), "me", WHEELED, p)
     assert far.goal[1] == pytest.approx(spec.goal_width / 2 - p.aim_post_margin)  # far away: well inside the post
-    near = sk.situation(view_of((1.1, -0.2, 0.0), (spec.half_length - 0.01, -0.2)), "me", WHEELED, p)
+    near = sk.push_geometry(view_of((1.1, -0.2, 0.0), (spec.half_length - 0.01, -0.2)), "me", WHEELED, p)
     assert near.goal[1] == pytest.approx(-0.2)  # at the line, inside the posts: straight in
     assert near.goal[0] > spec.half_length  # always aimed into the net, never at the mouth
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from protege.agents.demonstrators.skills import make_skill
-from protege.agents.experiment.runner import RunnerParams, run_episodes
+from protege.sim.runner import RunnerParams, run_episodes
 from protege.agents.robot_node import RobotBrain, RobotNodeParams
 from protege.hardware.profiles import profile
 from protege.sim.config import SimConfig

@@ -1,7 +1,7 @@
 import pytest
 
 from protege.runtime.config import ConfigError, parse_override
-from protege.runtime.team import load_team, parse_team
+from protege.console.team import load_team, parse_team
 
 from conftest import TEAMS
 

@@ -16,8 +16,8 @@ from io import StringIO
 import pytest
 
 from protege.runtime.geometry import wrap_angle
-from protege.runtime.launcher import Launcher
-from protege.runtime.team import parse_team
+from protege.console.launcher import Launcher
+from protege.console.team import parse_team
 
 from conftest import run_to_end, start_router, stop_process, wait_until
 

@@ -11,8 +11,8 @@ import pytest
 
 from protege.runtime.config import ConfigError
 from protege.runtime.geometry import DEFAULT_FIELD, CameraSpec, FieldSpec, default_field_markers
-from protege.runtime.nodekinds import check_node_config
-from protege.runtime.team import load_team, parse_team
+from protege.console.nodekinds import check_node_config
+from protege.console.team import load_team, parse_team
 from protege.sim.render import Scene, SceneRobot, render
 from protege.vision_server.pipeline import VisionPipeline
 from protege.vision_server.sources import Frame
@@ -97,7 +97,7 @@ def test_the_vision_server_calibrates_on_the_teams_field():
 
 @pytest.mark.integration
 def test_the_robot_and_imitator_nodes_play_on_the_teams_field(router):
-    from protege.agents.imitator_node import ImitatorNode
+    from protege.agents.imitator.node import ImitatorNode
     from protege.agents.robot_node import RobotNode
     from protege.runtime.zconfig import client_settings
 

@@ -6,8 +6,8 @@ import sys
 
 import pytest
 
-from protege.runtime.cli import main as cli_main
-from protege.runtime.tools import describe, hz, nodes, spy
+from protege.console.cli import main as cli_main
+from protege.console.tools import describe, hz, nodes, spy
 
 from conftest import TEAMS, node_env, stop_process, wait_until
 
@@ -119,8 +119,8 @@ def test_a_failed_launch_leaves_runs_latest_alone(tmp_path):
     """runs/latest moves only once a launch's router is up, so the tools keep finding the team that runs."""
     import socket
 
-    from protege.runtime.launcher import LaunchError, Launcher
-    from protege.runtime.team import load_team
+    from protege.console.launcher import LaunchError, Launcher
+    from protege.console.team import load_team
 
     runs = tmp_path / "runs"
     (runs / "running").mkdir(parents=True)
@@ -139,7 +139,7 @@ def test_model_without_a_team_says_where_it_looked(tmp_path, monkeypatch, capsys
     """protege model's no-team line is the other tools': the endpoint and the rule that chose it."""
     import zenoh
 
-    import protege.agents.imitator_node as imitator_node
+    import protege.console.model as imitator_node
 
     def no_router(args) -> int:
         raise zenoh.ZError("Unable to connect")  # what open_session raises when nothing listens there
@@ -156,7 +156,7 @@ def test_model_without_a_team_says_where_it_looked(tmp_path, monkeypatch, capsys
 
 
 def test_model_printout_counts_right_and_says_what_the_main_model_holds():
-    from protege.agents.imitator_node import format_model
+    from protege.console.model import format_model
     from protege.runtime.messages import ImitatorModel, ModelItem, ModelTable
 
     item = ModelItem(name="b1", primitives=["forward", "turn_left"], repeat=False, permanency=0.4, permanent=False,
@@ -174,7 +174,7 @@ def test_model_printout_counts_right_and_says_what_the_main_model_holds():
 
 
 def test_every_flag_of_every_subcommand_says_what_it_does():
-    from protege.runtime.cli import build_parser
+    from protege.console.cli import build_parser
 
     parser = build_parser()
     (sub,) = [a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction"]
@@ -184,7 +184,7 @@ def test_every_flag_of_every_subcommand_says_what_it_does():
 
 
 def test_hz_defaults_to_the_teams_keys_as_spy_does(monkeypatch, capsys):
-    import protege.runtime.tools as tools
+    import protege.console.tools as tools
 
     asked = []
     monkeypatch.setattr(tools, "hz", lambda settings, keyexpr, **kw: asked.append(keyexpr) or {})

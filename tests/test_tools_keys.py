@@ -9,9 +9,9 @@ import threading
 
 import pytest
 
-from protege.runtime.cli import main as cli_main
+from protege.console.cli import main as cli_main
 from protege.runtime.messages import EpisodeEvent
-from protege.runtime.tools import PubError, build_message, check_key, keys, pub, show
+from protege.console.tools import PubError, build_message, check_key, keys, pub, show
 from protege.runtime.zconfig import open_session
 
 from conftest import node_env, stop_process, wait_until

@@ -8,11 +8,12 @@ import threading
 import pytest
 
 from protege.hardware import can_protocol, ir_protocol
-from protege.hardware.backends.sim_ir import IRPacket
-from protege.hardware.backends.zenoh_can import CanFrame
-from protege.runtime.cli import main as cli_main
+from protege.runtime.messages import IRPacket
+from protege.hardware.backends.zenoh_can import frame_from_can
+from protege.runtime.messages import CanFrame
+from protege.console.cli import main as cli_main
 from protege.runtime.messages import Clock, RobotPose
-from protege.runtime.tools import describe, hz, spy, team_keyexprs
+from protege.console.tools import describe, hz, spy, team_keyexprs
 from protege.runtime.zconfig import client_settings, open_session
 
 from conftest import wait_until
@@ -20,7 +21,7 @@ from conftest import wait_until
 
 def test_can_frames_show_their_command_and_values():
     msg = can_protocol.encode(5, "set_input_vel", vel=1.5, torque_ff=0.0)
-    kind, fields = describe(CanFrame.from_can(msg, "s1", 12.0).encode())
+    kind, fields = describe(frame_from_can(msg, "s1", 12.0).encode())
     assert kind == "can_frame"
     assert (fields["node"], fields["cmd"], fields["vel"], fields["torque_ff"]) == (5, "set_input_vel", 1.5, 0.0)
     bad = CanFrame(arbitration_id=(5 << 5) | 0x1F, is_extended_id=False, dlc=0, data=b"", timestamp=0.0)
@@ -33,7 +34,7 @@ def test_ir_packets_show_their_fields_and_robot_status_decodes():
     assert kind == "ir_packet"
     assert (fields["channel"], fields["mode"], fields["left"], fields["right"]) == (2, "pwm", -3, 7)
     assert "data" not in fields and fields["robot"] == "tank"
-    from protege.agents.robot_node import RobotStatus
+    from protege.runtime.messages import RobotStatus
 
     status = RobotStatus(robot="tank", t=1.0, state="playing", episode=2, body="tank", skill="expert", adapter="sim-ir")
     assert describe(status.encode())[0] == "robot_status"
@@ -144,7 +145,7 @@ def test_hz_gaps_come_from_the_sim_time_samples_carry():
     hz's gaps use the time each sample carries (t_capture, t, ...) instead, and mark a key whose samples carry
     none. Here two poses a tick, 0.05 s of sim time apart, all heard within one tick: reception says 0 and 0.1."""
     from protege.runtime.messages import NodeStatus
-    from protege.runtime.tools import SIM_STAMP, _rates, sample_stamp
+    from protege.console.tools import SIM_STAMP, _rates, sample_stamp
     from protege.runtime.messages import BY_KIND
     import dataclasses
 

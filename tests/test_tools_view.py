@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 
 from protege.runtime.geometry import DEFAULT_FIELD
-from protege.runtime.launcher import Launcher
+from protege.console.launcher import Launcher
 from protege.runtime.messages import (BallDetection, CameraFrame, DetectionFrame, EpisodeEvent, LearningPreference,
                                       Prediction, RobotDetection, RobotPose)
-from protege.runtime.team import load_team
-from protege.runtime.view import ViewParams, ViewServer
+from protege.console.team import load_team
+from protege.console.view import ViewParams, ViewServer
 from protege.runtime.zconfig import client_settings, open_session
 
 from conftest import TEAMS, wait_until
@@ -150,7 +150,7 @@ def test_the_page_says_when_the_team_is_quiet(router, tmp_path):
 
 
 def test_the_state_rounds_what_no_one_reads():
-    from protege.runtime.view import FieldState
+    from protege.console.view import FieldState
 
     state = FieldState()
     robot = RobotDetection("tank", 2, 0.123456789012, -0.98765432101, 1.23456789, 0.912345, 100.0, 80.0)
@@ -166,7 +166,7 @@ def test_the_state_rounds_what_no_one_reads():
 
 
 def test_the_view_says_once_when_the_team_goes_quiet_and_when_it_is_back():
-    from protege.runtime.view import FieldState, watch_quiet
+    from protege.console.view import FieldState, watch_quiet
 
     params = ViewParams(stale_after=0.3, watch_period=0.05)
     state, out, stop = FieldState(params=params), io.StringIO(), threading.Event()

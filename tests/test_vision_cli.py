@@ -19,7 +19,7 @@ from protege.runtime.keys import Keys
 from protege.runtime.messages import CameraCalibration, CameraFrame, DetectionFrame, NodeStatus, Truth
 from protege.runtime.node import Node
 from protege.runtime.zconfig import client_settings
-from protege.sim.render import Renderer, RenderParams, Scene, SceneRobot
+from protege.sim.render import Renderer, Scene, SceneRobot
 from protege.vision_server.calibration import Intrinsics
 from protege.vision_server.node import parse_hats, run
 from protege.vision_server.pipeline import VisionConfig, VisionParams
@@ -42,7 +42,7 @@ def _frames(spec: CameraSpec, n: int, scene: Scene | None = None) -> list[np.nda
 
 def _vision(args: list[str], endpoint: str, log_path) -> subprocess.Popen:
     log = open(log_path, "wb")  # a file, not a pipe: nobody reads a pipe while the node runs
-    return subprocess.Popen([sys.executable, "-m", "protege.runtime.cli", "vision", *args],
+    return subprocess.Popen([sys.executable, "-m", "protege.console.cli", "vision", *args],
                             env=node_env(endpoint), stdout=log, stderr=subprocess.STDOUT)
 
 

@@ -322,11 +322,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     return _serve(config, settings, a.duration)
 
 
-def vision_command(argv: Sequence[str] | None = None) -> int:
+def vision_command(argv: Sequence[str] | None = None,
+                   team_config: Callable[[str, str | None], VisionConfig] | None = None) -> int:
     """`protege vision`: a vision server on any camera, against a running team or with its own router.
 
-    The hats, field and [vision] table come from a team file (``--team-file``, as `protege launch` would hand
-    them to the team's own vision server), a vision config (``--config``) or ``--hats``; flags override them.
+    The hats, field and [vision] table come from a team file (``--team-file``, read by `team_config(path,
+    camera)`: the operator's console hands in how `protege launch` would configure the team's own vision
+    server), a vision config (``--config``) or ``--hats``; flags override them.
     """
     from ..runtime.node import configure_logging
     from ..runtime.zconfig import client_settings_for, router_settings
@@ -342,7 +344,9 @@ def vision_command(argv: Sequence[str] | None = None) -> int:
         if a.team_file and a.config:
             raise ConfigError("--config", "give --team-file or --config, not both")
         if a.team_file:
-            base = _team_vision_config(a.team_file, a.camera)
+            if team_config is None:
+                raise ConfigError("--team-file", "reading a team file is the console's: run `protege vision`")
+            base = team_config(a.team_file, a.camera)
         else:
             base = load_config(a.config) if a.config else VisionConfig()
         if a.source is None and base.vision.source == "zenoh" and a.own_router is not None:
@@ -359,21 +363,6 @@ def vision_command(argv: Sequence[str] | None = None) -> int:
         settings = client_settings_for(a.router, a.zenoh_config)
         print(f"protege vision: connecting to {settings.where()}", file=sys.stderr, flush=True)
     return _serve(config, settings, a.duration)
-
-
-def _team_vision_config(path: str, camera: str | None) -> VisionConfig:
-    """The vision config `protege launch` would give the team's vision server for `camera` (default: the first)."""
-    from ..runtime.team import load_team
-
-    team = load_team(path)
-    specs = [sp for sp in team.node_specs() if sp.kind == "vision"]
-    if not specs:
-        raise ConfigError(path, "the team has no camera")
-    names = [sp.name.removeprefix("vision-") for sp in specs]
-    cam = camera or names[0]
-    if cam not in names:
-        raise ConfigError(f"{path}: camera", f"{cam!r} is not a camera of the team", ", ".join(names))
-    return config_from_dict(specs[names.index(cam)].config, path)
 
 
 if __name__ == "__main__":

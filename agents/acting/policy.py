@@ -37,6 +37,7 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from ...runtime.geometry import DEFAULT_FIELD, FieldSpec, wrap_angle
+from ..learning.situation import Situation
 
 Change = tuple[float, float, float]  # (dx, dy, dtheta) in the robot frame at the start
 
@@ -88,16 +89,6 @@ class ActingParams:
 
 
 # ---------------------------------------------------------------- situations
-
-
-@dataclass(frozen=True)
-class View:
-    """The robot's pose and the ball as vision saw them (field frame)."""
-
-    x: float
-    y: float
-    theta: float
-    ball: tuple[float, float] | None
 
 
 def features_of(states: np.ndarray, field_spec: FieldSpec = DEFAULT_FIELD) -> np.ndarray:
@@ -378,7 +369,7 @@ class Policy:
         self._penalties: dict[str, int] = {}
         self._prefix: dict[tuple[str, ...], int | None] = {}
         self._lam = math.log(2.0) / params.discount_half_life
-        self._recent: list[View] = []  # the views of the last decisions, to notice being stuck
+        self._recent: list[Situation] = []  # the views of the last decisions, to notice being stuck
         self.stalls = 0  # decisions that found the policy stuck and tried a random option
 
     @property
@@ -390,7 +381,7 @@ class Policy:
         if self.params.failure_memory:
             self._penalties[option.name] = self.params.failure_memory
 
-    def value(self, view: View) -> float:
+    def value(self, view: Situation) -> float:
         """What usually followed in this situation (0 where nothing was learned)."""
         feats = situation_features(view.x, view.y, view.theta, view.ball, self.field)
         if feats is None or not self.learned:
@@ -495,7 +486,7 @@ class Policy:
     def _features(self, states: np.ndarray) -> np.ndarray:
         return features_of(states, self.field)
 
-    def stalled(self, view: View) -> bool:
+    def stalled(self, view: Situation) -> bool:
         """Have the last decisions moved neither the robot nor the ball? (Then what was learned does not
         apply here, e.g. against a wall: the policy tries something else.)"""
         p = self.params
@@ -516,7 +507,7 @@ class Policy:
         self._recent.clear()
         return True
 
-    def choose(self, view: View) -> Choice:
+    def choose(self, view: Situation) -> Choice:
         """The option to execute now (always one: with no ball in view, the one predicted to help most anyway)."""
         p = self.params
         if self.stalled(view):
@@ -572,19 +563,19 @@ class Executor:
 
     params: ActingParams = field(default_factory=ActingParams)
     choice: Choice | None = None
-    start: View | None = None
+    start: Situation | None = None
     index: int = 0  # primitives of the option already sent
     departed: int = 0  # options abandoned because the situation left the prediction
     completed: int = 0
 
-    def begin(self, choice: Choice, view: View) -> None:
+    def begin(self, choice: Choice, view: Situation) -> None:
         self.choice, self.start, self.index = choice, view, 0
 
     @property
     def active(self) -> bool:
         return self.choice is not None and self.index < len(self.choice.option.primitives)
 
-    def next_primitive(self, view: View) -> tuple[str | None, str]:
+    def next_primitive(self, view: Situation) -> tuple[str | None, str]:
         """The next primitive of the running option (or None: decide again), and why it stopped.
 
         The reason is "" while it runs, "done" at its end, "robot" when the robot left its predicted path
@@ -607,7 +598,7 @@ class Executor:
         self.index += 1
         return name, ""
 
-    def _departed(self, view: View, expected: Change) -> str:
+    def _departed(self, view: Situation, expected: Change) -> str:
         s, p = self.start, self.params
         assert s is not None
         ex, ey, eth = compose(s.x, s.y, s.theta, expected)

@@ -78,7 +78,7 @@ class Problem:
 
 
 @dataclass(frozen=True)
-class Situation:
+class Case:
     """A hand-built world view a decision is asked in, and how to describe it to the user."""
 
     label: str
@@ -100,24 +100,24 @@ class Situation:
         return v
 
 
-def situations(params: ConformanceParams, spec: FieldSpec = DEFAULT_FIELD) -> list[Situation]:
+def seeded_cases(params: ConformanceParams, spec: FieldSpec = DEFAULT_FIELD) -> list[Case]:
     """The fixed edge cases, then seeded random poses and balls on the field."""
     hl, hw = spec.half_length - 0.1, spec.half_width - 0.1
     out = [
-        Situation("ball straight ahead", (-0.4, 0.0, 0.0), (-0.2, 0.0)),
-        Situation("ball behind me", (0.2, 0.1, 0.0), (-0.1, 0.1)),
-        Situation("ball by the side wall", (0.0, 0.4, 1.0), (0.3, spec.half_width - spec.ball_radius)),
-        Situation("ball in front of the attacked goal", (1.0, 0.0, 0.0), (spec.half_length - 0.05, 0.0)),
-        Situation("ball never seen", (0.0, 0.0, 0.0), None),
-        Situation("I am not seen", None, (0.3, 0.2)),
-        Situation("ball last seen long ago", (0.0, 0.0, 0.0), (0.5, 0.0), ball_age=30.0),
-        Situation("a teammate beside the ball", (-0.5, 0.0, 0.0), (0.0, 0.0), others=(("mate", 0.0, 0.12, 3.0),)),
+        Case("ball straight ahead", (-0.4, 0.0, 0.0), (-0.2, 0.0)),
+        Case("ball behind me", (0.2, 0.1, 0.0), (-0.1, 0.1)),
+        Case("ball by the side wall", (0.0, 0.4, 1.0), (0.3, spec.half_width - spec.ball_radius)),
+        Case("ball in front of the attacked goal", (1.0, 0.0, 0.0), (spec.half_length - 0.05, 0.0)),
+        Case("ball never seen", (0.0, 0.0, 0.0), None),
+        Case("I am not seen", None, (0.3, 0.2)),
+        Case("ball last seen long ago", (0.0, 0.0, 0.0), (0.5, 0.0), ball_age=30.0),
+        Case("a teammate beside the ball", (-0.5, 0.0, 0.0), (0.0, 0.0), others=(("mate", 0.0, 0.12, 3.0),)),
     ]
     rng = np.random.default_rng(params.seed)
     for i in range(params.situations):
         me = (float(rng.uniform(-hl, hl)), float(rng.uniform(-hw, hw)), float(rng.uniform(-math.pi, math.pi)))
         ball = (float(rng.uniform(-hl, hl)), float(rng.uniform(-hw, hw)))
-        out.append(Situation(f"random situation {i} (me at {me[0]:.2f}, {me[1]:.2f}, {me[2]:.2f} rad; "
+        out.append(Case(f"random situation {i} (me at {me[0]:.2f}, {me[1]:.2f}, {me[2]:.2f} rad; "
                              f"ball at {ball[0]:.2f}, {ball[1]:.2f})", me, ball))
     return out
 
@@ -178,7 +178,7 @@ class _Report:
             self.problems.append(Problem(problem.check, "... and more of the same", problem.severity, problem.body))
 
 
-def _run_sequence(skill: Any, body: BodyProfile, cases: Sequence[Situation], params: ConformanceParams,
+def _run_sequence(skill: Any, body: BodyProfile, cases: Sequence[Case], params: ConformanceParams,
                   report: _Report | None, spec: FieldSpec) -> list[Any] | None:
     """Ask for `repeats` decisions in every situation in order; the choices (None if the body is refused)."""
     rng = np.random.default_rng(params.seed)
@@ -202,7 +202,7 @@ def _run_sequence(skill: Any, body: BodyProfile, cases: Sequence[Situation], par
 
 
 def _judge(result: Any, exc: BaseException | None, took: float, before: tuple, view: WorldView, body: BodyProfile,
-           case: Situation, params: ConformanceParams, report: _Report) -> None:
+           case: Case, params: ConformanceParams, report: _Report) -> None:
     if isinstance(exc, _Hang):
         report.add(Problem("slow", f"decide did not return within {params.hang_seconds:g} s (abandoned)", ERROR,
                            body.kind, case.label))
@@ -310,7 +310,7 @@ def check_skill(spec: str, params: ConformanceParams = ConformanceParams(),
         report.add(Problem("construct", f"unknown bodies to check on: {', '.join(unknown)}; "
                            f"known: {', '.join(PROFILES)}"))
         bodies = tuple(b for b in bodies if b in PROFILES)
-    cases = situations(params, field_spec)
+    cases = seeded_cases(params, field_spec)
     accepted = 0
     for kind in bodies:
         body = PROFILES[kind]
@@ -366,7 +366,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     refused = {p.body for p in problems if p.check == "refuses-body"}
     played = [b for b in (params.bodies or PROFILES) if b not in refused]
     print(f"{args.skill}: OK on {', '.join(played)}" + (f" (refuses {', '.join(sorted(refused))})" if refused else "")
-          + f"; {len(situations(params))} situations x {params.repeats} decisions on each body")
+          + f"; {len(seeded_cases(params))} situations x {params.repeats} decisions on each body")
     return 0
 
 

@@ -197,7 +197,7 @@ def _in_field(x: float, y: float, spec: FieldSpec, margin: float) -> bool:
 
 
 @dataclass(frozen=True)
-class Situation:
+class PushGeometry:
     """The geometry of one decision, computed once (vision-derived only)."""
 
     pose: Pose2D
@@ -218,7 +218,7 @@ class Situation:
         return (self.ball.x + along * self.ux - lateral * self.uy, self.ball.y + along * self.uy + lateral * self.ux)
 
 
-def situation(view: WorldView, me: str, profile: BodyProfile, params: ExpertParams) -> Situation | None:
+def push_geometry(view: WorldView, me: str, profile: BodyProfile, params: ExpertParams) -> PushGeometry | None:
     """Everything the expert needs, or None when my pose or the ball is unknown or stale."""
     mine = view.robot(me, params.max_pose_age)
     ball = view.ball_seen(params.max_pose_age)
@@ -246,13 +246,13 @@ def situation(view: WorldView, me: str, profile: BodyProfile, params: ExpertPara
     bd = distance(pose.x, pose.y, ball.x, ball.y)
     to_ball = math.atan2(ball.y - pose.y, ball.x - pose.x)
     misalign = abs(wrap_angle(to_ball - math.atan2(uy, ux))) if bd > 1e-9 else math.pi
-    return Situation(pose, ball, goal, ux, uy, along, lateral, contact, offset, approach, bd, misalign)
+    return PushGeometry(pose, ball, goal, ux, uy, along, lateral, contact, offset, approach, bd, misalign)
 
 
 # ---------------------------------------------------------------- the expert
 
 
-def _ball_in_way(s: Situation) -> bool:
+def _ball_in_way(s: PushGeometry) -> bool:
     """True when the straight walk from me to the approach point would run into the ball."""
     ax, ay = s.pose.x, s.pose.y
     bx, by = s.approach
@@ -308,7 +308,7 @@ class ExpertSkill:
         return moves.backward if step < p.search_backward_steps else moves.turn_left
 
     def decide(self, view: WorldView, me: str, profile: BodyProfile, rng: Any) -> str | None:
-        s = situation(view, me, profile, self.params)
+        s = push_geometry(view, me, profile, self.params)
         if s is None:
             self.pushing = False
             return self._search(view, me, profile)
@@ -323,7 +323,7 @@ class ExpertSkill:
             choice = self._decide_differential(s, moves, view.field_spec, profile)
         return self._unstick(s, choice, moves, rng)
 
-    def _unstick(self, s: Situation, choice: str, moves: Moves, rng: Any) -> str:
+    def _unstick(self, s: PushGeometry, choice: str, moves: Moves, rng: Any) -> str:
         """Driving but going nowhere (against a post, a wall, another robot): back off, turn, try again."""
         p = self.params
         if p.stuck_window <= 0 or choice not in (moves.forward, moves.side_left, moves.side_right):
@@ -344,7 +344,7 @@ class ExpertSkill:
         return self._escape.pop(0)
 
     # -------------------------------------------------- shared planning
-    def _update_pushing(self, s: Situation, moves: Moves) -> bool:
+    def _update_pushing(self, s: PushGeometry, moves: Moves) -> bool:
         p = self.params
         pos_tol = max(p.position_tolerance, 0.75 * moves.forward_step)
         if self.pushing:
@@ -358,7 +358,7 @@ class ExpertSkill:
                 self.pushing = True
         return self.pushing
 
-    def _waypoint(self, s: Situation, spec: FieldSpec, profile: BodyProfile) -> tuple[tuple[float, float], str]:
+    def _waypoint(self, s: PushGeometry, spec: FieldSpec, profile: BodyProfile) -> tuple[tuple[float, float], str]:
         """Where to drive next on the way to the approach point, without driving through the ball."""
         p = self.params
         margin = profile.radius + p.wall_margin
@@ -398,7 +398,7 @@ class ExpertSkill:
         return max(self.params.heading_tolerance, 0.55 * moves.turn_step)
 
     # -------------------------------------------------- differential drive
-    def _decide_differential(self, s: Situation, moves: Moves, spec: FieldSpec, profile: BodyProfile) -> str:
+    def _decide_differential(self, s: PushGeometry, moves: Moves, spec: FieldSpec, profile: BodyProfile) -> str:
         tol = self._heading_tol(moves)
         if self._update_pushing(s, moves):
             self.phase = "push"
@@ -415,7 +415,7 @@ class ExpertSkill:
         return self._steer(s.pose, target, moves, tol)
 
     # -------------------------------------------------- legged body
-    def _decide_legged(self, s: Situation, moves: Moves, spec: FieldSpec, profile: BodyProfile) -> str:
+    def _decide_legged(self, s: PushGeometry, moves: Moves, spec: FieldSpec, profile: BodyProfile) -> str:
         p = self.params
         tol = self._heading_tol(moves)
         can_side_step = bool(moves.side_left and moves.side_right)

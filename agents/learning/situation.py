@@ -22,17 +22,19 @@ def _finite(*values: object) -> bool:
 
 @dataclass(frozen=True)
 class Situation:
-    """A robot (demonstrator or imitator) and the ball, as vision saw them; +x is the attacked goal."""
+    """What a robot knows of the field at an instant: its pose and the ball, as vision saw them (field frame, +x
+    toward the attacked goal). The one situation type: learning judges items by it, acting decides in it."""
 
     x: float
     y: float
     theta: float
     ball: tuple[float, float] | None = None  # None: the ball was not seen
+    t: float = 0.0  # s (sim time under a sim clock): when
 
     def __post_init__(self) -> None:
-        if not _finite(self.x, self.y, self.theta):
-            raise ValueError(f"non-finite robot pose in a situation: {(self.x, self.y, self.theta)!r}")
-        for name in ("x", "y", "theta"):
+        if not _finite(self.x, self.y, self.theta, self.t):
+            raise ValueError(f"non-finite robot pose in a situation: {(self.x, self.y, self.theta, self.t)!r}")
+        for name in ("x", "y", "theta", "t"):
             object.__setattr__(self, name, float(getattr(self, name)))
         if self.ball is not None:
             if len(self.ball) != 2 or not _finite(*self.ball):

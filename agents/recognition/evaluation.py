@@ -21,7 +21,7 @@ from __future__ import annotations
 import time
 from collections import defaultdict
 from dataclasses import dataclass
-from typing import Any, Iterable, Mapping, NamedTuple, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -182,14 +182,6 @@ def segment_bounds(segments: Sequence[Segment], poses: np.ndarray) -> list[int]:
 PRIMITIVE_MAP: dict[str, str] = {"forward": "forward", "backward": "backward", "turn_left": "turn_left",
                                  "turn_right": "turn_right", "step_forward": "forward",
                                  "step_backward": "backward"}
-
-
-class LoggedCommand(NamedTuple):
-    """One entry of a demonstrator's command log (a plain (primitive, t_start, duration) tuple also works)."""
-
-    primitive: str
-    t_start: float  # s, when the adapter sent it
-    duration: float  # s, nominal
 
 
 def imitator_label(primitive: str, mapping: Mapping[str, str] = PRIMITIVE_MAP) -> str:

@@ -19,8 +19,8 @@ them again with the same thresholds), because they are what vision reports of
 a robot standing still: the recogniser calibrates its idle test on them.
 
 Who drives it: the imitator's brain in self-observe mode
-(agents/imitator_brain.py, in a launched team or the in-process runner) and
-:func:`protege.agents.experiment.self_observe.observe_in_process`. Training on
+(agents/imitator/brain.py, in a launched team or the in-process runner) and
+:func:`protege.agents.imitator.learn_self.observe_in_process`. Training on
 the result: agents/recognition/training.py.
 """
 

@@ -14,30 +14,17 @@ from __future__ import annotations
 
 import uuid
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar, Mapping
+from typing import Any, Callable, Mapping
 
 import zenoh
 
 from ...runtime.keys import DEFAULT_ROOT, Keys
-from ...runtime.messages import Message, register
+from ...runtime.messages import IRPacket
 from ...runtime.node import release_zenoh
 from ...runtime.zconfig import ZenohConfigError, client_settings_for, open_session
 from ..adapter import AdapterInitError, AdapterOperationError, Clock, HardwareAdapter, split_options
 from ..ir_link import IRChannel, IRLinkParams, IRReceiver, IRTransmitter, stable_seed
 from ..profiles import Actuation, BodyProfile
-
-
-@register
-@dataclass
-class IRPacket(Message):
-    """One IR transmission as it left the robot's remote (before any loss)."""
-
-    KIND: ClassVar[str] = "ir_packet"
-    robot: str  # the robot the packet is for (also the key's robot chunk)
-    t_sent: float  # s, sender clock (sim time under a sim clock) when it went on the air
-    sender: str  # who transmitted (the robot process' remote); collisions happen between different senders
-    data: bytes  # the 2-byte packet (hardware/ir_protocol.py)
-    repeat: int = 0  # 0 first transmission, 1.. repeats, -1 keep-alive
 
 
 def link_params(value: IRLinkParams | Mapping[str, Any] | None) -> IRLinkParams:

@@ -39,14 +39,13 @@ import sys
 import threading
 import time
 import uuid
-from dataclasses import dataclass
-from typing import Any, ClassVar, Optional, Sequence
+from typing import Any, Optional, Sequence
 
 import can
 import zenoh
 
 from ...runtime.keys import DEFAULT_ROOT, KeyNameError, Keys, check_chunk
-from ...runtime.messages import DecodeError, Message, register
+from ...runtime.messages import CanFrame, DecodeError
 from ...runtime.node import release_zenoh
 from ...runtime.zconfig import ZenohConfigError, client_settings_for, open_session
 
@@ -58,31 +57,18 @@ INTERFACE_NAME = "protege"
 RX_QUEUE_SIZE = 4096
 
 
-@register
-@dataclass
-class CanFrame(Message):
-    """One classic CAN frame on a robot's CAN key (``is_rx`` is the receiver's business and not sent)."""
+def frame_from_can(msg: can.Message, sender: str, timestamp: float) -> CanFrame:
+    """python-can's message as the wire's :class:`~protege.runtime.messages.CanFrame`."""
+    return CanFrame(int(msg.arbitration_id), bool(msg.is_extended_id), int(msg.dlc), bytes(msg.data), timestamp,
+                    bool(msg.is_remote_frame), bool(msg.is_error_frame), sender)
 
-    KIND: ClassVar[str] = "can_frame"
-    arbitration_id: int
-    is_extended_id: bool
-    dlc: int
-    data: bytes
-    timestamp: float  # s, the sender's clock (epoch seconds, like python-can)
-    is_remote_frame: bool = False
-    is_error_frame: bool = False
-    sender: str = ""  # random id of the sending bus instance
 
-    @classmethod
-    def from_can(cls, msg: can.Message, sender: str, timestamp: float) -> "CanFrame":
-        return cls(int(msg.arbitration_id), bool(msg.is_extended_id), int(msg.dlc), bytes(msg.data), timestamp,
-                   bool(msg.is_remote_frame), bool(msg.is_error_frame), sender)
-
-    def to_can(self, channel: str) -> can.Message:
-        return can.Message(timestamp=self.timestamp, arbitration_id=self.arbitration_id,
-                           is_extended_id=self.is_extended_id, is_remote_frame=self.is_remote_frame,
-                           is_error_frame=self.is_error_frame, dlc=self.dlc, data=self.data, is_rx=True,
-                           channel=channel)
+def frame_to_can(frame: CanFrame, channel: str) -> can.Message:
+    """A received wire frame as python-can's message (``is_rx``)."""
+    return can.Message(timestamp=frame.timestamp, arbitration_id=frame.arbitration_id,
+                       is_extended_id=frame.is_extended_id, is_remote_frame=frame.is_remote_frame,
+                       is_error_frame=frame.is_error_frame, dlc=frame.dlc, data=frame.data, is_rx=True,
+                       channel=channel)
 
 
 def parse_channel(channel: Any, root: str = DEFAULT_ROOT) -> tuple[Keys, str | None]:
@@ -201,7 +187,7 @@ class ZenohCanBus(can.BusABC):
         if frame.sender == self.sender_id and not self.receive_own_messages:
             return
         try:
-            msg = frame.to_can(self.channel if not self.listen_only else self.channel_of(str(sample.key_expr)))
+            msg = frame_to_can(frame, self.channel if not self.listen_only else self.channel_of(str(sample.key_expr)))
         except (TypeError, ValueError):
             self.dropped += 1
             return
@@ -255,7 +241,7 @@ class ZenohCanBus(can.BusABC):
             raise can.CanOperationError("the protege zenoh CAN bus carries classic CAN frames (8 data bytes at most)")
         stamp = msg.timestamp if (self.preserve_timestamps and msg.timestamp) else time.time()
         try:
-            self._pub.put(CanFrame.from_can(msg, self.sender_id, stamp).encode())
+            self._pub.put(frame_from_can(msg, self.sender_id, stamp).encode())
         except zenoh.ZError as exc:
             raise can.CanOperationError(f"zenoh put on {self.key} failed: {exc}") from None
         self.sent += 1

@@ -21,10 +21,10 @@ from typing import IO, Any
 
 import zenoh
 
-from .geometry import DEFAULT_FIELD, FieldSpec
-from .messages import (CameraFrame, DecodeError, DetectionFrame, EpisodeEvent, LearningPreference, Prediction,
+from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
+from ..runtime.messages import (CameraFrame, DecodeError, DetectionFrame, EpisodeEvent, LearningPreference, Prediction,
                        Recognized)
-from .zconfig import LOOPBACK, ZenohSettings, open_session
+from ..runtime.zconfig import LOOPBACK, ZenohSettings, open_session
 
 
 @dataclass(frozen=True)

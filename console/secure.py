@@ -36,8 +36,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterable
 
-from .config import ConfigError
-from .zconfig import DEFAULT_PORT
+from ..runtime.config import ConfigError
+from ..runtime.zconfig import DEFAULT_PORT
 
 if TYPE_CHECKING:
     from .team import NodeSpec, Team
@@ -236,7 +236,7 @@ def client_config(secure_dir: Path, identity: str, connect: list[str], password:
 def write_json5(path: Path, config: dict[str, Any]) -> Path:
     """JSON is JSON5: one file zenoh reads with zenoh.Config.from_file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("// written by protege (runtime/secure.py); do not edit: regenerate it\n"
+    path.write_text("// written by protege (console/secure.py); do not edit: regenerate it\n"
                     + json.dumps(config, indent=2) + "\n")
     return path
 

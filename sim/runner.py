@@ -19,9 +19,9 @@ Per camera frame (one world step):
 4. the world steps; the referee turns its events into episode events, which
    every agent gets; a finished episode becomes an :class:`EpisodeResult`.
 
-Agents: a :class:`~protege.agents.robot_node.RobotBrain` (``decide``),
-an :class:`~protege.agents.imitator_brain.ImitatorBrain` (``control``), or
-anything with the same methods (see :class:`Agent`).
+Brains: anything that implements :class:`~protege.runtime.brain.Brain` (a
+demonstrator's RobotBrain, the ImitatorBrain, a baseline, a user's own), driven
+as the nodes drive them, with no wrapper.
 """
 
 from __future__ import annotations
@@ -30,20 +30,19 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Protocol
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from ...hardware.profiles import profile as body_profile
-from ...runtime.messages import BallDetection, DetectionFrame, EpisodeEvent, Message, RobotDetection, RobotPose
-from ...sim.config import SimConfig
-from ...sim.harness import ActuationLink, DirectLink, Harness, IRLossLink
-from ...sim.referee import Referee
-from ...sim.world import Placement
-from ...vision_server.pipeline import HatSpec, VisionConfig, VisionParams, VisionPipeline
-from ...vision_server.sources import Frame
-from ..recognition.evaluation import LoggedCommand
-from ..robot_node import RobotBrain
+from ..hardware.profiles import profile as body_profile
+from ..runtime.brain import Brain
+from ..runtime.messages import BallDetection, DetectionFrame, EpisodeEvent, Message, RobotDetection, RobotPose
+from .config import SimConfig
+from .harness import ActuationLink, DirectLink, Harness, IRLossLink
+from .referee import Referee
+from .world import Placement
+from ..vision_server.pipeline import HatSpec, VisionConfig, VisionParams, VisionPipeline
+from ..vision_server.sources import Frame
 
 
 @dataclass(frozen=True)
@@ -66,81 +65,16 @@ class RunnerParams:
             raise ValueError("runner: time_limit and max_seconds must not be negative")
 
 
-class Agent(Protocol):
-    """What the runner drives: one robot's brain, as the runner sees it."""
+@dataclass(frozen=True)
+class LoggedCommand:
+    """One entry of a robot's command log, as the runner executed it (the evaluator's truth)."""
 
-    robot: str
+    primitive: str
+    t_start: float  # s, when it was sent
+    duration: float  # s, until its end
 
-    def on_detections(self, frame: DetectionFrame) -> None: ...
-
-    def on_episode(self, event: EpisodeEvent) -> None: ...
-
-    def act(self, now: float) -> list[str]: ...
-
-    def executed(self, name: str, t_sent: float, t_end: float) -> None: ...
-
-    def take_outputs(self) -> list[Message]: ...
-
-
-class RobotAgent:
-    """A demonstrator's :class:`RobotBrain` as an :class:`Agent`."""
-
-    def __init__(self, brain: RobotBrain) -> None:
-        self.brain = brain
-        self.robot = brain.robot
-        self._now = 0.0
-
-    def on_detections(self, frame: DetectionFrame) -> None:
-        self.brain.on_detections(frame)
-
-    def on_episode(self, event: EpisodeEvent) -> None:
-        self.brain.on_episode(event, event.t)
-
-    def act(self, now: float) -> list[str]:
-        choice = self.brain.decide(now)
-        return [] if choice is None else [choice]
-
-    def executed(self, name: str, t_sent: float, t_end: float) -> None:
-        self.brain.executed_primitive(name, t_end)
-
-    def take_outputs(self) -> list[Message]:
-        return []
-
-
-class BrainAgent:
-    """Anything with ``on_detections``, ``on_episode(event)``, ``control(now) -> list[str]``, ``executed`` and
-    optionally ``take_outputs`` (the :class:`~protege.agents.imitator_brain.ImitatorBrain`) as an :class:`Agent`."""
-
-    def __init__(self, brain: Any) -> None:
-        self.brain = brain
-        self.robot = brain.robot
-
-    def on_detections(self, frame: DetectionFrame) -> None:
-        self.brain.on_detections(frame)
-
-    def on_episode(self, event: EpisodeEvent) -> None:
-        self.brain.on_episode(event)
-
-    def act(self, now: float) -> list[str]:
-        return list(self.brain.control(now))
-
-    def executed(self, name: str, t_sent: float, t_end: float) -> None:
-        self.brain.executed(name, t_sent, t_end)
-
-    def take_outputs(self) -> list[Message]:
-        take = getattr(self.brain, "take_outputs", None)
-        return list(take()) if callable(take) else []
-
-
-def as_agent(brain: Any) -> Agent:
-    """Wrap a brain for the runner: RobotBrain-like (``decide``), brain-like (``control``), or already an Agent."""
-    if isinstance(brain, (RobotAgent, BrainAgent)) or hasattr(brain, "act"):
-        return brain
-    if isinstance(brain, RobotBrain) or hasattr(brain, "decide"):
-        return RobotAgent(brain)
-    if hasattr(brain, "control"):
-        return BrainAgent(brain)
-    raise TypeError(f"{type(brain).__name__} is not a brain the runner can drive (needs decide or control)")
+    def __iter__(self):  # unpacks as (primitive, t_start, duration), like the tuples the recognition scores
+        return iter((self.primitive, self.t_start, self.duration))
 
 
 @dataclass
@@ -157,6 +91,7 @@ class EpisodeResult:
     ball: np.ndarray  # (n, 3) truth [t, x, y] on the same frames
     commands: dict[str, list[LoggedCommand]]  # every robot's command log (primitive, t_start, duration)
     seen: dict[str, np.ndarray]  # robot -> (m, 4) its vision poses [t_capture, x, y, theta]
+    ball_seen: np.ndarray  # (k, 3) the best ball vision saw in each frame [t_capture, x, y]
     outputs: dict[str, list[Message]] = field(default_factory=dict)  # agent -> messages it output (Recognized ...)
 
 
@@ -205,7 +140,7 @@ class _PerRobotLink:
 class EpisodeRunner:
     """Runs a SimConfig's episode schedule in one process with the given agents (robot id -> brain)."""
 
-    def __init__(self, config: SimConfig, agents: Mapping[str, Any], params: RunnerParams = RunnerParams(), *,
+    def __init__(self, config: SimConfig, agents: Mapping[str, Brain], params: RunnerParams = RunnerParams(), *,
                  link: ActuationLink | None = None) -> None:
         if params.time_limit > 0:
             config = dataclasses.replace(config, episodes=dataclasses.replace(config.episodes,
@@ -215,7 +150,7 @@ class EpisodeRunner:
             raise ValueError(f"runner: agents for robots not in the config: {unknown}; robots: {list(config.robots)}")
         self.config = config
         self.params = params
-        self.agents: dict[str, Agent] = {rid: as_agent(b) for rid, b in agents.items()}
+        self.agents: dict[str, Brain] = dict(agents)
         self.profiles = {rid: body_profile(r.body) for rid, r in config.robots.items()}
         self.harness = Harness(config, seed=params.seed, link=link if link is not None else mixed_link(config,
                                                                                                         params.seed))
@@ -276,13 +211,13 @@ class EpisodeRunner:
         self._deliver(self.referee.start(h.t))
         while not self.referee.done:
             out = self.look()
-            self._record_frame(out[1] if out is not None else [])
+            self._record_frame(out)
             if out is not None:
                 for agent in self.agents.values():
                     agent.on_detections(out[0])
             now = h.t
             for rid, agent in self.agents.items():
-                for name in agent.act(now):
+                for name in agent.control(now):
                     ex = h.execute(rid, name)
                     agent.executed(name, ex.t_start, ex.t_end)
                     if self._ep is not None:
@@ -301,9 +236,7 @@ class EpisodeRunner:
                     episodes.append(self._close("stopped", h.t - self.referee.started_t))
                 break
         for agent in self.agents.values():
-            finish = getattr(getattr(agent, "brain", agent), "finish", None)
-            if callable(finish):
-                finish()  # the last pieces a brain still holds
+            agent.finish()  # the last pieces a brain still holds
         self._collect_outputs()
         return RunResult(episodes, self.frames, self.vision_seconds, time.perf_counter() - wall0, stopped,
                          self.unattributed)
@@ -329,7 +262,7 @@ class EpisodeRunner:
         # the referee placed this episode just now (its events of one step end with this start)
         playing = [ev.robot] if ev.robot else list(self.config.robots)
         self._ep = {"event": ev, "placement": self.referee.placement, "playing": playing, "traj": {r: [] for r in playing}, "ball": [],
-                    "commands": {r: [] for r in self.config.robots}, "seen": {r: [] for r in self.config.robots},
+                    "commands": {r: [] for r in self.config.robots}, "seen": {r: [] for r in self.config.robots}, "ball_seen": [],
                     "outputs": {r: [] for r in self.agents}, "frame": 0}
 
     def _close(self, outcome: str, episode_t: float) -> EpisodeResult:
@@ -342,12 +275,18 @@ class EpisodeRunner:
             trajectory={r: np.asarray(v, dtype=float).reshape(-1, 4) for r, v in ep["traj"].items()},
             ball=np.asarray(ep["ball"], dtype=float).reshape(-1, 3), commands=ep["commands"],
             seen={r: np.asarray(v, dtype=float).reshape(-1, 4) for r, v in ep["seen"].items()},
+            ball_seen=np.asarray(ep["ball_seen"], dtype=float).reshape(-1, 3),
             outputs=ep["outputs"])
 
-    def _record_frame(self, poses: list[RobotPose]) -> None:
+    def _record_frame(self, seen: tuple[DetectionFrame, list[RobotPose]] | None) -> None:
         ep = self._ep
         if ep is None:
             return  # between episodes (the reset pause) or before the first
+        poses = seen[1] if seen is not None else []
+        if seen is not None:
+            best = max(seen[0].balls, key=lambda b: b.confidence, default=None)
+            if best is not None:
+                ep["ball_seen"].append((seen[0].t_capture, best.x, best.y))
         for pose in poses:
             if pose.robot in ep["seen"]:
                 ep["seen"][pose.robot].append((pose.t_capture, pose.x, pose.y, pose.theta))
@@ -370,7 +309,7 @@ class EpisodeRunner:
                 self.unattributed.setdefault(rid, []).extend(msgs)
 
 
-def run_episodes(config: SimConfig, agents: Mapping[str, Any], params: RunnerParams = RunnerParams(), *,
+def run_episodes(config: SimConfig, agents: Mapping[str, Brain], params: RunnerParams = RunnerParams(), *,
                  on_episode: Callable[[EpisodeResult], bool | None] | None = None,
                  link: ActuationLink | None = None) -> RunResult:
     """Run `config`'s episodes in one process with `agents` (robot id -> brain); see :class:`EpisodeRunner`."""

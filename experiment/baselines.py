@@ -29,10 +29,10 @@ from typing import Any, Iterable, Protocol, Sequence
 
 import numpy as np
 
-from ...hardware.profiles import BodyProfile
-from ...runtime.geometry import DEFAULT_FIELD, FieldSpec, wrap_angle
-from ..demonstrators.skills import Skill, make_skill
-from ..worldview import WorldView
+from ..hardware.profiles import BodyProfile
+from ..runtime.geometry import DEFAULT_FIELD, FieldSpec, wrap_angle
+from ..agents.demonstrators.skills import Skill, make_skill
+from ..agents.worldview import WorldView
 
 #: recognised labels that are not something the imitator can do (never cloned or replayed)
 NOT_PRIMITIVES: tuple[str, ...] = ("gap", "idle")

@@ -12,7 +12,7 @@
 (c) **evaluation**: E episodes of the imitator from seeded starts, every demonstrator on the same starts
     with its own body, and every baseline on the same starts with the imitator's body: ``primitives_only``
     and ``pooled`` (the imitator's own policy with nothing learned / with every demonstrator trusted
-    alike), ``mimic_best``, ``bc``, ``random`` (agents/experiment/baselines.py) and ``oracle`` (the expert
+    alike), ``mimic_best``, ``bc``, ``random`` (experiment/baselines.py) and ``oracle`` (the expert
     skill on the imitator's body, on truth poses: the upper bound).
 
 Two ways to run it:
@@ -23,7 +23,7 @@ Two ways to run it:
   demonstrators' command logs) besides what the imitator published, and never talks to a node. The
   baselines then run in-process on the same starts (the report says which mode produced each row).
 * **in-process** (``--in-process``): everything in one process through the episode runner
-  (agents/experiment/runner.py): the same sim, renderer, detector, recognition and learning code, fast
+  (sim/runner.py): the same sim, renderer, detector, recognition and learning code, fast
   enough to sweep many seeds; ``--truth`` runs everything on truth poses for still faster sweeps.
 
 Seeds: experiment seed ``s`` plays its demonstrations from placement seeds ``s * seed_stride +
@@ -55,37 +55,37 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from ...hardware.profiles import profile as body_profile
-from ...runtime.config import ConfigError, build_params, params_to_dict
-from ...runtime.geometry import FieldSpec, Pose2D
-from ...runtime.launcher import count_outcomes
-from ...runtime.modelfile import write_atomically
-from ...runtime.messages import (
-    CommandRecord, DetectionFrame, EpisodeEvent, LearningPreference, Message, Recognized, Truth, decode_any,
+from ..hardware.profiles import profile as body_profile
+from ..runtime.config import ConfigError, build_params, params_to_dict
+from ..runtime.geometry import FieldSpec, Pose2D
+from ..console.launcher import count_outcomes
+from ..runtime.modelfile import write_atomically
+from ..runtime.messages import (
+    CommandRecord, DetectionFrame, EpisodeEvent, LearningPreference, Recognized, Truth, decode_any,
 )
-from ...runtime.team import Team, load_team, parse_team
-from ...sim.config import SimConfig
-from ...sim.world import PlacementError, World
-from ..demonstrators.skills import make_skill
-from ..imitator_brain import ImitatorBrain, ImitatorParams
-from ..imitator_parts import LearningPart, effects_from
-from ..recognition.evaluation import PRIMITIVE_MAP, LoggedCommand, imitator_label
-from ..recognition.recognizer import PrimitiveRecognizer
-from ..recognition.training import train
-from ..robot_node import RobotBrain
-from ..worldview import WorldView
+from ..console.team import Team, load_team, parse_team
+from ..sim.config import SimConfig
+from ..sim.world import PlacementError, World
+from ..agents.demonstrators.skills import make_skill
+from ..agents.imitator.brain import ImitatorBrain, ImitatorParams
+from ..agents.imitator.learning import LearningPart, effects_from
+from ..agents.recognition.evaluation import PRIMITIVE_MAP, imitator_label
+from ..agents.recognition.recognizer import PrimitiveRecognizer
+from ..agents.recognition.training import train
+from ..agents.robot_node import RobotBrain
+from ..agents.worldview import WorldView
 from .baselines import BaselineParams, Training, make_baseline
 from .metrics import (
     OUTCOMES, EpisodeRecord, GoalCheck, LabelPair, MetricsParams, Ranking, Start, TrajectoryPoint, agent_stats,
     confusion_by_body, experiment_goals,
 )
 from .report import ExperimentResults, ReportFiles, ReportParams, RepertoireEntry, write_report
-from .runner import EpisodeResult, EpisodeRunner, RunnerParams
-from .self_observe import observe_in_process
+from ..sim.runner import EpisodeResult, EpisodeRunner, LoggedCommand, RunnerParams
+from ..agents.imitator.learn_self import observe_in_process
 
 #: Every baseline the experiment knows, in table order.
 BASELINE_NAMES: tuple[str, ...] = ("primitives_only", "pooled", "mimic_best", "bc", "random", "oracle")
-#: Baselines that are settings of the imitator's own policy (the rest are skills, agents/experiment/baselines.py).
+#: Baselines that are settings of the imitator's own policy (the rest are skills, experiment/baselines.py).
 POLICY_BASELINES: tuple[str, ...] = ("primitives_only", "pooled")
 #: Skills whose demonstrator should end with the lowest LPs, and skills that drive pointless loops.
 LOW_LP_SKILLS: tuple[str, ...] = ("saboteur", "clumsy")
@@ -622,7 +622,7 @@ class Checkpoints:
                             body: str = "", t: float = 0.0, seconds: float = 0.0) -> None:
         """The demonstrations' part; `learning` (in-process) is written to the state file first (a launched
         imitator wrote its own)."""
-        from ..learning_store import save_learning
+        from ..agents.imitator.store import save_learning
 
         if learning is not None:
             save_learning(self.state, learning, robot=robot, body=body, t=t if math.isfinite(t) else 0.0)
@@ -640,7 +640,7 @@ class Checkpoints:
 
     def learning(self, plan: Plan, rec: PrimitiveRecognizer) -> LearningPart:
         """A fresh copy of what the imitator learned in this seed's demonstrations."""
-        from ..learning_store import learning_part
+        from ..agents.imitator.store import learning_part
 
         ip = plan.imitator_params
         part, _info = learning_part(self.state, effects_from(rec), plan.demonstrators, ip.learning, ip.acting,
@@ -649,33 +649,6 @@ class Checkpoints:
 
 
 # ====================================================================== in-process
-
-
-class _Watcher:
-    """The learning imitator as a runner agent that also keeps what vision showed of the ball (for bc/mimic)."""
-
-    def __init__(self, brain: ImitatorBrain) -> None:
-        self.brain = brain
-        self.robot = brain.robot
-        self.ball: list[tuple[float, float, float]] = []
-
-    def on_detections(self, frame: DetectionFrame) -> None:
-        self.brain.on_detections(frame)
-        best = max(frame.balls, key=lambda b: b.confidence, default=None)
-        if best is not None:
-            self.ball.append((frame.t_capture, best.x, best.y))
-
-    def on_episode(self, event: EpisodeEvent) -> None:
-        self.brain.on_episode(event)
-
-    def act(self, now: float) -> list[str]:
-        return list(self.brain.control(now))
-
-    def executed(self, name: str, t_sent: float, t_end: float) -> None:
-        self.brain.executed(name, t_sent, t_end)
-
-    def take_outputs(self) -> list[Message]:
-        return self.brain.take_outputs()
 
 
 def _demonstrator_brain(plan: Plan, robot: str, seed: int) -> RobotBrain:
@@ -701,9 +674,8 @@ def _demonstrations_in_process(plan: Plan, params: ExperimentParams, seed: int, 
     else:
         cfg = plan.sim_config(rotation=demos, count=params.demo_episodes * len(demos), seed=params.demo_seed(seed))
     brain = _imitator_brain(plan, rec, cfg, learning=None)
-    watcher = _Watcher(brain)
     agents: dict[str, Any] = {d: _demonstrator_brain(plan, d, seed) for d in demos}
-    agents[plan.imitator] = watcher
+    agents[plan.imitator] = brain
     watched: list[Watched] = []
     progress.begin(f"seed {seed}: demonstrations ({'all at once' if plan.together else 'one at a time'})",
                    cfg.episodes.count)
@@ -716,9 +688,7 @@ def _demonstrations_in_process(plan: Plan, params: ExperimentParams, seed: int, 
                 pieces[m.demonstrator].append(m)
         watched.append(Watched(ep.robot, ep.seed, ep.outcome, ep.episode_t, pieces,
                                {d: ep.seen.get(d, np.zeros((0, 4))) for d in playing},
-                               np.asarray(watcher.ball, dtype=float).reshape(-1, 3),
-                               {d: list(ep.commands.get(d, [])) for d in playing}))
-        watcher.ball.clear()
+                               ep.ball_seen, {d: list(ep.commands.get(d, [])) for d in playing}))
         progress.episode(ep.robot or "everyone", ep.outcome, ep.episode_t)
 
     runner = EpisodeRunner(cfg, agents, _runner_params(params, vision=not params.truth, seed=seed))
@@ -882,8 +852,8 @@ class _Evaluator:
     """
 
     def __init__(self, team: str, imitator: str, endpoint: str) -> None:
-        from ...runtime.keys import Keys
-        from ...runtime.zconfig import client_settings, open_session
+        from ..runtime.keys import Keys
+        from ..runtime.zconfig import client_settings, open_session
 
         keys = Keys(team)
         self._queue: deque[bytes] = deque()
@@ -990,7 +960,7 @@ def _mp_team(plan: Plan, *, rotation: Sequence[str], count: int, seed: int, stat
 def _launch(team: Team, run_dir: Path, imitator: str, expected: int, sim_seconds: float, params: ExperimentParams,
             progress: Progress) -> _Evaluator:
     """Run one generated team to its end, listening as the evaluator; what it heard."""
-    from ...runtime.launcher import Launcher
+    from ..console.launcher import Launcher
 
     problems = team.check()
     if problems:
@@ -1386,7 +1356,10 @@ def params_from_args(args: argparse.Namespace) -> ExperimentParams:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``protege experiment``: exit 0 with the report written, 1 when a phase failed, 2 for bad arguments."""
+    """Watch, learn, play, compare against every baseline, report.
+
+    ``protege experiment``: exit 0 with the report written, 1 when a phase failed, 2 for bad arguments.
+    """
     args = build_parser().parse_args(argv)
     try:
         params = params_from_args(args)

@@ -15,7 +15,7 @@ and a team file runs one as ``[nodes.keeper] kind = "goalie"`` with its ``config
 name wins over an entry point of the same name.
 
 ``protege check`` and ``protege launch`` (before starting anything) run every node's loader on exactly
-the JSON the launcher would write (runtime/team.py ``check_node_specs``); an error is reported at the team-file path
+the JSON the launcher would write (console/team.py ``check_node_specs``); an error is reported at the team-file path
 that set the field (``robots.tank.skill_params.aim_depthh``), through each spec's ``origins``.
 """
 
@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Any, Callable, Iterable, Mapping
 
-from .config import ConfigError
+from ..runtime.config import ConfigError
 
 log = logging.getLogger("protege.nodekinds")
 
@@ -41,7 +41,7 @@ NODE_KINDS: dict[str, str] = {
     "sim": "protege.sim.node:SimConfig.from_dict",
     "vision": "protege.vision_server.node:config_from_dict",
     "robot": "protege.agents.robot_node:RobotConfig.from_dict",
-    "imitator": "protege.agents.imitator_node:ImitatorConfig.from_dict",
+    "imitator": "protege.agents.imitator.node:ImitatorConfig.from_dict",
 }
 
 

@@ -1,8 +1,8 @@
-"""``protege learn-self``: train the imitator's primitive models, in-process or in a launched team.
+"""``protege learn-self``, and the self-model a launch needs before its team starts.
 
-Its own module because it edits a team file and runs the launcher: that is
-neither recognition (pure) nor a node. runtime/cli.py imports it lazily, so
-runtime/ does not import agents/ when it is imported.
+The imitator learns the visual effect of its own primitives before it can recognise anyone's: in-process
+(agents/imitator/learn_self.py: seconds, for a simulated body) or in a launched team (deploy/teams/
+learn-self.toml: its imitator node in self-observe mode, as a real robot would).
 """
 
 from __future__ import annotations
@@ -13,12 +13,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from protege.agents.experiment.self_observe import observe_in_process
-from protege.agents.imitator_brain import ImitatorParams
-from protege.agents.recognition.recognizer import PrimitiveRecognizer
-from protege.agents.recognition.self_observation import SelfObservationParams
-from protege.agents.recognition.training import format_report, train
-from protege.runtime.modelfile import ModelFileError
+from ..agents.imitator.brain import ImitatorParams
+from ..agents.imitator.learn_self import learn_self, save_self_model
+from ..agents.recognition.recognizer import PrimitiveRecognizer
+from ..agents.recognition.self_observation import SelfObservationParams
+from ..runtime.config import ConfigError
+from ..runtime.modelfile import ModelFileError
 
 #: The team file `protege learn-self` launches (sim + vision + the imitator in self-observe mode).
 LEARN_SELF_TEAM = Path(__file__).resolve().parents[1] / "deploy" / "teams" / "learn-self.toml"
@@ -47,10 +47,8 @@ def learn_self_command(args: Any) -> int:
         return 2
     if args.in_process:
         t0 = time.monotonic()
-        obs = observe_in_process(params, robot=args.robot, progress=_print)
-        rec = train(obs, params=params)
-        rec.save(out)
-        _print(format_report(rec, obs))
+        rec, obs = learn_self(params, robot=args.robot, progress=_print)
+        _print(save_self_model(rec, obs, out))
         _print(f"model saved to {out} ({time.monotonic() - t0:.1f} s)")
         return 0
     return _learn_self_launched(args, params, out)
@@ -59,10 +57,9 @@ def learn_self_command(args: Any) -> int:
 def _learn_self_launched(args: Any, params: SelfObservationParams, out: Path) -> int:
     import tomllib
 
-    from protege.hardware.profiles import profile as body_profile
-    from protege.runtime.config import ConfigError
-    from protege.runtime.launcher import LaunchError, Launcher
-    from protege.runtime.team import parse_team
+    from ..hardware.profiles import profile as body_profile
+    from .launcher import LaunchError, Launcher
+    from .team import parse_team
 
     data = tomllib.loads(LEARN_SELF_TEAM.read_text())
     robots = data["robots"]

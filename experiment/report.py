@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
-from ...runtime.geometry import DEFAULT_FIELD, FieldSpec
+from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
 from .metrics import (
     AgentStats,
     Confusion,

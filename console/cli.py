@@ -21,10 +21,11 @@ from typing import TYPE_CHECKING
 
 import zenoh
 
-from .config import ConfigError
-from .zconfig import CONFIG_ENV, ZenohConfigError, ZenohSettings, client_settings_for
+from ..runtime.config import ConfigError
+from ..runtime.zconfig import CONFIG_ENV, ZenohConfigError, ZenohSettings, client_settings_for
 
 if TYPE_CHECKING:
+    from ..vision_server.pipeline import VisionConfig
     from .team import Team
 
 
@@ -122,7 +123,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_router(args: argparse.Namespace) -> int:
-    from .router import cli
+    from ..runtime.router import cli
 
     argv = [] if args.listen is None else sum((["--listen", e] for e in args.listen), [])
     if args.zenoh_config:
@@ -264,14 +265,13 @@ def cmd_secure(args: argparse.Namespace) -> int:
 
 
 def cmd_learn_self(args: argparse.Namespace) -> int:
-    from protege.agents.learn_self_cli import learn_self_command  # lazy: runtime/ never imports agents/ at import time
+    from .learn_self import learn_self_command  # lazy: the agents' code loads only for this command
 
     return learn_self_command(args)
 
 
 def cmd_model(args: argparse.Namespace) -> int:
-    from protege.agents.imitator_node import model_command  # lazy, like learn-self
-    from .zconfig import client_settings_for
+    from .model import model_command
 
     # the same router model_command picks: kept for main's one-line "no team at ..., found in ..." message
     args.zenoh_settings = client_settings_for(args.router, getattr(args, "zenoh_config", None))
@@ -413,9 +413,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_model)
 
-    # handled before parsing (see main); listed here so `protege --help` shows it
-    sub.add_parser("experiment", add_help=False,
-                   help="watch, learn, play, compare against every baseline, report (--help for more)")
+    # handled before parsing (see main); listed here so `protege --help` shows them
+    wants_help = any(a in ("-h", "--help") for a in sys.argv[1:2]) or len(sys.argv) < 2
+    for name, (_target, text) in sorted(plugin_commands(with_help=wants_help).items()):
+        sub.add_parser(name, add_help=False, help=text)
     sub.add_parser("calibrate", add_help=False,
                    help="calibrate a camera from the field markers; writes a calibration file (--help for more)")
     sub.add_parser("calibrate-intrinsics", add_help=False,
@@ -431,18 +432,67 @@ def build_parser() -> argparse.ArgumentParser:
 _OWN_PARSER = {
     "calibrate": "protege.vision_server.calibration:main",
     "calibrate-intrinsics": "protege.vision_server.intrinsics:main",
-    "vision": "protege.vision_server.node:vision_command",
-    "experiment": "protege.agents.experiment.experiment:main",
+    "vision": "protege.console.cli:vision_command",
     "check-skill": "protege.agents.demonstrators.conformance:main",
 }
+#: Entry-point group of commands other layers and packages add (like ros2cli's): name = "module:function"
+#: taking argv; the experiment registers itself here (pyproject.toml), as a third party's command would.
+COMMAND_GROUP = "protege.commands"
+#: One-line help of a plug-in command: the function's docstring's first line.
+
+
+def plugin_commands(*, with_help: bool = False) -> dict[str, tuple[str, str]]:
+    """Commands registered under :data:`COMMAND_GROUP`: name -> ("module:function", one-line help).
+
+    The help (the function's docstring's first line) is read only `with_help`: it imports the command.
+    """
+    from importlib.metadata import entry_points
+
+    out: dict[str, tuple[str, str]] = {}
+    for ep in entry_points(group=COMMAND_GROUP):
+        if ep.name in _OWN_PARSER:
+            continue  # a built-in name wins
+        text = f"from {ep.value.partition(':')[0]} (--help for more)"
+        if with_help:
+            try:
+                doc = (ep.load().__doc__ or "").strip().splitlines()
+                text = f"{doc[0].rstrip('.')} (--help for more)" if doc else text
+            except Exception as exc:  # a broken plug-in must not break the built-ins
+                text = f"cannot be loaded: {exc}"
+        out[ep.name] = (ep.value, text)
+    return out
+
+
+def vision_command(argv: list[str]) -> int:
+    """``protege vision``: the vision server's own command, reading ``--team-file`` as the launcher would."""
+    from ..vision_server.node import vision_command as serve
+
+    return serve(argv, team_config=team_vision_config)
+
+
+def team_vision_config(path: str, camera: str | None) -> "VisionConfig":
+    """The vision config `protege launch` would give the team's vision server for `camera` (default: the first)."""
+    from ..vision_server.node import config_from_dict
+    from .team import load_team
+
+    team = load_team(path)
+    specs = [sp for sp in team.node_specs() if sp.kind == "vision"]
+    if not specs:
+        raise ConfigError(path, "the team has no camera")
+    names = [sp.name.removeprefix("vision-") for sp in specs]
+    cam = camera or names[0]
+    if cam not in names:
+        raise ConfigError(f"{path}: camera", f"{cam!r} is not a camera of the team", ", ".join(names))
+    return config_from_dict(specs[names.index(cam)].config, path)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] and argv[0] in _OWN_PARSER:  # its own parser takes every flag, --help included
+    own = {**{k: v for k, (v, _) in plugin_commands().items()}, **_OWN_PARSER} if argv[:1] else {}
+    if argv[:1] and argv[0] in own:  # its own parser takes every flag, --help included
         import importlib
 
-        module, _, fn = _OWN_PARSER[argv[0]].partition(":")
+        module, _, fn = own[argv[0]].partition(":")
         return getattr(importlib.import_module(module), fn)(argv[1:])
     args = build_parser().parse_args(argv)
     try:

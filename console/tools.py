@@ -19,9 +19,9 @@ from typing import IO, Any
 import msgpack
 import zenoh
 
-from .keys import Keys
-from .messages import Clock, DecodeError, Message, NodeStatus, decode_any
-from .zconfig import ZenohSettings, open_session
+from ..runtime.keys import Keys
+from ..runtime.messages import Clock, DecodeError, Message, NodeStatus, decode_any
+from ..runtime.zconfig import ZenohSettings, open_session
 
 _BULKY = 48  # bytes fields longer than this are shown by length
 
@@ -34,19 +34,6 @@ class ToolParams:
     bulky: int = _BULKY  # bytes fields longer than this are shown by length
     digits: int = 4  # floats are rounded to this many decimals for display
     stamp_head: int = 4096  # bytes of a payload read for the sim time it carries (hz's gaps)
-
-
-def register_kinds() -> None:
-    """Import the modules that register message kinds outside runtime/ (CAN frames, IR packets, robot status),
-    so every kind on the wire decodes; lazily, because runtime/ never imports them at import time."""
-    import importlib
-
-    for module in ("protege.hardware.backends.zenoh_can", "protege.hardware.backends.sim_ir",
-                   "protege.agents.robot_node"):
-        try:
-            importlib.import_module(module)
-        except ImportError:  # a partial install: those kinds then show as ?kind
-            pass
 
 
 def _short(value: Any, params: ToolParams = ToolParams()) -> Any:
@@ -163,7 +150,6 @@ def spy(settings: ZenohSettings, keyexpr: str | list[str], *, count: int | None 
         fields: list[str] | None = None, as_json: bool = False, params: ToolParams = ToolParams()) -> int:
     """Print every sample on `keyexpr` (one or several) as ``time key kind {fields}``, or one JSON object a
     line with `as_json`; `fields` keeps only those fields. Returns how many were printed."""
-    register_kinds()
     stop = stop or threading.Event()
     lock = threading.Lock()
     printed = [0]
@@ -415,9 +401,8 @@ class PubError(ValueError):
 
 def kind_type(kind: str) -> type[Message]:
     """The message class registered as `kind`; a PubError with a did-you-mean and the known kinds if none."""
-    from .messages import BY_KIND
+    from ..runtime.messages import BY_KIND
 
-    register_kinds()
     cls = BY_KIND.get(kind)
     if cls is None:
         close = difflib.get_close_matches(kind, list(BY_KIND), n=1, cutoff=0.6)
@@ -440,7 +425,6 @@ def build_message(kind: str, text: str) -> Message:
     import dataclasses
     import typing
 
-    from .messages import BY_KIND
 
     cls = kind_type(kind)
     try:
@@ -475,7 +459,7 @@ def check_key(key: str, kind: str) -> str:
     """Check that `key` is one the protocol lets carry `kind` (runtime/keys.py KEY_KINDS, docs/protocol.md):
     a PubError naming the kind the key carries when it is another; for a key the protocol does not know, a
     one-line note (it may still be published: a key of the user's); "" when they match."""
-    from .keys import KEY_KINDS, LIVELINESS, key_kind
+    from ..runtime.keys import KEY_KINDS, LIVELINESS, key_kind
 
     if any(c in key for c in "*$?#") or not key.strip("/"):
         raise PubError(f"{key!r} is not a key one can publish on (no wildcards)")
@@ -631,7 +615,6 @@ def keys(settings: ZenohSettings, prefix: str, *, listen: float = 2.0, camera: b
     subscribers (node names). Under a sim clock (the team's ``clock`` key ticking while it listens) the rates
     are in sim time, as `hz` gives them, else wall time; the column says which. Camera frames are not pulled
     unless `camera`: their row says so instead of a rate."""
-    register_kinds()
     heard: dict[str, list[Any]] = {}
     lock = threading.Lock()
     sim: list[float | None] = [None, None]  # sim time of the first and the last clock tick heard

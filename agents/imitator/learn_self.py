@@ -1,4 +1,4 @@
-"""Self-observation in one process: the imitator's brain in self-observe mode, driven by the episode runner.
+"""Learning the self-model in one process: the imitator's brain in self-observe mode, driven by the runner.
 
 The imitator's body is simulated here exactly as in a launched team (same
 physics, renderer, detector, calibration from the rendered field markers,
@@ -6,21 +6,29 @@ episode schedule and referee, same brain), so the model it trains is the one
 a sim-adapter team would train, in seconds. Each episode is about the
 imitator and lasts just long enough for one execution: the brain acts on the
 first frame that shows it after the start, and the timeout ends the episode.
+`protege learn-self --in-process`, `protege launch` (for a simulated imitator
+without a model) and the experiment all learn it here.
 """
 
 from __future__ import annotations
 
 import dataclasses
-
 import math
 import time
+from pathlib import Path
 from typing import Any, Callable, Mapping
 
 from ...hardware.profiles import profile as body_profile
 from ...sim.config import SimConfig
-from ..imitator_brain import ImitatorBrain, ImitatorParams, SelfObserveMode
+from ...sim.runner import EpisodeResult, RunnerParams, run_episodes
+from ..recognition.recognizer import PrimitiveRecognizer, RecognizerParams
 from ..recognition.self_observation import SelfObservation, SelfObservationParams
-from .runner import EpisodeResult, RunnerParams, run_episodes
+from ..recognition.training import format_report, train
+from .brain import ImitatorBrain, ImitatorParams
+from .self_observe import SelfObserveMode
+
+#: [sim] fields that change what the camera shows of the imitator (they go into self-observation).
+SIM_LOOK_FIELDS: tuple[str, ...] = ("render", "bodies", "world", "render_seed")
 
 
 def self_observation_config(params: SelfObservationParams, *, body: str = "wheeled", robot: str = "imitator",
@@ -76,3 +84,20 @@ def observe_in_process(params: SelfObservationParams = SelfObservationParams(), 
     run_episodes(cfg, {robot: brain}, RunnerParams(seed=params.seed), on_episode=after)
     mode.finish()
     return mode.result
+
+
+def learn_self(params: SelfObservationParams = SelfObservationParams(),
+               recognizer: RecognizerParams = RecognizerParams(), *, body: str = "wheeled", robot: str = "imitator",
+               hat: int = 0, camera: Mapping[str, Any] | None = None, sim: Mapping[str, Any] | None = None,
+               progress: Callable[[str], None] | None = None) -> tuple[PrimitiveRecognizer, SelfObservation]:
+    """Self-observation in-process (:func:`observe_in_process`), then the recogniser trained on it."""
+    obs = observe_in_process(params, body=body, camera=camera, robot=robot, hat=hat, sim=sim, progress=progress)
+    return train(obs, recognizer, params), obs
+
+
+def save_self_model(recognizer: PrimitiveRecognizer, observation: SelfObservation, path: str | Path) -> str:
+    """Write the model (its folder made) and return the held-out report a person reads."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    recognizer.save(path)
+    return format_report(recognizer, observation)

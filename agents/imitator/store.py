@@ -29,13 +29,13 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
-from ..runtime.modelfile import ModelFileError, load, save
-from .acting.policy import ActingParams, Experience, ExperienceMemory, mirror_map
-from .imitator_parts import LearningPart
-from .learning.items import PrimitiveEffect
-from .learning.learner import Learner
-from .learning.params import LearningParams
+from ...runtime.geometry import DEFAULT_FIELD, FieldSpec
+from ...runtime.modelfile import ModelFileError, load, save
+from ..acting.policy import ActingParams, Experience, ExperienceMemory, mirror_map
+from .learning import LearningPart
+from ..learning.items import PrimitiveEffect
+from ..learning.learner import Learner
+from ..learning.params import LearningParams
 
 FORMAT = "protege-imitator-state"
 VERSION = 1

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -26,22 +25,18 @@ from datetime import datetime
 from pathlib import Path
 from typing import IO, Any, Callable, Iterable, Mapping
 
-from .bounds import FIELD_ENV, field_env
-from .modelfile import write_atomically
-from .node import CONFIG_ERROR_EXIT, HEARTBEAT_DIR_ENV, PARENT_ENV
+from ..runtime.bounds import FIELD_ENV, field_env
+from ..runtime.modelfile import write_atomically
+from ..runtime.node import CONFIG_ERROR_EXIT, HEARTBEAT_DIR_ENV, PARENT_ENV, SIM_JOURNAL, STATE_DIR_ENV
 from .team import NodeSpec, RestartPolicy, Team
-from .zconfig import CONFIG_ENV, LOOPBACK, ROUTER_ENV, free_port, tcp_endpoint
+from ..runtime.zconfig import CONFIG_ENV, LOOPBACK, ROUTER_ENV, free_port, tcp_endpoint, wait_for_port
 
-#: Environment variable naming the run's state directory: the sim's schedule journal lives there.
-STATE_DIR_ENV = "PROTEGE_STATE_DIR"
 #: Seconds a stopping node gets between SIGTERM and SIGKILL.
 GRACE_PERIOD = 3.0
 #: Seconds to wait for the embedded router to accept connections.
 ROUTER_READY_TIMEOUT = 10.0
 #: First restart delay; doubles with each restart of the same node.
 RESTART_BACKOFF = 0.5
-#: The sim's schedule journal in the run's state directory (sim/referee.py Journal): the summary's episodes.
-SIM_JOURNAL = "sim-episodes.jsonl"
 #: What a launch leaves at its end, in the run directory (see :func:`write_summary`).
 SUMMARY_NAME = "summary.json"
 SUMMARY_FORMAT = "protege-launch-summary"
@@ -87,17 +82,6 @@ def _describe_exit(code: int) -> str:
         except ValueError:
             return f"killed by signal {-code}"
     return f"exit code {code}"
-
-
-def wait_for_port(host: str, port: int, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            with socket.create_connection((host, port), timeout=0.2):
-                return True
-        except OSError:
-            time.sleep(0.05)
-    return False
 
 
 def select_specs(specs: list[NodeSpec], only: list[str] | None = None, exclude: list[str] | None = None
@@ -348,6 +332,12 @@ class Launcher:
         return [self.python, "-m", spec.module, "--config", str(path)]
 
     def start(self) -> None:
+        from .selfmodel import SelfModelError, ensure_self_models  # loads the sim and the learning: only now
+
+        try:  # before anything runs: an imitator never starts without its self-model
+            ensure_self_models(self.team, self.specs, self.say)
+        except SelfModelError as exc:
+            raise LaunchError(str(exc)) from None
         self.started_wall, self._started = time.time(), time.monotonic()
         (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
         (self.run_dir / "config").mkdir(parents=True, exist_ok=True)

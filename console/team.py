@@ -4,7 +4,7 @@ A team file names the robots (body, adapter, skill, hat), the clock, the
 camera(s), the episodes and the per-component parameters. :func:`load_team`
 reads and validates its structure and turns it into the list of nodes the
 launcher runs; :func:`check_node_specs` then runs each node's own config loader
-(found through the node-kind registry, runtime/nodekinds.py) on exactly what
+(found through the node-kind registry, console/nodekinds.py) on exactly what
 the node will be handed, so a typo anywhere is caught before anything starts.
 Every error names the team-file field, the bad value and what is allowed, e.g.::
 
@@ -23,12 +23,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from .clock import ClockParams, clock_params
-from .config import ConfigError, apply_override, build_params, parse_override, params_to_dict, value_hint
-from .geometry import DEFAULT_FIELD, FIELD_MARKER_ID_BASE, CameraSpec, FieldSpec
-from .keys import check_chunk
+from ..hardware.profiles import profile
+from ..hardware.roster import RobotEntry, parse_robots
+from ..runtime.clock import ClockParams, clock_params
+from ..runtime.config import ConfigError, apply_override, build_params, parse_override, params_to_dict
+from ..runtime.geometry import DEFAULT_FIELD, CameraSpec, FieldSpec
+from ..runtime.keys import check_chunk
+from ..runtime.zconfig import DEFAULT_PORT
 from .nodekinds import check_module, check_node_config, node_kind
-from .zconfig import DEFAULT_PORT
 
 
 
@@ -53,7 +55,7 @@ class NodeEntry:
     stable_period: float = RestartPolicy.stable_period
     hang_timeout: float = RestartPolicy.hang_timeout
     module: str | None = None  # extra node: run as `python -m <module> --config <file>` (its config is not checked)
-    kind: str | None = None  # extra node of a registered kind (runtime/nodekinds.py): module and config check from it
+    kind: str | None = None  # extra node of a registered kind (console/nodekinds.py): module and config check from it
     config: dict[str, Any] = field(default_factory=dict)  # extra node: its config (team and node are added)
     lockstep: bool = False  # extra node: the clock master waits for its acks
     main: bool = False  # this node ending cleanly ends the run (then it, not the sim, is the main node)
@@ -78,15 +80,9 @@ class EpisodeParams:
 
 
 @dataclass(frozen=True)
-class RobotEntry:
-    body: str  # a body kind from hardware/profiles.py
-    hat: int  # ArUco id of the robot's hat (unique in the team, below the field-marker ids)
-    role: Literal["demonstrator", "imitator"] = "demonstrator"
-    adapter: str = "sim-ir"  # hardware backend name (see hardware.adapter.BACKENDS)
-    skill: str = "expert"  # a named skill or "module:Class" (demonstrators)
-    adapter_options: dict[str, Any] = field(default_factory=dict)
-    skill_params: dict[str, Any] = field(default_factory=dict)
-    start: tuple[float, float, float] | None = None  # fixed start pose (x, y, theta); None = seeded random
+class TeamRobot(RobotEntry):
+    """A [robots.<id>] table of a team file: the robot's roster entry and the launcher's restart policy for it."""
+
     restart: RestartPolicy = RestartPolicy()
 
 
@@ -112,7 +108,7 @@ class Team:
     clock: ClockParams
     episodes: EpisodeParams
     cameras: dict[str, CameraSpec]
-    robots: dict[str, RobotEntry]
+    robots: dict[str, TeamRobot]
     sections: dict[str, dict[str, Any]]  # raw [sim], [vision], [imitator] tables for their components
     nodes: dict[str, NodeEntry]  # per-node restart policy overrides and extra nodes
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
@@ -128,79 +124,6 @@ class Team:
 
 
 _TOP_LEVEL = ("team", "field", "zenoh", "clock", "episodes", "camera", "robots", "sim", "vision", "imitator", "nodes")
-
-
-def _known_adapters() -> list[str]:
-    try:
-        from protege.hardware.adapter import known_backends  # type: ignore[attr-defined]
-
-        return sorted(known_backends())
-    except ImportError:
-        return ["serial-ir", "sim-can", "sim-ir", "socketcan"]
-
-
-def _known_bodies() -> list[str]:
-    from protege.hardware.profiles import PROFILES
-
-    return sorted(PROFILES)
-
-
-#: Adapter options the robot node fills in itself; a team file does not set them.
-_RUNTIME_OPTIONS = ("team", "router", "root", "clock", "session")
-
-
-def _check_adapter_options(entry: RobotEntry, where: str) -> None:
-    """Check a robot's adapter_options against its backend's params, so a typo is named at load time."""
-    try:
-        from protege.hardware.adapter import adapter_class
-
-        params_type = getattr(adapter_class(entry.adapter), "params_type", None)
-    except ImportError:
-        return
-    if params_type is None:
-        return
-    options = {k: v for k, v in entry.adapter_options.items() if k not in _RUNTIME_OPTIONS}
-    build_params(params_type, options, f"{where}.adapter_options")
-
-
-def parse_robots(table: Any, where: str = "robots") -> dict[str, RobotEntry]:
-    """Check a robots table (team file, or a node's own config) and build its entries.
-
-    One place for these rules, so the launcher and a node started by hand reject the same mistakes.
-    """
-    if not isinstance(table, dict) or not table:
-        raise ConfigError(where, "at least one robot is needed: a [robots.<id>] table with body and hat")
-    bodies, adapters = _known_bodies(), _known_adapters()
-    robots: dict[str, RobotEntry] = {}
-    hats: dict[int, str] = {}
-    for rid, entry_table in table.items():
-        at = f"{where}.{rid}"
-        try:
-            check_chunk("robot", rid)
-        except ValueError as exc:
-            raise ConfigError(at, str(exc)) from None
-        if not isinstance(entry_table, dict):
-            raise ConfigError(at, "expected a table")
-        for required in ("body", "hat"):
-            if required not in entry_table:
-                raise ConfigError(f"{at}.{required}", "missing")
-        entry = build_params(RobotEntry, entry_table, at)
-        if entry.body not in bodies:
-            raise ConfigError(f"{at}.body", f"{entry.body!r} is not a known body", ", ".join(bodies),
-                              value_hint(entry.body, bodies))  # parse_robots also reads the sim's own config
-        if entry.adapter not in adapters:
-            raise ConfigError(f"{at}.adapter", f"{entry.adapter!r} is not a known adapter", ", ".join(adapters),
-                              value_hint(entry.adapter, adapters))
-        # the skill and its skill_params are the robot node's to check (check_node_specs runs its loader)
-        _check_adapter_options(entry, at)
-        if not 0 <= entry.hat < FIELD_MARKER_ID_BASE:
-            raise ConfigError(f"{at}.hat", f"{entry.hat} is outside the hat ids", f"0..{FIELD_MARKER_ID_BASE - 1}")
-        if entry.hat in hats:
-            raise ConfigError(f"{at}.hat", f"{entry.hat} is already the hat of {hats[entry.hat]}",
-                              "a hat id no other robot uses")
-        hats[entry.hat] = rid
-        robots[rid] = entry
-    return robots
 
 
 def parse_team(data: dict[str, Any], source: Path | None = None) -> Team:
@@ -249,7 +172,7 @@ def _parse_team(data: dict[str, Any], source: Path | None) -> Team:
         spec = build_params(CameraSpec, {**(table or {}), "name": cam}, f"camera.{cam}")
         cameras[cam] = spec
 
-    robots = parse_robots(data.get("robots"))
+    robots = parse_robots(data.get("robots"), entry_type=TeamRobot)
 
     nodes = {}
     for node, table in (data.get("nodes") or {}).items():
@@ -298,7 +221,7 @@ def load_team(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> 
 # ------------------------------------------------------------------ nodes
 
 
-def _robot_public(entry: RobotEntry) -> dict[str, Any]:
+def _robot_public(entry: TeamRobot) -> dict[str, Any]:
     return {k: v for k, v in params_to_dict(entry).items() if k != "restart"}
 
 
@@ -334,8 +257,6 @@ def _vision_config(team: Team, camera: str, lockstep: bool) -> dict[str, Any]:
     ``[vision.detector]`` and ``[vision.calibration]`` go to the detector and
     the calibration monitor. The vision node's loader checks them (check_node_specs).
     """
-    from protege.hardware.profiles import profile
-
     section = dict(team.sections["vision"])
     detector = section.pop("detector", {})
     calibration = section.pop("calibration", {})

@@ -1,7 +1,7 @@
 """The imitator process: self-observation, then online recognition of every demonstrator.
 
-A thin node (role "imitator") around :class:`~protege.agents.imitator_brain.ImitatorBrain`,
-which decides everything (agents/imitator_brain.py); the node subscribes, feeds
+A thin node (role "imitator") around :class:`~protege.agents.imitator.brain.ImitatorBrain`,
+which decides everything (agents/imitator/brain.py); the node subscribes, feeds
 it, publishes what it outputs, executes its primitives through the adapter and
 writes files:
 
@@ -23,7 +23,7 @@ writes files:
   particular as well.
 * both answer the queryable ``imitator/<me>/model`` with an
   :class:`~protege.runtime.messages.ImitatorModel` (``protege model`` prints it),
-  and save what was learned (agents/learning_store.py) to ``imitator.state_path``
+  and save what was learned (agents/imitator/store.py) to ``imitator.state_path``
   at every episode end and on shutdown; :func:`main` resumes from that file.
 
 What it subscribes to, and nothing else: ``vision/*/detections`` (or
@@ -32,7 +32,7 @@ What it subscribes to, and nothing else: ``vision/*/detections`` (or
 status, its command log): everything it knows of a demonstrator is what the
 camera saw (tests/test_imitator.py proves it).
 
-Run by the launcher: ``python -m protege.agents.imitator_node --config imitator.json``.
+Run by the launcher: ``python -m protege.agents.imitator.node --config imitator.json``.
 """
 
 from __future__ import annotations
@@ -48,31 +48,27 @@ from typing import Any, Mapping
 
 import zenoh
 
-from ..hardware.adapter import AdapterError, HardwareAdapter, known_backends, make_node_adapter
-from ..hardware.profiles import PROFILES, profile as body_profile
-from ..runtime.clock import ClockParams, LockstepParticipant, clock_params
-from ..runtime.config import ConfigError, build_params, check_fields, params_to_dict, read_config_file
-from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
-from ..runtime.launcher import STATE_DIR_ENV
-from ..runtime.keys import Keys, check_chunk
-from ..runtime.messages import (
-    DecodeError, DetectionFrame, EpisodeEvent, GapBridges, ImitatorModel, LearningPreference, ModelAccuracy,
+from ...hardware.adapter import AdapterError, HardwareAdapter, known_backends, make_node_adapter
+from ...hardware.profiles import PROFILES, profile as body_profile
+from ...runtime.clock import ClockParams, LockstepParticipant, clock_params
+from ...runtime.config import ConfigError, build_params, check_fields, read_config_file
+from ...runtime.geometry import DEFAULT_FIELD, FieldSpec
+from ...runtime.keys import Keys, check_chunk
+from ...runtime.messages import (
+    DetectionFrame, EpisodeEvent, GapBridges, ImitatorModel, LearningPreference, ModelAccuracy,
     ModelItem, ModelTable, Prediction, Recognized, RobotPose,
 )
-from ..runtime.node import Node, configure_logging, run_node_cli
-from ..runtime.modelfile import ModelFileError
-from ..runtime.zconfig import ZenohSettings
-from .experiment.self_observe import observe_in_process
-from .imitator_brain import END_EVENTS, ImitatorBrain, ImitatorParams
-from .imitator_parts import LearningPart, effects_from
-from .learning_store import StateInfo, learning_part, save_learning
-from .recognition.recognizer import PrimitiveRecognizer
-from .recognition.training import format_report, train
+from ...runtime.node import STATE_DIR_ENV, Node, configure_logging, run_node_cli
+from ...runtime.modelfile import ModelFileError
+from ...runtime.zconfig import ZenohSettings
+from .brain import END_EVENTS, ImitatorBrain, ImitatorParams
+from .learning import LearningPart, effects_from
+from .store import StateInfo, learning_part, save_learning
+from ..recognition.recognizer import PrimitiveRecognizer
+from ..recognition.training import format_report
 
 log = logging.getLogger("protege.imitator")
 
-#: Adapters whose far end is the simulator: self-observation in-process is faithful for them.
-SIM_ADAPTERS = ("sim-ir", "sim-can")
 #: Modes that recognise and learn from the demonstrators (and play the episodes about the imitator).
 LEARNING_MODES = ("observe", "play")
 
@@ -444,29 +440,17 @@ def model_message(brain: ImitatorBrain, *, state_path: str = "", saves: int = 0,
         resumed_from=resumed_from)
 
 
-def load_or_learn(config: ImitatorConfig) -> PrimitiveRecognizer:
-    """The recogniser of observe mode: the model file, or (per ``if_missing``) in-process self-observation."""
-    p = config.imitator
-    path = Path(p.model_path)
+def load_model(config: ImitatorConfig) -> PrimitiveRecognizer:
+    """The recogniser of observe mode, from ``model_path``; a missing or unusable file is a ModelFileError that
+    says how to make one (the node never learns it: `protege launch` does, before the team, for a simulated
+    imitator; `protege learn-self` otherwise)."""
+    path = Path(config.imitator.model_path)
     try:
         return PrimitiveRecognizer.load(path)
     except ModelFileError as exc:
-        missing = not path.exists()
-        learn = p.if_missing == "learn-in-process" or (p.if_missing == "auto" and config.adapter in SIM_ADAPTERS)
-        if not missing or not learn:
-            raise ModelFileError(path, f"{exc.reason}. Train one first: `protege learn-self --out {path}` (or "
-                                 "--in-process), or set imitator.if_missing = \"learn-in-process\" for a simulated "
-                                 "imitator") from None
-    log.info("no model at %s yet: learning in-process (the imitator's adapter %s is simulated), then saving it there",
-             path, config.adapter)
-    obs = observe_in_process(p.self_observation, body=config.body, robot=config.robot,
-                             sim={"field": params_to_dict(config.field)},  # on the team's field
-                             progress=lambda s: log.info("%s", s))
-    rec = train(obs, p.recognizer, p.self_observation)
-    print(format_report(rec, obs), flush=True)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rec.save(path)
-    return rec
+        raise ModelFileError(path, f"{exc.reason}. Train one first: `protege learn-self --out {path}` (or "
+                             "--in-process for a simulated robot); `protege launch` learns it before the team "
+                             "starts when the imitator's adapter is simulated") from None
 
 
 def resume_learning(config: ImitatorConfig,
@@ -507,7 +491,7 @@ def main(config: ImitatorConfig | Mapping[str, Any]) -> int:
     learning, resumed_from = None, ""
     if config.imitator.mode in LEARNING_MODES:
         try:
-            recognizer = load_or_learn(config)
+            recognizer = load_model(config)
             learning, info = resume_learning(config, recognizer)
         except ModelFileError as exc:
             log.error("%s", exc)
@@ -530,104 +514,8 @@ def main(config: ImitatorConfig | Mapping[str, Any]) -> int:
         return 1
 
 
-# ------------------------------------------------------------------ `protege model`: the queryable's reader
-
-
-def query_models(settings: ZenohSettings, selector: str, timeout: float) -> list[tuple[str, ImitatorModel | str]]:
-    """Ask every imitator matching `selector`: (key, its model, or why its reply could not be read)."""
-    from ..runtime.zconfig import open_session
-
-    out: list[tuple[str, ImitatorModel | str]] = []
-    with open_session(settings) as session:
-        for reply in session.get(selector, timeout=timeout):
-            if reply.ok is None:
-                out.append(("", f"error reply: {reply.err.payload.to_string()}"))
-                continue
-            key = str(reply.ok.key_expr)
-            try:
-                out.append((key, ImitatorModel.decode(reply.ok.payload.to_bytes())))
-            except DecodeError as exc:
-                out.append((key, f"unreadable reply: {exc}"))
-    return out
-
-
-def _rate(right: int, total: int) -> str:
-    return f"{right}/{total} ({100.0 * right / total:.0f}%)" if total else "-"
-
-
-def _count(n: int, noun: str) -> str:
-    return f"{n} {noun}{'' if n == 1 else 's'}"
-
-
-def format_model(m: ImitatorModel, key: str = "") -> str:
-    """A short readable dump of one imitator's repertoire (like ``ros2 param dump``)."""
-    main = next((t for t in m.models if t.name == "main"), None)
-    held = "" if main is None else f", {_count(len(main.items), 'behaviour')}{' yet' if not main.items else ''}"
-    lines = [f"{key or m.imitator}:",
-             f"  mode {m.mode}, repertoire mode {m.repertoire}{held}, t {m.t:.1f} s, "
-             f"{_count(m.episodes_played, 'episode')} played",
-             f"  primitives: {', '.join(m.primitives) or '-'}"]
-    state = m.state_path or "not saved"
-    if m.state_path:
-        state += f" ({m.saves} saves this run{', resumed from ' + m.resumed_from if m.resumed_from else ''})"
-    lines.append(f"  state: {state}")
-    if not m.learning:
-        lines.append("  learning: off (nothing learned: acting uses the primitives only)")
-        return "\n".join(lines)
-    lines.append("  lp: " + ("  ".join(f"{d} {v:.3f}" for d, v in sorted(m.lp.items(), key=lambda kv: -kv[1]))
-                             or "-"))
-    lines.append("  accuracy (own model | main model): " + ("; ".join(
-        f"{a.demonstrator} {_rate(a.right, a.total)} | {_rate(a.main_right, a.main_total)}" for a in m.accuracy)
-        or "-"))
-    lines.append("  counts: " + " ".join(f"{k} {v}" for k, v in m.counts.items()))
-    by = ", ".join(f"{k} {v}" for k, v in sorted(m.gaps.by.items(), key=lambda kv: -kv[1]))
-    lines.append(f"  gaps: {m.gaps.seen} seen, {m.gaps.bridged} bridged{' (' + by + ')' if by else ''}, "
-                 f"{m.gaps.unbridged} unbridged; {m.experiences} experiences")
-    for table in m.models:
-        lines.append(f"  model {table.name}: {table.matrix_size}x{table.matrix_size} matrix, "
-                     f"{_count(len(table.items), 'behaviour')}")
-        if not table.items:
-            continue
-        width = max(len(i.name) for i in table.items)
-        lines.append(f"    {'behaviour':{width}s}  perm   flag  source      uses  useful  primitives")
-        for i in table.items:
-            flag = "P" if i.permanent else ("C" if i.candidate else "-")
-            seq = " ".join(i.primitives) + (" (x k: " + ", ".join(f"{k}:{n}" for k, n in i.ks.items()) + ")"
-                                            if i.repeat else "")
-            lines.append(f"    {i.name:{width}s}  {i.permanency:5.3f}  {flag:4s}  {i.source or '-':10s}  "
-                         f"{i.uses:4d}  {i.usefulness:6.3f}  {seq}")
-    lines.append("  (flag P = permanent, C = candidate buffer, - = learning)")
-    return "\n".join(lines)
-
-
-def model_command(args: Any) -> int:
-    """``protege model``: query ``imitator/<id>/model`` and print the replies (a table, or ``--json``)."""
-    import json
-
-    from ..runtime.zconfig import client_settings_for
-
-    selector = f"protege/{args.team}/imitator/{args.imitator}/model"
-    settings = client_settings_for(args.router, getattr(args, "zenoh_config", None))
-    print(f"protege model: asking {selector} via {settings.where()}", file=sys.stderr, flush=True)
-    replies = query_models(settings, selector, args.timeout)
-    if not replies:
-        print(f"protege model: no imitator answered on {selector} within {args.timeout:g} s "
-              f"(is a team running there? --team, --imitator, --router choose another)", file=sys.stderr)
-        return 1
-    bad = [(k, r) for k, r in replies if isinstance(r, str)]
-    good = [(k, r) for k, r in replies if not isinstance(r, str)]
-    for key, why in bad:
-        print(f"protege model: {key or selector}: {why}", file=sys.stderr)
-    if args.json:
-        for key, m in good:
-            print(json.dumps({"key": key, **m.to_dict()}))
-    else:
-        print("\n\n".join(format_model(m, key) for key, m in good))
-    return 0 if good else 1
-
-
 def _cli(argv: list[str] | None = None) -> int:
-    return run_node_cli("python -m protege.agents.imitator_node",
+    return run_node_cli("python -m protege.agents.imitator.node",
                         "Run the imitator (self-observation or online recognition).",
                         ImitatorConfig.load, lambda config, _args: main(config), argv, what="imitator")
 

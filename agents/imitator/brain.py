@@ -1,36 +1,17 @@
-"""The imitator's pure core: vision messages and episode events in; recognised pieces and commands out.
+"""The imitator's pure core: vision messages and episode events in; recognised pieces, predictions and commands out.
 
-Why a brain apart from the node: everything the imitator decides must be
-testable without zenoh, without an adapter and without files, and must run
-unchanged in a launched team (agents/imitator_node.py feeds it from zenoh)
-and in the in-process episode runner (agents/experiment/runner.py feeds it
-from the sim harness). Like :class:`~protege.agents.robot_node.RobotBrain`.
+A :class:`~protege.runtime.brain.Brain`: testable without zenoh, adapters or files, run unchanged by the
+imitator node (agents/imitator/node.py) and by the in-process runner (sim/runner.py).
 
-Inputs: :meth:`ImitatorBrain.on_detections`, :meth:`~ImitatorBrain.on_pose`,
-:meth:`~ImitatorBrain.on_episode`; :meth:`~ImitatorBrain.control` is called on
-every tick (control pass) and answers with the primitives to execute now,
-:meth:`~ImitatorBrain.executed` says one was sent. Outputs are drained with
-:meth:`~ImitatorBrain.take_outputs` (``Recognized`` messages today).
+What it does depends on its mode:
 
-What the brain does depends on its mode, one small strategy object each:
-
-* :class:`ObserveMode` (``imitator.mode = "observe"``): one online segmenter
-  per demonstrator; every recognised piece goes through
-  :meth:`ImitatorBrain.on_piece`, the hook where learning plugs in.
-* :class:`SelfObserveMode` (``"self-observe"``): one balanced random
-  primitive per episode about this robot, its own vision poses cut into
-  executions (:class:`~protege.agents.recognition.self_observation.SelfObserver`);
-  :attr:`ImitatorBrain.finished` says when there is enough to train.
-
-Where the coming parts plug in (all fed from the same inputs):
-
-* learning: a :class:`PieceListener` added with :meth:`ImitatorBrain.add_listener`
-  gets every recognised :class:`Piece` of a demonstrator with the situation
-  (its vision pose and the ball) at the piece's start and end, looked up in
-  the brain's short per-demonstrator :class:`History`; what it publishes goes
-  through :meth:`ImitatorBrain.emit`.
-* acting: a third mode object whose ``control`` asks a policy for the next
-  primitive (the brain's :meth:`control` already returns what the mode says).
+* ``observe`` / ``play`` (:class:`ObserveMode`): one online segmenter per demonstrator; every recognised
+  piece is published and handed, with the situation vision showed at its start and end (the brain's short
+  per-demonstrator :class:`History`), to every :class:`PieceListener` (the learning part,
+  agents/imitator/learning.py). In an episode about the imitator the acting part (agents/imitator/acting.py)
+  plays with what was learned.
+* ``self-observe`` (agents/imitator/self_observe.py): one balanced random primitive per episode about this
+  robot; :attr:`ImitatorBrain.finished` says when there is enough to train the recogniser.
 """
 
 from __future__ import annotations
@@ -42,24 +23,26 @@ import math
 from dataclasses import dataclass, field
 from typing import Iterable, Literal, Protocol
 
-import numpy as np
 
-from ..hardware.profiles import BodyProfile
-from ..runtime.geometry import DEFAULT_FIELD, FieldSpec, Pose2D
-from ..runtime.messages import DetectionFrame, EpisodeEvent, Message, RobotPose
-from .recognition.recognizer import PrimitiveRecognizer, RecognizerParams
-from .recognition.segmenter import MultiSegmenter, Segment, SegmenterParams
-from .recognition.self_observation import SelfObservation, SelfObservationParams, SelfObserver
-from .recognition.training import train
-from .worldview import WorldView
-from .acting.policy import ActingParams
-from .imitator_parts import ActingPart, LearningPart, effects_from
-from .learning.params import LearningParams
+from ...hardware.profiles import BodyProfile
+from ...runtime.geometry import DEFAULT_FIELD, FieldSpec
+from ...runtime.messages import DetectionFrame, EpisodeEvent, Message, RobotPose
+from ..recognition.recognizer import PrimitiveRecognizer, RecognizerParams
+from ..recognition.segmenter import MultiSegmenter, Segment, SegmenterParams
+from ..recognition.self_observation import SelfObservation, SelfObservationParams
+from ..recognition.training import train
+from ..worldview import WorldView
+from ..acting.policy import ActingParams
+from ..learning.learner import Piece
+from ..learning.situation import Situation
+from .acting import ActingPart
+from .host import Counts, Host, Tally
+from .learning import LearningPart, effects_from
+from .self_observe import END_EVENTS, SelfObserveMode
+from ..learning.params import LearningParams
 
 log = logging.getLogger("protege.imitator")
 
-#: Episode events that end an episode (a demonstrator's stream is flushed on them).
-END_EVENTS = ("goal", "own_goal", "timeout", "end")
 #: The referee's order of events within one episode and instant (a reset places, a start follows, an end closes).
 EVENT_ORDER = {"reset": 0, "start": 1, "goal": 2, "own_goal": 2, "timeout": 2, "end": 3}
 
@@ -98,30 +81,6 @@ class ImitatorParams:
     def __post_init__(self) -> None:
         if self.history_seconds <= 0:
             raise ValueError("imitator.history_seconds must be > 0")
-
-
-class Tally(Protocol):
-    """Where the brain counts what happened (the node passes its heartbeat counters)."""
-
-    def add(self, name: str, n: int = 1) -> None: ...
-
-    def get(self, name: str) -> int: ...
-
-
-class Counts:
-    """A plain :class:`Tally` for a brain without a node (tests, the in-process runner)."""
-
-    def __init__(self) -> None:
-        self._values: collections.Counter[str] = collections.Counter()
-
-    def add(self, name: str, n: int = 1) -> None:
-        self._values[name] += n
-
-    def get(self, name: str) -> int:
-        return self._values.get(name, 0)
-
-    def snapshot(self) -> dict[str, int]:
-        return dict(self._values)
 
 
 # ------------------------------------------------------------------ situations
@@ -167,29 +126,10 @@ class History:
         return len(self._t)
 
 
-@dataclass(frozen=True)
-class Situation:
-    """What vision saw at one instant, as far as the learning needs it."""
-
-    t: float
-    pose: Pose2D | None  # the demonstrator's vision pose (None: not seen near that instant)
-    ball: tuple[float, float] | None  # the ball's field position (None: not seen)
-
-
-@dataclass(frozen=True)
-class Piece:
-    """One recognised piece of a demonstrator's motion, with the situation at its start and end."""
-
-    demonstrator: str
-    segment: Segment
-    start: Situation
-    end: Situation
-
-
 class PieceListener(Protocol):
     """What the learning implements to hear every recognised piece (see :meth:`ImitatorBrain.add_listener`)."""
 
-    def on_piece(self, piece: Piece, brain: "ImitatorBrain") -> None: ...
+    def on_piece(self, demonstrator: str, piece: Piece, host: Host) -> None: ...
 
 
 # ------------------------------------------------------------------ modes
@@ -287,90 +227,6 @@ class ObserveMode:
         return lines
 
 
-class SelfObserveMode:
-    """Self-observation: one balanced random primitive per episode about this robot, watched through vision."""
-
-    name = "self-observe"
-
-    def __init__(self, brain: "ImitatorBrain", frame_period: float) -> None:
-        self.brain = brain
-        p = brain.params.self_observation
-        self.observer = SelfObserver({n: q.duration for n, q in brain.profile.primitives.items()}, p,
-                                     robot_radius=brain.profile.radius, frame_period=frame_period,
-                                     field_spec=brain.field)
-        self.rng = np.random.default_rng([p.seed, 0x1A1])
-        self.start_t: float | None = None  # an episode about me started then; act once vision has seen me since
-        self.finished: str = ""  # why self-observation is over ("" = not yet)
-
-    @property
-    def result(self) -> SelfObservation:
-        return self.observer.result
-
-    def on_robot(self, robot: str, t: float, x: float, y: float, theta: float) -> None:
-        if robot == self.brain.robot:
-            self.observer.add_pose(t, x, y, theta)
-        else:
-            self.observer.add_obstacle(t, x, y, self.brain.params.self_observation.other_robot_radius)
-
-    def on_ball(self, t: float, x: float, y: float) -> None:
-        self.observer.add_obstacle(t, x, y, self.brain.field.ball_radius)
-
-    def on_episode(self, event: EpisodeEvent) -> None:
-        mine = event.robot in ("", self.brain.robot)
-        if event.event in ("reset", "start") and mine:
-            self.observer.reset_stream()
-            if event.event == "start":
-                self.start_t = event.t
-        elif event.event in END_EVENTS:
-            self.start_t = None
-            self.observer.collect(final=True)
-            if event.event == "end":
-                self._finish("the sim's episodes ended")
-
-    def control(self, now: float) -> list[str]:
-        obs, counters = self.observer, self.brain.counters
-        for _cmd, outcome in obs.collect():
-            counters.add(f"self/{outcome}")
-            self._progress()
-        if self.finished:
-            return []
-        if obs.done():
-            self._finish("every primitive has its usable executions")
-            return []
-        if self.start_t is None:
-            return []
-        pose = obs.latest_pose()
-        if pose is None or obs.poses_since(self.start_t) < self.brain.params.self_observation.lead_frames + 1:
-            return []  # not seen long enough since the (re)placement: wait for vision (the lead frames)
-        self.start_t = None
-        if not obs.start_ok(pose[1], pose[2]):
-            obs.skip("near_wall")
-            counters.add("self/skipped_near_wall")
-            return []
-        return [obs.next_primitive(self.rng)]
-
-    def executed(self, name: str, t_sent: float, t_end: float) -> None:
-        self.observer.commanded(name, t_sent)
-        self.brain.counters.add(f"executed/{name}")
-
-    def finish(self) -> None:
-        self.observer.collect(final=True)
-
-    def _finish(self, why: str) -> None:
-        self.observer.collect(final=True)
-        self.finished = why
-
-    def _progress(self) -> None:
-        p = self.brain.params.self_observation
-        n = sum(self.result.executed.values())
-        counters = self.brain.counters
-        if p.progress_every and n and n % p.progress_every == 0 and counters.get(f"progress/{n}") == 0:
-            counters.add(f"progress/{n}")
-            kept = sum(len(v) for v in self.result.kept.values())
-            log.info("self-observation: %d executions, %d/%d usable", n, kept,
-                     p.executions * len(self.observer.durations))
-
-
 # ------------------------------------------------------------------ the brain
 
 
@@ -410,7 +266,7 @@ class ImitatorBrain:
                     self.add_listener(self.learning)
             self.acting = ActingPart(effects, params.acting, params.repertoire, self.learning)
         else:
-            self.mode = SelfObserveMode(self, frame_period)
+            self.mode = SelfObserveMode(self, profile, params.self_observation, frame_period, field_spec)
         self.recognizer = recognizer
 
     # ------------------------------------------------------------ inputs
@@ -518,7 +374,7 @@ class ImitatorBrain:
         self._last_event = None
         if self.acting is not None:
             self.acting.stop()
-            self.acting.own = type(self.acting.own)()
+            self.acting.own = None
         self.now = -math.inf
 
     @property
@@ -575,18 +431,25 @@ class ImitatorBrain:
         self.emit(segment.to_recognized(self.robot, demonstrator, t=self.now))
         if not self.listeners:
             return
-        piece = Piece(demonstrator, segment, self.situation(demonstrator, segment.start_t),
-                      self.situation(demonstrator, segment.end_t))
+        try:
+            piece = Piece(segment.label, segment.start_t, segment.end_t, (segment.dx, segment.dy, segment.dtheta),
+                          self.situation(demonstrator, segment.start_t), self.situation(demonstrator, segment.end_t))
+        except ValueError:  # a non-finite piece: the learner would refuse it too
+            self.counters.add("learning/refused")
+            return
         for listener in self.listeners:
-            listener.on_piece(piece, self)
+            listener.on_piece(demonstrator, piece, self)
 
-    def situation(self, demonstrator: str, t: float) -> Situation:
-        """The demonstrator's vision pose and the ball nearest to time `t` (within one frame period)."""
+    def situation(self, demonstrator: str, t: float) -> Situation | None:
+        """The demonstrator's vision pose and the ball nearest to time `t` (within one frame period); None when
+        vision did not see the demonstrator then."""
         tol = 0.51 * self.frame_period
         hist = self.histories.get(demonstrator)
         p = hist.at(t, tol) if hist is not None else None
+        if p is None:
+            return None
         b = self.ball.at(t, tol)
-        return Situation(t, Pose2D(*p) if p is not None else None, (b[0], b[1]) if b is not None else None)
+        return Situation(p[0], p[1], p[2], (b[0], b[1]) if b is not None else None, t=t)
 
     # ------------------------------------------------------------ internals
     def _saw(self, t: float) -> None:

@@ -27,9 +27,9 @@ import zenoh
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from .messages import CameraFrame, Clock, DecodeError, DetectionFrame
+from ..runtime.messages import CameraFrame, Clock, DecodeError, DetectionFrame
 from .tools import describe, team_keyexprs
-from .zconfig import ZenohSettings, open_session
+from ..runtime.zconfig import ZenohSettings, open_session
 
 PROFILE = "protege"
 MESSAGE_ENCODING = "msgpack"
