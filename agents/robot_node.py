@@ -31,15 +31,16 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..hardware.adapter import AdapterError, AdapterUnavailableError, CommandReceipt, HardwareAdapter, known_backends, make_node_adapter
+from ..hardware.adapter import AdapterError, AdapterUnavailableError, CommandReceipt, HardwareAdapter, make_node_adapter
 from ..hardware.profiles import PROFILES, BodyProfile, profile as body_profile
-from ..runtime.clock import ClockParams, LockstepParticipant, clock_params
+from ..runtime.clock import ClockParams, LockstepParticipant
 from ..runtime.config import ConfigError, build_params, check_fields, read_config_file
 from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
-from ..runtime.keys import Keys, check_chunk
+from ..runtime.keys import Keys
 from ..runtime.messages import CommandRecord, DetectionFrame, EpisodeEvent, Message, NodeStatus, RobotPose, RobotStatus
 from ..runtime.node import Node, configure_logging, run_node_cli
 from ..runtime.zconfig import ZenohSettings
+from .nodeconfig import robot_fields, table
 from .demonstrators.skills import Skill, SkillError, known_skills, make_skill
 from .worldview import WorldView
 
@@ -102,34 +103,16 @@ class RobotConfig:
     def from_dict(cls, data: Mapping[str, Any]) -> "RobotConfig":
         """Validate a config mapping; errors name the bad field and what is allowed."""
         check_fields(data, cls, ignored=_IGNORED_FIELDS, required=("team", "robot", "body"))
-        team, robot, node = data["team"], data["robot"], data.get("node", "")
-        for what, value in (("team", team), ("robot", robot)):
-            if not isinstance(value, str):
-                raise ConfigError(what, f"expected a string, got {type(value).__name__} {value!r}")
-            try:
-                check_chunk(what, value)
-            except ValueError as exc:
-                raise ConfigError(what, str(exc)) from None
-        if not isinstance(node, str) or (node and not _is_chunk(node)):
-            raise ConfigError("node", f"{node!r} cannot be a node name: use lowercase letters, digits, '_' or '-'")
-        body = data["body"]
-        if body not in PROFILES:
-            raise ConfigError("body", f"unknown body {body!r}", ", ".join(sorted(PROFILES)))
-        adapter = data.get("adapter", cls.adapter)
-        backends = known_backends()
-        if not isinstance(adapter, str) or adapter not in backends:
-            raise ConfigError("adapter", f"{adapter!r} is not a known adapter", ", ".join(sorted(backends)))
+        robot = robot_fields(data, cls.adapter)
         skill = data.get("skill", cls.skill)
         if not isinstance(skill, str) or not (skill in known_skills() or ":" in skill):
             raise ConfigError("skill", f"{skill!r} is not a known skill",
                               ", ".join(known_skills()) + ", or 'module:Class'")
-        adapter_options = _table(data, "adapter_options")
-        skill_params = _table(data, "skill_params")
-        clock = clock_params(data.get("clock", {}))
+        skill_params = table(data, "skill_params")
         seed = data.get("seed", 0)
         if isinstance(seed, bool) or not isinstance(seed, int):
             raise ConfigError("seed", f"expected an integer, got {seed!r}")
-        node_params = build_params(RobotNodeParams, _table(data, "node_params"), "node_params")
+        node_params = build_params(RobotNodeParams, table(data, "node_params"), "node_params")
         if node_params.vision not in VISION_SOURCES:
             raise ConfigError("node_params.vision", f"{node_params.vision!r} is not a vision source",
                               ", ".join(VISION_SOURCES))
@@ -146,27 +129,17 @@ class RobotConfig:
             raise
         except SkillError as exc:
             raise ConfigError("skill", str(exc)) from None
-        field_spec = build_params(FieldSpec, _table(data, "field"), "field")
-        refusal = _refuses_body(built, PROFILES[body], field_spec)
+        body = robot["body"]
+        refusal = _refuses_body(built, PROFILES[body], robot["field"])
         if refusal:  # else it would launch, stand still and count SkillErrors
             raise ConfigError("skill", f"{skill!r} cannot drive a {body} body: {refusal}",
                               hint="give this robot another skill or body (protege check-skill tests a skill on "
                                    "every body)")
-        return cls(team=team, robot=robot, body=body, adapter=adapter, adapter_options=adapter_options,
-                   skill=skill, skill_params=skill_params, clock=clock, node=node, seed=seed,
-                   node_params=node_params, field=field_spec)
+        return cls(**robot, skill=skill, skill_params=skill_params, seed=seed, node_params=node_params)
 
     @classmethod
     def load(cls, path: str | Path) -> "RobotConfig":
         return cls.from_dict(read_config_file(path))
-
-
-def _is_chunk(name: str) -> bool:
-    try:
-        check_chunk("node", name)
-        return True
-    except ValueError:
-        return False
 
 
 def _refuses_body(skill: Skill, body: BodyProfile, spec: FieldSpec) -> str:
@@ -185,15 +158,6 @@ def _refuses_body(skill: Skill, body: BodyProfile, spec: FieldSpec) -> str:
         if callable(reset):
             reset()
     return ""
-
-
-def _table(data: Mapping[str, Any], name: str) -> dict[str, Any]:
-    value = data.get(name, {})
-    if value is None:
-        return {}
-    if not isinstance(value, Mapping):
-        raise ConfigError(name, f"expected a table, got {type(value).__name__} {value!r}")
-    return dict(value)
 
 
 def episode_rng(seed: int, episode_seed: int, robot: str) -> np.random.Generator:

@@ -21,17 +21,13 @@ that set the field (``robots.tank.skill_params.aim_depthh``), through each spec'
 
 from __future__ import annotations
 
-import importlib
 import importlib.util
 import json
-import logging
 from dataclasses import dataclass
-from importlib.metadata import entry_points
 from typing import Any, Callable, Iterable, Mapping
 
 from ..runtime.config import ConfigError
-
-log = logging.getLogger("protege.nodekinds")
+from ..runtime.registry import Registry, RegistryError
 
 #: Entry-point group for third-party node kinds: name = kind, value = "package.module:loader".
 ENTRY_POINT_GROUP = "protege.nodes"
@@ -43,6 +39,11 @@ NODE_KINDS: dict[str, str] = {
     "robot": "protege.agents.robot_node:RobotConfig.from_dict",
     "imitator": "protege.agents.imitator.node:ImitatorConfig.from_dict",
 }
+
+
+#: Node kinds by name: the built-ins, plus the entry-point group's (runtime/registry.py).
+REGISTRY = Registry("node kind", ENTRY_POINT_GROUP, NODE_KINDS,
+                    check=lambda obj: "" if callable(obj) else "its loader is not callable")
 
 
 @dataclass(frozen=True)
@@ -59,35 +60,15 @@ class NodeKind:
 
     def loader(self) -> Callable[[Mapping[str, Any]], Any]:
         """Import the module and return its config loader (ConfigError if either is missing)."""
-        module_name, _, attr = self.target.partition(":")
-        where = f"node kind {self.name!r} ({self.target})"
         try:
-            obj: Any = importlib.import_module(module_name)
-        except ImportError as exc:
-            raise ConfigError(where, f"its module cannot be imported: {exc}") from None
-        for part in attr.split("."):
-            obj = getattr(obj, part, None)
-            if obj is None:
-                raise ConfigError(where, f"{module_name} has no {attr}")
-        if not callable(obj):
-            raise ConfigError(where, f"{attr} is not callable")
-        return obj
-
-
-def _entry_point_kinds() -> dict[str, str]:
-    found: dict[str, str] = {}
-    try:
-        for ep in entry_points(group=ENTRY_POINT_GROUP):
-            found[ep.name] = ep.value
-    except Exception as exc:  # a broken third-party distribution must not break the built-ins
-        log.warning("could not read the %s entry points: %s", ENTRY_POINT_GROUP, exc)
-    return found
+            return REGISTRY.load_target(self.target, self.name)
+        except RegistryError as exc:
+            raise ConfigError(f"node kind {self.name!r} ({self.target})", str(exc).split(": ", 1)[-1]) from None
 
 
 def known_kinds() -> dict[str, NodeKind]:
     """Every kind by name: entry points, then the built-ins (a built-in name wins)."""
-    targets = {**_entry_point_kinds(), **NODE_KINDS}
-    return {name: NodeKind(name, target) for name, target in sorted(targets.items())}
+    return {name: NodeKind(name, target) for name, target in REGISTRY.targets().items()}
 
 
 def node_kind(name: str, where: str = "kind") -> NodeKind:

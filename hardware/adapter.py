@@ -23,16 +23,14 @@ and in the ``protege.adapters`` entry-point group, for third-party backends.
 from __future__ import annotations
 
 import dataclasses
-import importlib
-import inspect
 import logging
 import math
 import time
-import typing
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from importlib.metadata import entry_points
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, ClassVar, Mapping
+
+from ..runtime.registry import Registry, RegistryError
 
 from .profiles import STOP, ActionCommand, Actuation, BodyProfile, MotorCommand, Primitive
 
@@ -139,6 +137,11 @@ class HardwareAdapter(ABC):
     """
 
     backend = "abstract"
+    #: What a node hands this backend besides its options and clock (make_node_adapter): "session" (the
+    #: node's open zenoh session, for a wire carried over zenoh) and "team" (whose key space it uses).
+    node_options: ClassVar[frozenset[str]] = frozenset()
+    #: Its options' dataclass, checked when a team file is loaded (None: it takes none).
+    params_type: ClassVar[type | None] = None
 
     def __init__(self, robot_id: str, profile: BodyProfile, *, clock: Clock | None = None) -> None:
         self.robot_id = robot_id
@@ -312,37 +315,25 @@ class HardwareAdapter(ABC):
 # ------------------------------------------------------------------ registry
 
 
-def _entry_point_backends() -> dict[str, str]:
-    found: dict[str, str] = {}
-    try:
-        for ep in entry_points(group=ENTRY_POINT_GROUP):
-            found[ep.name] = ep.value
-    except Exception as exc:  # a broken third-party distribution must not break the built-ins
-        log.warning("could not read the %s entry points: %s", ENTRY_POINT_GROUP, exc)
-    return found
+def _is_adapter(obj: object) -> str:
+    return "" if isinstance(obj, type) and issubclass(obj, HardwareAdapter) else "is not a HardwareAdapter"
+
+
+#: Backends by name: the built-ins, plus the entry-point group's (runtime/registry.py).
+REGISTRY = Registry("hardware adapter", ENTRY_POINT_GROUP, BACKENDS, check=_is_adapter)
 
 
 def known_backends() -> dict[str, str]:
     """Every backend name -> "module:Class": built-ins, then entry points (a built-in name wins)."""
-    return {**_entry_point_backends(), **BACKENDS}
+    return REGISTRY.targets()
 
 
 def adapter_class(name: str) -> type[HardwareAdapter]:
-    """Import and return the adapter class registered under `name`."""
-    backends = known_backends()
-    target = backends.get(name)
-    if target is None:
-        raise AdapterUnavailableError(f"unknown hardware adapter {name!r}; known adapters: "
-                                      f"{', '.join(sorted(backends))}")
-    module_name, _, class_name = target.partition(":")
+    """Import and return the adapter class registered under `name` (AdapterUnavailableError if it cannot be)."""
     try:
-        module = importlib.import_module(module_name)
-        cls = getattr(module, class_name)
-    except Exception as exc:
-        raise AdapterUnavailableError(f"hardware adapter {name!r} ({target}) cannot be loaded: {exc}") from exc
-    if not (isinstance(cls, type) and issubclass(cls, HardwareAdapter)):
-        raise AdapterUnavailableError(f"hardware adapter {name!r} ({target}) is not a HardwareAdapter")
-    return cls
+        return REGISTRY.load(name)
+    except RegistryError as exc:
+        raise AdapterUnavailableError(str(exc)) from exc
 
 
 def make_adapter(name: str, robot_id: str, profile: BodyProfile, **options: Any) -> HardwareAdapter:
@@ -353,36 +344,17 @@ def make_adapter(name: str, robot_id: str, profile: BodyProfile, **options: Any)
 
 def make_node_adapter(name: str, robot_id: str, profile: BodyProfile, options: Mapping[str, Any], *,
                       clock: Callable[[], float], session: Any = None, team: str = "") -> HardwareAdapter:
-    """Open an adapter inside a node process: it keeps the node's clock (sim time under a sim clock), shares
-    the node's zenoh `session` unless the options name a router, and gets the `team` when its params take one.
-    Explicit `options` always win."""
+    """Open an adapter inside a node process: it keeps the node's clock (sim time under a sim clock), and gets
+    what the backend declares it takes from a node (:attr:`HardwareAdapter.node_options`): the node's zenoh
+    `session` (unless the options name a router) and the `team`. Explicit `options` always win."""
     cls = adapter_class(name)
     opts = dict(options)
     opts.setdefault("clock", clock)
-    if session is not None and "router" not in opts and _init_takes(cls, "session"):
+    if session is not None and "router" not in opts and "session" in cls.node_options:
         opts.setdefault("session", session)
-    if team and "team" in _params_fields(cls):
+    if team and "team" in cls.node_options:
         opts.setdefault("team", team)
     return make_adapter(name, robot_id, profile, **opts)
-
-
-def _init_takes(cls: type, name: str) -> bool:
-    try:
-        return name in inspect.signature(cls.__init__).parameters
-    except (TypeError, ValueError):
-        return False
-
-
-def _params_fields(cls: type) -> set[str]:
-    """Field names of the backend's params dataclass (from its __init__'s `params` annotation), if any."""
-    try:
-        hint = typing.get_type_hints(cls.__init__).get("params")
-    except Exception:
-        return set()
-    for candidate in typing.get_args(hint) or (hint,):
-        if isinstance(candidate, type) and dataclasses.is_dataclass(candidate):
-            return {f.name for f in dataclasses.fields(candidate)}
-    return set()
 
 
 def split_options(params_type: type, options: Mapping[str, Any], backend: str) -> Any:

@@ -444,3 +444,23 @@ def undistort_pixels(image_px: np.ndarray, K: np.ndarray, dist: Sequence[float] 
     x = (uv[:, 0] - cx - skew * y) / fx
     n = undistort_normalized(np.stack([x, y], axis=1), dist)
     return np.stack([fx * n[:, 0] + skew * n[:, 1] + cx, fy * n[:, 1] + cy], axis=1)
+
+
+def merge_rects(rects: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
+    """Overlapping pixel boxes (x0, y0, x1, y1) joined into their bounding boxes, so a pixel is in at most one
+    (no marker split or read twice by the detector, no pixel blurred twice by the renderer)."""
+    out = list(rects)
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(out)):
+            for j in range(i + 1, len(out)):
+                a, b = out[i], out[j]
+                if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
+                    out[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+                    del out[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return out

@@ -56,6 +56,7 @@ from ..runtime.geometry import (
     FieldSpec,
     PinholeModel,
     default_field_markers,
+    merge_rects,
     sphere_outline,
 )
 
@@ -505,25 +506,6 @@ def _moved(scene: Scene, dt: float) -> Scene:
     return dataclasses.replace(scene, robots=robots, ball=ball)
 
 
-def _merge_boxes(boxes: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
-    """Overlapping pixel boxes joined into their bounding boxes (so a pixel is in at most one)."""
-    out = list(boxes)
-    merged = True
-    while merged:
-        merged = False
-        for i in range(len(out)):
-            for j in range(i + 1, len(out)):
-                a, b = out[i], out[j]
-                if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
-                    out[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
-                    del out[j]
-                    merged = True
-                    break
-            if merged:
-                break
-    return out
-
-
 def _degraded(params: RenderParams) -> bool:
     """True when the frame goes through the slow path of real-camera effects."""
     return (params.shake_px > 0.0 or params.defocus_radius_px > 0.0 or params.shot_noise > 0.0)
@@ -614,7 +596,7 @@ class Renderer:
             e = params.exposure_s
             instants = ((np.arange(steps) + 0.5) / steps - 0.5) * e  # centred on the capture time
             frames = [self._drawables(model, _moved(scene, float(dt)), params) for dt in instants]
-            rects = _merge_boxes([it.box for items in frames for it in items if it.box is not None])
+            rects = merge_rects([it.box for items in frames for it in items if it.box is not None])
             acc = [np.zeros((y1 - y0, x1 - x0, img.shape[2]), np.float32) for x0, y0, x1, y1 in rects]
             for k, items in enumerate(frames):
                 if k:

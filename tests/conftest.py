@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -124,6 +125,40 @@ def unreachable_router(monkeypatch, tmp_path):
     monkeypatch.chdir(tmp_path)  # and no runs/latest/endpoint of a real run
     yield endpoint
     hold.close()
+
+
+@pytest.fixture(scope="session")
+def recognizer():
+    """A recogniser trained on synthetic wheeled self-observation (fast; the real pipeline's is `self_model`)."""
+    import numpy as np
+
+    from protege.agents.recognition import synthetic as syn
+    from protege.agents.recognition.recognizer import PrimitiveRecognizer
+    from protege.hardware.profiles import profile
+
+    return PrimitiveRecognizer.fit_poses(syn.self_observation(profile("wheeled"), 30, np.random.default_rng(4)))
+
+
+@pytest.fixture(scope="session")
+def self_model(tmp_path_factory):
+    """The wheeled imitator's recogniser from in-process self-observation on the sim (once per session): its file."""
+    from protege.agents.imitator.learn_self import learn_self, save_self_model
+    from protege.agents.recognition.self_observation import SelfObservationParams
+
+    path = tmp_path_factory.mktemp("model") / "self-model.npz"
+    save_self_model(*learn_self(SelfObservationParams(executions=10, seed=2)), path)
+    return path
+
+
+@pytest.fixture
+def ticker(router_endpoint, tmp_path, request):
+    """A ticker node (tests/support/ticker_node.py, a heartbeat every 0.2 s) on the module's TICKER_TEAM."""
+    config = tmp_path / "ticker.json"
+    config.write_text(json.dumps({"node": "tick", "team": getattr(request.module, "TICKER_TEAM", "ticktest")}))
+    proc = subprocess.Popen([sys.executable, "-m", "support.ticker_node", "--config", str(config)],
+                            env=node_env(router_endpoint), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    yield proc
+    stop_process(proc)
 
 
 def pytest_collection_modifyitems(config, items):

@@ -169,7 +169,7 @@ def test_a_correct_class_and_every_named_skill_conform(user_module):
     ("NeedsSpeed", "construct", ["no parameters", "speed"]),
     ("HalfDefaults", "params", ["without a default", "gain"]),
     ("OneArg", "signature", ["decide(view, me, profile, rng)"]),
-    ("Missing", "import", ["no class 'Missing'"]),
+    ("Missing", "import", ["has no 'Missing'"]),
 ])
 def test_a_broken_class_is_told_exactly_what_is_wrong(user_module, cls, check, words):
     found = checks(f"{user_module}:{cls}")
@@ -225,7 +225,7 @@ def test_a_team_file_loads_the_users_class(user_module, tmp_path, capsys):
     bad.write_text(team.read_text().replace(":Chaser", ":Missing"))
     assert cli_main(["check", str(bad)]) != 0
     said = capsys.readouterr()
-    assert "robots.chaser.skill" in said.err and "no class 'Missing'" in said.err
+    assert "robots.chaser.skill" in said.err and "has no 'Missing'" in said.err
 
 
 def test_the_cli_runs_the_check(capsys):
@@ -234,4 +234,4 @@ def test_the_cli_runs_the_check(capsys):
     assert main(["check-skill", "expert"]) == 0
     assert "OK on wheeled, tank, humanoid" in capsys.readouterr().out
     assert main(["check-skill", "nosuch_module_xyz:Thing"]) != 0
-    assert "cannot import module" in capsys.readouterr().out
+    assert "its module cannot be imported" in capsys.readouterr().out

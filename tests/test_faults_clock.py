@@ -21,7 +21,7 @@ from protege.runtime.node import Counters, Node
 from protege.runtime.zconfig import client_settings
 
 from conftest import start_router, wait_until
-from test_robot_node_zenoh import RecordingAdapter, detections, routed
+from support.robots import RecordingAdapter, detections, routed
 
 DT = 1 / 30
 

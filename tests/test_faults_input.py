@@ -30,7 +30,7 @@ from protege.runtime.node import Node
 from protege.console.tools import nodes
 
 from conftest import wait_until
-from test_robot_node_zenoh import RecordingAdapter, detections, routed
+from support.robots import RecordingAdapter, detections, routed
 
 DT = 1 / 30
 

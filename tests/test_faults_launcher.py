@@ -19,13 +19,13 @@ from protege.console.tools import nodes
 from protege.runtime.zconfig import LOOPBACK, client_settings
 
 from conftest import ROOT, wait_until
-from test_launcher import make_launcher, pids_alive, ticker
+from support.launching import make_launcher, pids_alive, ticker_spec
 
 pytestmark = pytest.mark.integration
 
 
 def test_only_and_except_pick_the_nodes_and_name_the_team_on_a_typo():
-    specs = [ticker("sim"), ticker("vision-main"), ticker("tank")]
+    specs = [ticker_spec("sim"), ticker_spec("vision-main"), ticker_spec("tank")]
     assert [s.name for s in select_specs(specs, only=["sim", "vision-main"])] == ["sim", "vision-main"]
     assert [s.name for s in select_specs(specs, exclude=["tank"])] == ["sim", "vision-main"]
     with pytest.raises(LaunchError, match="'tnak' is not a node of this team .*tank"):
@@ -36,7 +36,7 @@ def test_only_and_except_pick_the_nodes_and_name_the_team_on_a_typo():
 
 def test_a_hung_node_is_reported_killed_and_restarted(tmp_path):
     hangy = RestartPolicy("on-failure", 2, True, hang_timeout=1.5)
-    launcher, out = make_launcher(tmp_path, [ticker("alpha"), ticker("beta", policy=hangy)])
+    launcher, out = make_launcher(tmp_path, [ticker_spec("alpha"), ticker_spec("beta", policy=hangy)])
     launcher.start()
     try:
         beats = tmp_path / "run" / "heartbeat" / "beta"
@@ -57,7 +57,7 @@ def test_a_hung_node_is_reported_killed_and_restarted(tmp_path):
 
 def test_restart_counts_decay_after_a_stable_period(tmp_path):
     once = RestartPolicy("on-failure", 1, True, stable_period=1.0)
-    launcher, out = make_launcher(tmp_path, [ticker("alpha"), ticker("beta", policy=once)])
+    launcher, out = make_launcher(tmp_path, [ticker_spec("alpha"), ticker_spec("beta", policy=once)])
     launcher.start()
     try:
         for round_ in (1, 2, 3):  # one restart allowed, three crashes: each after a stable period
@@ -90,9 +90,9 @@ def test_the_embedded_router_dies_with_a_kill_9_launcher(tmp_path):
     script.write_text(textwrap.dedent(f"""
         import os, sys
         sys.path.insert(0, {str(ROOT / 'tests')!r})
-        from test_launcher import make_launcher, ticker
+        from support.launching import make_launcher, ticker_spec
         from pathlib import Path
-        launcher, _ = make_launcher(Path({str(tmp_path)!r}), [ticker("alpha")])
+        launcher, _ = make_launcher(Path({str(tmp_path)!r}), [ticker_spec("alpha")])
         launcher.run(install_signals=False)
     """))
     proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

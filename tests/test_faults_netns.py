@@ -12,7 +12,7 @@ import threading
 import pytest
 
 from conftest import ROOT, ZENOH_CONFIGS
-from test_multihost_netns import _netns_usable, _sh
+from support.netns import netns_usable, sh
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -41,7 +41,7 @@ class Lines:
 
 @pytest.fixture
 def two_hosts():
-    reason = _netns_usable()
+    reason = netns_usable()
     if reason:
         pytest.skip(reason)
     tag = f"{os.getpid() % 10000}"
@@ -49,19 +49,19 @@ def two_hosts():
     link = (f"pc{tag}r", f"pc{tag}a")
     try:
         for name in ns.values():
-            _sh("ip", "netns", "add", name)
-            _sh("ip", "-n", name, "link", "set", "lo", "up")
-        _sh("ip", "link", "add", link[0], "type", "veth", "peer", "name", link[1])
-        _sh("ip", "link", "set", link[0], "netns", ns["router"])
-        _sh("ip", "link", "set", link[1], "netns", ns["robot"])
-        _sh("ip", "-n", ns["router"], "addr", "add", "10.214.1.1/24", "dev", link[0])
-        _sh("ip", "-n", ns["robot"], "addr", "add", "10.214.1.2/24", "dev", link[1])
-        _sh("ip", "-n", ns["router"], "link", "set", link[0], "up")
-        _sh("ip", "-n", ns["robot"], "link", "set", link[1], "up")
+            sh("ip", "netns", "add", name)
+            sh("ip", "-n", name, "link", "set", "lo", "up")
+        sh("ip", "link", "add", link[0], "type", "veth", "peer", "name", link[1])
+        sh("ip", "link", "set", link[0], "netns", ns["router"])
+        sh("ip", "link", "set", link[1], "netns", ns["robot"])
+        sh("ip", "-n", ns["router"], "addr", "add", "10.214.1.1/24", "dev", link[0])
+        sh("ip", "-n", ns["robot"], "addr", "add", "10.214.1.2/24", "dev", link[1])
+        sh("ip", "-n", ns["router"], "link", "set", link[0], "up")
+        sh("ip", "-n", ns["robot"], "link", "set", link[1], "up")
         yield ns, link
     finally:
         for name in ns.values():
-            _sh("ip", "netns", "del", name, check=False)
+            sh("ip", "netns", "del", name, check=False)
 
 
 def test_a_link_cut_pauses_the_clock_and_the_gap_is_reported_when_it_is_back(two_hosts, tmp_path):
@@ -89,12 +89,12 @@ def test_a_link_cut_pauses_the_clock_and_the_gap_is_reported_when_it_is_back(two
         master = Lines(run("router", "-m", "support.lockstep_peer", "master", conf=local_conf))
         tick = lambda: int(master.last.split()[1])  # noqa: E731
         assert master.wait(lambda l: int(l.split()[1]) >= 60, 60), master.last
-        _sh("ip", "-n", ns["robot"], "link", "set", link[1], "down")  # the robot's Wi-Fi is gone
+        sh("ip", "-n", ns["robot"], "link", "set", link[1], "down")  # the robot's Wi-Fi is gone
         assert master.wait(lambda l: "none of member is acking" in l or "member to come back" in l, 30), master.last
         paused_at = tick()
         # still waiting a moment later (the condition is the link, not a duration): not free-running
         assert member.wait(lambda l: True, 5) and tick() <= paused_at + 1
-        _sh("ip", "-n", ns["robot"], "link", "set", link[1], "up")
+        sh("ip", "-n", ns["robot"], "link", "set", link[1], "up")
         assert master.wait(lambda l: int(l.split()[1]) >= paused_at + 60, 60), master.last
         assert member.wait(lambda l: int(l.split()[1]) >= 1, 20), member.last
     finally:

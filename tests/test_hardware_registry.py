@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import textwrap
 
 import pytest
+from support.dists import fake_distribution
 
 from protege.hardware import adapter as hw
 from protege.hardware.adapter import (AdapterError, AdapterInitError, AdapterUnavailableError, adapter_class,
@@ -26,17 +26,8 @@ def test_builtins_load_lazily_and_are_adapters():
         assert issubclass(cls, hw.HardwareAdapter) and cls.backend == name
 
 
-def _fake_distribution(tmp_path, group_lines: str, module: str = "", module_name: str = "") -> None:
-    dist = tmp_path / "fakebackend-1.0.dist-info"
-    dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: fakebackend\nVersion: 1.0\n")
-    (dist / "entry_points.txt").write_text(textwrap.dedent(group_lines))
-    if module:
-        (tmp_path / f"{module_name}.py").write_text(textwrap.dedent(module))
-
-
 def test_entry_point_backend_is_found_and_opened(tmp_path, monkeypatch):
-    _fake_distribution(tmp_path, """
+    fake_distribution(tmp_path, """
         [protege.adapters]
         loopback = fake_loopback_adapter:LoopbackAdapter
         broken = no_such_module_anywhere:Nothing
@@ -70,7 +61,7 @@ def test_entry_point_backend_is_found_and_opened(tmp_path, monkeypatch):
         assert adapter.wire[-1] == STOP
         adapter.send(MotorCommand(0.1, 0.1))
     assert adapter.wire[-1] == STOP  # close stopped the motors
-    with pytest.raises(AdapterUnavailableError, match="cannot be loaded"):
+    with pytest.raises(AdapterUnavailableError, match="cannot be imported"):
         adapter_class("broken")
     with pytest.raises(AdapterUnavailableError, match="not a HardwareAdapter"):
         adapter_class("notanadapter")

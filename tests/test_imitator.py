@@ -18,7 +18,6 @@ from protege.agents.imitator.node import ImitatorConfig, ImitatorNode, load_mode
 from protege.console.selfmodel import SelfModelError, ensure_self_models
 from protege.agents.recognition import synthetic as syn
 from protege.agents.recognition.evaluation import matches_command
-from protege.agents.recognition.recognizer import PrimitiveRecognizer
 from protege.hardware.profiles import profile
 from protege.runtime.config import ConfigError
 from protege.runtime.keys import Keys
@@ -33,13 +32,6 @@ from conftest import TEAMS, run_to_end, start_router, stop_process, wait_until
 SOCCER = TEAMS / "soccer.toml"
 LEARN_SELF = TEAMS / "learn-self.toml"
 DEMO_KEYS = ("ir", "can", "status")
-
-
-@pytest.fixture(scope="module")
-def recognizer() -> PrimitiveRecognizer:
-    """A recogniser trained on synthetic wheeled self-observation (fast; the real one is tested elsewhere)."""
-    data = syn.self_observation(profile("wheeled"), 30, np.random.default_rng(4))
-    return PrimitiveRecognizer.fit_poses(data)
 
 
 def imitator_config(team_file, overrides=(), **imitator) -> ImitatorConfig:
@@ -215,18 +207,6 @@ def read_samples(path) -> list[dict]:
 #: lockstep episode below gave 16/16 on every run; relabelling the same segments with any other mapping of
 #: the four primitives agrees at most 10/16 (swapped turns: 9/16), and any one constant label at most 6/16.
 MIN_RECOGNITION_AGREEMENT = 0.75
-
-
-@pytest.fixture(scope="module")
-def self_model(tmp_path_factory):
-    from protege.agents.imitator.learn_self import observe_in_process
-    from protege.agents.recognition.self_observation import SelfObservationParams
-    from protege.agents.recognition.training import train
-
-    params = SelfObservationParams(executions=10, seed=2)
-    path = tmp_path_factory.mktemp("model") / "self-model.npz"
-    train(observe_in_process(params), params=params).save(path)
-    return path
 
 
 @pytest.mark.integration

@@ -11,7 +11,6 @@ from protege.agents.imitator.brain import Counts, History, ImitatorBrain, Imitat
 from protege.agents.imitator.self_observe import SelfObserveMode
 from protege.agents.learning import Piece
 from protege.agents.recognition import synthetic as syn
-from protege.agents.recognition.recognizer import PrimitiveRecognizer
 from protege.agents.recognition.self_observation import SelfObservationParams
 from protege.hardware.profiles import profile
 from protege.runtime.messages import (BallDetection, DetectionFrame, EpisodeEvent, LearningPreference, Prediction, Recognized,
@@ -19,12 +18,6 @@ from protege.runtime.messages import (BallDetection, DetectionFrame, EpisodeEven
 
 WHEELED = profile("wheeled")
 DT = 1.0 / 30.0
-
-
-@pytest.fixture(scope="module")
-def recognizer() -> PrimitiveRecognizer:
-    data = syn.self_observation(WHEELED, 30, np.random.default_rng(4))
-    return PrimitiveRecognizer.fit_poses(data)
 
 
 def _frame(i: int, t: float, robots: list[tuple[str, float, float, float]], ball=None) -> DetectionFrame:

@@ -266,19 +266,6 @@ def read_samples(path) -> list[dict]:
     return [json.loads(line) for line in text.split("\n")[:-1] if line.startswith("{")]
 
 
-@pytest.fixture(scope="module")
-def self_model(tmp_path_factory):
-    """The imitator's recogniser, from in-process self-observation on the sim (once per module)."""
-    from protege.agents.imitator.learn_self import observe_in_process
-    from protege.agents.recognition.self_observation import SelfObservationParams
-    from protege.agents.recognition.training import train
-
-    params = SelfObservationParams(executions=10, seed=2)
-    path = tmp_path_factory.mktemp("model") / "self-model.npz"
-    train(observe_in_process(params), params=params).save(path)
-    return path
-
-
 def _team(endpoint: str, model, state, rotation: list[str], time_limit: float):
     return parse_team({
         "team": "imilearn", "zenoh": {"router": endpoint},

@@ -12,19 +12,12 @@ import pytest
 from protege.agents.demonstrators.skills import make_skill
 from protege.sim.runner import RunnerParams, run_episodes
 from protege.agents.imitator.brain import ImitatorBrain, ImitatorParams
-from protege.agents.recognition import synthetic as syn
-from protege.agents.recognition.recognizer import PrimitiveRecognizer
 from protege.agents.robot_node import RobotBrain
 from protege.hardware.profiles import profile
 from protege.runtime.messages import LearningPreference, Prediction, Recognized
 from protege.sim.config import SimConfig
 
 WHEELED = profile("wheeled")
-
-
-@pytest.fixture(scope="module")
-def recognizer() -> PrimitiveRecognizer:
-    return PrimitiveRecognizer.fit_poses(syn.self_observation(WHEELED, 30, np.random.default_rng(4)))
 
 
 def _config(rotation: list[str], count: int, seed: int) -> SimConfig:

@@ -202,10 +202,10 @@ def test_a_launch_stopped_by_ctrl_c_mid_episode_still_writes_its_summary(tmp_pat
 @pytest.mark.integration
 def test_a_node_failing_for_good_ends_the_launch_with_a_summary_naming_it(tmp_path):
     from protege.console.team import RestartPolicy
-    from test_launcher import make_launcher, ticker
+    from support.launching import make_launcher, ticker_spec
 
-    crash = ticker("crashy", exit_after=0.2, exit_code=3, policy=RestartPolicy("on-failure", 1, True))
-    launcher, out = make_launcher(tmp_path, [ticker("alpha"), crash])
+    crash = ticker_spec("crashy", exit_after=0.2, exit_code=3, policy=RestartPolicy("on-failure", 1, True))
+    launcher, out = make_launcher(tmp_path, [ticker_spec("alpha"), crash])
     result = launcher.run(duration=60, install_signals=False)
     assert result.exit_code == 1 and result.summary == tmp_path / "run" / "summary.json"
     summary = json.loads(result.summary.read_text())

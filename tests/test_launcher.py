@@ -11,44 +11,17 @@ import threading
 
 import pytest
 
-from protege.console.launcher import Launcher
-from protege.console.team import NodeSpec, RestartPolicy, parse_team
+from protege.console.team import RestartPolicy
 from protege.console.tools import nodes
 from protege.runtime.zconfig import client_settings
 
 from conftest import ROOT, node_env, wait_until
+from support.launching import make_launcher, pids_alive, ticker_spec
 
 pytestmark = pytest.mark.integration
 
-TEAM = {"team": "launchtest", "zenoh": {"port": 0}, "robots": {"tank": {"body": "tank", "hat": 2}}}
-
-
-def ticker(name, **config):
-    policy = config.pop("policy", RestartPolicy("on-failure", 2, True))
-    return NodeSpec(name, "support.ticker_node", {"node": name, "team": "launchtest", **config}, policy,
-                    main=config.pop("main", False))
-
-
-def make_launcher(tmp_path, specs):
-    team = parse_team(TEAM)
-    out = io.StringIO()
-    env = {"PYTHONPATH": os.pathsep.join([str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")])}
-    return Launcher(team, tmp_path / "run", echo=out, extra_env=env, specs=specs, grace_period=3.0), out
-
-
-def pids_alive(pids):
-    alive = []
-    for pid in pids:
-        try:
-            os.kill(pid, 0)
-            alive.append(pid)
-        except ProcessLookupError:
-            pass
-    return alive
-
-
 def test_team_is_live_and_a_killed_node_is_restarted(tmp_path):
-    launcher, out = make_launcher(tmp_path, [ticker("alpha"), ticker("beta")])
+    launcher, out = make_launcher(tmp_path, [ticker_spec("alpha"), ticker_spec("beta")])
     launcher.start()
     try:
         settings = client_settings(launcher.endpoint)
@@ -70,8 +43,8 @@ def test_team_is_live_and_a_killed_node_is_restarted(tmp_path):
 
 
 def test_required_node_failing_past_its_policy_fails_the_run(tmp_path):
-    crash = ticker("crashy", exit_after=0.2, exit_code=3, policy=RestartPolicy("on-failure", 1, True))
-    launcher, out = make_launcher(tmp_path, [ticker("alpha"), crash])
+    crash = ticker_spec("crashy", exit_after=0.2, exit_code=3, policy=RestartPolicy("on-failure", 1, True))
+    launcher, out = make_launcher(tmp_path, [ticker_spec("alpha"), crash])
     result = launcher.run(duration=30, install_signals=False)
     assert result.exit_code == 1
     assert "required node crashy failed (exit code 3)" in result.reason
@@ -79,8 +52,8 @@ def test_required_node_failing_past_its_policy_fails_the_run(tmp_path):
 
 
 def test_optional_node_may_fail_and_main_node_ends_the_run(tmp_path):
-    optional = ticker("optional", exit_after=0.1, exit_code=2, policy=RestartPolicy("never", 0, False))
-    main = ticker("main", exit_after=2.0, exit_code=0)
+    optional = ticker_spec("optional", exit_after=0.1, exit_code=2, policy=RestartPolicy("never", 0, False))
+    main = ticker_spec("main", exit_after=2.0, exit_code=0)
     main.main = True
     launcher, out = make_launcher(tmp_path, [optional, main])
     result = launcher.run(duration=30, install_signals=False)
@@ -94,9 +67,9 @@ def test_ctrl_c_stops_every_process(tmp_path):
     script.write_text(textwrap.dedent(f"""
         import json, sys
         sys.path.insert(0, {str(ROOT / 'tests')!r})
-        from test_launcher import make_launcher, ticker
+        from support.launching import make_launcher, ticker_spec
         from pathlib import Path
-        launcher, out = make_launcher(Path({str(tmp_path)!r}), [ticker("alpha"), ticker("beta")])
+        launcher, out = make_launcher(Path({str(tmp_path)!r}), [ticker_spec("alpha"), ticker_spec("beta")])
         launcher.echo = sys.stdout
         launcher.run()
         pids = [c.process.pid for c in launcher.children.values()] + [launcher._router.process.pid]
@@ -125,7 +98,7 @@ def test_ctrl_c_stops_every_process(tmp_path):
 
 
 def test_a_node_rejecting_its_configuration_is_not_restarted(tmp_path):
-    bad = ticker("badconf", exit_after=0.1, exit_code=2, policy=RestartPolicy("on-failure", 3, True))
+    bad = ticker_spec("badconf", exit_after=0.1, exit_code=2, policy=RestartPolicy("on-failure", 3, True))
     launcher, out = make_launcher(tmp_path, [bad])
     result = launcher.run(duration=30, install_signals=False)
     assert result.exit_code == 1 and result.restarts["badconf"] == 0

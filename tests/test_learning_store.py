@@ -17,7 +17,6 @@ from protege.agents.imitator.node import ImitatorConfig, main, resume_learning
 from protege.agents.imitator.learning import effects_from
 from protege.agents.imitator.store import FORMAT, learning_part, load_learning, save_learning
 from protege.agents.recognition import synthetic as syn
-from protege.agents.recognition.recognizer import PrimitiveRecognizer
 from protege.hardware.profiles import profile
 from protege.runtime.messages import BallDetection, DetectionFrame, EpisodeEvent, LearningPreference, Prediction, \
     RobotDetection
@@ -25,12 +24,6 @@ from protege.runtime.modelfile import ModelFileError, load as load_modelfile
 
 WHEELED = profile("wheeled")
 DEMOS = ("ace", "dud")
-
-
-@pytest.fixture(scope="module")
-def recognizer() -> PrimitiveRecognizer:
-    """A recogniser trained on synthetic wheeled self-observation (fast; the real one is tested elsewhere)."""
-    return PrimitiveRecognizer.fit_poses(syn.self_observation(WHEELED, 30, np.random.default_rng(4)))
 
 
 class Demonstrations:

@@ -5,7 +5,6 @@ The router and nodes use the shipped deploy/zenoh/*-multihost.json5 configs (mul
 """
 
 import os
-import shutil
 import subprocess
 import sys
 import threading
@@ -13,30 +12,14 @@ import threading
 import pytest
 
 from conftest import ROOT, ZENOH_CONFIGS
+from support.netns import netns_usable, sh
 
 pytestmark = pytest.mark.integration
 
 
-def _sh(*args, check=True):
-    return subprocess.run(args, capture_output=True, text=True, check=check)
-
-
-def _netns_usable() -> str | None:
-    if shutil.which("ip") is None:
-        return "the `ip` command (iproute2) is not installed"
-    if os.geteuid() != 0:
-        return "creating network namespaces needs root"
-    probe = f"protege-probe-{os.getpid()}"
-    r = _sh("ip", "netns", "add", probe, check=False)
-    if r.returncode != 0:
-        return f"`ip netns add` is not permitted here: {r.stderr.strip()}"
-    _sh("ip", "netns", "del", probe, check=False)
-    return None
-
-
 @pytest.fixture
 def three_hosts():
-    reason = _netns_usable()
+    reason = netns_usable()
     if reason:
         pytest.skip(reason)
     tag = f"{os.getpid() % 10000}"
@@ -44,22 +27,22 @@ def three_hosts():
     links = []
     try:
         for name in ns.values():
-            _sh("ip", "netns", "add", name)
-            _sh("ip", "-n", name, "link", "set", "lo", "up")
+            sh("ip", "netns", "add", name)
+            sh("ip", "-n", name, "link", "set", "lo", "up")
         for i, host in enumerate(("a", "b"), start=1):
             left, right = f"pv{tag}r{i}", f"pv{tag}h{i}"
-            _sh("ip", "link", "add", left, "type", "veth", "peer", "name", right)
+            sh("ip", "link", "add", left, "type", "veth", "peer", "name", right)
             links.append(left)
-            _sh("ip", "link", "set", left, "netns", ns["router"])
-            _sh("ip", "link", "set", right, "netns", ns[host])
-            _sh("ip", "-n", ns["router"], "addr", "add", f"10.213.{i}.1/24", "dev", left)
-            _sh("ip", "-n", ns[host], "addr", "add", f"10.213.{i}.2/24", "dev", right)
-            _sh("ip", "-n", ns["router"], "link", "set", left, "up")
-            _sh("ip", "-n", ns[host], "link", "set", right, "up")
+            sh("ip", "link", "set", left, "netns", ns["router"])
+            sh("ip", "link", "set", right, "netns", ns[host])
+            sh("ip", "-n", ns["router"], "addr", "add", f"10.213.{i}.1/24", "dev", left)
+            sh("ip", "-n", ns[host], "addr", "add", f"10.213.{i}.2/24", "dev", right)
+            sh("ip", "-n", ns["router"], "link", "set", left, "up")
+            sh("ip", "-n", ns[host], "link", "set", right, "up")
         yield ns
     finally:
         for name in ns.values():
-            _sh("ip", "netns", "del", name, check=False)
+            sh("ip", "netns", "del", name, check=False)
 
 
 def test_nodes_on_two_hosts_talk_through_the_router(three_hosts, tmp_path):

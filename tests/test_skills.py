@@ -352,9 +352,9 @@ def test_registry_errors_name_the_bad_field_and_the_allowed_values():
 def test_custom_skill_by_module_and_class():
     s = sk.make_skill("protege.agents.demonstrators.skills:SaboteurSkill", {"approach_gap": 0.05})
     assert isinstance(s, sk.SaboteurSkill) and s.params.approach_gap == 0.05
-    with pytest.raises(sk.SkillError, match="cannot import module"):
+    with pytest.raises(sk.SkillError, match="its module cannot be imported"):
         sk.make_skill("no_such_module_xyz:Thing")
-    with pytest.raises(sk.SkillError, match="has no class"):
+    with pytest.raises(sk.SkillError, match="has no .Nope."):
         sk.make_skill("protege.agents.demonstrators.skills:Nope")
     with pytest.raises(sk.SkillError, match="no decide"):
         sk.make_skill("protege.agents.demonstrators.skills:Moves")

@@ -1,27 +1,17 @@
 """protege spy / hz / nodes against a live node, and the CLI's exit codes."""
 
 import io
-import subprocess
-import sys
 
 import pytest
 
 from protege.console.cli import main as cli_main
 from protege.console.tools import describe, hz, nodes, spy
 
-from conftest import TEAMS, node_env, stop_process, wait_until
+from conftest import TEAMS, wait_until
+
+TICKER_TEAM = "toolstest"  # the conftest ticker fixture's team
 
 pytestmark = pytest.mark.installed  # also run against the wheel (make test-wheel)
-
-
-@pytest.fixture
-def ticker(router_endpoint, tmp_path):
-    config = tmp_path / "ticker.json"
-    config.write_text('{"node": "tick", "team": "toolstest"}')  # heartbeat every 0.2 s
-    proc = subprocess.Popen([sys.executable, "-m", "support.ticker_node", "--config", str(config)],
-                            env=node_env(router_endpoint), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    yield proc
-    stop_process(proc)
 
 
 @pytest.mark.integration

@@ -3,8 +3,6 @@ named by the nodes' pids), a node's counters and keys, and a published message c
 
 import io
 import json
-import subprocess
-import sys
 import threading
 
 import pytest
@@ -14,17 +12,9 @@ from protege.runtime.messages import EpisodeEvent
 from protege.console.tools import PubError, build_message, check_key, keys, pub, show
 from protege.runtime.zconfig import open_session
 
-from conftest import node_env, stop_process, wait_until
+from conftest import wait_until
 
-
-@pytest.fixture
-def ticker(router_endpoint, tmp_path):
-    config = tmp_path / "ticker.json"
-    config.write_text('{"node": "tick", "team": "keystest"}')
-    proc = subprocess.Popen([sys.executable, "-m", "support.ticker_node", "--config", str(config)],
-                            env=node_env(router_endpoint), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    yield proc
-    stop_process(proc)
+TICKER_TEAM = "keystest"  # the conftest ticker fixture's team
 
 
 @pytest.mark.integration

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from ..runtime.geometry import (DEFAULT_FIELD, FIELD_MARKER_ID_BASE, PinholeModel, sphere_outline, undistort_pixels,
-                                wrap_angle)
+                                merge_rects, wrap_angle)
 from .hatfit import HatFit, HatFitParams, HatFitter
 from .markers import FrameError, MarkerFinder, MarkerParams, check_frame, estimate_noise, to_gray
 
@@ -129,25 +129,6 @@ def _grow_rect(rect: tuple[int, int, int, int], min_side: int, size: tuple[int, 
         y0 = max(min((y0 + y1 - min_side) // 2, h - min_side), 0)
         y1 = min(y0 + min_side, h)
     return x0, y0, x1, y1
-
-
-def _merge_rects(rects: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
-    """Overlapping (x0, y0, x1, y1) boxes joined into their bounding boxes, so no marker is split or read twice."""
-    out = list(rects)
-    merged = True
-    while merged:
-        merged = False
-        for i in range(len(out)):
-            for j in range(i + 1, len(out)):
-                a, b = out[i], out[j]
-                if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
-                    out[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
-                    del out[j]
-                    merged = True
-                    break
-            if merged:
-                break
-    return out
 
 
 def diagonal_intersection(quad: np.ndarray) -> np.ndarray:
@@ -370,7 +351,7 @@ class Detector:
             rects.append((max(int(lo[0]) - pad, 0), max(int(lo[1]) - pad, 0),
                           min(int(hi[0]) + pad + 2, self._model.width), min(int(hi[1]) + pad + 2, self._model.height)))
         size = (self._model.width, self._model.height)
-        rects = _merge_rects([_grow_rect(r, p.track_min_window_px, size) for r in rects])
+        rects = merge_rects([_grow_rect(r, p.track_min_window_px, size) for r in rects])
         if band is not None:
             rects.append(band)  # not merged: a window and the band may read one marker twice (removed below)
         found: list[tuple[int, np.ndarray]] = []

@@ -25,12 +25,12 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import importlib
 import math
 from dataclasses import dataclass
 from typing import Any, Mapping, Protocol, runtime_checkable
 
 from ...hardware.profiles import BodyProfile
+from ...runtime.registry import Registry, RegistryError
 from ...runtime.config import build_params
 from ...runtime.geometry import FieldSpec, Pose2D, wrap_angle
 from ..worldview import (
@@ -586,19 +586,28 @@ class RandomSkill:
 
 # ---------------------------------------------------------------- registry
 
-SKILLS: dict[str, type] = {
-    "expert": ExpertSkill,
-    "looping": LoopingSkill,
-    "humanoid": HumanoidSkill,
-    "clumsy": ClumsySkill,
-    "saboteur": SaboteurSkill,
-    "random": RandomSkill,
-}
+#: Entry-point group through which other packages add named skills (name = "module:Class").
+ENTRY_POINT_GROUP = "protege.skills"
+#: The named skills; a team file may also name any class as "module:Class" (runtime/registry.py).
+SKILLS: dict[str, str] = {name: f"{__name__}:{cls}" for name, cls in (
+    ("expert", "ExpertSkill"), ("looping", "LoopingSkill"), ("humanoid", "HumanoidSkill"), ("clumsy", "ClumsySkill"),
+    ("saboteur", "SaboteurSkill"), ("random", "RandomSkill"))}
+
+
+def _is_skill_class(obj: object) -> str:
+    if not isinstance(obj, type):
+        return "is not a class"
+    if not callable(getattr(obj, "decide", None)):
+        return f"{obj.__name__} has no decide(view, me, profile, rng) method"
+    return ""
+
+
+REGISTRY = Registry("skill", ENTRY_POINT_GROUP, SKILLS, check=_is_skill_class, allow_paths=True)
 
 
 def known_skills() -> list[str]:
     """The names a team file may use for a skill (besides "module:Class")."""
-    return sorted(SKILLS)
+    return REGISTRY.names()
 
 
 def params_from_mapping(params_type: type, values: Mapping[str, Any] | None, where: str) -> Any:
@@ -607,23 +616,11 @@ def params_from_mapping(params_type: type, values: Mapping[str, Any] | None, whe
 
 
 def skill_class(name: str) -> type:
-    """The class of a named skill, or of a custom one given as "module:Class"."""
-    if name in SKILLS:
-        return SKILLS[name]
-    if ":" not in name:
-        raise SkillError(f"unknown skill {name!r}; named skills: {', '.join(sorted(SKILLS))}, "
-                         "or a custom controller as 'module:Class'")
-    module_name, _, class_name = name.partition(":")
+    """The class of a named skill (built-in or from the entry-point group), or of one given as "module:Class"."""
     try:
-        module = importlib.import_module(module_name)
-    except Exception as exc:
-        raise SkillError(f"custom skill {name!r}: cannot import module {module_name!r}: {exc}") from exc
-    cls = getattr(module, class_name, None)
-    if cls is None or not isinstance(cls, type):
-        raise SkillError(f"custom skill {name!r}: module {module_name!r} has no class {class_name!r}")
-    if not callable(getattr(cls, "decide", None)):
-        raise SkillError(f"custom skill {name!r}: {class_name} has no decide(view, me, profile, rng) method")
-    return cls
+        return REGISTRY.load(name)
+    except RegistryError as exc:
+        raise SkillError(str(exc)) from None
 
 
 def make_skill(name: str, params: Mapping[str, Any] | None = None) -> Skill:

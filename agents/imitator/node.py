@@ -48,12 +48,12 @@ from typing import Any, Mapping
 
 import zenoh
 
-from ...hardware.adapter import AdapterError, HardwareAdapter, known_backends, make_node_adapter
-from ...hardware.profiles import PROFILES, profile as body_profile
-from ...runtime.clock import ClockParams, LockstepParticipant, clock_params
+from ...hardware.adapter import AdapterError, HardwareAdapter, make_node_adapter
+from ...hardware.profiles import profile as body_profile
+from ...runtime.clock import ClockParams, LockstepParticipant
 from ...runtime.config import ConfigError, build_params, check_fields, read_config_file
 from ...runtime.geometry import DEFAULT_FIELD, FieldSpec
-from ...runtime.keys import Keys, check_chunk
+from ...runtime.keys import Keys
 from ...runtime.messages import (
     DetectionFrame, EpisodeEvent, GapBridges, ImitatorModel, LearningPreference, ModelAccuracy,
     ModelItem, ModelTable, Prediction, Recognized, RobotPose,
@@ -64,6 +64,7 @@ from ...runtime.zconfig import ZenohSettings
 from .brain import END_EVENTS, ImitatorBrain, ImitatorParams
 from .learning import LearningPart, effects_from
 from .store import StateInfo, learning_part, save_learning
+from ..nodeconfig import robot_fields
 from ..recognition.recognizer import PrimitiveRecognizer
 from ..recognition.training import format_report
 
@@ -118,19 +119,7 @@ class ImitatorConfig:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "ImitatorConfig":
         check_fields(data, cls, ignored=_IGNORED, required=("team", "robot", "body"), what="imitator")
-        for what in ("team", "robot"):
-            try:
-                check_chunk(what, data[what])
-            except (ValueError, TypeError) as exc:
-                raise ConfigError(what, str(exc)) from None
-        if data["body"] not in PROFILES:
-            raise ConfigError("body", f"unknown body {data['body']!r}", ", ".join(sorted(PROFILES)))
-        adapter = data.get("adapter", "sim-ir")
-        if adapter not in known_backends():
-            raise ConfigError("adapter", f"{adapter!r} is not a known adapter", ", ".join(sorted(known_backends())))
-        clock = clock_params(data.get("clock"))
-        if clock.mode not in ("lockstep", "sim", "real"):
-            raise ConfigError("clock.mode", f"{clock.mode!r} is not a clock mode", "lockstep, sim, real")
+        robot = robot_fields(data)
         params = build_params(ImitatorParams, data.get("imitator") or {}, "imitator")
         robots = data.get("robots") or {}
         if not isinstance(robots, Mapping):
@@ -138,13 +127,7 @@ class ImitatorConfig:
         for rid in params.demonstrators:
             if robots and rid not in robots:
                 raise ConfigError("imitator.demonstrators", f"{rid!r} is not a robot of the team", ", ".join(robots))
-        options = data.get("adapter_options") or {}
-        if not isinstance(options, Mapping):
-            raise ConfigError("adapter_options", "expected a table")
-        field_spec = build_params(FieldSpec, data.get("field") or {}, "field")
-        return cls(team=data["team"], robot=data["robot"], body=data["body"], node=str(data.get("node", "")),
-                   adapter=adapter, adapter_options=dict(options), clock=clock, robots=dict(robots),
-                   imitator=params, field=field_spec)
+        return cls(**robot, robots=dict(robots), imitator=params)
 
     @classmethod
     def load(cls, path: str | Path) -> "ImitatorConfig":

@@ -36,6 +36,7 @@ class SimCANAdapter(CanAdapter):
     """CAN over zenoh to the simulated motor controller of one robot."""
 
     backend = "sim-can"
+    node_options = frozenset({"session", "team"})  # its wire is carried over the node's zenoh session
     params_type = SimCANParams  # its options, checked when a team file is loaded
 
     def __init__(self, robot_id: str, profile: BodyProfile, *, clock: Clock | None = None,

@@ -55,6 +55,7 @@ class SimIRAdapter(HardwareAdapter):
     """Publishes IR packets on zenoh for the sim's IR receiver host."""
 
     backend = "sim-ir"
+    node_options = frozenset({"session", "team"})  # its wire is carried over the node's zenoh session
     params_type = SimIRParams  # its options, checked when a team file is loaded
 
     def __init__(self, robot_id: str, profile: BodyProfile, *, clock: Clock | None = None,
