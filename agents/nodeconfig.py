@@ -7,14 +7,34 @@ the config the launcher writes, so both nodes accept and refuse the same values 
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 from ..hardware.adapter import known_backends
 from ..hardware.profiles import PROFILES
-from ..runtime.clock import clock_params
+from ..runtime.clock import ClockParams, clock_params
 from ..runtime.config import ConfigError, build_params
-from ..runtime.geometry import FieldSpec
+from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
 from ..runtime.keys import check_chunk
+
+
+@dataclass(frozen=True)
+class RobotNodeConfig:
+    """The robot's own part of a robot process's config (the launcher writes it as JSON)."""
+
+    team: str
+    robot: str
+    body: str
+    node: str = ""  # zenoh node name (liveliness, lockstep ack); "" = the robot id
+    adapter: str = "sim-ir"
+    adapter_options: dict[str, Any] = field(default_factory=dict)
+    clock: ClockParams = ClockParams()
+    # last: the name `field` shadows dataclasses.field in the class body
+    field: FieldSpec = DEFAULT_FIELD  # the team's [field]: walls and goals
+
+    @property
+    def node_name(self) -> str:
+        return self.node or self.robot
 
 #: The fields :func:`robot_fields` reads (a node's loader reads the rest).
 ROBOT_FIELDS = ("team", "robot", "node", "body", "adapter", "adapter_options", "clock", "field")

@@ -33,14 +33,14 @@ import numpy as np
 
 from ..hardware.adapter import AdapterError, AdapterUnavailableError, CommandReceipt, HardwareAdapter, make_node_adapter
 from ..hardware.profiles import PROFILES, BodyProfile, profile as body_profile
-from ..runtime.clock import ClockParams, LockstepParticipant
+from ..runtime.clock import LockstepParticipant
 from ..runtime.config import ConfigError, build_params, check_fields, read_config_file
-from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
+from ..runtime.geometry import FieldSpec
 from ..runtime.keys import Keys
 from ..runtime.messages import CommandRecord, DetectionFrame, EpisodeEvent, Message, NodeStatus, RobotPose, RobotStatus
 from ..runtime.node import Node, configure_logging, run_node_cli
 from ..runtime.zconfig import ZenohSettings
-from .nodeconfig import robot_fields, table
+from .nodeconfig import RobotNodeConfig, robot_fields, table
 from .demonstrators.skills import Skill, SkillError, known_skills, make_skill
 from .worldview import WorldView
 
@@ -78,26 +78,13 @@ _IGNORED_FIELDS = ("hat", "role", "start", "robots", "imitator", "restart")
 
 
 @dataclass(frozen=True)
-class RobotConfig:
-    """Everything one robot process needs, as the launcher writes it (JSON)."""
+class RobotConfig(RobotNodeConfig):
+    """Everything one demonstrator process needs, as the launcher writes it (JSON)."""
 
-    team: str
-    robot: str
-    body: str
-    adapter: str = "sim-ir"
-    adapter_options: dict[str, Any] = field(default_factory=dict)
     skill: str = "expert"
     skill_params: dict[str, Any] = field(default_factory=dict)
-    clock: ClockParams = ClockParams()
-    node: str = ""  # zenoh node name (liveliness, lockstep ack); "" = the robot id
     seed: int = 0  # mixed with each episode's seed and the robot id into the skill's random generator
     node_params: RobotNodeParams = RobotNodeParams()
-    # last: the name `field` shadows dataclasses.field in the class body
-    field: FieldSpec = DEFAULT_FIELD  # the team's [field]: the world view's walls and goals
-
-    @property
-    def node_name(self) -> str:
-        return self.node or self.robot
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "RobotConfig":

@@ -27,7 +27,7 @@ from ..hardware.profiles import profile
 from ..hardware.roster import RobotEntry, parse_robots
 from ..runtime.clock import ClockParams, clock_params
 from ..runtime.config import ConfigError, apply_override, build_params, parse_override, params_to_dict
-from ..runtime.geometry import DEFAULT_FIELD, CameraSpec, FieldSpec
+from ..runtime.geometry import DEFAULT_FIELD, CameraSpec, FieldSpec, parse_cameras
 from ..runtime.keys import check_chunk
 from ..runtime.zconfig import DEFAULT_PORT
 from .nodekinds import check_module, check_node_config, node_kind
@@ -160,17 +160,7 @@ def _parse_team(data: dict[str, Any], source: Path | None) -> Team:
     clock = clock_params(data.get("clock"))
     episodes = build_params(EpisodeParams, data.get("episodes"), "episodes")
 
-    cameras_table = data.get("camera", {"main": {}})
-    if not isinstance(cameras_table, dict) or not cameras_table:
-        raise ConfigError("camera", "expected one or more [camera.<name>] tables")
-    cameras = {}
-    for cam, table in cameras_table.items():
-        try:
-            check_chunk("camera", cam)
-        except ValueError as exc:
-            raise ConfigError(f"camera.{cam}", str(exc)) from None
-        spec = build_params(CameraSpec, {**(table or {}), "name": cam}, f"camera.{cam}")
-        cameras[cam] = spec
+    cameras = parse_cameras(data.get("camera"), "camera")
 
     robots = parse_robots(data.get("robots"), entry_type=TeamRobot)
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 
@@ -464,3 +464,28 @@ def merge_rects(rects: list[tuple[int, int, int, int]]) -> list[tuple[int, int, 
             if merged:
                 break
     return out
+
+
+def parse_cameras(table: object, where: str) -> dict[str, CameraSpec]:
+    """A table of cameras by name (a team file's [camera.<name>], the sim's "cameras"), checked; missing = one
+    default camera "main". Every reader of cameras goes through here, so all refuse the same values."""
+    from .config import ConfigError, build_params
+    from .keys import check_chunk
+
+    if table is None:
+        table = {"main": {}}
+    if not isinstance(table, Mapping) or not table:
+        raise ConfigError(where, "expected one or more cameras by name (a [camera.<name>] table each)")
+    cameras = {}
+    for name, fields_ in table.items():
+        try:
+            check_chunk("camera", name)
+        except ValueError as exc:
+            raise ConfigError(f"{where}.{name}", str(exc)) from None
+        if fields_ is not None and not isinstance(fields_, Mapping):
+            raise ConfigError(f"{where}.{name}", "expected a table of CameraSpec fields")
+        cam = build_params(CameraSpec, {**(fields_ or {}), "name": name}, f"{where}.{name}")
+        if cam.fps <= 0 or cam.width <= 0 or cam.height <= 0:
+            raise ConfigError(f"{where}.{name}", "fps, width and height must be positive")
+        cameras[name] = cam
+    return cameras

@@ -29,7 +29,7 @@ from ..hardware.profiles import PROFILES
 from ..hardware.roster import parse_robots  # the same rules as the launcher's
 from ..runtime.clock import ClockParams, clock_params
 from ..runtime.config import ConfigError, build_params, check_fields, coerce, read_config_file
-from ..runtime.geometry import DEFAULT_FIELD, CameraSpec, FieldSpec, Pose2D
+from ..runtime.geometry import DEFAULT_FIELD, CameraSpec, FieldSpec, Pose2D, parse_cameras
 from ..runtime.keys import check_chunk
 from .bodies import BodyParams, body_params
 from .render import RenderParams
@@ -112,21 +112,7 @@ class SimConfig:
             except ValueError as exc:
                 raise ConfigError(where, str(exc)) from None
         clock = clock_params(data.get("clock"))
-        cams_table = data.get("cameras", {"main": {}})
-        if not isinstance(cams_table, Mapping) or not cams_table:
-            raise ConfigError("cameras", "expected a map of one or more cameras by name")
-        cameras = {}
-        for name, table in cams_table.items():
-            try:
-                check_chunk("camera", name)
-            except ValueError as exc:
-                raise ConfigError(f"cameras.{name}", str(exc)) from None
-            if not isinstance(table, Mapping):
-                raise ConfigError(f"cameras.{name}", "expected a map of CameraSpec fields")
-            cam = build_params(CameraSpec, {**table, "name": name}, f"cameras.{name}")
-            if cam.fps <= 0 or cam.width <= 0 or cam.height <= 0:
-                raise ConfigError(f"cameras.{name}", "fps, width and height must be positive")
-            cameras[name] = cam
+        cameras = parse_cameras(data.get("cameras"), "cameras")
         episodes = build_params(EpisodeSchedule, data.get("episodes"), "episodes")
         if episodes.count < 0 or episodes.time_limit < 0:
             raise ConfigError("episodes", "count and time_limit must not be negative")

@@ -50,9 +50,8 @@ import zenoh
 
 from ...hardware.adapter import AdapterError, HardwareAdapter, make_node_adapter
 from ...hardware.profiles import profile as body_profile
-from ...runtime.clock import ClockParams, LockstepParticipant
+from ...runtime.clock import LockstepParticipant
 from ...runtime.config import ConfigError, build_params, check_fields, read_config_file
-from ...runtime.geometry import DEFAULT_FIELD, FieldSpec
 from ...runtime.keys import Keys
 from ...runtime.messages import (
     DetectionFrame, EpisodeEvent, GapBridges, ImitatorModel, LearningPreference, ModelAccuracy,
@@ -64,7 +63,7 @@ from ...runtime.zconfig import ZenohSettings
 from .brain import END_EVENTS, ImitatorBrain, ImitatorParams
 from .learning import LearningPart, effects_from
 from .store import StateInfo, learning_part, save_learning
-from ..nodeconfig import robot_fields
+from ..nodeconfig import RobotNodeConfig, robot_fields
 from ..recognition.recognizer import PrimitiveRecognizer
 from ..recognition.training import format_report
 
@@ -78,24 +77,11 @@ _IGNORED = ("hat", "role", "skill", "skill_params", "start", "restart", "seed")
 
 
 @dataclass(frozen=True)
-class ImitatorConfig:
+class ImitatorConfig(RobotNodeConfig):
     """What the launcher writes for the imitator (JSON)."""
 
-    team: str
-    robot: str
-    body: str
-    node: str = ""
-    adapter: str = "sim-ir"
-    adapter_options: dict[str, Any] = field(default_factory=dict)
-    clock: ClockParams = ClockParams()
     robots: dict[str, Any] = field(default_factory=dict)  # the team roster: robot id -> {"hat": id}, nothing more
     imitator: ImitatorParams = ImitatorParams()
-    # last: the name `field` shadows dataclasses.field in the class body
-    field: FieldSpec = DEFAULT_FIELD  # the team's [field] (the learning computes goals from it)
-
-    @property
-    def node_name(self) -> str:
-        return self.node or self.robot
 
     @property
     def state_file(self) -> str:
