@@ -1,4 +1,4 @@
-"""The experiment: watch, learn, play, compare against every baseline, report (issue #10, DESIGN.md §7).
+"""The experiment: watch, learn, play, compare against every baseline, report (docs/experiment.md).
 
 ``protege experiment TEAM.toml`` runs the protocol on a team file, once per experiment seed:
 
@@ -859,10 +859,11 @@ class _Evaluator:
         self._queue: deque[bytes] = deque()
         self._lock = threading.Lock()
         self.session = open_session(client_settings(endpoint))
-        exprs = [keys.episode(), keys.truth("world"), keys.truth("commands"), keys.all_detections(),
-                 keys.recognized(imitator), keys.lp(imitator)]
+        exprs = [keys.episode(), keys.truth("world"), keys.truth("episode"), keys.truth("commands"),
+                 keys.all_detections(), keys.recognized(imitator), keys.lp(imitator)]
         self._subs = [self.session.declare_subscriber(k, self._on_sample) for k in exprs]
         self.events: list[EpisodeEvent] = []
+        self.placements: dict[int, EpisodeTruth] = {}  # episode -> where the sim placed everything at its start
         self.truth: list[tuple[float, dict[str, tuple[float, float, float]], float, float]] = []
         self.commands: dict[str, list[LoggedCommand]] = {}
         self.poses: dict[str, list[tuple[float, float, float, float]]] = {}
@@ -891,6 +892,9 @@ class _Evaluator:
             if isinstance(m, EpisodeEvent):
                 self.events.append(m)
                 events.append(m)
+            elif isinstance(m, EpisodeTruth):
+                if m.event == "start":
+                    self.placements[m.episode] = m
             elif isinstance(m, Truth):
                 self.truth.append((m.t, {r.id: (r.x, r.y, r.theta) for r in m.robots}, m.ball_x, m.ball_y))
             elif isinstance(m, CommandRecord):
@@ -921,8 +925,10 @@ class _Evaluator:
         out, cur = [], None
         for ev in self.events:
             if ev.event == "start":
+                placed = self.placements.get(ev.episode)
                 cur = {"episode": ev.episode, "robot": ev.robot, "seed": ev.seed, "t0": ev.t,
-                       "robots": ev.detail.get("robots", {}), "ball": ev.detail.get("ball", [0.0, 0.0])}
+                       "robots": placed.robots if placed is not None else {},
+                       "ball": placed.ball if placed is not None else [0.0, 0.0]}
             elif ev.event in OUTCOMES and cur is not None and ev.episode == cur["episode"]:
                 out.append({**cur, "outcome": ev.event, "time": float(ev.detail.get("episode_t", ev.t - cur["t0"])),
                             "t1": ev.t})

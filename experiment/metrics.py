@@ -1,11 +1,13 @@
 """The experiment's figures, computed from plain per-episode records (pure: no sim, no zenoh).
 
-Whoever runs episodes (the in-process runner or the multi-process experiment)
+Whoever runs episodes (the in-process runner or the launched team's evaluator)
 turns each one into an :class:`EpisodeRecord`; this module folds them into
-per-agent :class:`AgentStats` (success rate, median and mean time to goal over
-successful episodes only, own goals, path length), scores recognition against
-the demonstrators' own command logs (:class:`Confusion`, per body) and measures
-the gap fraction. Every result is a frozen dataclass with ``to_dict()`` giving
+per-agent :class:`AgentStats` (success rate with its 95 % Wilson interval, time
+to goal over every start with a miss counted as never beside the successful-only
+median, own goals, path length, why the misses missed), compares agents on the
+starts they share (:func:`paired`), scores recognition against the
+demonstrators' own command logs (:class:`Confusion`, per body) and measures the
+gap fraction. Every result is a frozen dataclass with ``to_dict()`` giving
 JSON-able values, so the report can write it as is.
 """
 
@@ -15,6 +17,8 @@ import math
 import statistics
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping, Sequence
+
+from .stats import Paired, all_starts_times, mcnemar, sign_test, wilson
 
 #: What can end an episode (the referee's event kinds).
 OUTCOMES: tuple[str, ...] = ("goal", "own_goal", "timeout")
@@ -78,6 +82,9 @@ class EpisodeRecord:
     trajectory: tuple[TrajectoryPoint, ...] = ()
     path_length: float | None = None  # m the robot travelled
     body: str = ""
+    mode: str = ""  # how it was played: "in-process, vision", "launched, vision", "... truth" (one table, one mode)
+    limit: float = 0.0  # s, the episode's time limit (a miss counts as this in the capped mean)
+    cause: str = ""  # why it missed (failure_cause); "" for a goal
 
     def __post_init__(self) -> None:
         if self.outcome not in OUTCOMES:
@@ -95,7 +102,8 @@ class EpisodeRecord:
     def to_dict(self, with_trajectory: bool = True) -> dict[str, Any]:
         out: dict[str, Any] = {"agent": self.agent, "seed": int(self.seed), "start": self.start.to_dict(),
                                "outcome": self.outcome, "time": float(self.time),
-                               "path_length": float(self.travelled), "body": self.body}
+                               "path_length": float(self.travelled), "body": self.body, "mode": self.mode,
+                               "limit": float(self.limit), "cause": self.cause}
         if with_trajectory:
             out["trajectory"] = [p.to_list() for p in self.trajectory]
         return out
@@ -106,7 +114,9 @@ class EpisodeRecord:
         pl = data.get("path_length")
         return cls(agent=str(data["agent"]), seed=int(data["seed"]), start=Start.from_dict(data["start"]),
                    outcome=str(data["outcome"]), time=float(data["time"]), trajectory=traj,
-                   path_length=None if pl is None else float(pl), body=str(data.get("body", "")))
+                   path_length=None if pl is None else float(pl), body=str(data.get("body", "")),
+                   mode=str(data.get("mode", "")), limit=float(data.get("limit", 0.0)),
+                   cause=str(data.get("cause", "")))
 
 
 def path_length(trajectory: Sequence[TrajectoryPoint]) -> float:
@@ -119,7 +129,11 @@ def path_length(trajectory: Sequence[TrajectoryPoint]) -> float:
 
 @dataclass(frozen=True)
 class AgentStats:
-    """One agent's results over its episodes. Times are over successful episodes only (None without any)."""
+    """One agent's results over its episodes.
+
+    ``median_time_all`` and ``mean_time_capped`` count every start (a miss is never / the limit); the
+    ``*_time_to_goal`` figures are over successful episodes only (survivorship: shown beside, labelled).
+    """
 
     episodes: int
     goals: int
@@ -129,11 +143,19 @@ class AgentStats:
     own_goals: int
     path_length: float | None  # mean metres travelled per episode (None without episodes)
     timeouts: int = 0
+    success_low: float = 0.0  # 95 % Wilson interval of the success rate
+    success_high: float = 1.0
+    median_time_all: float | None = None  # over every start, a miss = never (None unless more than half scored)
+    mean_time_capped: float | None = None  # mean of min(time, limit) over every start
+    causes: dict[str, int] = field(default_factory=dict)  # why the misses missed (failure_cause), counted
 
     def to_dict(self) -> dict[str, Any]:
         return {"episodes": self.episodes, "goals": self.goals, "success_rate": self.success_rate,
+                "success_interval": [self.success_low, self.success_high],
+                "median_time_all_starts": self.median_time_all, "mean_time_capped": self.mean_time_capped,
                 "median_time_to_goal": self.median_time_to_goal, "mean_time_to_goal": self.mean_time_to_goal,
-                "own_goals": self.own_goals, "path_length": self.path_length, "timeouts": self.timeouts}
+                "own_goals": self.own_goals, "path_length": self.path_length, "timeouts": self.timeouts,
+                "causes": dict(self.causes)}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "AgentStats":
@@ -141,17 +163,29 @@ class AgentStats:
             v = data.get(key)
             return None if v is None else float(v)
 
+        low, high = data.get("success_interval", (0.0, 1.0))
         return cls(episodes=int(data["episodes"]), goals=int(data["goals"]),
                    success_rate=float(data["success_rate"]), median_time_to_goal=opt("median_time_to_goal"),
                    mean_time_to_goal=opt("mean_time_to_goal"), own_goals=int(data["own_goals"]),
-                   path_length=opt("path_length"), timeouts=int(data.get("timeouts", 0)))
+                   path_length=opt("path_length"), timeouts=int(data.get("timeouts", 0)), success_low=float(low),
+                   success_high=float(high), median_time_all=opt("median_time_all_starts"),
+                   mean_time_capped=opt("mean_time_capped"),
+                   causes={str(k): int(v) for k, v in (data.get("causes") or {}).items()})
 
 
 def agent_stats(records: Iterable[EpisodeRecord]) -> AgentStats:
-    """Fold one agent's episodes into its figures."""
+    """Fold one agent's episodes into its figures (a record without its limit counts the longest time seen)."""
     recs = list(records)
     goal_times = [r.time for r in recs if r.outcome == "goal"]
     n = len(recs)
+    limit = max([r.limit for r in recs] + [r.time for r in recs] + [0.0])
+    times = all_starts_times([r.time for r in recs], [r.outcome == "goal" for r in recs], limit)
+    low, high = wilson(len(goal_times), n)
+    causes: dict[str, int] = {}
+    for r in recs:
+        if r.outcome != "goal":
+            key = r.cause or r.outcome
+            causes[key] = causes.get(key, 0) + 1
     return AgentStats(
         episodes=n,
         goals=len(goal_times),
@@ -161,6 +195,8 @@ def agent_stats(records: Iterable[EpisodeRecord]) -> AgentStats:
         own_goals=sum(r.outcome == "own_goal" for r in recs),
         path_length=float(statistics.fmean(r.travelled for r in recs)) if recs else None,
         timeouts=sum(r.outcome == "timeout" for r in recs),
+        success_low=low, success_high=high, median_time_all=times.median_all, mean_time_capped=times.mean_capped,
+        causes=dict(sorted(causes.items(), key=lambda kv: (-kv[1], kv[0]))),
     )
 
 
@@ -170,6 +206,82 @@ def stats_by_agent(records: Iterable[EpisodeRecord]) -> dict[str, AgentStats]:
     for r in records:
         grouped.setdefault(r.agent, []).append(r)
     return {agent: agent_stats(recs) for agent, recs in grouped.items()}
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """Agent A against agent B on the starts both played: success (McNemar) and time (sign test)."""
+
+    a: str
+    b: str
+    success: Paired
+    time: Paired
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"a": self.a, "b": self.b, "success": self.success.to_dict(), "time": self.time.to_dict(),
+                "success_verdict": self.success.verdict(self.a, self.b),
+                "time_verdict": self.time.verdict(self.a, self.b)}
+
+
+def paired(records: Sequence[EpisodeRecord], a: str, b: str) -> Comparison | None:
+    """A against B on the (seed) starts both played (None when they share none); a miss is slower than a goal."""
+    mine = {r.seed: r for r in records if r.agent == a}
+    theirs = {r.seed: r for r in records if r.agent == b}
+    shared = sorted(set(mine) & set(theirs))
+    if not shared:
+        return None
+    ra, rb = [mine[s] for s in shared], [theirs[s] for s in shared]
+    time = lambda r: r.time if r.outcome == "goal" else math.inf  # noqa: E731
+    return Comparison(a, b, mcnemar([r.outcome == "goal" for r in ra], [r.outcome == "goal" for r in rb]),
+                      sign_test([time(r) for r in ra], [time(r) for r in rb]))
+
+
+# ---------------------------------------------------------------- why an episode failed
+
+#: Failure causes, in the order they are tested (the first that fits names the miss).
+CAUSES: tuple[str, ...] = ("own_goal", "stalled", "ball_in_corner", "ball_at_wall", "ball_unseen", "elsewhere")
+
+
+@dataclass(frozen=True)
+class CauseParams:
+    """What each failure cause means (m, s)."""
+
+    wall: float = 0.10  # the ball within this of a side or end wall is "at the wall"
+    stall_seconds: float = 10.0  # the robot moved less than stall_distance over the last this many seconds ...
+    stall_distance: float = 0.05  # ... is "stalled"
+    unseen_fraction: float = 0.5  # the camera saw no ball in more than this fraction of the last unseen_seconds
+    unseen_seconds: float = 5.0
+
+
+def failure_cause(record: EpisodeRecord, half_length: float, half_width: float,
+                  ball_seen: Sequence[float] | None = None, frame_period: float = 1.0 / 30.0,
+                  params: CauseParams = CauseParams()) -> str:
+    """Why an episode that did not score missed (see :data:`CAUSES`), from its truth trajectory and the times
+    (since the episode's start) at which vision saw the ball (None: not known, on truth); "" for a goal."""
+    if record.outcome == "goal":
+        return ""
+    if record.outcome == "own_goal":
+        return "own_goal"
+    traj = record.trajectory
+    if not traj:
+        return "elsewhere"
+    end = traj[-1]
+    recent = [p for p in traj if p.t >= end.t - params.stall_seconds]
+    if end.t >= params.stall_seconds and recent and max(
+            math.hypot(p.x - recent[0].x, p.y - recent[0].y) for p in recent) < params.stall_distance:
+        return "stalled"
+    near_end = abs(end.ball_x) > half_length - params.wall
+    near_side = abs(end.ball_y) > half_width - params.wall
+    if near_end and near_side:
+        return "ball_in_corner"
+    if near_end or near_side:
+        return "ball_at_wall"
+    if ball_seen is not None:
+        window = [t for t in ball_seen if t >= end.t - params.unseen_seconds]
+        frames = params.unseen_seconds / frame_period
+        if len(window) < (1.0 - params.unseen_fraction) * frames:
+            return "ball_unseen"
+    return "elsewhere"
 
 
 # ---------------------------------------------------------------- recognition

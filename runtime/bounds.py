@@ -22,7 +22,9 @@ goes through :class:`InputBounds` on the zenoh thread, before anything is queued
    without a known field, beyond ``max_abs_coordinate``), or farther from the
    last one than a robot or a ball can move in the time between them
    (``too_fast``; a genuine teleport is taken once a second sighting confirms
-   it, and every episode ``reset``/``start`` forgets the last places).
+   it, and every episode ``reset``/``start`` forgets the last places);
+5. truth where robots listen: an episode event that names where anything is (a ``robots`` or ``ball`` in its
+   detail, ``placement``): the referee announces, vision alone says where things are.
 
 In a detection frame each robot or ball record is judged on its own: a bad
 record is dropped and counted, the rest of the frame goes on. Every refusal is
@@ -60,7 +62,8 @@ from .messages import (
 FIELD_ENV = "PROTEGE_FIELD"
 
 #: Every reason a message or record can be refused for (the last chunk of its counter).
-REASONS = ("too_large", "too_many_records", "not_finite", "out_of_range", "future", "out_of_field", "too_fast")
+REASONS = ("too_large", "too_many_records", "not_finite", "out_of_range", "future", "out_of_field", "too_fast",
+           "placement")
 
 
 @dataclass(frozen=True)
@@ -334,18 +337,10 @@ class InputBounds:
             return "too_fast"
 
     def _event_places(self, event: EpisodeEvent) -> str | None:
-        places: list[Any] = []
-        robots = event.detail.get("robots")
-        if isinstance(robots, dict):
-            places += list(robots.values())
-        if "ball" in event.detail:
-            places.append(event.detail["ball"])
-        for place in places:
-            if not isinstance(place, (list, tuple)) or len(place) < 2:
-                continue  # the event's own reader decides what a malformed detail means
-            x, y = place[0], place[1]
-            if isinstance(x, (int, float)) and isinstance(y, (int, float)) and not self._inside(float(x), float(y)):
-                return "out_of_field"
+        """An episode event carries the referee's word only: one that says where a robot or the ball is would
+        be ground truth on a channel every robot hears."""
+        if "robots" in event.detail or "ball" in event.detail:
+            return "placement"
         return None
 
 

@@ -158,6 +158,7 @@ KEY_KINDS: tuple[tuple[str, str], ...] = (
     ("imitator/*/model", "imitator_model"),
     ("episode", "episode_event"),
     ("truth/world", "truth"),
+    ("truth/episode", "episode_truth"),
     ("truth/commands", "command_record"),
     ("alive/*", LIVELINESS),
     ("status/*", "node_status"),

@@ -357,6 +357,21 @@ class Truth(Message):
 
 
 @dataclass
+class EpisodeTruth(Message):
+    """Where the sim placed everything at an episode's start (and where the ball was at its end), on
+    ``truth/episode``: for the evaluator only. The episode events every node hears carry none of it."""
+
+    KIND: ClassVar[str] = "episode_truth"
+    episode: int
+    event: str  # "start", or the outcome ("goal", "own_goal", "timeout")
+    t: float
+    seed: int = 0
+    robot: str = ""  # who the episode is about ("" = everyone)
+    robots: dict[str, list[float]] = field(default_factory=dict)  # robot -> [x, y, theta] (start only)
+    ball: list[float] = field(default_factory=list)  # [x, y]
+
+
+@dataclass
 class CameraCalibration(Message):
     """A camera's calibration as the vision server uses it: lens and pose (published whenever it changes)."""
 
@@ -575,6 +590,7 @@ CATALOGUE: tuple[type[Message], ...] = (
     DetectionFrame,
     RobotPose,
     EpisodeEvent,
+    EpisodeTruth,
     Truth,
     CommandRecord,
     Prediction,

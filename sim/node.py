@@ -38,7 +38,7 @@ from ..hardware.can_protocol import MotorControllerParams
 from ..hardware.profiles import Actuation, profile
 from ..runtime.clock import ClockMaster
 from ..runtime.keys import Keys
-from ..runtime.messages import CameraFrame, EpisodeEvent, Truth, TruthRobot, TruthView
+from ..runtime.messages import CameraFrame, EpisodeEvent, EpisodeTruth, Truth, TruthRobot, TruthView
 from ..runtime.node import PARENT_ENV, SIM_JOURNAL, STATE_DIR_ENV, Node, configure_logging, run_node_cli
 from ..runtime.zconfig import ZenohSettings
 from .bodies import DifferentialBody
@@ -58,11 +58,12 @@ LINGER = 0.5
 _OUTCOME_WORDS = {"goal": ("goal", "in"), "own_goal": ("own goal", "in"), "timeout": ("timeout", "after")}
 
 
-def episode_line(event: EpisodeEvent, count: int) -> str:
+def episode_line(event: EpisodeEvent, count: int, placement: Placement | None = None) -> str:
     """The one INFO line a person reads for an episode event: ``episode 3/8 clumsy: goal in 26.6 s``.
 
-    Numbered from 1 out of the schedule's `count` (0 = no fixed count: ``episode 3 clumsy: ...``); positions
-    in mm and headings in degrees, times to 0.1 s. The full event goes to the DEBUG log."""
+    Numbered from 1 out of the schedule's `count` (0 = no fixed count: ``episode 3 clumsy: ...``); a start
+    says where the sim placed the robot and the ball (`placement`: the sim's own knowledge, not the event's)
+    in mm and degrees; times to 0.1 s. The full event goes to the DEBUG log."""
     robot = event.robot or "everyone"
     head = f"episode {event.episode + 1}/{count}" if count else f"episode {event.episode + 1}"
     detail = event.detail or {}
@@ -71,12 +72,11 @@ def episode_line(event: EpisodeEvent, count: int) -> str:
         return f"{head} {robot}: {word} {prep} {float(detail.get('episode_t', 0.0)):.1f} s"
     if event.event == "start":
         parts = []
-        pose = (detail.get("robots") or {}).get(event.robot)
-        if pose is not None and len(pose) >= 3:
-            parts.append(f"{event.robot} at {_mm(pose[0], pose[1])} heading {math.degrees(pose[2]):.0f} deg")
-        ball = detail.get("ball")
-        if ball is not None and len(ball) >= 2:
-            parts.append(f"ball at {_mm(ball[0], ball[1])}")
+        pose = placement.robots.get(event.robot) if placement is not None else None
+        if pose is not None:
+            parts.append(f"{event.robot} at {_mm(pose.x, pose.y)} heading {math.degrees(pose.theta):.0f} deg")
+        if placement is not None:
+            parts.append(f"ball at {_mm(placement.ball[0], placement.ball[1])}")
         if detail.get("time_limit"):
             parts.append(f"{float(detail['time_limit']):.0f} s limit")
         return f"{head} {robot}: start" + (f", {', '.join(parts)}" if parts else "")
@@ -169,6 +169,8 @@ class SimNode:
         self.truth_pub = node.publisher(keys.truth("world"), Truth, express=True, block=True) \
             if config.sim.publish_truth else None
         self.episode_pub = node.publisher(keys.episode(), EpisodeEvent, express=True, block=True)
+        self.episode_truth_pub = node.publisher(keys.truth("episode"), EpisodeTruth, express=True, block=True) \
+            if config.sim.publish_truth else None
         self.renderer = Renderer()
         self.render_rng = np.random.default_rng([config.episodes.seed, config.sim.render_seed])
         self._t_wall0 = time.time()
@@ -282,9 +284,23 @@ class SimNode:
                     self._current = []
                 self._current.append(msg)
             self.episode_pub.put(msg)
+            self._publish_episode_truth(msg)
             log.debug("episode %d: %s %s", msg.episode, msg.event, msg.detail or "")
             if msg.event != "reset":  # the start line that follows says where everything is
-                log.info("%s", episode_line(msg, self.config.episodes.count))
+                log.info("%s", episode_line(msg, self.config.episodes.count, self.referee.placement))
+
+    def _publish_episode_truth(self, msg: EpisodeEvent) -> None:
+        """The placement of a start (the end ball of an outcome) for the evaluator, on truth/episode."""
+        if self.episode_truth_pub is None or msg.event not in ("start", "goal", "own_goal", "timeout"):
+            return
+        placement = self.referee.placement
+        if msg.event == "start" and placement is not None:
+            robots = {rid: [p.x, p.y, p.theta] for rid, p in placement.robots.items()}
+            ball = [float(v) for v in placement.ball]
+        else:
+            robots, ball = {}, [float(v) for v in self.referee.end_ball]
+        self.episode_truth_pub.put(EpisodeTruth(episode=msg.episode, event=msg.event, t=msg.t, seed=msg.seed,
+                                                robot=msg.robot, robots=robots, ball=ball))
 
     def _on_episode_query(self, query: Any) -> None:
         """Zenoh thread: answer with the events of the running episode since its reset (nothing before the first)."""

@@ -114,7 +114,8 @@ class Referee:
         self.seed = 0
         self.robot = ""
         self.scenario: Scenario = config.scenario()
-        self.placement: Placement | None = None
+        self.placement: Placement | None = None  # where the running episode started (the evaluator's)
+        self.end_ball: tuple[float, ...] = ()  # where the ball was when the last episode ended
         self.started_t = 0.0  # sim time of the running episode's start
         self.done = False  # the schedule is complete (the `end` event was sent)
         self.outcomes: list[Outcome] = []
@@ -163,10 +164,10 @@ class Referee:
         self.scenario = self.config.scenario(self.robot)
         self.placement = self.place(self.seed, self.scenario)
         self.started_t = t
-        poses = {rid: [p.x, p.y, p.theta] for rid, p in self.placement.robots.items()}
-        ball = list(self.placement.ball)
-        events = [self._event("reset", t, {"robots": poses, "ball": ball}),
-                  self._event("start", t, {"robots": poses, "ball": ball, "time_limit": self.scenario.time_limit})]
+        # what every node hears: the referee's announcement, never where things are (that is vision's to say;
+        # the placement goes to the evaluator on truth/episode)
+        events = [self._event("reset", t, {}),
+                  self._event("start", t, {"time_limit": self.scenario.time_limit})]
         self._record(events[1])
         return events
 
@@ -175,7 +176,8 @@ class Referee:
         episode's `reset`/`start`, or `end` when the schedule is complete."""
         out = []
         for ev in events:
-            out.append(self._event(ev.kind, t, {**ev.detail, "episode_t": ev.episode_t}))
+            out.append(self._event(ev.kind, t, {"episode_t": ev.episode_t}))
+            self.end_ball = tuple(ev.detail.get("ball", ()))  # the evaluator's, with the placement
             self.outcomes.append(Outcome(self.episode, self.robot, ev.kind, ev.episode_t))
             self._record(out[-1], ev.episode_t)
             self._reset_at = t + self.config.sim.reset_pause

@@ -13,6 +13,9 @@ from pathlib import Path
 
 import pytest
 
+from protege.runtime.geometry import Pose2D
+from protege.sim.world import Placement
+
 from protege.console.launcher import read_journal, summarize_episodes, summary_lines, write_summary
 from protege.runtime.messages import EpisodeEvent
 from protege.runtime.node import problem_summary
@@ -79,11 +82,11 @@ def test_the_summary_of_a_hand_written_journal(tmp_path):
 
 
 def test_the_sim_s_progress_lines_round_to_what_they_mean():
-    start = EpisodeEvent(episode=2, event="start", t=50.0, seed=1, robot="clumsy",
-                         detail={"robots": {"clumsy": [0.3671498864591549, -0.23913082582234962, -2.532996268944575],
-                                            "tank": [0.5, 0.6, 0.0]},
-                                 "ball": [0.0, 0.05], "time_limit": 75.0})
-    assert episode_line(start, 10) == \
+    start = EpisodeEvent(episode=2, event="start", t=50.0, seed=1, robot="clumsy", detail={"time_limit": 75.0})
+    placed = Placement(1, {"clumsy": Pose2D(0.3671498864591549, -0.23913082582234962, -2.532996268944575),
+                           "tank": Pose2D(0.5, 0.6, 0.0)}, (0.0, 0.05))
+    assert episode_line(start, 10) == "episode 3/10 clumsy: start, 75 s limit"  # the event knows no place ...
+    assert episode_line(start, 10, placed) == \
         "episode 3/10 clumsy: start, clumsy at (367, -239) mm heading -145 deg, ball at (0, 50) mm, 75 s limit"
     goal = EpisodeEvent(episode=2, event="goal", t=76.6, seed=1, robot="clumsy", detail={"episode_t": 26.6333333})
     assert episode_line(goal, 10) == "episode 3/10 clumsy: goal in 26.6 s"

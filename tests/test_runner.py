@@ -42,11 +42,13 @@ def test_the_referee_schedules_episodes_reports_outcomes_pauses_and_ends():
     first = ref.start(0.0)
     assert [e.event for e in first] == ["reset", "start"] and ref.running
     assert first[1].robot == "me" and first[1].seed == 5 and first[1].t == 100.0
-    assert first[1].detail["time_limit"] == 3.0 and first[1].detail["ball"] == [0.2, 0.1]
+    assert first[1].detail == {"time_limit": 3.0} and first[0].detail == {}  # the referee's word, no place
+    assert ref.placement is not None and ref.placement.ball == (0.2, 0.1)  # the placement stays the evaluator's
     assert "tank" in placed[0][1]  # the robot the episode is not about is parked
     assert ref.step(1.0, []) == []
     goal = ref.step(2.0, [WorldEvent("goal", 2.0, 2.0, {"ball": [1.6, 0.0]})])
-    assert [e.event for e in goal] == ["goal"] and goal[0].detail["episode_t"] == 2.0 and not ref.running
+    assert [e.event for e in goal] == ["goal"] and goal[0].detail == {"episode_t": 2.0} and not ref.running
+    assert ref.end_ball == (1.6, 0.0)  # where the ball ended: the evaluator's too, never on the event
     assert ref.step(2.2, []) == []  # the reset pause
     second = ref.step(2.5, [])
     assert [e.event for e in second] == ["reset", "start"] and second[1].robot == "tank" and second[1].seed == 5
