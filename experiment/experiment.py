@@ -61,7 +61,7 @@ from ..runtime.geometry import FieldSpec, Pose2D
 from ..console.launcher import count_outcomes
 from ..runtime.modelfile import write_atomically
 from ..runtime.messages import (
-    CommandRecord, DetectionFrame, EpisodeEvent, LearningPreference, Recognized, Truth, decode_any,
+    CommandRecord, DetectionFrame, EpisodeEvent, EpisodeTruth, LearningPreference, Recognized, Truth, decode_any,
 )
 from ..console.team import Team, load_team, parse_team
 from ..sim.config import SimConfig
