@@ -102,6 +102,9 @@ class Keys:
     def recognized(self, imitator: str) -> str:
         return f"{self.prefix}/imitator/{check_chunk('imitator', imitator)}/recognized"
 
+    def decision(self, imitator: str) -> str:
+        return f"{self.prefix}/imitator/{check_chunk('imitator', imitator)}/decision"
+
     def lp(self, imitator: str) -> str:
         return f"{self.prefix}/imitator/{check_chunk('imitator', imitator)}/lp"
 
@@ -155,6 +158,7 @@ KEY_KINDS: tuple[tuple[str, str], ...] = (
     ("imitator/*/recognized", "recognized"),
     ("imitator/*/prediction", "prediction"),
     ("imitator/*/lp", "learning_preference"),
+    ("imitator/*/decision", "decision"),
     ("imitator/*/model", "imitator_model"),
     ("episode", "episode_event"),
     ("truth/world", "truth"),

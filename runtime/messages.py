@@ -448,6 +448,36 @@ class LearningPreference(Message):
 
 
 @dataclass
+class DecisionCandidate:
+    name: str  # an item of the repertoire (with "x<k>" for a parameterized one)
+    score: float  # the policy's score for it (higher is better; see docs/acting.md for what each path scores)
+
+
+@dataclass
+class Decision(Message):
+    """One decision of a playing imitator and what followed, published when the item it chose ended."""
+
+    KIND: ClassVar[str] = "decision"
+    t: float  # s, when it decided
+    imitator: str
+    episode: int  # the referee's episode number (-1 before any)
+    item: str  # what it chose
+    primitives: list[str]  # what that meant, primitive by primitive
+    behaviour: bool  # a behaviour (several primitives), not a single primitive
+    path: str  # what decided: "vote", "model", "stall" or "prediction"
+    score: float
+    candidates: list[DecisionCandidate] = field(default_factory=list)  # the best-scored ones, best first
+    features: list[float] = field(default_factory=list)  # the situation features it decided in (docs/acting.md)
+    pose: list[float] = field(default_factory=list)  # [x, y, theta] of itself, from vision, at the decision
+    ball: list[float] = field(default_factory=list)  # [x, y] of the ball it acted on ([] = none)
+    predicted: list[float] = field(default_factory=list)  # [dx, dy, dtheta] it expected (its frame at the decision)
+    actual: list[float] = field(default_factory=list)  # [dx, dy, dtheta] vision showed by the end
+    ended: str = ""  # "done" (every primitive sent), "robot" or "ball" (departed from the prediction), "stopped"
+    t_end: float = 0.0  # s, when it ended
+    model: str = ""  # whose forward model's prediction decided ("" where none did)
+
+
+@dataclass
 class ModelItem:
     """One behaviour of one forward model, as the imitator's repertoire query shows it."""
 
@@ -596,6 +626,7 @@ CATALOGUE: tuple[type[Message], ...] = (
     Prediction,
     Recognized,
     LearningPreference,
+    Decision,
     ImitatorModel,
     NodeStatus,
     RobotStatus,

@@ -340,6 +340,9 @@ class Choice:
     gain: float  # estimated usefulness gained per second over staying in the situation
     value: float  # V of the situation at the decision
     candidates: int  # options compared
+    path: str = "model"  # what decided: "vote" (the demonstrators' experiences), "model" (predicted gain), "stall"
+    scores: tuple[tuple[str, float], ...] = ()  # the best-scored candidates (name, score), best first
+    features: tuple[float, ...] = ()  # the situation's features at the decision (features_of; () without a ball)
 
 
 Usefulness = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (d_ball_goal, d_robot_ball) arrays -> usefulness
@@ -427,7 +430,8 @@ class Policy:
         share = np.where(np.isfinite(scores), scores, 0.0) / max(float(votes.sum()), 1e-12)
         combined = np.where(share > 0, np.log(np.maximum(share, 1e-12)) + p.model_weight * model_gain, -np.inf)
         i = int(np.argmax(combined))
-        return Choice(self.options[i], float(share[i]), 0.0, len(self.options))
+        return Choice(self.options[i], float(share[i]), 0.0, len(self.options), "vote",
+                      _top(self.options, np.where(np.isfinite(combined), combined, -np.inf)), tuple(map(float, here)))
 
     def _option_for(self, item: tuple[str, ...]) -> int | None:
         """The option an experience of `item` votes for: the item itself, else its longest prefix that is one
@@ -513,7 +517,7 @@ class Policy:
         if self.stalled(view):
             self.stalls += 1
             i = int(self.rng.integers(len(self.options)))
-            return Choice(self.options[i], 0.0, 0.0, len(self.options))
+            return Choice(self.options[i], 0.0, 0.0, len(self.options), "stall")
         opts = self.options
         m = len(opts)
         ball = view.ball if view.ball is not None else (math.nan, math.nan)
@@ -551,7 +555,14 @@ class Policy:
         # ties: the shorter option (re-decide sooner), then a seeded random pick
         shortest = best[durations[best] <= durations[best].min() + 1e-9]
         i = int(shortest[int(self.rng.integers(len(shortest)))])
-        return Choice(opts[i], float(gain[i]), v_here, m)
+        return Choice(opts[i], float(gain[i]), v_here, m, "model", _top(opts, gain),
+                      tuple(map(float, here[0])) if view.ball is not None else ())
+
+
+def _top(options: Sequence[Option], scores: np.ndarray, n: int = 8) -> tuple[tuple[str, float], ...]:
+    """The `n` best-scored options as (name, score), best first (for the decision record)."""
+    order = np.argsort(-scores, kind="stable")[:n]
+    return tuple((options[int(i)].name, float(scores[int(i)])) for i in order if np.isfinite(scores[int(i)]))
 
 
 # ---------------------------------------------------------------- execution

@@ -1,7 +1,9 @@
 """The imitator's acting part: plays the episodes about the imitator with what was learned.
 
 At every decision :class:`ActingPart` builds nothing new: it asks the policy (agents/acting/) for an item of
-the repertoire and runs it primitive by primitive, from the imitator's own vision pose and the ball only.
+the repertoire and runs it primitive by primitive, from the imitator's own vision pose and the ball only. When
+an item ends, the decision and what followed go out as a :class:`~protege.runtime.messages.Decision` (the
+candidates and their scores, what decided, the predicted and the seen change), counted by path and kind.
 """
 
 from __future__ import annotations
@@ -9,7 +11,10 @@ from __future__ import annotations
 import math
 from typing import Mapping
 
-from ...runtime.messages import EpisodeEvent
+from typing import Callable
+
+from ...runtime.geometry import wrap_angle
+from ...runtime.messages import Decision, DecisionCandidate, EpisodeEvent, Message
 from ..acting.policy import ActingParams, Choice, Executor, ExperienceMemory, Policy
 from ..acting.repertoire import Repertoire, build_policy
 from ..learning.items import PrimitiveEffect
@@ -22,7 +27,9 @@ class ActingPart:
     """Plays the episodes about the imitator with a policy built from what was learned at their start."""
 
     def __init__(self, effects: Mapping[str, PrimitiveEffect], acting: ActingParams, repertoire: Repertoire,
-                 learning: LearningPart | None, *, max_pose_age: float = 0.2, settle: float = 0.0) -> None:
+                 learning: LearningPart | None, *, max_pose_age: float = 0.2, settle: float = 0.0,
+                 robot: str = "", emit: Callable[[Message], None] | None = None,
+                 count: Callable[[str], None] | None = None) -> None:
         self.effects = dict(effects)
         self.acting = acting
         self.repertoire = repertoire
@@ -41,6 +48,11 @@ class ActingPart:
         self.last_choice: Choice | None = None
         self.waiting = ""  # why the last control pass executed nothing while playing ("busy", "no_fresh_pose")
         self._episodes = 0
+        self.robot = robot
+        self.episode = -1
+        self._emit = emit
+        self._count = count
+        self._open: tuple[Choice, Situation] | None = None  # the running item's decision and where it was taken
 
     def on_own_pose(self, t: float, x: float, y: float, theta: float) -> None:
         if self.own is None or t > self.own.t:
@@ -49,6 +61,7 @@ class ActingPart:
     def start(self, event: EpisodeEvent) -> None:
         """An episode about the imitator starts: build the policy from everything learned so far."""
         self.playing = True
+        self.episode = event.episode
         self.episode_start = event.t
         self.busy_until = -math.inf
         self.executor = Executor(self.acting)
@@ -61,6 +74,8 @@ class ActingPart:
                                        self.acting, LearningParams(), seed=seed)
 
     def stop(self) -> None:
+        if self.playing and self.own is not None:
+            self._close(Situation(self.own.x, self.own.y, self.own.theta, None, t=self.own.t), "stopped")
         self.playing = False
         self.executor.abandon()
 
@@ -83,12 +98,39 @@ class ActingPart:
             if why == "robot" and self.last_choice is not None:
                 self.policy.failed(self.last_choice.option)
         if name is None:
+            self._close(view, why or "done")
             choice = self.policy.choose(view)
             self.last_choice = choice
             self.decisions += 1
+            self._open = (choice, view)
+            if self._count is not None:
+                kind = "behaviour" if len(choice.option.primitives) > 1 else "primitive"
+                self._count(f"acting/path/{choice.path}")
+                self._count(f"acting/kind/{kind}")
             self.executor.begin(choice, view)
             name, _ = self.executor.next_primitive(view)
         return [name] if name is not None else []
+
+    def _close(self, now: Situation, ended: str) -> None:
+        """The running item ended: its decision, with what vision showed since, goes out."""
+        if self._open is None:
+            return
+        choice, start = self._open
+        self._open = None
+        if self._count is not None and ended in ("robot", "ball"):
+            self._count(f"acting/departed/{ended}")
+        if self._emit is None:
+            return
+        c, s = math.cos(start.theta), math.sin(start.theta)
+        dx, dy = now.x - start.x, now.y - start.y
+        option = choice.option
+        self._emit(Decision(
+            t=start.t, imitator=self.robot, episode=self.episode, item=option.name, primitives=list(option.primitives),
+            behaviour=len(option.primitives) > 1, path=choice.path, score=choice.gain,
+            candidates=[DecisionCandidate(n, v) for n, v in choice.scores], features=list(choice.features),
+            pose=[start.x, start.y, start.theta], ball=list(start.ball) if start.ball is not None else [],
+            predicted=list(option.change), actual=[c * dx + s * dy, -s * dx + c * dy, wrap_angle(now.theta - start.theta)],
+            ended=ended, t_end=now.t))
 
     def executed_primitive(self, t_end: float) -> None:
         self.executed += 1

@@ -264,7 +264,8 @@ class ImitatorBrain:
                     effects, self.demonstrators, params.learning, params.acting, field_spec)
                 if params.learn:
                     self.add_listener(self.learning)
-            self.acting = ActingPart(effects, params.acting, params.repertoire, self.learning)
+            self.acting = ActingPart(effects, params.acting, params.repertoire, self.learning, robot=robot,
+                                     emit=self.emit, count=self.counters.add)
         else:
             self.mode = SelfObserveMode(self, profile, params.self_observation, frame_period, field_spec)
         self.recognizer = recognizer

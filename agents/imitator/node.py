@@ -37,6 +37,7 @@ Run by the launcher: ``python -m protege.agents.imitator.node --config imitator.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -54,7 +55,7 @@ from ...runtime.clock import LockstepParticipant
 from ...runtime.config import ConfigError, build_params, check_fields, read_config_file
 from ...runtime.keys import Keys
 from ...runtime.messages import (
-    DetectionFrame, EpisodeEvent, GapBridges, ImitatorModel, LearningPreference, ModelAccuracy,
+    Decision, DetectionFrame, EpisodeEvent, GapBridges, ImitatorModel, LearningPreference, ModelAccuracy,
     ModelItem, ModelTable, Prediction, Recognized, RobotPose,
 )
 from ...runtime.node import STATE_DIR_ENV, Node, configure_logging, run_node_cli
@@ -95,6 +96,13 @@ class ImitatorConfig(RobotNodeConfig):
             return path
         folder = os.environ.get(STATE_DIR_ENV, "")
         return str(Path(folder) / f"imitator-{self.robot}.npz") if folder else ""
+
+    @property
+    def decisions_file(self) -> str:
+        """Where a launched imitator appends every decision it plays (JSON lines, the `decision` message's
+        fields): the run folder's state/decisions-<robot>.jsonl ("" without a launcher's state folder)."""
+        folder = os.environ.get(STATE_DIR_ENV, "")
+        return str(Path(folder) / f"decisions-{self.robot}.jsonl") if folder else ""
 
     @property
     def demonstrators(self) -> tuple[str, ...]:
@@ -150,6 +158,7 @@ class ImitatorNode(Node):
         self.saves = 0  # state files written
         self._queryable: Any = None
         self._held: list[tuple[int, float, float]] = []  # lockstep ticks waiting for their frame
+        self._decisions: Any = None  # the open decisions file (JSON lines), once the first decision came
         self._last_frame_t = -math.inf
 
     @property
@@ -166,6 +175,7 @@ class ImitatorNode(Node):
             self._publishers[Recognized] = self._recognized
             self._publishers[Prediction] = self.publisher(keys.prediction(me), Prediction)
             self._publishers[LearningPreference] = self.publisher(keys.lp(me), LearningPreference)
+            self._publishers[Decision] = self.publisher(keys.decision(me), Decision)
             # answered on the node's thread (spin_once), never on zenoh's: the brain is not thread-safe
             self._queryable = self.session.declare_queryable(keys.model(me))
             self.close_on_exit(self._queryable.undeclare, "the model queryable")
@@ -243,6 +253,22 @@ class ImitatorNode(Node):
                 self.counters.add(f"unpublished/{type(msg).__name__}")
                 continue
             pub.put(msg)
+            if isinstance(msg, Decision):
+                self._record_decision(msg)
+
+    def _record_decision(self, decision: Decision) -> None:
+        """Append the decision to the run folder's decisions file; a failure is counted, never fatal."""
+        path = self.config.decisions_file
+        if not path:
+            return
+        try:
+            if self._decisions is None:
+                self._decisions = open(path, "a", buffering=1)
+            self._decisions.write(json.dumps(decision.to_dict()) + "\n")
+        except OSError as exc:
+            self.counters.add("decisions/write_errors")
+            if self.counters.get("decisions/write_errors") == 1:
+                self.log.warning("cannot record decisions in %s: %s", path, exc)
 
     # ------------------------------------------------------------ time and control
     def _on_tick(self, tick: int, t: float) -> None:
@@ -324,6 +350,9 @@ class ImitatorNode(Node):
 
     def finish(self) -> None:
         """End of the run: flush every demonstrator, publish the last pieces, save, say what was recognised."""
+        if self._decisions is not None:
+            self._decisions.close()
+            self._decisions = None
         if self.params.mode in LEARNING_MODES:
             self.brain.finish()
             self._publish()
