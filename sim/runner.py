@@ -30,7 +30,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, NamedTuple
 
 import numpy as np
 
@@ -65,16 +65,13 @@ class RunnerParams:
             raise ValueError("runner: time_limit and max_seconds must not be negative")
 
 
-@dataclass(frozen=True)
-class LoggedCommand:
-    """One entry of a robot's command log, as the runner executed it (the evaluator's truth)."""
+class LoggedCommand(NamedTuple):
+    """One entry of a robot's command log, as the runner executed it (the evaluator's truth); a plain
+    (primitive, t_start, duration) tuple, as the recognition's scoring reads it."""
 
     primitive: str
     t_start: float  # s, when it was sent
     duration: float  # s, until its end
-
-    def __iter__(self):  # unpacks as (primitive, t_start, duration), like the tuples the recognition scores
-        return iter((self.primitive, self.t_start, self.duration))
 
 
 @dataclass
