@@ -7,8 +7,11 @@ from what *vision* shows (its :class:`~protege.agents.worldview.WorldView`):
 
 ``bc``          behavioural cloning, the standard imitation-learning baseline:
                 every demonstrator's recognised primitives with the situation
-                each was seen in, pooled; in play, a k-nearest-neighbour vote of
-                the recorded situations nearest to the current one;
+                each was seen in, pooled (the saboteur's too: combining without
+                comparing is what the paper argues against); in play, a
+                k-nearest-neighbour vote of the recorded situations nearest to
+                the current one;
+``bc_best``     the same cloner on the best demonstrator's pieces only;
 ``mimic_best``  replays the recognised primitive sequence of the demonstration
                 (of the best demonstrator) whose start is most like the current
                 start, open loop;
@@ -16,23 +19,32 @@ from what *vision* shows (its :class:`~protege.agents.worldview.WorldView`):
 ``oracle``      the ``expert`` skill on the imitator's body, run on ground-truth
                 poses (the runner's ``vision=False``): the upper bound.
 
-A *situation* is the same for every body, anywhere on the field: the ball in
-the robot's frame (ahead, to the left), and the direction and distance of the
-attacked goal from the robot, in its frame. See :func:`situation_vector`.
+A *situation* is described exactly as the imitator's own policy describes it
+(:func:`protege.agents.acting.policy.features_of`: the ball's range and bearing
+from the robot, its alignment with the attacked goal, its distance to the goal),
+distances scaled and angles wrapped as the policy's kernel does, so the cloners
+and the imitator see the same world. See :func:`situation_vector`.
+
+A launched team plays a cloner as the skill of the imitator's robot: its
+training is a JSON file (``BaselineParams.data``, written by the experiment).
 """
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Protocol, Sequence
+from pathlib import Path
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
 from ..hardware.profiles import BodyProfile
-from ..runtime.geometry import DEFAULT_FIELD, FieldSpec, wrap_angle
+from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
+from ..agents.acting.policy import ANGLE_COLUMNS, ActingParams, features_of
 from ..agents.demonstrators.skills import Skill, make_skill
 from ..agents.worldview import WorldView
+from ..runtime.messages import Recognized
 
 #: recognised labels that are not something the imitator can do (never cloned or replayed)
 NOT_PRIMITIVES: tuple[str, ...] = ("gap", "idle")
@@ -44,40 +56,34 @@ class BaselineParams:
 
     max_pose_age: float = 0.5  # s; an older pose of myself or of the ball means "I do not know" (idle)
     k: int = 5  # bc: neighbours that vote
-    ball_scale: float = 0.15  # m; bc/mimic: a ball position difference worth one unit of situation distance
-    goal_scale: float = 0.5  # m; ... a goal distance difference worth one unit
-    angle_scale: float = 0.5  # rad; ... a goal direction difference worth one unit
     distance_weighted: bool = True  # bc: nearer neighbours' votes count more (1 / (d + vote_epsilon))
     vote_epsilon: float = 0.05  # bc: keeps a zero-distance neighbour's vote finite
     replay_idle_at_end: bool = True  # mimic_best: idle when the sequence is done (False: replay it again)
+    data: str = ""  # a training file (write_training) to load: how a launched team's robot gets what it clones
 
 
-class Piece(Protocol):
-    """A recognised piece of a demonstration (a Segment or a Recognized message)."""
-
-    label: str
-    start_t: float
-    end_t: float
+Piece = Recognized  # a recognised piece of a demonstration, as the imitator published it
 
 
 # ---------------------------------------------------------------- situations
 
+#: The policy's scales: one scaled unit of each feature (agents/acting/policy.py ActingParams).
+_ACTING = ActingParams()
+SCALES = np.array([_ACTING.range_scale, _ACTING.bearing_scale, _ACTING.alignment_scale, _ACTING.goal_distance_scale])
+
 
 def situation_vector(x: float, y: float, theta: float, ball_x: float, ball_y: float,
-                     spec: FieldSpec = DEFAULT_FIELD, params: BaselineParams = BaselineParams()) -> np.ndarray:
-    """The situation of a robot at (x, y, theta) with the ball at (ball_x, ball_y), scaled for distances.
+                     spec: FieldSpec = DEFAULT_FIELD, params: "BaselineParams | None" = None) -> np.ndarray:
+    """The situation of a robot at (x, y, theta) with the ball at (ball_x, ball_y): the imitator's policy's
+    features [range, bearing, alignment, ball-goal distance] (m and rad, unscaled)."""
+    return features_of(np.array([[x, y, theta, ball_x, ball_y]]), spec)[0]
 
-    [ball ahead, ball left] / ball_scale, [cos, sin of the attacked goal's bearing] / angle_scale,
-    [distance to the attacked goal] / goal_scale: the ball in my frame and the goal direction in my frame.
-    """
-    c, s = math.cos(theta), math.sin(theta)
-    dx, dy = ball_x - x, ball_y - y
-    ahead, left = c * dx + s * dy, -s * dx + c * dy
-    gx, gy = spec.half_length - x, -y
-    bearing = wrap_angle(math.atan2(gy, gx) - theta)
-    return np.array([ahead / params.ball_scale, left / params.ball_scale,
-                     math.cos(bearing) / params.angle_scale, math.sin(bearing) / params.angle_scale,
-                     math.hypot(gx, gy) / params.goal_scale])
+
+def situation_distances(stored: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """Scaled distance of `query` to each stored situation, angles wrapped (the policy's kernel distance)."""
+    d = np.asarray(stored, dtype=float).reshape(-1, 4) - np.asarray(query, dtype=float)[None, :]
+    d[:, ANGLE_COLUMNS] = (d[:, ANGLE_COLUMNS] + math.pi) % (2.0 * math.pi) - math.pi
+    return np.sqrt(((d / SCALES) ** 2).sum(axis=1))
 
 
 def view_situation(view: WorldView, me: str, params: BaselineParams) -> np.ndarray | None:
@@ -146,14 +152,16 @@ class BehaviouralCloning:
             raise ValueError(f"bc: k must be >= 1, not {self.params.k}")
         self.phase = "idle"
         self._labels: list[str] = []
-        self._x = np.zeros((0, 5))
+        self._x = np.zeros((0, 4))
+        if not samples and self.params.data:
+            samples = read_training(self.params.data).samples
         if samples:
             self.fit(samples)
 
     def fit(self, samples: Sequence[Sample]) -> "BehaviouralCloning":
         """Keep the samples (replacing earlier ones)."""
         self._labels = [s.primitive for s in samples]
-        self._x = np.asarray([s.situation for s in samples], dtype=float).reshape(-1, 5)
+        self._x = np.asarray([s.situation for s in samples], dtype=float).reshape(-1, 4)
         return self
 
     @property
@@ -169,8 +177,7 @@ class BehaviouralCloning:
         keep = [i for i, lab in enumerate(self._labels) if lab in allowed]
         if not keep:
             return None
-        x = self._x[keep]
-        d = np.linalg.norm(x - np.asarray(situation, dtype=float)[None, :], axis=1)
+        d = situation_distances(self._x[keep], situation)
         k = min(self.params.k, len(keep))
         nearest = np.argsort(d, kind="stable")[:k]
         votes: dict[str, float] = {}
@@ -237,6 +244,8 @@ class MimicBest:
 
     def __init__(self, params: BaselineParams | None = None, demonstrations: Sequence[Demonstration] = ()) -> None:
         self.params = params if params is not None else BaselineParams()
+        if not demonstrations and self.params.data:
+            demonstrations = [d for ds in read_training(self.params.data).demonstrations.values() for d in ds]
         self.demonstrations: list[Demonstration] = [d for d in demonstrations if d.primitives]
         self.chosen: Demonstration | None = None
         self.phase = "idle"
@@ -251,7 +260,7 @@ class MimicBest:
         """The demonstration whose start situation is nearest to `start` (first on ties)."""
         if not self.demonstrations:
             return None
-        d = [float(np.linalg.norm(demo.start - start)) for demo in self.demonstrations]
+        d = situation_distances(np.stack([demo.start for demo in self.demonstrations]), start)
         return self.demonstrations[int(np.argmin(d))]
 
     def decide(self, view: WorldView, me: str, profile: BodyProfile, rng: Any) -> str | None:
@@ -293,41 +302,32 @@ def random_skill() -> Skill:
 
 @dataclass(frozen=True)
 class BaselineSpec:
-    """How the experiment runs one baseline."""
+    """How the experiment runs one skill baseline."""
 
     name: str
     truth: bool = False  # play on ground-truth poses (the runner's vision=False)
-    needs: str = ""  # what it is built from: "samples" (bc), "demonstrations" (mimic_best), "" (nothing)
     about: str = ""
 
 
 BASELINES: dict[str, BaselineSpec] = {
-    "bc": BaselineSpec("bc", needs="samples", about="behavioural cloning: k-NN over pooled recognised primitives"),
-    "mimic_best": BaselineSpec("mimic_best", needs="demonstrations",
+    "bc": BaselineSpec("bc", about="behavioural cloning: k-NN over every demonstrator's recognised primitives"),
+    "bc_best": BaselineSpec("bc_best", about="behavioural cloning on the best demonstrator's recognised primitives"),
+    "mimic_best": BaselineSpec("mimic_best",
                                about="replays the best demonstrator's recognised primitives from its nearest start"),
     "random": BaselineSpec("random", about="uniform random primitives"),
     "oracle": BaselineSpec("oracle", truth=True, about="the expert skill on the imitator's body, on truth poses"),
 }
-
-
-def make_baseline(name: str, *, samples: Sequence[Sample] = (), demonstrations: Sequence[Demonstration] = (),
-                  params: BaselineParams | None = None) -> Skill:
-    """A baseline skill by name (see :data:`BASELINES`); run ``oracle`` with the runner's ``vision=False``."""
-    if name == "bc":
-        return BehaviouralCloning(params, samples)
-    if name == "mimic_best":
-        return MimicBest(params, demonstrations)
-    if name == "random":
-        return random_skill()
-    if name == "oracle":
-        return oracle_skill()
-    raise ValueError(f"unknown baseline {name!r}; known: {', '.join(BASELINES)} "
-                     "(primitives_only and pooled are settings of the imitator's own policy)")
+#: How a launched team's robot plays each skill baseline: its skill ("module:Class"; the training file goes in
+#: skill_params.data).
+SKILL_TARGETS: dict[str, str] = {
+    "bc": f"{__name__}:BehaviouralCloning", "bc_best": f"{__name__}:BehaviouralCloning",
+    "mimic_best": f"{__name__}:MimicBest", "random": "random", "oracle": "expert",
+}
 
 
 @dataclass
 class Training:
-    """What the demonstrations phase hands the baselines: pooled samples and per-demonstrator demonstrations."""
+    """What the demonstrations phase hands the cloners: per demonstrator its samples and its demonstrations."""
 
     samples: list[Sample] = field(default_factory=list)
     demonstrations: dict[str, list[Demonstration]] = field(default_factory=dict)
@@ -340,3 +340,55 @@ class Training:
         demo = demonstration_from_pieces(pieces, poses, ball, source=source, seed=seed, spec=spec, params=params)
         if demo is not None and demo.primitives:
             self.demonstrations.setdefault(source, []).append(demo)
+
+    def of(self, sources: Iterable[str] | None) -> "Training":
+        """Only these demonstrators' samples and demonstrations (None: all)."""
+        if sources is None:
+            return self
+        keep = set(sources)
+        return Training([s for s in self.samples if s.source in keep],
+                        {k: v for k, v in self.demonstrations.items() if k in keep})
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"samples": [[s.primitive, s.source, [float(v) for v in s.situation]] for s in self.samples],
+                "demonstrations": {k: [{"start": [float(v) for v in d.start], "primitives": list(d.primitives),
+                                        "seed": d.seed} for d in v] for k, v in self.demonstrations.items()}}
+
+    @classmethod
+    def from_dict(cls, data: Any) -> "Training":
+        samples = [Sample(np.asarray(x, dtype=float), str(p), str(src)) for p, src, x in data["samples"]]
+        demos = {k: [Demonstration(np.asarray(d["start"], dtype=float), tuple(d["primitives"]), k, d.get("seed"))
+                     for d in v] for k, v in data["demonstrations"].items()}
+        return cls(samples, demos)
+
+
+def write_training(training: Training, path: str | Path) -> Path:
+    """The cloners' training as a JSON file (what a launched robot's skill loads: BaselineParams.data)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(training.to_dict()))
+    return path
+
+
+def read_training(path: str | Path) -> Training:
+    try:
+        return Training.from_dict(json.loads(Path(path).read_text()))
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"baseline training file {path}: {exc}") from None
+
+
+def make_baseline(name: str, training: Training = Training(), *, best: str = "",
+                  params: BaselineParams | None = None) -> Skill:
+    """A skill baseline by name (see :data:`BASELINES`) from what the demonstrations taught (`best`: the best
+    demonstrator, for bc_best and mimic_best); run ``oracle`` with the runner's ``vision=False``."""
+    if name == "bc":
+        return BehaviouralCloning(params, training.samples)
+    if name == "bc_best":
+        return BehaviouralCloning(params, training.of([best]).samples)
+    if name == "mimic_best":
+        return MimicBest(params, training.demonstrations.get(best, []))
+    if name == "random":
+        return random_skill()
+    if name == "oracle":
+        return oracle_skill()
+    raise ValueError(f"unknown skill baseline {name!r}; known: {', '.join(BASELINES)}")

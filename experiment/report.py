@@ -6,8 +6,11 @@ prediction accuracy, recognition confusion per body, the goals of issue #10 and
 the episode records with trajectories). :func:`write_report` turns it into
 
 ``results.json``   the schema of docs/experiment.md (checked by :func:`validate_results`);
-``results.md``     the table, imitator vs demonstrators vs baselines, and the goals met or missed;
-``*.png``          trajectories on the field, LP over time, confusion per body, the repertoire.
+``results.md``     one table in one mode (success with its 95 % interval, time over every start beside the
+                   successful-only median), the imitator against each agent on their shared starts, why the
+                   misses missed, what decided, the LPs, recognition, the repertoire, the goals met or missed;
+``*.png``          trajectories on the field, LP over time, confusion per body, the repertoire, and the
+                   imitator's decisions along a failed episode.
 
 Pictures use matplotlib's Agg backend (no display needed); matplotlib is the
 ``report`` extra, imported only when pictures are drawn.
@@ -32,11 +35,12 @@ from .metrics import (
     stats_by_agent,
 )
 
-SCHEMA_VERSION = 1
-MODES: tuple[str, ...] = ("multi-process", "in-process")
+SCHEMA_VERSION = 2
+MODES: tuple[str, ...] = ("launched, vision", "in-process, vision", "in-process, truth")
 ROLES: tuple[str, ...] = ("imitator", "demonstrator", "baseline")
-AGENT_FIELDS: tuple[str, ...] = ("episodes", "goals", "success_rate", "median_time_to_goal", "mean_time_to_goal",
-                                 "own_goals", "path_length")
+AGENT_FIELDS: tuple[str, ...] = ("episodes", "goals", "success_rate", "success_interval", "median_time_all_starts",
+                                 "mean_time_capped", "median_time_to_goal", "mean_time_to_goal", "own_goals",
+                                 "path_length", "causes")
 REPERTOIRE_FIELDS: tuple[str, ...] = ("name", "primitives", "permanency", "model", "source")
 
 
@@ -51,6 +55,7 @@ class ReportParams:
     confusion_name: str = "confusion.png"
     repertoire_name: str = "repertoire.png"
     dpi: int = 110
+    decisions_name: str = "decisions.png"
     trajectory_agents: int = 4  # at most this many agents drawn from the same start
     keep_trajectories: bool = False  # write every trajectory into results.json too (large)
 
@@ -182,7 +187,12 @@ def validate_results(data: Any) -> list[str]:
                 errs.append(f"{at}.{k}: must be an integer >= 0, not {s[k]!r}")
         if "success_rate" in s and not (_is_num(s["success_rate"]) and 0.0 <= s["success_rate"] <= 1.0):
             errs.append(f"{at}.success_rate: must be a number in [0, 1], not {s['success_rate']!r}")
-        for k in ("median_time_to_goal", "mean_time_to_goal", "path_length"):
+        ci = s.get("success_interval")
+        if ci is not None and not (isinstance(ci, list) and len(ci) == 2 and all(_is_num(v) for v in ci)
+                                   and 0.0 <= ci[0] <= s.get("success_rate", ci[0]) <= ci[1] <= 1.0):
+            errs.append(f"{at}.success_interval: must be [low, high] around the success rate, within [0, 1]")
+        for k in ("median_time_to_goal", "mean_time_to_goal", "path_length", "median_time_all_starts",
+                  "mean_time_capped"):
             if k in s and s[k] is not None and not (_is_num(s[k]) and s[k] >= 0):
                 errs.append(f"{at}.{k}: must be a number >= 0 or null, not {s[k]!r}")
         if _is_int(s.get("goals")) and _is_int(s.get("episodes")):
@@ -296,21 +306,62 @@ def _ordered_agents(results: ExperimentResults) -> list[str]:
     return sorted(names, key=lambda a: (order.get(results.role(a), 3), names.index(a)))
 
 
-def markdown(results: ExperimentResults) -> str:
-    """The results table, the goals met or missed, and how the figures were produced."""
-    lines = [f"# Experiment results{' — ' + results.team if results.team else ''}", ""]
-    run_seeds = results.extra.get("experiment_seeds")
-    lines.append(f"Produced by the **{results.mode}** run"
-                 f"{f', experiment seeds {run_seeds}' if run_seeds else ''}: evaluation starts from placement seeds "
-                 f"{', '.join(str(s) for s in results.seeds)}. "
-                 "Median and mean times to goal use successful episodes only (– when there were none).")
-    lines += ["", "| agent | role | episodes | success | median time (s) | mean time (s) | own goals | path length (m) |",
-              "|---|---|---:|---:|---:|---:|---:|---:|"]
+def results_table(results: ExperimentResults) -> list[str]:
+    """The one table: every agent's success with its interval and its time over every start."""
+    lines = ["| agent | role | success (95 % interval) | median time, all starts (s) | mean time, miss = limit (s) | "
+             "median time, goals only (s) | own goals | path (m) |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
     for a in _ordered_agents(results):
         s = results.agents[a]
-        lines.append(f"| {a} | {results.role(a)} | {s.episodes} | {s.goals}/{s.episodes} ({s.success_rate:.0%}) | "
-                     f"{_cell(s.median_time_to_goal, '.1f')} | {_cell(s.mean_time_to_goal, '.1f')} | "
+        name = f"{a} (truth)" if a == "oracle" else a
+        lines.append(f"| {name} | {results.role(a)} | {s.goals}/{s.episodes} = {s.success_rate:.0%} "
+                     f"({s.success_low:.0%}–{s.success_high:.0%}) | {_cell(s.median_time_all, '.1f')} | "
+                     f"{_cell(s.mean_time_capped, '.1f')} | {_cell(s.median_time_to_goal, '.1f')} | "
                      f"{s.own_goals} | {_cell(s.path_length, '.2f')} |")
+    return lines
+
+
+def markdown(results: ExperimentResults) -> str:
+    """The results table, the paired comparisons, why misses missed, what decided, and the goals."""
+    lines = [f"# Experiment results{' — ' + results.team if results.team else ''}", ""]
+    x = results.extra
+    run_seeds = x.get("experiment_seeds")
+    lines.append(f"Every row: the **{results.mode}** run (the oracle alone on truth, marked), "
+                 f"{x.get('seed_role', '')} seeds {run_seeds}: evaluation starts from placement seeds "
+                 f"{', '.join(str(s) for s in results.seeds)}. Time over all starts counts a miss as never "
+                 "(the median exists when more than half scored) or as the time limit (the mean); the "
+                 "goals-only median is shown beside, for what it is (survivorship).")
+    lines += [""] + results_table(results)
+    comparisons = x.get("comparisons") or {}
+    if comparisons:
+        lines += ["", "## Paired comparisons: the imitator against each agent on the starts both played", "",
+                  "| against | starts | success: imitator / other better | success (McNemar) | "
+                  "time: imitator / other faster | time (sign test) |", "|---|---:|---:|---|---:|---|"]
+        for other, c in comparisons.items():
+            s, t = c["success"], c["time"]
+            lines.append(f"| {other} | {s['pairs']} | {s['a_better']} / {s['b_better']} | {c['success_verdict']} | "
+                         f"{t['a_better']} / {t['b_better']} | {c['time_verdict']} |")
+    if any(s.causes for s in results.agents.values()):
+        causes = sorted({k for s in results.agents.values() for k in s.causes})
+        lines += ["", "## Why the misses missed", "", "| agent | misses | " + " | ".join(causes) + " |",
+                  "|---|---:|" + "---:|" * len(causes)]
+        for a in _ordered_agents(results):
+            s = results.agents[a]
+            if s.episodes - s.goals:
+                lines.append(f"| {a} | {s.episodes - s.goals} | " + " | ".join(str(s.causes.get(k, 0))
+                                                                             for k in causes) + " |")
+    decisions = x.get("decisions") or {}
+    if decisions:
+        paths = sorted({p for d in decisions.values() for p in d["paths"]})
+        lines += ["", "## What decided", "", "| agent | decisions | " + " | ".join(paths) +
+                  " | behaviours chosen | time in behaviours | departed |", "|---|---:|" + "---:|" * len(paths) +
+                  "---:|---:|---:|"]
+        for a, d in decisions.items():
+            departed = sum(v for k, v in d["ended"].items() if k in ("robot", "ball"))
+            lines.append(f"| {a} | {d['decisions']} | " + " | ".join(
+                f"{d['paths'].get(p, 0) / d['decisions']:.0%}" for p in paths) +
+                f" | {d['behaviour_share']:.0%} | {d['behaviour_time_share']:.0%} | "
+                f"{departed / d['decisions']:.0%} |")
     if results.lp:
         lines += ["", "## Learning preference (final, highest first)", "", "| demonstrator | LP |"
                   + (" prediction accuracy |" if results.prediction_accuracy else ""),
@@ -508,6 +559,50 @@ def plot_repertoire(results: ExperimentResults, path: Path, params: ReportParams
     return path
 
 
+def failed_episode(results: ExperimentResults, agent: str = "imitator") -> tuple[EpisodeRecord, list[dict]] | None:
+    """The agent's first missed episode that has its decisions recorded (and them), else None."""
+    decisions = results.extra.get("episode_decisions", {}).get(agent, {})
+    for r in results.episodes:
+        if r.agent == agent and r.outcome != "goal" and r.trajectory:
+            found = decisions.get(str(r.seed))
+            if found:
+                return r, found
+    return None
+
+
+def plot_decisions(results: ExperimentResults, path: Path, params: ReportParams = ReportParams(),
+                   spec: FieldSpec = DEFAULT_FIELD) -> Path:
+    """The imitator's decisions along one failed episode: where it decided what, coloured by what decided."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(9, 5.6), layout="constrained")
+    draw_field(ax, spec)
+    found = failed_episode(results)
+    if found is None:
+        ax.set_title("Decisions along a failed episode (the imitator missed none, or recorded no decisions)")
+    else:
+        r, decisions = found
+        ax.plot([p.x for p in r.trajectory], [p.y for p in r.trajectory], color="0.3", lw=1.2, label="robot (truth)")
+        ax.plot([p.ball_x for p in r.trajectory], [p.ball_y for p in r.trajectory], color="orange", lw=1.2, ls="--",
+                label="ball (truth)")
+        colours = {"vote": "tab:blue", "model": "tab:green", "stall": "tab:red", "prediction": "tab:purple"}
+        seen: set[str] = set()
+        for d in decisions:
+            x, y, th = d["pose"]
+            c = colours.get(d["path"], "black")
+            label = d["path"] if d["path"] not in seen else None
+            seen.add(d["path"])
+            ax.plot(x, y, marker="o" if d["behaviour"] else ".", color=c, ms=7 if d["behaviour"] else 5, ls="none",
+                    label=label, zorder=4)
+            ax.annotate("", xy=(x + 0.08 * math.cos(th), y + 0.08 * math.sin(th)), xytext=(x, y),
+                        arrowprops={"arrowstyle": "->", "color": c, "lw": 0.8}, zorder=4)
+        ax.set_title(f"Imitator, seed {r.seed}: {r.outcome.replace('_', ' ')} ({r.cause or 'miss'}) after "
+                     f"{r.time:.0f} s; {len(decisions)} decisions (large dot = a behaviour)")
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=4, fontsize=8, frameon=False)
+    fig.savefig(path, dpi=params.dpi, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
 # ---------------------------------------------------------------- writing
 
 
@@ -540,6 +635,7 @@ def write_report(results: ExperimentResults, folder: str | Path, params: ReportP
         plot_lp(results, out / params.lp_name, params),
         plot_confusion(results, out / params.confusion_name, params),
         plot_repertoire(results, out / params.repertoire_name, params),
+        plot_decisions(results, out / params.decisions_name, params, spec),
     )
     return ReportFiles(out, jpath, mpath, pictures)
 

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Sequence
+from typing import Callable, Iterable, Literal, Sequence
 
 import numpy as np
 
@@ -46,6 +46,8 @@ Change = tuple[float, float, float]  # (dx, dy, dtheta) in the robot frame at th
 class ActingParams:
     """How the imitator chooses and executes items; the team file's [imitator.acting] table."""
 
+    policy: Literal["awknn"] = "awknn"  # the decision rule (docs/acting.md): awknn = advantage-weighted
+    # nearest-neighbour cloning of the recognised items, with a model-based fallback
     discount_half_life: float = 20.0  # s; what followed an item counts half after this long (long enough that a
     # goal credits the pushes that set it up, not only the last one: 4 s scored 6 of 16, 20 s 13 of 16)
     range_scale: float = 0.075  # m; one scaled unit of the ball's distance from the robot
@@ -539,7 +541,7 @@ class Policy:
             voted = self._vote(here[0], gain)
             if voted is not None:
                 return voted
-        if learned and p.lookahead > 1:
+        if view.ball is not None and p.lookahead > 1:  # with nothing learned too: the same machinery, empty memory
             beam = np.argsort(-gain)[: p.beam]
             u2, s2 = self._expand(s1[beam], shifts)
             v2 = self._values(self._features(s2)).reshape(len(beam), m)

@@ -11,9 +11,9 @@ Repertoires:
 
 * ``learned``: the primitives, plus the main model's behaviours (the
   imitator's own, and with ``use_candidates`` those in the candidate buffer);
-  experiences weighted by each demonstrator's learning preference;
-* ``pooled``: every behaviour of every demonstrator's model, every
-  demonstrator trusted alike (combining without comparing: a baseline);
+  experiences weighted by each demonstrator's learning preference (the
+  ``pooled`` baseline is this, from a learner that trusts everyone alike:
+  experiment/learners.py);
 * ``primitives_only``: the primitives and nothing learned (the ablation).
 """
 
@@ -31,8 +31,8 @@ from ..learning.params import LearningParams
 from ..learning.situation import Situation, outcome, usefulness
 from .policy import ActingParams, EpisodeItem, ExperienceMemory, Option, Policy, make_option, situation_features
 
-Repertoire = Literal["learned", "pooled", "primitives_only"]
-REPERTOIRES: tuple[str, ...] = ("learned", "pooled", "primitives_only")
+Repertoire = Literal["learned", "primitives_only"]
+REPERTOIRES: tuple[str, ...] = ("learned", "primitives_only")
 
 
 def effects_table(effects: Mapping[str, PrimitiveEffect]) -> dict[str, tuple[tuple[float, float, float], float]]:
@@ -46,16 +46,7 @@ def options_for(learner: Learner | None, effects: Mapping[str, PrimitiveEffect],
     opts = [make_option(n, (n,), table) for n in effects]
     if learner is None or repertoire == "primitives_only":
         return opts
-    if repertoire == "learned":
-        behaviours = [b for b in learner.main_repertoire() if use_candidates or not b.candidate]
-    else:
-        behaviours = []
-        seen: set[str] = set()
-        for model in learner.models().values():
-            for b in model.behaviours.values():
-                if b.name not in seen:
-                    seen.add(b.name)
-                    behaviours.append(b)
+    behaviours = [b for b in learner.main_repertoire() if use_candidates or not b.candidate]
     names = {o.primitives for o in opts}
     for b in behaviours:
         ks = range(2, params.max_repeat + 1) if b.repeat else (1,)
@@ -111,7 +102,6 @@ def build_policy(learner: Learner | None, memory: ExperienceMemory, effects: Map
     if repertoire == "primitives_only":
         return Policy(opts, usefulness_of_moves(learning), params=acting, field_spec=field_spec,
                       rng=np.random.default_rng(seed))  # an empty memory: nothing learned
-    weights = {d: 1.0 for d in (learner.lp if learner is not None else {})} if repertoire == "pooled" \
-        else dict(learner.lp if learner is not None else {})
+    weights = dict(learner.lp if learner is not None else {})
     return Policy(opts, usefulness_of_moves(learning), memory=memory, weights=weights, params=acting,
                   field_spec=field_spec, rng=np.random.default_rng(seed))

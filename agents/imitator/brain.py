@@ -54,8 +54,8 @@ class ImitatorParams:
     mode: Literal["observe", "play", "self-observe"] = "observe"  # observe: learn from every demonstrator and
     # play the episodes about the imitator; play: also play the episodes about everyone; self-observe: train
     # the recogniser
-    repertoire: Literal["learned", "pooled", "primitives_only"] = "learned"  # what acting chooses from (the
-    # others are baselines: every demonstrator's behaviours trusted alike; nothing learned)
+    repertoire: Literal["learned", "primitives_only"] = "learned"  # what acting chooses from (primitives_only:
+    # nothing learned, the ablation)
     learn: bool = True  # learn from the demonstrators (off: play with what the state file holds)
     state_path: str = "auto"  # what was learned: written at every episode end and on shutdown, read at start;
     # "auto" = the launcher's per-run state folder (a restarted node resumes, a new launch starts fresh),

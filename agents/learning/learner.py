@@ -341,7 +341,7 @@ class Learner:
         if len(self._models) >= self.params.max_demonstrators:
             raise ValueError(f"more than max_demonstrators={self.params.max_demonstrators} demonstrators")
         self._models[d] = ForwardModel(d, self._prims)
-        self.lp[d] = self.params.lp_default
+        self.lp[d] = self.params.lp_fixed if self.params.lp_fixed >= 0 else self.params.lp_default
         st = self._streams[d] = _Stream()
         return st
 
@@ -537,7 +537,8 @@ class Learner:
             if key == d or key == MAIN:
                 st.preds[key] = (cname, r[0])
             preds.append((m, r[0]))
-        self._compare(preds)
+        if self.params.compare:
+            self._compare(preds)
 
     def _compare(self, preds: list[tuple[ForwardModel, str]]) -> None:
         """Predicted at the same time, same outcome (changes within tolerance, both useful): the faster
@@ -729,6 +730,8 @@ class Learner:
 
     def _lp_move(self, d: str, rate: float, g: float) -> None:
         """Move LP toward 1 (g > 0) or 0 (g < 0) by rate * |g| of the remaining way (|g| clipped to 1)."""
+        if self.params.lp_fixed >= 0:
+            return  # combining without comparing: every demonstrator trusted alike, always
         g = max(-1.0, min(1.0, g))
         lp = self._lp(d)
         lp += rate * g * ((1.0 - lp) if g > 0 else lp)

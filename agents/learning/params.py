@@ -42,6 +42,8 @@ class LearningParams:
     lp_accuracy_rate: float = 0.01  # LP moves this fraction toward 1 (right) or 0 (wrong) per evaluated prediction
     lp_outcome_rate: float = 0.2  # LP moves this fraction (times the clipped usefulness) toward 1 or 0 per item
     lp_buffer_rate: float = 0.1  # LP moves this fraction toward 1 (promoted) or 0 (killed) per buffer decision
+    lp_fixed: float = -1.0  # >= 0: every demonstrator's LP is this and never moves (the pooled baseline: 1.0)
+    compare: bool = True  # same-outcome behaviours predicted together are compared (off: the pooled baseline)
     # ---- usefulness of an outcome (goal >> ball toward the goal >> robot toward the ball; own goal worst)
     goal_value: float = 1.0  # a goal in the attacked net
     own_goal_value: float = 1.0  # a goal in the own net (counted negative; at least goal_value)
@@ -92,6 +94,8 @@ class LearningParams:
             raise ValueError("unused_steps and usefulness_memory must be >= 1")
         # the paper's order of usefulness: an own goal is the worst, a goal outweighs pushing the ball a metre,
         # and a metre of ball toward the goal outweighs a metre of robot toward the ball
+        if self.lp_fixed > 1.0:
+            raise ValueError("lp_fixed must be in [0, 1] (or < 0: LP learned)")
         if self.own_goal_value < self.goal_value:
             raise ValueError("own_goal_value must be >= goal_value (an own goal is the worst outcome)")
         if not self.goal_value > self.ball_weight > self.robot_weight:

@@ -1,0 +1,135 @@
+"""What each part of the protocol leaves behind, so a long run resumes where it stopped and parts run apart.
+
+A seed's parts are its demonstrations (what was watched, the LPs over time, the imitator's learned state as its
+own state file) and one evaluation per agent. Each part is a plain payload: JSON-able, plus the state file's
+bytes, so a part can run in another process or on another machine and hand back what it made. The driver
+writes each finished part under ``seed-<s>/`` stamped with the run's key (every setting the figures depend
+on); a stopped run resumes at the first part whose file is missing or from another run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from ..runtime.config import params_to_dict
+from ..runtime.messages import Recognized
+from ..runtime.modelfile import write_atomically
+from ..sim.runner import LoggedCommand
+
+#: Version of the part files a run resumes from.
+PART_VERSION = 2
+
+
+@dataclass
+class Watched:
+    """One demonstration episode as the evaluator (truth) and the imitator (vision, its pieces) saw it."""
+
+    robot: str  # who it was about ("" = everyone played)
+    seed: int
+    outcome: str
+    time: float
+    pieces: dict[str, list[Recognized]]  # demonstrator -> the imitator's recognised pieces of it
+    poses: dict[str, np.ndarray]  # demonstrator -> (n, 4) vision poses [t, x, y, theta]
+    ball: np.ndarray  # (m, 3) the ball vision saw [t, x, y]
+    commands: dict[str, list[LoggedCommand]]  # demonstrator -> its own command log (evaluator only)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"robot": self.robot, "seed": int(self.seed), "outcome": self.outcome, "time": float(self.time),
+                "pieces": {d: [dataclasses.asdict(m) for m in ps] for d, ps in self.pieces.items()},
+                "poses": {d: np.asarray(v, dtype=float).tolist() for d, v in self.poses.items()},
+                "ball": np.asarray(self.ball, dtype=float).tolist(),
+                "commands": {d: [list(c) for c in cs] for d, cs in self.commands.items()}}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "Watched":
+        return cls(str(d["robot"]), int(d["seed"]), str(d["outcome"]), float(d["time"]),
+                   {k: [Recognized(**m) for m in v] for k, v in d["pieces"].items()},
+                   {k: np.asarray(v, dtype=float).reshape(-1, 4) for k, v in d["poses"].items()},
+                   np.asarray(d["ball"], dtype=float).reshape(-1, 3),
+                   {k: [LoggedCommand(str(c[0]), float(c[1]), float(c[2])) for c in v]
+                    for k, v in d["commands"].items()})
+
+
+@dataclass
+class Demonstrations:
+    """The demonstrations part of one seed: what was watched and what the imitator learned from it."""
+
+    watched: list[Watched]
+    lp_history: list[tuple[float, dict[str, float]]]
+    state: bytes  # the imitator's learned-state file (agents/imitator/store.py format)
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"watched": [w.to_dict() for w in self.watched],
+                "lp_history": [[float(t), dict(v)] for t, v in self.lp_history], "seconds": self.seconds}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], state: bytes) -> "Demonstrations":
+        return cls([Watched.from_dict(w) for w in d["watched"]],
+                   [(float(t), {k: float(v) for k, v in lp.items()}) for t, lp in d["lp_history"]], state,
+                   float(d.get("seconds", 0.0)))
+
+
+class Checkpoints:
+    """The finished parts of one seed under ``seed-<s>/``, each stamped with the run's key."""
+
+    def __init__(self, folder: Path, seed: int, key: str) -> None:
+        self.dir = Path(folder) / f"seed-{seed}"
+        self.key = key
+        self.state = self.dir / "imitator-state.npz"
+
+    def path(self, part: str) -> Path:
+        return self.dir / f"{part}.json"
+
+    def load(self, part: str) -> dict[str, Any] | None:
+        """A finished part of this run (None: missing, another run's, or unreadable)."""
+        try:
+            data = json.loads(self.path(part).read_text())
+        except (OSError, ValueError):
+            return None
+        if not isinstance(data, dict) or data.get("version") != PART_VERSION or data.get("key") != self.key:
+            return None
+        return data.get("part")
+
+    def save(self, part: str, payload: Mapping[str, Any]) -> None:
+        """Write a finished part (atomically: a stopped run never leaves half a file)."""
+        self.dir.mkdir(parents=True, exist_ok=True)
+        write_atomically(self.path(part), json.dumps({"version": PART_VERSION, "key": self.key, "part": payload}))
+
+    def save_demonstrations(self, demo: Demonstrations) -> None:
+        """The state file first, then the part: a part on disk always has its state beside it."""
+        self.dir.mkdir(parents=True, exist_ok=True)
+        write_atomically(self.state, demo.state)
+        self.save("demonstrations", demo.to_dict())
+
+    def demonstrations(self) -> Demonstrations | None:
+        """What the finished demonstrations left (None: not finished, or its state file is gone)."""
+        part = self.load("demonstrations")
+        if part is None or not self.state.exists():
+            return None
+        return Demonstrations.from_dict(part, self.state.read_bytes())
+
+
+def run_key(team_raw: Mapping[str, Any], params: Any, model: str, together: bool) -> str:
+    """What a finished part's figures depend on (the team file, the self-model, every setting but the seed list,
+    the folder and how the parts are scheduled): a part is resumed only when its key matches."""
+    skip = ("seeds", "out", "lp_history_seed", "jobs", "cluster", "extra")
+    fields = {k: v for k, v in params_to_dict(params).items() if k not in skip}
+    blob = {"version": PART_VERSION, "team": team_raw, "model": model, "params": fields, "together": together}
+    return hashlib.sha1(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def save_json(path: Path, data: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomically(path, json.dumps(data))
+
+
+def records_payload(records: Sequence[Any]) -> list[dict[str, Any]]:
+    return [r.to_dict(with_trajectory=True) for r in records]
