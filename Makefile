@@ -3,7 +3,8 @@
 #                 it watches, learns, plays, compares against every baseline and ends with the table
 #   make test   - install into .venv (with test extras) and run the test suite
 #   make demo-quick - the same protocol in about a minute: in one process, on truth poses, K=2, E=2
-#   make demo-full - the full experiment (5 seeds x 10 evaluation starts; hours on 2 cores)
+#   make demo-full - the headline protocol (headline seeds 1-5 x 10 evaluation starts, K = 6), its parts run
+#                    in as many processes as the machine has cores (about an hour on 2)
 #   make team   - launch the default team and let it play (Ctrl-C stops every process)
 #   make test-wheel - build the wheel, install it (no -e) in a fresh venv, run the tests against it
 #                     from a directory outside the tree, so what ships is what is tested
@@ -51,8 +52,10 @@ demo: $(REPORT)
 demo-quick: $(REPORT)
 	$(BIN)/protege experiment deploy/teams/soccer.toml --quick --in-process --truth $(EXPERIMENT_ARGS)
 
+# the headline mode until the launched team runs at 4x real time or better: in-process under vision
 demo-full: $(REPORT)
-	$(BIN)/protege experiment deploy/teams/soccer.toml --seeds 1,2,3,4,5 --evals 10 $(EXPERIMENT_ARGS)
+	$(BIN)/protege experiment deploy/teams/soccer.toml --in-process --role headline --demos 6 --evals 10 \
+	    --jobs $$(nproc 2>/dev/null || echo 1) $(EXPERIMENT_ARGS)
 
 team: $(STAMP)
 	$(BIN)/protege launch deploy/teams/soccer.toml

@@ -211,7 +211,7 @@ def _record(agent: str, body: str, robot: str, ep: EpisodeResult, mode: str, lim
                                    float(ep.ball[i, 1]), float(ep.ball[i, 2])) for i in range(n))
     record = EpisodeRecord(agent, int(ep.seed), Start((pose.x, pose.y, pose.theta), tuple(ep.start.ball)),
                            ep.outcome, float(ep.episode_t), points, body=body, mode=mode, limit=limit)
-    seen = None if "truth" in mode else [float(t) - t0 for t in ep.ball_seen[:, 0]]
+    seen = None if "truth" in mode else [float(t) - t0 for t in ep.ball_seen[:, 0]]  # on truth nothing is unseen
     cause = failure_cause(record, plan.field.half_length, plan.field.half_width, seen, frame_period, params.causes)
     return dataclasses.replace(record, cause=cause)
 
@@ -310,11 +310,12 @@ def _pin_starts(runner: EpisodeRunner, robot: str, starts: Mapping[int, Start], 
     runner.referee.place = pinned
 
 
-def _play_in_process(ctx: _Context, agent: str, robot: str, brain: Brain, *, truth: bool) -> PartOutput:
-    """E evaluation episodes of one agent (a brain on `robot`) from the seed's starts."""
+def _play_in_process(ctx: _Context, agent: str, robot: str, brain: Brain, *, truth: bool, mark: str = "") -> PartOutput:
+    """E evaluation episodes of one agent (a brain on `robot`) from the seed's starts (`mark`: added to the
+    mode its rows say, e.g. the oracle's)."""
     plan, params, seed = ctx.plan, ctx.params, ctx.seed
     t0 = time.monotonic()
-    mode = "in-process, truth" if truth else "in-process, vision"
+    mode = ("in-process, truth" if truth else "in-process, vision") + mark
     starts = dict(evaluation_starts(plan, params, seed))
     cfg = plan.sim_config(robot=robot, count=params.eval_episodes, seed=params.eval_seed(seed))
     runner = EpisodeRunner(cfg, {robot: brain}, _runner_params(params, vision=not truth, seed=seed))
@@ -366,9 +367,7 @@ def _evaluate(ctx: _Context, agent: str) -> PartOutput:
     if agent == "oracle":  # the upper bound: the expert on the imitator's body, on truth, whatever the mode
         brain = RobotBrain(plan.imitator, body_profile(plan.body), make_skill("expert"), seed=ctx.seed,
                            view=WorldView(field_spec=plan.field))
-        out = _play_in_process(ctx, agent, plan.imitator, brain, truth=True)
-        out.payload["mode"] = out.payload["mode"] + " (the oracle)"
-        return out
+        return _play_in_process(ctx, agent, plan.imitator, brain, truth=True, mark=" (the oracle)")
     if not params.in_process:
         return _evaluate_launched(ctx, agent)
     if agent in plan.demonstrators:

@@ -8,7 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from protege.agents.demonstrators.skills import Skill
+from protege.agents.demonstrators.skills import Skill, make_skill
+from protege.agents.acting.policy import features_of
 from protege.experiment.baselines import (
     BASELINES,
     BaselineParams,
@@ -19,6 +20,9 @@ from protege.experiment.baselines import (
     Training,
     make_baseline,
     samples_from_pieces,
+    read_training,
+    situation_distances,
+    write_training,
     situation_vector,
 )
 from protege.agents.worldview import WorldView
@@ -47,14 +51,15 @@ def sit(me: tuple[float, float, float], ball: tuple[float, float]) -> np.ndarray
     return situation_vector(*me, *ball)
 
 
-def test_situation_is_the_ball_and_the_goal_in_my_frame():
+def test_the_cloners_see_the_situation_as_the_imitator_s_policy_does():
     s = situation_vector(0.0, 0.0, 0.0, 0.3, 0.0)
-    assert s[:2] == pytest.approx([0.3 / P.ball_scale, 0.0])
-    assert s[2:4] == pytest.approx([1.0 / P.angle_scale, 0.0])  # the goal dead ahead
-    assert s[4] == pytest.approx(DEFAULT_FIELD.half_length / P.goal_scale)
+    assert s == pytest.approx(features_of(np.array([[0.0, 0.0, 0.0, 0.3, 0.0]]))[0])
+    assert s == pytest.approx([0.3, 0.0, 0.0, DEFAULT_FIELD.half_length - 0.3])  # ahead, lined up with the goal
     turned = situation_vector(0.0, 0.0, math.pi / 2, 0.0, 0.3)  # facing +y with the ball at +y: still ahead
-    assert turned[:2] == pytest.approx([0.3 / P.ball_scale, 0.0])
-    assert turned[3] < 0  # the goal (+x) is now to my right
+    assert turned[:2] == pytest.approx([0.3, 0.0]) and turned[2] < -1.0  # ... but not lined up with the goal
+    # a situation a full turn away in angle is the same situation
+    assert situation_distances(np.array([[0.3, math.pi - 0.01, 0.0, 1.0]]), np.array([0.3, -math.pi + 0.01, 0.0,
+                                                                                          1.0]))[0] < 0.2
 
 
 def test_samples_take_the_situation_at_each_piece_start_and_drop_gaps():
@@ -134,17 +139,31 @@ def test_training_pools_samples_and_keeps_demonstrations_per_source():
     tr.add("twin", [Piece("turn_left", 0.0, 0.5)], poses, ball, seed=3)
     assert [s.primitive for s in tr.samples] == ["forward", "turn_left"]
     assert tr.demonstrations["tank"][0].primitives == ("forward",) and tr.demonstrations["tank"][0].seed == 3
-    mimic = make_baseline("mimic_best", demonstrations=tr.demonstrations["tank"])
+    mimic = make_baseline("mimic_best", tr, best="tank")
     assert mimic.decide(view((-0.5, 0.0, 0.0), (-0.2, 0.0)), "me", WHEELED, None) == "forward"
+    assert [s.source for s in tr.of(["twin"]).samples] == ["twin"]  # bc_best's share: the best one's only
+    assert make_baseline("bc_best", tr, best="twin").size == 1 and make_baseline("bc", tr).size == 2
+
+
+def test_a_launched_robot_loads_what_it_clones_from_the_training_file(tmp_path):
+    tr = Training(_steering_samples())
+    path = write_training(tr, tmp_path / "bc.json")
+    skill = make_skill("protege.experiment.baselines:BehaviouralCloning", {"data": str(path)})
+    assert skill.size == len(tr.samples)  # what the robot node builds from its team-file entry
+    assert skill.decide(view((0, 0, 0), (0.35, 0.02)), "me", WHEELED, None) == "forward"
+    assert read_training(path).to_dict() == tr.to_dict()
+    (tmp_path / "bad.json").write_text("{")
+    with pytest.raises(ValueError, match="bad.json"):
+        read_training(tmp_path / "bad.json")
 
 
 def test_every_baseline_is_a_skill_with_reset():
     for name in BASELINES:
-        s = make_baseline(name, samples=_steering_samples())
+        s = make_baseline(name, Training(_steering_samples()), best="")
         assert isinstance(s, Skill) and callable(getattr(s, "reset", None)), name
         s.reset()
         choice = s.decide(view((0, 0, 0), (0.3, 0.0)), "me", WHEELED, np.random.default_rng(1))
         assert choice is None or choice in WHEELED.primitives
     assert BASELINES["oracle"].truth and not BASELINES["bc"].truth
-    with pytest.raises(ValueError, match="pooled"):
+    with pytest.raises(ValueError, match="pooled"):  # a setting of the imitator's own policy, not a skill
         make_baseline("pooled")

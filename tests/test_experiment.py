@@ -8,10 +8,12 @@ from pathlib import Path
 
 import pytest
 
-from protege.experiment.experiment import (
-    BASELINE_NAMES, ExperimentParams, main, plan_team, evaluation_starts, run_experiment, self_model,
-    self_model_key, write_experiment,
-)
+from protege.experiment.cli import main, write_experiment
+from protege.experiment.combine import check_one_mode
+from protege.experiment.experiment import run_experiment
+from protege.experiment.metrics import EpisodeRecord, Start
+from protege.experiment.params import BASELINE_NAMES, ExperimentError, ExperimentParams, seed_role
+from protege.experiment.plan import evaluation_starts, plan_team, self_model, self_model_key
 from protege.experiment.report import validate_results
 from protege.console.team import load_team
 
@@ -92,9 +94,13 @@ def test_in_process_end_to_end_under_vision(model, tmp_path):
     results = run_experiment(_team(), params, out=lines.append, folder=tmp_path)
     files = write_experiment(results, tmp_path, params)
     data = _check_report(files.folder, results, ["tank", "saboteur"], 2)
-    assert data["mode"] == "in-process"
-    assert set(data["extra"]["modes"].values()) == {"in-process", "in-process, truth poses"}
-    assert data["extra"]["modes"]["oracle"] == "in-process, truth poses"
+    assert data["mode"] == "in-process, vision" and data["extra"]["seed_role"] == "headline"
+    assert set(data["extra"]["modes"].values()) == {"in-process, vision", "in-process, truth (the oracle)"}
+    assert data["extra"]["modes"]["oracle"] == "in-process, truth (the oracle)"
+    # every decision the imitator played was recorded, and what decided is counted
+    assert data["extra"]["decisions"]["imitator"]["decisions"] > 0
+    assert set(data["extra"]["decisions"]["imitator"]["paths"]) <= {"vote", "model", "stall", "prediction"}
+    assert all(s["goals"] + sum(s["causes"].values()) == s["episodes"] for s in data["agents"].values())
     # in-process every agent starts exactly where the imitator does (a tank is narrower: it fits)
     assert data["extra"]["starts"] == {**data["extra"]["starts"], "max_robot_offset_m": 0.0, "max_ball_offset_m": 0.0}
     # recognition was scored against the demonstrators' own command logs, per body
@@ -111,7 +117,7 @@ def test_in_process_on_truth_with_everyone_at_once_is_repeatable(model, tmp_path
     first = run_experiment(_team(), params, out=None, folder=tmp_path / "a")
     second = run_experiment(_team(), params, out=None, folder=tmp_path / "b")
     assert first.extra["together"] and first.extra["truth"]
-    assert set(first.extra["modes"].values()) == {"in-process, truth poses"}
+    assert set(first.extra["modes"].values()) == {"in-process, truth", "in-process, truth (the oracle)"}
     assert [(r.agent, r.seed, r.start, r.outcome, r.time) for r in first.episodes] == \
         [(r.agent, r.seed, r.start, r.outcome, r.time) for r in second.episodes]
     assert first.lp == second.lp
@@ -126,7 +132,6 @@ def test_in_process_on_truth_with_everyone_at_once_is_repeatable(model, tmp_path
     assert resumed.lp == first.lp and resumed.agents == first.agents
     # a seed stopped in its evaluation resumes at the agent it was playing
     seed_dir = tmp_path / "a" / "seed-3"
-    (seed_dir / "outcome.json").unlink()
     (seed_dir / "eval-bc.json").unlink()
     lines.clear()
     again = run_experiment(_team(), params, out=lines.append, folder=tmp_path / "a")
@@ -148,7 +153,7 @@ def test_the_command_prints_the_table_and_where_the_report_is(model, tmp_path, c
     captured = capsys.readouterr()
     text = captured.out
     assert code == 0, captured.err
-    assert "| imitator | imitator | 1 |" in text and "## Goals" in text
+    assert "| imitator | imitator | " in text and "## Goals" in text and "## Paired comparisons" in text
     assert f"report: {out / 'results.md'}" in text and f"summary: {out / 'summary.json'}" in text
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "complete" and summary["evaluation"]["imitator"]["episodes"] == 1
@@ -160,7 +165,7 @@ def test_the_command_prints_the_table_and_where_the_report_is(model, tmp_path, c
 
 
 def test_a_stopped_command_prints_and_writes_what_it_played_and_how_to_resume(model, tmp_path, capsys, monkeypatch):
-    from protege.experiment import experiment as exp
+    from protege.experiment import progress as exp
 
     out = tmp_path / "stopped"
     args = [str(SMALL), "--in-process", "--truth", "--seeds", "2", "--demos", "1", "--evals", "2",
@@ -191,20 +196,48 @@ def test_a_stopped_command_prints_and_writes_what_it_played_and_how_to_resume(mo
     assert json.loads((out / "summary.json").read_text())["status"] == "complete"
 
 
+def test_seeds_have_roles_and_a_run_has_one():
+    assert seed_role(1) == seed_role(99) == "headline" and seed_role(101) == "tuning"
+    assert ExperimentParams().run_seeds == (1, 2, 3, 4, 5)
+    assert ExperimentParams(role="tuning").run_seeds == tuple(range(101, 111))
+    with pytest.raises(ValueError, match="not tuning seeds"):
+        ExperimentParams(role="tuning", seeds=(1, 101))
+    with pytest.raises(ValueError, match="not headline seeds"):
+        ExperimentParams(seeds=(102,))
+    with pytest.raises(ValueError, match="no role"):
+        seed_role(5000)
+
+
+def test_one_table_has_one_mode():
+    def rec(agent: str, mode: str) -> EpisodeRecord:
+        return EpisodeRecord(agent, 1, Start((0, 0, 0), (0, 0)), "goal", 10.0, mode=mode)
+
+    same = [rec("imitator", "launched, vision"), rec("tank", "launched, vision"),
+            rec("oracle", "in-process, truth (the oracle)")]
+    assert check_one_mode(same) == "launched, vision"
+    with pytest.raises(ExperimentError, match="one table, one mode"):
+        check_one_mode(same + [rec("bc", "in-process, vision")])
+
+
 @pytest.mark.integration
-def test_multi_process_end_to_end_over_a_launched_team(model, tmp_path):
-    params = _short(model)
+def test_launched_end_to_end_every_row_over_the_launched_team(model, tmp_path):
+    params = _short(model, baselines=("pooled", "bc", "oracle"))
     lines: list[str] = []
     results = run_experiment(_team(), params, out=lines.append, folder=tmp_path)
     files = write_experiment(results, tmp_path, params)
-    data = _check_report(files.folder, results, ["tank", "saboteur"], 2)
-    assert data["mode"] == "multi-process"
+    data = json.loads((files.folder / "results.json").read_text())
+    assert validate_results(data) == [] and data["mode"] == "launched, vision"
+    assert set(data["agents"]) == {"imitator", "tank", "saboteur", "pooled", "bc", "oracle"}
+    assert all(s["episodes"] == 2 for s in data["agents"].values())
     modes = data["extra"]["modes"]
-    assert {modes[a] for a in ("imitator", "tank", "saboteur")} == {"multi-process"}
-    assert modes["bc"] == "in-process" and modes["oracle"] == "in-process, truth poses"
-    # the launched imitator learned, saved its state, and was evaluated from it
+    assert {modes[a] for a in ("imitator", "tank", "saboteur", "pooled", "bc")} == {"launched, vision"}
+    assert modes["oracle"] == "in-process, truth (the oracle)"  # the one row on truth, marked
+    # the launched imitator learned, saved its state, was evaluated from it, and recorded its decisions
     assert (tmp_path / "seed-3" / "imitator-state.npz").is_file()
-    assert (tmp_path / "seed-3" / "demonstrations" / "logs" / "imitator.log").is_file()
+    assert (tmp_path / "seed-3" / "demonstrations" / "demonstrations" / "logs" / "imitator.log").is_file()
+    decided = list((tmp_path / "seed-3" / "team" / "evaluation-team" / "state").glob("decisions-*.jsonl"))
+    assert decided and decided[0].read_text().strip(), "the launched imitator wrote its decisions in the run folder"
+    assert data["extra"]["decisions"]["imitator"]["decisions"] > 0
     assert data["lp_history"] and all(data["lp_history"].values())
     # the sim drew every robot's start from the same seed: the same ball, the robot's pose for its body
     assert data["extra"]["starts"]["max_ball_offset_m"] < 1e-6

@@ -6,18 +6,23 @@ import json
 
 import pytest
 
+from types import SimpleNamespace
+
+from protege.experiment.combine import experiment_goals
 from protege.experiment.metrics import (
     EpisodeRecord,
+    GoalCheck,
     LabelPair,
     Start,
     TrajectoryPoint,
     agent_stats,
     confusion_by_body,
-    experiment_goals,
     gap_fraction,
+    paired,
     path_length,
     stats_by_agent,
 )
+from protege.experiment.params import ExperimentParams as Params
 from protege.experiment.report import (
     ExperimentResults,
     RepertoireEntry,
@@ -64,15 +69,21 @@ def _records() -> list[EpisodeRecord]:
     return recs
 
 
-def test_agent_stats_use_successful_episodes_only_for_times():
+def test_agent_stats_give_the_interval_and_times_over_every_start_beside_the_goals_only_ones():
     s = agent_stats([_record("a", 0, "goal", 10.0), _record("a", 1, "goal", 30.0), _record("a", 2, "goal", 14.0),
                      _record("a", 3, "timeout", 60.0), _record("a", 4, "own_goal", 5.0)])
     assert (s.episodes, s.goals, s.own_goals, s.timeouts) == (5, 3, 1, 1)
     assert s.success_rate == pytest.approx(0.6)
-    assert s.median_time_to_goal == 14.0
-    assert s.mean_time_to_goal == pytest.approx(18.0)
+    assert (s.success_low, s.success_high) == pytest.approx((0.2307, 0.8824), abs=1e-3)  # Wilson, 95 %
+    assert s.median_time_to_goal == 14.0 and s.mean_time_to_goal == pytest.approx(18.0)  # goals only
+    assert s.median_time_all == 30.0  # 10, 14, 30, never, never: the middle start scored in 30 s
+    assert s.mean_time_capped == pytest.approx((10 + 30 + 14 + 60 + 60) / 5)  # a miss counts as the limit
+    assert s.causes == {"own_goal": 1, "timeout": 1}
     none = agent_stats([_record("b", 0, "timeout", 60.0)])
     assert none.median_time_to_goal is None and none.mean_time_to_goal is None and none.success_rate == 0.0
+    assert none.median_time_all is None and none.success_low == 0.0
+    quick_but_rare = agent_stats([_record("c", 0, "goal", 5.0)] + [_record("c", i, "timeout", 60.0) for i in (1, 2)])
+    assert quick_but_rare.median_time_to_goal == 5.0 and quick_but_rare.median_time_all is None  # no survivorship
 
 
 def test_path_length_from_trajectory_or_record():
@@ -98,28 +109,29 @@ def test_confusion_per_body_and_gap_fraction():
     assert gap_fraction(["gap", "forward", "gap", "idle"]) == 0.5 and gap_fraction([]) == 0.0
 
 
-def test_goals_are_measured_and_marked():
+def test_goals_are_measured_honestly_and_marked():
     stats = stats_by_agent(_records())
-    goals = {g.name: g for g in experiment_goals(stats, ["tank", "saboteur"], {"tank": 0.9, "saboteur": 0.1},
-                                                 low_lp=("saboteur",))}
-    assert goals["success rate >= best demonstrator's"].met
-    assert goals["median time to goal <= best demonstrator's"].measured == 22.0
-    assert goals["median time to goal <= best demonstrator's"].target == 32.0
-    assert goals["beats bc on success rate or median time"].met
-    assert not goals["beats pooled on success rate or median time"].met  # no pooled results: missed, not dropped
-    oracle = goals["median time to goal <= 1.5 x oracle's"]
-    assert oracle.target == pytest.approx(24.0) and oracle.met
-    assert goals["saboteur end with the lowest LPs"].met
+    recs = _records()
+    comparisons = {b: paired(recs, "imitator", b).to_dict() for b in ("bc",)}
+    plan = SimpleNamespace(demonstrators=("tank", "saboteur"), skills={"tank": "expert", "saboteur": "saboteur"})
+    goals = {g.name.split(" (")[0]: g for g in experiment_goals(plan, stats, comparisons,
+                                                                 {1: {"tank": 0.9, "saboteur": 0.1}}, [], Params())}
+    assert goals["success >= the best demonstrator's"].met
+    ci = goals["success interval's lower bound >= 80 %"]
+    assert not ci.met and ci.measured == pytest.approx(stats["imitator"].success_low)  # 3 starts prove little
+    oracle = goals["median time over all starts <= 1.25 x the oracle's"]
+    assert oracle.target == pytest.approx(1.25 * 16.0) and not oracle.met
+    assert goals["higher success than bc"].met and "not distinguishable" in goals["higher success than bc"].detail
+    assert goals["saboteur end with the lowest LPs in every seed"].met
 
 
 def _results() -> ExperimentResults:
     recs = _records()
-    stats = stats_by_agent(recs)
     lp = {"tank": 0.82, "saboteur": 0.05}
     pairs = ([LabelPair("tank", "forward", "forward")] * 8 + [LabelPair("tank", "gap", "turn_left")] * 2
              + [LabelPair("wheeled", "turn_left", "turn_left")] * 5 + [LabelPair("wheeled", "backward", "forward")])
     return ExperimentResults.from_records(
-        "in-process", recs, lp=lp, team="small",
+        "in-process, vision", recs, lp=lp, team="small",
         roles={"imitator": "imitator", "tank": "demonstrator", "saboteur": "demonstrator", "oracle": "baseline",
                "random": "baseline", "bc": "baseline"},
         repertoire=[RepertoireEntry("push", ("forward", "forward"), 0.9, "fm-wheeled", "tank"),
@@ -128,7 +140,8 @@ def _results() -> ExperimentResults:
         lp_history={"tank": [(0.0, 0.5), (40.0, 0.7), (80.0, 0.82)], "saboteur": [(0.0, 0.5), (40.0, 0.2), (80.0, 0.05)]},
         prediction_accuracy={"tank": 0.8, "saboteur": 0.7},
         recognition=confusion_by_body(pairs),
-        goals=experiment_goals(stats, ["tank", "saboteur"], lp, low_lp=("saboteur",)),
+        goals=[GoalCheck("success >= the best demonstrator's", 1.0, 0.67, True), GoalCheck("a goal missed", 0.2, 0.8,
+                                                                                          False)],
     )
 
 
@@ -137,18 +150,18 @@ def test_report_writes_valid_json_table_and_pictures(tmp_path):
     files = write_report(results, tmp_path / "run")
     data = json.loads(files.json.read_text())
     assert validate_results(data) == []
-    assert data["mode"] == "in-process" and data["seeds"] == [0, 1, 2]
+    assert data["mode"] == "in-process, vision" and data["seeds"] == [0, 1, 2]
     assert set(data["agents"]) == {"imitator", "tank", "saboteur", "oracle", "random", "bc"}
     assert data["agents"]["imitator"]["median_time_to_goal"] == 22.0
     assert data["agents"]["random"]["median_time_to_goal"] is None
     assert data["ranking"] == ["tank", "saboteur"]
     md = files.markdown.read_text()
     for agent in data["agents"]:
-        assert f"| {agent} |" in md
-    assert "in-process" in md and "successful episodes only" in md
-    assert "met" in md and "**missed**" in md  # pooled and primitives_only are absent: missed
+        assert f"| {agent} |" in md or (agent == "oracle" and "| oracle (truth) |" in md)
+    assert "in-process, vision" in md and "goals-only median" in md and "(95 % interval)" in md
+    assert "met" in md and "**missed**" in md
     names = {p.name for p in files.pictures}
-    assert names == {"trajectories.png", "lp.png", "confusion.png", "repertoire.png"}
+    assert names == {"trajectories.png", "lp.png", "confusion.png", "repertoire.png", "decisions.png"}
     for p in files.pictures:
         blob = p.read_bytes()
         assert blob[:8] == PNG_SIGNATURE, p
@@ -157,7 +170,7 @@ def test_report_writes_valid_json_table_and_pictures(tmp_path):
 
 def test_report_pictures_are_drawn_without_optional_data(tmp_path):
     recs = [_record("imitator", 0, "timeout", 40.0)]
-    files = write_report(ExperimentResults.from_records("multi-process", recs), tmp_path)
+    files = write_report(ExperimentResults.from_records("launched, vision", recs), tmp_path)
     for p in files.pictures:
         assert p.read_bytes()[:8] == PNG_SIGNATURE and p.stat().st_size > 5_000
     assert validate_results(json.loads(files.json.read_text())) == []
@@ -168,6 +181,7 @@ def test_report_pictures_are_drawn_without_optional_data(tmp_path):
     (lambda d: d.update(mode="threads"), "mode: 'threads'"),
     (lambda d: d["agents"]["imitator"].update(success_rate=1.5), "agents.imitator.success_rate"),
     (lambda d: d["agents"]["random"].update(median_time_to_goal=12.0), "successful episodes only"),
+    (lambda d: d["agents"]["random"].update(success_interval=[0.5, 0.9]), "agents.random.success_interval"),
     (lambda d: d["agents"]["tank"].pop("own_goals"), "agents.tank: missing 'own_goals'"),
     (lambda d: d["repertoire"][0].pop("source"), "repertoire[0]: missing 'source'"),
     (lambda d: d["recognition"]["tank"]["counts"].append([1]), "recognition.tank.counts"),

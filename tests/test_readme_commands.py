@@ -252,8 +252,9 @@ def test_make_demo_quick_ends_with_the_table_and_its_summary(checkout):
     done = subprocess.run(["make", "-s", "-o", ".venv/.installed", "-o", ".venv/.installed-report", "demo-quick"],
                           cwd=checkout, capture_output=True, text=True, timeout=900, env=_clean_env())
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    assert re.search(r"^\| imitator \| imitator \| 2 \| [0-2]/2 ", done.stdout, re.M), done.stdout[-3000:]
-    assert "| oracle | baseline | 2 |" in done.stdout and "## Goals" in done.stdout
+    assert re.search(r"^\| imitator \| imitator \| [0-2]/2 = \d+% \(\d+%–\d+%\) \| ", done.stdout, re.M), \
+        done.stdout[-3000:]
+    assert re.search(r"^\| oracle \(truth\) \| baseline \| [0-2]/2 = ", done.stdout, re.M) and "## Goals" in done.stdout
     summary = re.search(r"summary: (\S+summary\.json)$", done.stdout, re.M)
     assert summary, done.stdout[-2000:]
     data = json.loads((checkout / summary.group(1)).read_text())
