@@ -22,7 +22,7 @@ mode 0600, and a .gitignore that keeps the whole directory out of git). With
 ``[zenoh] secure = "DIR"`` the launcher writes, per run, the router's config
 (TLS, the password dictionary, the ACL of this team) and one client config per
 node with that node's own credentials; for hosts of their own, ``init`` also
-writes ``router.json5`` and ``nodes/<node>.json5`` (docs: README, "Running across machines").
+writes ``router.json5`` and ``nodes/<node>.json5`` (docs/multihost.md).
 """
 
 from __future__ import annotations
