@@ -151,14 +151,49 @@ def test_every_key_is_documented(method, suffix):
     assert re.search(pattern, _doc()), f"Keys.{method}() -> {suffix!r} is not in docs/protocol.md"
 
 
+#: Where a `docs/<page>.md` named in prose or a docstring must exist: every folder of the package.
+REFERENCING_FOLDERS = ("runtime", "hardware", "vision_server", "sim", "agents", "console", "experiment", "bench",
+                       "deploy", "tests")
+
+
+def _doc_pages() -> list[Path]:
+    root = DOC_PATH.parents[1]
+    return [root / "README.md", *sorted((root / "docs").glob("*.md"))]
+
+
 def test_every_doc_that_is_referenced_exists():
     root = DOC_PATH.parents[1]
-    texts = [root / "README.md", *sorted((root / "docs").glob("*.md"))]
-    for folder in CODE_FOLDERS:
-        texts += sorted((root / folder).rglob("*.py"))
+    texts = list(_doc_pages())
+    for folder in REFERENCING_FOLDERS:
+        texts += sorted(p for p in (root / folder).rglob("*") if p.suffix in (".py", ".json5", ".toml", ".service"))
     missing = {}
     for path in texts:
         for ref in re.findall(r"\bdocs/[A-Za-z0-9_.-]+\.md\b", path.read_text()):
             if not (root / ref).is_file():
                 missing.setdefault(ref, []).append(str(path.relative_to(root)))
     assert not missing, f"referenced but not in docs/: {missing}"
+
+
+def test_every_markdown_link_of_the_readme_and_docs_resolves():
+    """`[text](target)` and `![alt](picture)` in README.md and docs/*.md: each local target exists, relative to the
+    page (links to the web and to an anchor of the same page are not checked)."""
+    root = DOC_PATH.parents[1]
+    broken = []
+    for page in _doc_pages():
+        text = re.sub(r"^```.*?^```", "", page.read_text(), flags=re.S | re.M)  # code blocks hold no links
+        for target in re.findall(r"\]\(([^)\s]+)\)", text):
+            if re.match(r"[a-z]+://", target) or target.startswith(("#", "mailto:")):
+                continue
+            if not (page.parent / target.split("#", 1)[0]).exists():
+                broken.append(f"{page.relative_to(root)}: {target}")
+    assert not broken, "links to nothing: " + ", ".join(broken)
+
+
+def test_the_docs_index_lists_every_page():
+    """docs/index.md links every page of docs/ (and the README links the index), so no page is an orphan."""
+    root = DOC_PATH.parents[1]
+    index = (root / "docs" / "index.md").read_text()
+    linked = set(re.findall(r"\]\(([A-Za-z0-9_.-]+\.md)\)", index))
+    pages = {p.name for p in (root / "docs").glob("*.md")} - {"index.md"}
+    assert pages - linked == set(), f"pages docs/index.md does not list: {sorted(pages - linked)}"
+    assert "](docs/index.md)" in (root / "README.md").read_text()

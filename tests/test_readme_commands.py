@@ -1,9 +1,11 @@
-"""Every shell command in the README, run as written (or skipped with the reason it cannot run in a test).
+"""Every shell command the README and the pages of docs/ show, run as written (or skipped with the reason it
+cannot run in a test).
 
-The commands run from a scratch directory that looks like a fresh checkout after `make demo`: `deploy/`
-and `.venv` (the interpreter running the tests) linked in, no `runs/`. Each command runs in bash after
-`. .venv/bin/activate`, like a reader who followed the README. A command the README gains that this
-file does not know fails the test, so the README cannot drift from what is tested.
+A command is a line of a fenced ``sh`` block (indented ones too, as in a numbered list). The commands run from
+a scratch directory that looks like a fresh checkout after `make demo`: `deploy/` and `.venv` (the interpreter
+running the tests) linked in, no `runs/`. Each command runs in bash after `. .venv/bin/activate`, like a reader
+who followed the README. A command a page gains that this file does not know fails the test, so the pages
+cannot drift from what is tested.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from conftest import PACKAGE, wait_until
 pytestmark = pytest.mark.source_tree  # the README is not in the wheel
 
 README = PACKAGE / "README.md"
+DOCS = PACKAGE / "docs"
 VENV = Path(sys.prefix)
 
 #: Appended to the README's launch command in the test, and why: 2 shared CPU cores. The sim, the vision server
@@ -39,6 +42,44 @@ LAUNCH_EXTRAS = "--only sim,vision-main,clumsy --set clock.mode=sim --set clock.
 SKIP = {
     "make demo": "runs the whole experiment for minutes (tests/test_experiment.py covers it in-process)",
     "make test": "runs this test suite",
+    "make demo-full": "the full experiment: hours",
+    "make team": "the whole default team for minutes (tests/test_team_e2e.py runs whole teams; the launch "
+                 "command is run below, in part)",
+    "make bench": "every benchmark, for minutes",
+    "protege experiment deploy/teams/soccer.toml": "the full experiment over the launched team: hours",
+    "protege experiment deploy/teams/soccer.toml --quick": "what `make demo` runs",
+    "protege experiment deploy/teams/soccer.toml --in-process": "the full protocol in one process, under vision: "
+                                                                "an hour (tests/test_experiment.py runs it small)",
+    "protege experiment deploy/teams/soccer.toml --in-process --truth": "the full protocol on truth poses: many "
+                                                                        "minutes (`make demo-quick` is run below)",
+    "protege check-skill my_package.skills:Chaser": "my_package is the reader's own (tests/test_conformance.py "
+                                                    "checks built-in and broken skills)",
+}
+
+#: Commands a test of this file runs as they are, by the test's name.
+RUN_BY = {"make demo-quick": "test_make_demo_quick_ends_with_the_table_and_its_summary"}
+
+#: Launches of the whole team with other settings (minutes each): `protege check` runs on the same team file and
+#: `--set` overrides instead, so every setting they show is known and valid.
+CHECKED_LAUNCHES = {
+    "protege launch deploy/teams/soccer.toml --set episodes.count=40",
+    "protege launch deploy/teams/soccer.toml --set imitator.state_path=runs/imitator.npz",
+}
+
+#: Commands that need no team and end by themselves: their exit code and what their output shows.
+ALONE = {
+    "protege can-dbc -o protege.dbc": (0, r"protege can-dbc: protege\.dbc"),
+    "protege check deploy/teams/soccer.toml --set robots.tank.adapter=sim-can":
+        (0, r"robot tank +body=tank +hat=2 +adapter=sim-can "),
+    "protege check deploy/teams/soccer.toml --set robots.clumsy.adapter=socketcan --set "
+    "'robots.clumsy.adapter_options={ channel = \"can0\" }'": (0, r'adapter=socketcan \{"channel": "can0"\}'),
+    "protege check deploy/teams/soccer.toml --set robots.tank.adapter=sim-cn":
+        (2, r"robots\.tank\.adapter: 'sim-cn' is not a known adapter .*did you mean 'sim-can'\?"),
+    "protege calibrate-intrinsics --write-board board.png": (0, r"^wrote board\.png: charuco 7x5 squares of 30\.0 mm"),
+    "protege calibrate-intrinsics --write-markers markers/": (0, r"^wrote 26 markers to markers/"),
+    "protege secure init deploy/teams/soccer.toml --out runs/secure --host 127.0.0.1":
+        (0, r"credentials for 9 identities in runs/secure"),
+    "protege secure acl deploy/teams/soccer.toml": (0, r'"default_permission": "deny"'),
 }
 
 #: Long-running watchers: what their output shows once they work (they are then stopped with Ctrl-C).
@@ -78,8 +119,8 @@ LAUNCH = "protege launch deploy/teams/soccer.toml"
 
 
 def blocks(text: str, lang: str) -> list[str]:
-    """The fenced code blocks of `text` in language `lang`."""
-    return re.findall(rf"^```{lang}\n(.*?)^```", text, flags=re.S | re.M)
+    """The fenced code blocks of `text` in language `lang` (indented ones too: a block inside a list item)."""
+    return re.findall(rf"^[ \t]*```{lang}\n(.*?)^[ \t]*```", text, flags=re.S | re.M)
 
 
 def commands(block: str) -> list[str]:
@@ -92,20 +133,42 @@ def commands(block: str) -> list[str]:
     return out
 
 
+def pages() -> list[Path]:
+    """The pages whose commands are run: the README, then every page of docs/."""
+    return [README, *sorted(DOCS.glob("*.md"))]
+
+
 def readme_commands() -> list[str]:
-    return [c for b in blocks(README.read_text(), "sh") for c in commands(b)]
+    """Every command of every page, in page order (the README first), as a reader meets them."""
+    return [c for page in pages() for b in blocks(page.read_text(), "sh") for c in commands(b)]
+
+
+def watching_snippet() -> tuple[Path, str]:
+    """The page with the `watch.py` snippet, and the snippet."""
+    for page in pages():
+        for b in blocks(page.read_text(), "python"):
+            if b.startswith("# watch.py"):
+                return page, b
+    raise AssertionError("no page shows the watch.py snippet")
 
 
 def test_every_readme_command_is_known_to_this_test():
-    known = set(SKIP) | set(WATCHERS) | set(FINITE) | set(RECORDERS) | BACKGROUND | {ACTIVATE, LAUNCH}
+    known = (set(SKIP) | set(RUN_BY) | CHECKED_LAUNCHES | set(ALONE) | set(WATCHERS) | set(FINITE) | set(RECORDERS)
+             | BACKGROUND | {ACTIVATE, LAUNCH})
     found = readme_commands()
     assert LAUNCH in found and ACTIVATE in found
     assert [c for c in found if c not in known] == []
+    assert [c for c in known if c not in found] == [], "commands this file knows that no page shows any more"
+    assert all(callable(globals().get(name)) for name in RUN_BY.values())
+
+
+def test_the_readme_shows_the_two_commands_for_a_fresh_machine():
+    assert [c for b in blocks(README.read_text(), "sh") for c in commands(b)][:2] == ["make demo", "make test"]
 
 
 def test_the_watching_snippet_skips_camera_frames_and_decodes_msgpack():
-    snippet = next(b for b in blocks(README.read_text(), "python") if b.startswith("# watch.py"))
-    assert '"/camera/" in' in snippet and "msgpack.unpackb" in snippet and "z_sub.py" not in README.read_text()
+    page, snippet = watching_snippet()
+    assert '"/camera/" in' in snippet and "msgpack.unpackb" in snippet and "z_sub.py" not in page.read_text()
 
 
 class _Shell:
@@ -173,9 +236,38 @@ def checkout(tmp_path_factory):
     (root / "deploy").symlink_to(PACKAGE / "deploy")
     (root / ".venv").symlink_to(VENV)
     (root / "Makefile").symlink_to(PACKAGE / "Makefile")
-    snippet = next(b for b in blocks(README.read_text(), "python") if b.startswith("# watch.py"))
-    (root / "watch.py").write_text(snippet)
+    (root / "watch.py").write_text(watching_snippet()[1])
     return root
+
+
+@pytest.fixture
+def scratch(tmp_path):
+    """A fresh checkout of its own for commands that write files (nothing shared with the launched team's)."""
+    if not (VENV / "bin" / "activate").is_file():
+        pytest.skip(f"the tests do not run in a virtual environment ({VENV} has no bin/activate)")
+    (tmp_path / "deploy").symlink_to(PACKAGE / "deploy")
+    (tmp_path / ".venv").symlink_to(VENV)
+    return tmp_path
+
+
+def test_commands_that_need_no_team_do_what_the_pages_say(scratch):
+    found = readme_commands()
+    for command in [c for c in found if c in ALONE]:
+        code, pattern = ALONE[command]
+        shell = _Shell(scratch, command)
+        got = shell.proc.wait(timeout=120)
+        shell.interrupt()
+        assert got == code and re.search(pattern, shell.text(), re.M), f"{command}: exit {got}\n{shell.text()[-3000:]}"
+        assert "Traceback" not in shell.text(), shell.text()
+    assert (scratch / "protege.dbc").read_text().startswith("VERSION")
+
+
+def test_launches_with_other_settings_check_as_shown(scratch):
+    for command in [c for c in readme_commands() if c in CHECKED_LAUNCHES]:
+        shell = _Shell(scratch, command.replace("protege launch ", "protege check ", 1))
+        got = shell.proc.wait(timeout=120)
+        shell.interrupt()
+        assert got == 0 and shell.shows(r"^team soccer: .* OK$"), f"{command}: exit {got}\n{shell.text()[-3000:]}"
 
 
 def test_no_team_is_one_line_and_exit_1(checkout):
@@ -197,7 +289,8 @@ def test_readme_watching_commands_work_on_a_launched_team(checkout):
     try:
         assert wait_until(lambda: (checkout / "runs" / "latest" / "endpoint").is_file(), 60), launch.text()
         for command in found:
-            if command in SKIP or command in (ACTIVATE, LAUNCH):
+            if command in SKIP or command in RUN_BY or command in CHECKED_LAUNCHES or command in ALONE \
+                    or command in (ACTIVATE, LAUNCH):
                 continue
             if command in BACKGROUND:
                 background.append(_Shell(checkout, command.replace(README_PORT, port)))

@@ -188,14 +188,14 @@ def _episode_json() -> str:
 
 
 @pytest.mark.source_tree
-def test_the_readme_pub_example_answers_what_it_says(capsys):
+def test_the_docs_pub_example_answers_what_it_says(capsys):
     import re
     import shlex
 
     from conftest import PACKAGE
 
-    text = " ".join((PACKAGE / "README.md").read_text().split())
+    text = " ".join((PACKAGE / "docs" / "watching.md").read_text().split())
     m = re.search(r"`protege pub ([^`]+)` answers `([^`]+)` and exits 2", text)
-    assert m, "the README's pub example"
+    assert m, "docs/watching.md's pub example"
     assert cli_main(["pub", *shlex.split(m.group(1)), "--router", "tcp/127.0.0.1:9"]) == 2
     assert m.group(2) in capsys.readouterr().err
