@@ -1,6 +1,7 @@
 """experiment: the experiment (floor 6, the top).
 
-The protocol (watch, learn, play from the same seeded starts, in a launched team or in one process), the
-baselines, the metrics and the report, registered as `protege experiment` through the ``protege.commands``
-entry-point group. May import every floor below it.
+The protocol (watch, learn, play every agent from the same seeded starts; one table in one mode, launched or
+in-process), split into parts (pure jobs) run serially, in ``--jobs`` processes or on a Ray cluster; the
+baselines, the statistics, the combining into one report. Registered as `protege experiment` through the
+``protege.commands`` entry-point group. May import every floor below it.
 """

@@ -46,12 +46,16 @@ SKIP = {
     "make team": "the whole default team for minutes (tests/test_team_e2e.py runs whole teams; the launch "
                  "command is run below, in part)",
     "make bench": "every benchmark, for minutes",
-    "protege experiment deploy/teams/soccer.toml": "the full experiment over the launched team: hours",
     "protege experiment deploy/teams/soccer.toml --quick": "what `make demo` runs",
     "protege experiment deploy/teams/soccer.toml --in-process": "the full protocol in one process, under vision: "
                                                                 "an hour (tests/test_experiment.py runs it small)",
     "protege experiment deploy/teams/soccer.toml --in-process --truth": "the full protocol on truth poses: many "
                                                                         "minutes (`make demo-quick` is run below)",
+    "protege experiment deploy/teams/soccer.toml --role tuning --in-process --jobs 2": "ten tuning seeds: hours "
+                                                                                      "(tests/test_sweep.py runs "
+                                                                                      "--jobs small)",
+    "protege experiment deploy/teams/soccer.toml --cluster local": "the full protocol on a local Ray instance: "
+                                                                  "hours (tests/test_sweep.py runs it small)",
     "protege check-skill my_package.skills:Chaser": "my_package is the reader's own (tests/test_conformance.py "
                                                     "checks built-in and broken skills)",
 }
