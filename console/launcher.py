@@ -29,7 +29,8 @@ from ..runtime.bounds import FIELD_ENV, field_env
 from ..runtime.modelfile import write_atomically
 from ..runtime.node import CONFIG_ERROR_EXIT, HEARTBEAT_DIR_ENV, PARENT_ENV, SIM_JOURNAL, STATE_DIR_ENV
 from .team import NodeSpec, RestartPolicy, Team
-from ..runtime.zconfig import CONFIG_ENV, LOOPBACK, ROUTER_ENV, free_port, tcp_endpoint, wait_for_port
+from ..runtime.zconfig import (CONFIG_ENV, ENDPOINT_FILE, LATEST_RUN, LOOPBACK, ROUTER_ENV, RUN_ENV, TEAM_ENV,
+                               TEAM_FILE, free_port, tcp_endpoint, wait_for_port)
 
 #: Seconds a stopping node gets between SIGTERM and SIGKILL.
 GRACE_PERIOD = 3.0
@@ -246,11 +247,15 @@ class Launcher:
     def __init__(self, team: Team, run_dir: Path | None = None, *, echo: IO[str] | None = None, quiet: bool = False,
                  python: str = sys.executable, grace_period: float = GRACE_PERIOD,
                  extra_env: dict[str, str] | None = None, specs: list[NodeSpec] | None = None,
-                 only: list[str] | None = None, exclude: list[str] | None = None) -> None:
+                 only: list[str] | None = None, exclude: list[str] | None = None,
+                 latest: Path | None = None) -> None:
         self.team = team
         self.specs = select_specs(specs if specs is not None else team.node_specs(), only, exclude)
         stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-        self.run_dir = Path(run_dir or Path("runs") / f"{team.name}-{stamp}-{os.getpid()}")
+        self.run_dir = Path(run_dir or LATEST_RUN.parent / f"{team.name}-{stamp}-{os.getpid()}")
+        # the discovery link the tools follow: `protege launch` passes runs/latest, so a --run-dir elsewhere is
+        # still found from the launch's directory; by default the one beside the run folder
+        self.latest = Path(latest) if latest is not None else self.run_dir.parent / LATEST_RUN.name
         # each node's output, prefixed; sys.stdout is looked up now (it may have been replaced since import)
         self.echo = None if quiet else (echo or sys.stdout)
         self.python = python
@@ -295,7 +300,7 @@ class Launcher:
         env.update(self.extra_env)
         env[ROUTER_ENV] = self.endpoint
         env[PARENT_ENV] = str(os.getpid())
-        env["PROTEGE_TEAM"] = self.team.name
+        env[TEAM_ENV] = self.team.name
         env[FIELD_ENV] = field_env(self.team.field_spec)  # every node's input bounds (runtime/bounds.py)
         env[STATE_DIR_ENV] = str((self.run_dir / "state").resolve())  # what a restarted node resumes from
         env[HEARTBEAT_DIR_ENV] = str(self._beats.resolve())
@@ -327,6 +332,21 @@ class Launcher:
         child.reader = threading.Thread(target=self._pump, args=(child, child.process.stdout), daemon=True)
         child.reader.start()
 
+    def _link_latest(self) -> Path | None:
+        """Point the discovery link (`latest`, by default beside the run folder) at this run; the link, or None
+        when it could not be made (a read-only directory: the printed export line still finds the run)."""
+        link = self.latest
+        try:
+            link.parent.mkdir(parents=True, exist_ok=True)
+            same_dir = link.parent.resolve() == self.run_dir.resolve().parent
+            target = Path(self.run_dir.name) if same_dir else self.run_dir.resolve()
+            if link.is_symlink() or link.exists():
+                link.unlink()
+            link.symlink_to(target)
+        except OSError:
+            return None
+        return link
+
     def _node_argv(self, spec: NodeSpec) -> list[str]:
         path = self.run_dir / "config" / f"{spec.name}.json"
         return [self.python, "-m", spec.module, "--config", str(path)]
@@ -342,6 +362,7 @@ class Launcher:
         (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
         (self.run_dir / "config").mkdir(parents=True, exist_ok=True)
         self._beats.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / SUMMARY_NAME).unlink(missing_ok=True)  # a reused --run-dir: the tools must not read it as ended
         specs = self.specs
         for spec in specs:
             (self.run_dir / "config" / f"{spec.name}.json").write_text(json.dumps(spec.config, indent=2))
@@ -372,16 +393,16 @@ class Launcher:
                                   f"within {ROUTER_READY_TIMEOUT:.0f} s; see {self._router.log_path}")
         else:
             self.endpoint = self.team.zenoh.router
-        (self.run_dir / "endpoint").write_text(self.endpoint + "\n")
-        latest = self.run_dir.parent / "latest"  # only now: a launch that failed never hides the running one
-        try:
-            if latest.is_symlink() or latest.exists():
-                latest.unlink()
-            latest.symlink_to(self.run_dir.name)
-        except OSError:
-            pass
+        # what every tool finds the team by (runtime/zconfig.py find_run): its router and its name
+        (self.run_dir / ENDPOINT_FILE).write_text(self.endpoint + "\n")
+        (self.run_dir / TEAM_FILE).write_text(self.team.name + "\n")
+        linked = self._link_latest()  # only now: a launch that failed never hides the running one
         self.say(f"team {self.team.name}: router {self.endpoint}, logs in {self.run_dir}")
-        self.say(f"watch the traffic: protege spy 'protege/{self.team.name}/**' --router {self.endpoint}")
+        if linked:
+            self.say(f"the tools find it through {linked}; from another directory: "
+                     f"export {RUN_ENV}={self.run_dir.resolve()}")
+        else:
+            self.say(f"the tools find it with: export {RUN_ENV}={self.run_dir.resolve()}")
         for spec in specs:
             child = _Child(spec, self.run_dir / "logs" / f"{spec.name}.log")
             self.children[spec.name] = child

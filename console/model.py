@@ -10,7 +10,7 @@ import sys
 from typing import Any
 
 from ..runtime.messages import DecodeError, ImitatorModel
-from ..runtime.zconfig import ZenohSettings, client_settings_for, open_session
+from ..runtime.zconfig import ZenohSettings, client_settings_for, find_team, open_session
 
 
 def query_models(settings: ZenohSettings, selector: str, timeout: float) -> list[tuple[str, ImitatorModel | str]]:
@@ -80,9 +80,11 @@ def format_model(m: ImitatorModel, key: str = "") -> str:
 
 def model_command(args: Any) -> int:
     """``protege model``: query ``imitator/<id>/model`` and print the replies (a table, or ``--json``)."""
-    selector = f"protege/{args.team}/imitator/{args.imitator}/model"
-    settings = client_settings_for(args.router, getattr(args, "zenoh_config", None))
-    print(f"protege model: asking {selector} via {settings.where()}", file=sys.stderr, flush=True)
+    team = find_team(args.team)
+    selector = f"{team.prefix}/imitator/{args.imitator}/model"
+    settings = getattr(args, "zenoh_settings", None) or client_settings_for(
+        args.router, getattr(args, "zenoh_config", None), fail_fast=True)
+    print(f"protege model: asking {selector} via {settings.where()}; {team.describe()}", file=sys.stderr, flush=True)
     replies = query_models(settings, selector, args.timeout)
     if not replies:
         print(f"protege model: no imitator answered on {selector} within {args.timeout:g} s "

@@ -97,11 +97,23 @@ def test_malformed_samples_are_dropped_and_counted(router):
         session.close()
 
 
-def test_bad_channel_and_missing_router_are_init_errors(unreachable_router):
-    with pytest.raises(can.CanInitializationError, match="team"):
-        ZenohCanBus("no-slash", router=unreachable_router)
+def test_bad_channel_and_missing_router_are_init_errors(unreachable_router, monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)  # no run folder here: a channel without its team cannot be placed
+    monkeypatch.delenv("PROTEGE_TEAM", raising=False)
+    with pytest.raises(can.CanInitializationError, match="names no team"):
+        ZenohCanBus("no-team", router=unreachable_router)
+    with pytest.raises(can.CanInitializationError, match="must be"):
+        ZenohCanBus("a/b/c", router=unreachable_router)
     with pytest.raises(can.CanInitializationError, match="router"):
         ZenohCanBus("zc/gamma")
+    monkeypatch.setenv("PROTEGE_TEAM", "zc")  # the robot's team found like every client finds it
+    with pytest.raises(can.CanInitializationError, match="cannot reach the zenoh router for zc/gamma"):
+        ZenohCanBus("gamma")
+    monkeypatch.delenv("ZENOH_CONFIG")  # and no router anywhere: said at once, never a guessed port
+    monkeypatch.delenv("PROTEGE_ROUTER", raising=False)
+    with pytest.raises(can.CanInitializationError, match="no team found") as no_team:
+        ZenohCanBus("gamma")
+    assert "7447" not in str(no_team.value)
 
 
 def test_python_can_bus_factory_after_in_process_registration(router):

@@ -3,18 +3,20 @@
 Why a python-can bus rather than a private transport: python-can's own tools
 then watch the simulated CAN traffic exactly as they would a real bus::
 
+    python -m can.logger -i protege -c <robot>          # the team of runs/latest (or $PROTEGE_RUN)
     python -m can.logger -i protege -c <team>/<robot> --bus-kwargs router=tcp/127.0.0.1:7447
 
-(without ``router=``, the router is found like every protege client finds it, see
-:func:`protege.runtime.zconfig.find_router`: ``$ZENOH_CONFIG``'s file, else ``$PROTEGE_ROUTER``, else the
-newest ``protege launch`` run's ``runs/latest/endpoint``, else ``tcp/127.0.0.1:7447``). The
+(without ``router=``, the router and the team are found like every protege client finds them, see
+:mod:`protege.runtime.zconfig`: ``$ZENOH_CONFIG``'s file, else ``$PROTEGE_ROUTER``, else the run folder's
+``endpoint`` and ``team`` (``$PROTEGE_RUN``, else the newest ``protege launch``'s ``runs/latest``); with none,
+``CanInitializationError`` says so at once. The
 interface name ``protege`` comes from the ``can.interface`` entry point in
 pyproject.toml; in-process code can construct :class:`ZenohCanBus` directly,
 or call :func:`register_python_can_interface` to make ``can.Bus(interface=
 "protege")`` work without the installed entry point.
 
-Channel: ``"<team>/<robot>"`` (send and receive), or ``"<team>/*"`` to listen
-to every robot of a team (receive only). Every bus instance stamps its frames
+Channel: ``"<team>/<robot>"`` or ``"<robot>"`` (send and receive), or ``"<team>/*"`` or ``"*"`` (and no
+channel at all) to listen to every robot of a team (receive only). Every bus instance stamps its frames
 with a random sender id, so it does not hear its own frames (unless
 ``receive_own_messages``) while every other bus on the key does: the key acts
 like one shared CAN segment.
@@ -47,7 +49,8 @@ import zenoh
 from ...runtime.keys import DEFAULT_ROOT, KeyNameError, Keys, check_chunk
 from ...runtime.messages import CanFrame, DecodeError
 from ...runtime.node import release_zenoh
-from ...runtime.zconfig import ZenohConfigError, client_settings_for, open_session
+from ...runtime.zconfig import (ANY_TEAM, NoTeamError, ZenohConfigError, client_settings_for, find_run, find_team,
+                                nowhere, open_session)
 
 log = logging.getLogger("protege.hardware.zenoh_can")
 
@@ -71,11 +74,24 @@ def frame_to_can(frame: CanFrame, channel: str) -> can.Message:
                        channel=channel)
 
 
-def parse_channel(channel: Any, root: str = DEFAULT_ROOT) -> tuple[Keys, str | None]:
-    """``"<team>/<robot>"`` -> (Keys(team), robot); ``"<team>/*"`` -> (Keys(team), None)."""
-    if not isinstance(channel, str) or channel.count("/") != 1:
-        raise ValueError(f"protege CAN channel must be '<team>/<robot>' or '<team>/*', got {channel!r}")
-    team, robot = channel.split("/")
+def parse_channel(channel: Any, root: str = DEFAULT_ROOT, team: str | None = None) -> tuple[Keys, str | None]:
+    """``"<team>/<robot>"`` -> (Keys(team), robot); ``"<team>/*"`` -> (Keys(team), None); ``"<robot>"`` and
+    ``"*"`` (or no channel: the whole team) take the team found like every protege client finds it
+    (:func:`~protege.runtime.zconfig.find_team`: ``$PROTEGE_TEAM``, else the run folder's), or `team`."""
+    if channel is None:
+        channel = "*"
+    if not isinstance(channel, str) or channel.count("/") > 1 or not channel:
+        raise ValueError(f"protege CAN channel must be '<team>/<robot>', '<team>/*', '<robot>' or '*', got {channel!r}")
+    if "/" in channel:
+        team, robot = channel.split("/")
+    else:
+        robot = channel
+        if team is None:
+            found = find_team()
+            if found.name == ANY_TEAM:
+                why = nowhere() if find_run() is None else "$PROTEGE_TEAM is unset and the run folder names none"
+                raise ValueError(f"protege CAN channel {channel!r} names no team ({why}): give '<team>/{channel}'")
+            team = found.name
     try:
         keys = Keys(team, root)
         return keys, (None if robot == "*" else check_chunk("robot", robot))
@@ -135,7 +151,7 @@ class ZenohCanBus(can.BusABC):
         if robot is not None and listed:
             raise can.CanInitializationError(
                 f"robots= numbers the robots of a team-wide channel ('{keys.team}/*'), not of {channel!r}")
-        self.channel = str(channel)
+        self.channel = f"{keys.team}/{robot or '*'}"
         self.key = keys.can(robot) if robot else f"{keys.prefix}/robot/*/can"
         self.listen_only = robot is None
         self._robot_key = (f"{keys.prefix}/robot/", "/can")  # a team-wide key's robot sits between these
@@ -144,7 +160,7 @@ class ZenohCanBus(can.BusABC):
         self._announced: set[str] = set()
         self._channels_lock = threading.Lock()
         mapping = ", ".join(f"{name}={i + 1}" for name, i in self.robot_channels.items())
-        self.channel_info = f"protege zenoh CAN {channel}" + (f" (ASC channels {mapping})" if mapping else "")
+        self.channel_info = f"protege zenoh CAN {self.channel}" + (f" (ASC channels {mapping})" if mapping else "")
         if self.listen_only:
             _show_info(log)
         self.sender_id = uuid.uuid4().hex[:12]
@@ -156,12 +172,15 @@ class ZenohCanBus(can.BusABC):
         self._queue: queue.Queue[can.Message] = queue.Queue(max(1, rx_queue_size))
         self._owns_session = session is None
         if session is None:
-            settings = client_settings_for(router)  # like `protege spy` and every node: find_router's order
+            try:  # like `protege spy` and every node: find_router's order, and no team is said at once
+                settings = client_settings_for(router, fail_fast=True)
+            except NoTeamError as exc:
+                raise can.CanInitializationError(f"cannot reach the zenoh router for {self.channel}: {exc}") from None
             try:
                 session = open_session(settings)
             except (ZenohConfigError, zenoh.ZError) as exc:
                 raise can.CanInitializationError(
-                    f"cannot reach the zenoh router for {channel} at {settings.where()}: {exc}") from None
+                    f"cannot reach the zenoh router for {self.channel} at {settings.where()}: {exc}") from None
         self._session = session
         try:
             self._sub = session.declare_subscriber(self.key, self._on_sample)
