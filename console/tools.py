@@ -14,14 +14,16 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import IO, Any
 
 import msgpack
 import zenoh
 
-from ..runtime.keys import Keys
+from ..runtime.geometry import FieldSpec
+from ..runtime.keys import DEFAULT_ROOT, Keys
 from ..runtime.messages import Clock, DecodeError, Message, NodeStatus, decode_any
-from ..runtime.zconfig import ZenohSettings, open_session
+from ..runtime.zconfig import TeamChoice, ZenohSettings, open_session
 
 _BULKY = 48  # bytes fields longer than this are shown by length
 
@@ -34,6 +36,8 @@ class ToolParams:
     bulky: int = _BULKY  # bytes fields longer than this are shown by length
     digits: int = 4  # floats are rounded to this many decimals for display
     stamp_head: int = 4096  # bytes of a payload read for the sim time it carries (hz's gaps)
+    rate_samples: int = 100  # hz: a key's rate and gaps are over at most its last this many samples ...
+    rate_horizon: float = 10.0  # ... heard within this many s (of the report's time base) of the report
 
 
 def _short(value: Any, params: ToolParams = ToolParams()) -> Any:
@@ -87,7 +91,8 @@ def _ir_fields(fields: dict[str, Any]) -> dict[str, Any]:
     return {**rest, **packet}
 
 
-_DECODERS = {"can_frame": _can_fields, "ir_packet": _ir_fields}
+#: The kinds shown (and given a Foxglove `decoded` field) by what their bytes mean: kind -> fields -> decoded fields.
+DECODERS = {"can_frame": _can_fields, "ir_packet": _ir_fields}
 
 
 def describe(payload: bytes) -> tuple[str, dict[str, Any]]:
@@ -107,7 +112,7 @@ def describe(payload: bytes) -> tuple[str, dict[str, Any]]:
         return "?msgpack", {"value": obj}
     fields.pop("v", None)
     kind = fields.pop("kind")
-    decoder = _DECODERS.get(kind)
+    decoder = DECODERS.get(kind)
     return kind, (decoder(fields) if decoder else fields)
 
 
@@ -121,6 +126,32 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, dict):
         return {str(k): _jsonable(v) for k, v in value.items()}
     return value
+
+
+class KeyExprError(ValueError):
+    """A key expression zenoh cannot use (``protege//x``): said as such, not as a team that is not there."""
+
+
+def check_keyexpr(expr: str) -> str:
+    """`expr` if zenoh can subscribe to it; else a KeyExprError naming the rule it breaks."""
+    try:
+        zenoh.KeyExpr(expr)
+    except zenoh.ZError as exc:
+        why = str(exc).split(" at /", 1)[0]  # zenoh appends the Rust source path
+        raise KeyExprError(f"invalid key expression {expr!r}: {why.split(': ', 1)[-1]}") from None
+    return expr
+
+
+def resolve_keyexpr(expr: str, team: TeamChoice) -> str:
+    """A key expression as given on the command line: one starting with the protege root (``protege/...``) or
+    zenoh's admin space (``@/...``) as it is; ``/x/y`` is ``x/y`` (a key outside protege); anything else is under
+    the team (``robot/*/pose`` -> ``protege/<team>/robot/*/pose``), as ROS resolves a relative topic in its
+    namespace, so one command works on every team. KeyExprError for one zenoh refuses."""
+    if expr.startswith((DEFAULT_ROOT + "/", "@")) or expr == DEFAULT_ROOT:
+        return check_keyexpr(expr)
+    if expr.startswith("/"):
+        return check_keyexpr(expr[1:])
+    return check_keyexpr(f"{team.prefix}/{expr}")
 
 
 def team_keyexprs(prefix: str, *, camera: bool = False) -> list[str]:
@@ -237,18 +268,26 @@ def sample_stamp(payload: bytes, params: ToolParams = ToolParams()) -> float | N
 
 
 def _rates(stamps: dict[str, list[float]], sizes: dict[str, int], span: float,
-           own: dict[str, list[float]] | None = None) -> dict[str, KeyRate]:
-    """Each key's rate over `span` and its gaps: between the stamps its samples carry (`own`, in the order
-    heard) when every sample of the window had one, else between the times they were heard (`stamps`)."""
+           own: dict[str, list[float]] | None = None, counts: dict[str, int] | None = None) -> dict[str, KeyRate]:
+    """Each key's rate and gaps over its recent samples (`stamps`: when each was heard, oldest first; `own`:
+    the stamps they carry, used when every one carried one), and its mean size over the last window (`sizes`
+    bytes in `counts` samples, by default as many as `stamps` holds).
+
+    The rate is 1 / the mean gap, as `ros2 topic hz` gives it: a key slower than the window (a status every
+    0.9 s of sim time, reported every 0.45 s of it) is not counted as one sample per window. With fewer than
+    two samples it is the count over `span`."""
     table = {}
     for key, ts in stamps.items():
         carried = (own or {}).get(key, [])
         stamped = len(carried) == len(ts)
-        gaps = [b - a for a, b in zip(*(carried, carried[1:]) if stamped else (ts, ts[1:]))]
+        times = carried if stamped else ts
+        gaps = [b - a for a, b in zip(times, times[1:])]
         mean = sum(gaps) / len(gaps) if gaps else 0.0
         std = (sum((g - mean) ** 2 for g in gaps) / len(gaps)) ** 0.5 if gaps else 0.0
-        table[key] = KeyRate(len(ts), len(ts) / span if span > 0 else 0.0, min(gaps, default=0.0),
-                             max(gaps, default=0.0), std, sizes[key] / len(ts), stamped and bool(gaps))
+        n = (counts or {}).get(key, len(ts))
+        rate = 1.0 / mean if mean > 0 else (n / span if span > 0 else 0.0)
+        table[key] = KeyRate(n, rate, min(gaps, default=0.0), max(gaps, default=0.0), std,
+                             sizes.get(key, 0) / n if n else 0.0, stamped and bool(gaps))
     return table
 
 
@@ -270,14 +309,16 @@ def hz(settings: ZenohSettings, keyexpr: str | list[str], *, window: float | Non
     Under a sim clock (samples on `clock_key`, by default the team's ``clock`` key) the figures are in sim
     time: under lockstep the sim runs slower than the wall clock and a wall-clock rate would mislead. The gaps
     are then between the sim times the samples carry (see SIM_STAMP), a key without them marked ``~`` (its gaps
-    are between the ticks it was heard at, to a tick). `wall` forces wall time. Returns the last rate of each key."""
+    are between the ticks it was heard at, to a tick). `wall` forces wall time. Rates and gaps are over each
+    key's last ``params.rate_samples`` samples within ``params.rate_horizon`` s (see :func:`_rates`), so a key
+    slower than the window keeps its row and its rate. Returns the last rate of each key."""
     window = params.window if window is None else window
     keyexprs = [keyexpr] if isinstance(keyexpr, str) else list(keyexpr)
     stop = stop or threading.Event()
     lock = threading.Lock()
-    stamps: dict[str, list[float]] = collections.defaultdict(list)
-    own: dict[str, list[float]] = collections.defaultdict(list)
+    heard: dict[str, list[tuple[float, float | None]]] = collections.defaultdict(list)  # this window's samples
     sizes: collections.Counter[str] = collections.Counter()
+    history: dict[str, collections.deque[tuple[float, float | None]]] = {}  # (heard at, carried stamp) per key
     sim_t: list[float | None] = [None]
     rates: dict[str, float] = {}
     if clock_key is None:
@@ -298,9 +339,7 @@ def hz(settings: ZenohSettings, keyexpr: str | list[str], *, window: float | Non
         key = str(sample.key_expr)
         carried = None if wall else sample_stamp(sample.payload.to_bytes())
         with lock:
-            stamps[key].append(now())
-            if carried is not None and sim_t[0] is not None:
-                own[key].append(carried)
+            heard[key].append((now(), carried if sim_t[0] is not None else None))
             sizes[key] += len(sample.payload)
 
     t_end = None if duration is None else time.monotonic() + duration
@@ -314,15 +353,26 @@ def hz(settings: ZenohSettings, keyexpr: str | list[str], *, window: float | Non
             with lock:
                 t = now()
                 base = "wall" if wall or sim_t[0] is None else "sim"
-                snapshot, carried, sz = dict(stamps), dict(own), dict(sizes)
-                stamps.clear()
-                own.clear()
+                snapshot, sz = dict(heard), dict(sizes)
+                heard.clear()
                 sizes.clear()
             span, last = t - last, t
             changed, last_base = base != last_base, base
             if changed or span < 0:  # the first sim tick came in this window, or a new sim run restarted time
+                history.clear()
                 continue
-            table = _rates(snapshot, sz, span, carried if base == "sim" else None)
+            for key, samples in snapshot.items():
+                history.setdefault(key, collections.deque(maxlen=params.rate_samples)).extend(samples)
+            for key in list(history):  # what is older than the horizon no longer says how fast the key is now
+                kept = history[key]
+                while kept and kept[0][0] < t - params.rate_horizon:
+                    kept.popleft()
+                if not kept:
+                    del history[key]
+            own = {k: [c for _, c in h] for k, h in history.items() if all(c is not None for _, c in h)}
+            table = _rates({k: [h for h, _ in v] for k, v in history.items()}, sz, span,
+                           own if base == "sim" else None,  # type: ignore[arg-type]
+                           {k: len(snapshot.get(k, ())) for k in history})
             out.write(f"--- {span:.2f} s of {base} time"
                       + (f" (clock {clock_key})" if base == "sim" else "") + f", {len(table)} keys\n")
             if table:
@@ -332,10 +382,10 @@ def hz(settings: ZenohSettings, keyexpr: str | list[str], *, window: float | Non
             for key in sorted(table):
                 r = table[key]
                 rates[key] = r.rate
-                mark = "~" if base == "sim" and not r.stamped and r.count > 1 else " "
-                out.write(f"{key:{width}s} {r.rate:10.1f} {r.min:8.3f}{mark}{r.max:8.3f} {r.std:8.3f} "
-                          f"{r.size:10.0f}\n")
-            if base == "sim" and any(not r.stamped and r.count > 1 for r in table.values()):
+                mark = "~" if base == "sim" and not r.stamped and len(history[key]) > 1 else " "
+                size = f"{r.size:10.0f}" if r.count else f"{'-':>10s}"
+                out.write(f"{key:{width}s} {r.rate:10.1f} {r.min:8.3f}{mark}{r.max:8.3f} {r.std:8.3f} {size}\n")
+            if base == "sim" and any(not r.stamped and len(history[k]) > 1 for k, r in table.items()):
                 out.write("(~ no sim time in its samples: gaps between the clock ticks they were heard at)\n")
             if not table:
                 out.write(f"(no samples on {' '.join(keyexprs)})\n")
@@ -474,6 +524,44 @@ def check_key(key: str, kind: str) -> str:
         where = f"{kind} goes on {' or '.join(homes)}" if homes else f"no key of the protocol carries {kind}"
         raise PubError(f"{key} carries {carried} ({pattern} in docs/protocol.md), not {kind} ({where})")
     return ""
+
+
+#: What each input-bounds reason means for a message one would publish (runtime/bounds.py, docs/protocol.md).
+_REFUSED = {"not_finite": "a NaN or an infinity", "out_of_range": "a confidence outside 0..1, a heading beyond "
+            "any sense or a camera frame whose size does not match its pixels", "out_of_field": "a place outside "
+            "the field and its margin", "too_large": "too large", "too_many_records": "a list or map too long"}
+
+
+def check_bounds(message: Message, field: FieldSpec | None = None) -> None:
+    """A PubError when every node's input bounds (runtime/bounds.py) would refuse `message`, or a record of it,
+    whatever its clock and history: a malformed value is refused before it is sent, not counted by every node.
+    `field`: the team's (None: unknown, only the outer coordinate limit applies)."""
+    from ..runtime.bounds import BoundsParams, InputBounds, Rejected, decode_bounded
+
+    try:
+        decode_bounded(type(message), message.encode())
+    except Rejected as exc:
+        raise PubError(f"{message.KIND}: every node would refuse it ({exc.reason}: {exc})") from None
+    reasons: list[str] = []
+    InputBounds(BoundsParams(), field=field).check(message, reasons.append)
+    if reasons:
+        what = "; ".join(f"{r}: {_REFUSED.get(r, r)}" for r in dict.fromkeys(reasons))
+        raise PubError(f"{message.KIND}: every node would refuse it ({what}; docs/protocol.md, Input bounds)")
+
+
+def run_field(run_dir: str | Path) -> FieldSpec | None:
+    """The field the launcher handed the nodes of the run in `run_dir` (a node config's ``field`` table)."""
+    import dataclasses
+
+    for path in sorted(Path(run_dir, "config").glob("*.json")):
+        try:
+            table = json.loads(path.read_text()).get("field")
+            if isinstance(table, dict):
+                names = {f.name for f in dataclasses.fields(FieldSpec)}
+                return FieldSpec(**{k: float(v) for k, v in table.items() if k in names})
+        except (OSError, ValueError, TypeError, AttributeError):
+            continue
+    return None
 
 
 def pub(settings: ZenohSettings, key: str, message: Message, *, count: int = 1, rate: float = 1.0,
@@ -654,7 +742,8 @@ def keys(settings: ZenohSettings, prefix: str, *, listen: float = 2.0, camera: b
         sim_span = 0.0 if sim[0] is None or sim[1] is None else sim[1] - sim[0]
         base = "sim" if sim_span > 0 else "wall"
         counted = {k: (row[0], row[2] if base == "sim" else row[1]) for k, row in heard.items()}
-    names = set(counted) | {k for k in g.publishers if k.startswith(prefix + "/") and "*" not in k}
+    team = zenoh.KeyExpr(f"{prefix}/**")
+    names = set(counted) | {k for k in g.publishers if "*" not in k and team.intersects(zenoh.KeyExpr(k))}
     table: dict[str, dict[str, Any]] = {}
     for key in sorted(names):
         is_frame = key.endswith("/frame") and "/camera/" in key
@@ -681,12 +770,33 @@ def keys(settings: ZenohSettings, prefix: str, *, listen: float = 2.0, camera: b
     return table
 
 
-def show(settings: ZenohSettings, prefix: str, node: str, *, listen: float = 2.0,
-         config_dir: str | None = "runs/latest/config", out: IO[str] = sys.stdout) -> dict[str, Any] | None:
-    """A node like `ros2 node info` + `param`: its heartbeat (state, counters), the keys it publishes, subscribes
-    to and serves, and its resolved config (what the launcher handed it, from `config_dir`). None if unknown."""
-    import os
+def resolved_config(kind: str, config: dict[str, Any]) -> dict[str, Any] | None:
+    """What the node of `kind` made of `config`: its own loader's result (every default filled in) as plain
+    JSON data, or None when the kind is unknown here or its loader refuses the config."""
+    import dataclasses
 
+    from ..runtime.config import ConfigError
+    from .nodekinds import check_node_config, known_kinds
+
+    if kind not in known_kinds():
+        return None
+    try:
+        loaded = check_node_config(kind, config)
+    except ConfigError:
+        return None
+    if dataclasses.is_dataclass(loaded) and not isinstance(loaded, type):
+        loaded = dataclasses.asdict(loaded)
+    try:
+        return json.loads(json.dumps(loaded, default=str))  # tuples, paths, enums: as JSON shows them
+    except (TypeError, ValueError):
+        return None
+
+
+def show(settings: ZenohSettings, prefix: str, node: str, *, listen: float = 2.0,
+         config_dir: str | None = None, out: IO[str] = sys.stdout) -> dict[str, Any] | None:
+    """A node like `ros2 node info` + `param`: its heartbeat (state, counters), the keys it publishes, subscribes
+    to and serves, and its resolved config: what the launcher handed it (``<config_dir>/<node>.json``, the run
+    folder's) as the node's own config loader reads it, every default filled in. None if the node is unknown."""
     with open_session(settings) as session:
         status = _statuses(session, prefix, listen)
         g = graph(session, {st.pid: st.node for st in status.values()})
@@ -697,21 +807,32 @@ def show(settings: ZenohSettings, prefix: str, node: str, *, listen: float = 2.0
     info: dict[str, Any] = {"node": node, "role": st.role, "state": st.state, "pid": st.pid,
                             "uptime": round(st.uptime, 1), "detail": st.detail, **g.of(node),
                             "counters": dict(sorted(st.counters.items()))}
-    path = os.path.join(config_dir, f"{node}.json") if config_dir else None
-    if path and os.path.isfile(path):
+    path = Path(config_dir, f"{node}.json") if config_dir else None
+    if path is not None and path.is_file():
         try:
-            info["config"] = json.load(open(path))
-            info["config_file"] = path
-        except ValueError:
+            info["config"] = json.loads(path.read_text())
+            info["config_file"] = str(path)
+        except (OSError, ValueError):
             pass
+    if isinstance(info.get("config"), dict):
+        info["resolved_config"] = resolved_config(st.role, info["config"])
     out.write(f"{node}: {st.role}, {st.state}, pid {st.pid}, up {st.uptime:.1f} s"
               + (f" ({st.detail})" if st.detail else "") + "\n")
     for what in ("publishes", "subscribes", "serves"):
         out.write(f"  {what}:\n" + "".join(f"    {k}\n" for k in info[what]) if info[what] else f"  {what}: -\n")
     out.write("  counters:\n" + "".join(f"    {k} = {v}\n" for k, v in info["counters"].items()))
-    if "config" in info:
-        out.write(f"  config ({info['config_file']}):\n")
-        out.write("".join(f"    {line}\n" for line in json.dumps(info["config"], indent=2).splitlines()))
+    if info.get("resolved_config") is not None:
+        out.write(f"  resolved config ({info['config_file']} as the {st.role} node's loader reads it):\n")
+        shown = info["resolved_config"]
+    elif "config" in info:
+        out.write(f"  config ({info['config_file']}; its {st.role} loader is not known here):\n")
+        shown = info["config"]
+    else:
+        out.write(f"  config: not found ({path or 'no run folder'}: run it beside the launch's runs/latest, "
+                  f"or export its PROTEGE_RUN)\n")
+        shown = None
+    if shown is not None:
+        out.write("".join(f"    {line}\n" for line in json.dumps(shown, indent=2).splitlines()))
     out.flush()
     return info
 
@@ -721,6 +842,10 @@ def show(settings: ZenohSettings, prefix: str, node: str, *, listen: float = 2.0
 
 _DBC_TYPES = {"I": (32, "+", False), "i": (32, "-", False), "H": (16, "+", False), "h": (16, "-", False),
               "B": (8, "+", False), "b": (8, "-", False), "f": (32, "-", True)}
+
+
+#: The signals that carry an axis state (hardware/can_protocol.py AXIS_STATES): given a DBC value table.
+_DBC_STATE_SIGNALS = ("axis_state", "requested_state")
 
 
 def can_dbc(nodes: list[int] | None = None) -> str:
@@ -760,4 +885,11 @@ def can_dbc(nodes: list[int] | None = None) -> str:
     lines.append('CM_ "protege robot CAN protocol: arbitration id = node << 5 | command '
                  '(hardware/can_protocol.py); generated by protege can-dbc";')
     lines += [f"SIG_VALTYPE_ {arb} {name} : 1;" for arb, name in floats]
+    # value tables: an analyser shows an axis state by its name (closed_loop), not as 8
+    states = " ".join(f'{value} "{name}"' for value, name in sorted(can_protocol.AXIS_STATES.items()))
+    for node in nodes:
+        for spec in sorted(can_protocol.COMMANDS.values(), key=lambda c: c.cmd_id):
+            for name in spec.fields:
+                if name in _DBC_STATE_SIGNALS:
+                    lines.append(f"VAL_ {can_protocol.arbitration_id(node, spec.cmd_id)} {name} {states} ;")
     return "\n".join(lines) + "\n"

@@ -137,7 +137,12 @@ def test_the_dbc_file_decodes_what_the_protocol_encodes(tmp_path):
         frame = can_protocol.encode(node, name, **values)
         message = db.get_message_by_frame_id(frame.arbitration_id)
         assert message.name == f"{name}_{node}" and message.length == frame.dlc
-        assert db.decode_message(frame.arbitration_id, bytes(frame.data)) == pytest.approx(values)
+        assert db.decode_message(frame.arbitration_id, bytes(frame.data), decode_choices=False) == pytest.approx(values)
+    # the axis states by name (the DBC's value tables), as an analyser shows them
+    heartbeat = can_protocol.encode(63, "heartbeat", axis_error=0, axis_state=8, flags=0, action=0)
+    assert db.decode_message(heartbeat.arbitration_id, bytes(heartbeat.data))["axis_state"] == "closed_loop"
+    request = can_protocol.encode(9, "set_axis_state", requested_state=1)
+    assert db.decode_message(request.arbitration_id, bytes(request.data))["requested_state"] == "idle"
 
 
 def test_hz_gaps_come_from_the_sim_time_samples_carry():
