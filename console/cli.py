@@ -1,12 +1,13 @@
 """The ``protege`` command line.
 
-Subcommands: launch, check, router, spy, hz, nodes, keys, show, pub, record, replay, view, secure, learn-self, model, experiment, calibrate, calibrate-intrinsics,
-vision.
-Tools that talk to a running team find its router like every protege client
-(:func:`protege.runtime.zconfig.find_router`): ``--router``, else a zenoh config
-file (``--zenoh-config`` / ``ZENOH_CONFIG``), else ``PROTEGE_ROUTER``, else
-``runs/latest/endpoint`` written by the launcher, else ``tcp/127.0.0.1:7447``;
-they print which one they took.
+Subcommands: launch, check, router, spy, hz, nodes, keys, show, pub, record, replay, view, foxglove, secure,
+learn-self, model, experiment, calibrate, calibrate-intrinsics, vision.
+Tools that talk to a running team find it by the one rule every protege client follows
+(:mod:`protege.runtime.zconfig`): the router from ``--router``, else a zenoh config file
+(``--zenoh-config`` / ``ZENOH_CONFIG``), else ``PROTEGE_ROUTER``, else the run folder's ``endpoint``
+(``$PROTEGE_RUN``, else ``runs/latest``, written by the launcher); the team from ``--team``, else
+``PROTEGE_TEAM``, else the run folder's ``team``. They print what they took; with no router anywhere,
+or one that is not there, they say so in one line and exit 1.
 """
 
 from __future__ import annotations
@@ -22,7 +23,9 @@ from typing import TYPE_CHECKING
 import zenoh
 
 from ..runtime.config import ConfigError
-from ..runtime.zconfig import CONFIG_ENV, ZenohConfigError, ZenohSettings, client_settings_for
+from ..runtime.zconfig import (ANY_TEAM, CONFIG_ENV, LATEST_RUN, NoTeamError, TeamChoice, ZenohConfigError, ZenohSettings,
+                               client_settings_for, find_team)
+from .tools import KeyExprError, resolve_keyexpr
 
 if TYPE_CHECKING:
     from ..vision_server.pipeline import VisionConfig
@@ -30,10 +33,20 @@ if TYPE_CHECKING:
 
 
 def _settings(args: argparse.Namespace) -> ZenohSettings:
-    settings = client_settings_for(args.router, getattr(args, "zenoh_config", None))
-    print(f"protege {args.command}: connecting to {settings.where()}", file=sys.stderr, flush=True)
+    """The tool's zenoh settings (a tool's: it fails at once when its router is not there), said on stderr
+    with the team it works on."""
+    settings = client_settings_for(args.router, getattr(args, "zenoh_config", None), fail_fast=True)
     args.zenoh_settings = settings  # for the one-line "no team" message in main
+    team = f"; {_team(args).describe()}" if hasattr(args, "team") else ""
+    print(f"protege {args.command}: connecting to {settings.where()}{team}", file=sys.stderr, flush=True)
     return settings
+
+
+def _team(args: argparse.Namespace) -> TeamChoice:
+    """The team the tool works on (find_team's rule), decided once per command."""
+    if getattr(args, "team_choice", None) is None:
+        args.team_choice = find_team(args.team)
+    return args.team_choice
 
 
 def _no_team(settings: ZenohSettings | None) -> str:
@@ -46,24 +59,32 @@ def _no_team(settings: ZenohSettings | None) -> str:
     where = ", ".join(settings.connect) or "no endpoint"
     if choice is None:
         return f"no team at {where}: is it running?"
-    found = {"argument": "given with --router", "environment": "found in $PROTEGE_ROUTER",
-             "latest-run": f"found in {choice.detail}",
-             "default": f"the default (no --router, $PROTEGE_ROUTER unset, no {choice.detail})"}[choice.source]
-    return f"no team at {where}, {found}: is it running?"
+    ended = choice.run.ended() if choice.run is not None else ""
+    return f"no team at {where}, {choice.found()}{f' (that run ended: {ended})' if ended else ''}: is it running?"
 
 
 def _add_zenoh_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--router", help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--router", help="router endpoint, e.g. tcp/127.0.0.1:7447 (default: the run folder's)")
     p.add_argument("--zenoh-config", help=f"a zenoh config file (replaces the defaults; also ${CONFIG_ENV})")
 
 
 def _add_team_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "soccer"),
-                   help="the team's name, its keys' second chunk (default $PROTEGE_TEAM, else soccer)")
+    p.add_argument("--team", help="the team's name, its keys' second chunk (default $PROTEGE_TEAM, else the run "
+                                  "folder's team file, else every team on the router)")
 
 
 def _team_prefix(args: argparse.Namespace) -> str:
-    return f"protege/{args.team}"
+    return _team(args).prefix
+
+
+def _keyexpr(args: argparse.Namespace, camera: bool = False) -> str | list[str]:
+    """The command's key expression, relative ones under the team (``robot/*/pose``), or by default every key
+    of the team (camera frames only with `camera`)."""
+    from .tools import team_keyexprs
+
+    if args.keyexpr:
+        return resolve_keyexpr(args.keyexpr, _team(args))
+    return team_keyexprs(_team_prefix(args), camera=camera)
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
@@ -79,7 +100,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
         return 2
     try:
         launcher = Launcher(team, Path(args.run_dir) if args.run_dir else None,
-                            only=_names(args.only), exclude=_names(args.exclude))
+                            only=_names(args.only), exclude=_names(args.exclude), latest=LATEST_RUN)
         result = launcher.run(duration=args.duration)
     except LaunchError as exc:
         print(f"protege launch: {exc}", file=sys.stderr)
@@ -132,9 +153,9 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def cmd_spy(args: argparse.Namespace) -> int:
-    from .tools import spy, team_keyexprs
+    from .tools import spy
 
-    keyexpr = args.keyexpr or team_keyexprs(_team_prefix(args), camera=args.camera)
+    keyexpr = _keyexpr(args, camera=args.camera)
     fields = [f for v in args.fields or [] for f in v.split(",") if f] or None
     try:
         spy(_settings(args), keyexpr, count=args.count, duration=args.duration, fields=fields, as_json=args.json)
@@ -144,9 +165,9 @@ def cmd_spy(args: argparse.Namespace) -> int:
 
 
 def cmd_hz(args: argparse.Namespace) -> int:
-    from .tools import hz, team_keyexprs
+    from .tools import hz
 
-    keyexpr = args.keyexpr or team_keyexprs(_team_prefix(args), camera=args.camera)
+    keyexpr = _keyexpr(args, camera=args.camera)
     try:
         hz(_settings(args), keyexpr, window=args.window, duration=args.duration, wall=args.wall)
     except KeyboardInterrupt:
@@ -157,46 +178,77 @@ def cmd_hz(args: argparse.Namespace) -> int:
 def cmd_nodes(args: argparse.Namespace) -> int:
     from .tools import nodes
 
-    table = nodes(_settings(args), _team_prefix(args))
+    settings = _settings(args)
+    table = nodes(settings, _team_prefix(args))
     return 0 if table else 1
 
 
 def cmd_pub(args: argparse.Namespace) -> int:
-    from .tools import PubError, build_message, check_key, kind_type, pub
+    from .tools import PubError, build_message, check_bounds, check_key, kind_type, pub
 
-    try:  # the kind, then whether the key carries it, then the fields
+    try:  # the kind, then whether the key carries it, then the fields, then what every node would refuse
         kind_type(args.kind)
-        note = check_key(args.key, args.kind)
+        key = resolve_keyexpr(args.key, _team(args))
+        if _team(args).name == ANY_TEAM and key != args.key and not args.key.startswith("/"):
+            raise PubError(f"{args.key!r} is relative to the team, and no team is known: give --team or a full key")
+        note = check_key(key, args.kind)
         message = build_message(args.kind, args.fields)
+        check_bounds(message, _run_field())
     except PubError as exc:
         print(f"protege pub: {exc}", file=sys.stderr)
         return 2
     if note:
         print(f"protege pub: {note}", file=sys.stderr)
-    sent = pub(_settings(args), args.key, message, count=args.count, rate=args.rate)
-    print(f"protege pub: {sent} x {message.KIND} on {args.key}", file=sys.stderr)
+    sent = pub(_settings(args), key, message, count=args.count, rate=args.rate)
+    print(f"protege pub: {sent} x {message.KIND} on {key}", file=sys.stderr)
     return 0
+
+
+def _run_field():
+    """The field of the team the run folder describes (its nodes' configs), or None when unknown."""
+    from ..runtime.zconfig import find_run
+    from .tools import run_field
+
+    run = find_run()
+    return None if run is None else run_field(run.path)
 
 
 def cmd_keys(args: argparse.Namespace) -> int:
     from .tools import keys
 
-    table = keys(_settings(args), _team_prefix(args), listen=args.listen, camera=args.camera)
+    settings = _settings(args)
+    table = keys(settings, _team_prefix(args), listen=args.listen, camera=args.camera)
     return 0 if table else 1
 
 
 def cmd_show(args: argparse.Namespace) -> int:
     from .tools import show
 
-    info = show(_settings(args), _team_prefix(args), args.node, listen=args.listen)
+    settings = _settings(args)
+    run = _run_of(settings)
+    info = show(settings, _team_prefix(args), args.node, listen=args.listen,
+                config_dir=str(run / "config") if run is not None else None)
     return 0 if info else 1
 
 
 def cmd_view(args: argparse.Namespace) -> int:
     from .view import ViewParams, serve
 
-    serve(_settings(args), _team_prefix(args), params=ViewParams(port=args.port))
+    settings = _settings(args)
+    serve(settings, _team_prefix(args), params=ViewParams(port=args.port), run=_run_of(settings))
     return 0
+
+
+def _run_of(settings: ZenohSettings) -> "Path | None":
+    """The run folder of the team `settings` reach, when they were found through one (its journal, configs)."""
+    from ..runtime.zconfig import find_run
+
+    if settings.router is not None and settings.router.run is not None:
+        return settings.router.run.path
+    run = find_run()  # an explicit router or config file: the run folder, when it names the same router
+    if run is not None and (settings.config_file or run.endpoint in settings.connect):
+        return run.path
+    return None
 
 
 def cmd_can_dbc(args: argparse.Namespace) -> int:
@@ -212,16 +264,68 @@ def cmd_can_dbc(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from .record import record
+    from .record import camera_options, record
 
-    out = Path(args.out or f"runs/{args.team}-{time.strftime('%Y%m%d-%H%M%S')}.mcap")
+    try:
+        camera_options(args.camera, args.jpeg_quality, args.jpeg_scale)
+    except ValueError as exc:
+        print(f"protege record: {exc}", file=sys.stderr)
+        return 2
+    keyexpr = _keyexpr(args, camera=args.camera is not None) if args.keyexpr else None
+    team = _team(args)
+    name = "all" if team.name == ANY_TEAM else team.name
+    out = Path(args.out or f"runs/{name}-{time.strftime('%Y%m%d-%H%M%S')}.mcap")
     settings = _settings(args)
-    print(f"protege record: to {out} (Ctrl-C stops)", file=sys.stderr, flush=True)
-    stats = record(settings, out, args.keyexpr, team=args.team, camera=args.camera, foxglove=args.foxglove,
-                   count=args.count,
-                   duration=args.duration, progress=sys.stderr)
+    quality, scale = camera_options(args.camera, args.jpeg_quality, args.jpeg_scale)
+    camera = "no camera frames (--camera jpeg or raw records them)" if args.camera is None else \
+        f"camera frames as {args.camera} (images: JPEG quality {quality}, {scale:g} of the frame's size)"
+    print(f"protege record: to {out}, {camera} (Ctrl-C stops)", file=sys.stderr, flush=True)
+    stats = record(settings, out, keyexpr, team=team.name, camera=args.camera, count=args.count,
+                   duration=args.duration, progress=sys.stderr, run=_run_of(settings),
+                   jpeg_quality=args.jpeg_quality, image_scale=args.jpeg_scale)
     print(f"protege record: {stats.summary()}")
     return 0 if stats.messages else 1
+
+
+def cmd_foxglove(args: argparse.Namespace) -> int:
+    from .foxglove import FoxgloveMissing, FoxgloveParams, layout_text, serve, snapshot
+
+    if args.layout:
+        text = layout_text(args.layout)
+        if args.out:
+            Path(args.out).write_text(text)
+            print(f"protege foxglove: layout for {args.layout} in {args.out} (Foxglove: Layouts -> Import)",
+                  file=sys.stderr)
+        else:
+            sys.stdout.write(text)
+        return 0
+    if args.snapshot:
+        if not args.out:
+            print("protege foxglove: --snapshot needs -o PNG", file=sys.stderr)
+            return 2
+        try:
+            out = snapshot(args.snapshot, args.out, until=args.at)
+        except ValueError as exc:
+            print(f"protege foxglove: {exc}", file=sys.stderr)
+            return 1
+        print(f"protege foxglove: {args.snapshot}'s scene in {out}", file=sys.stderr)
+        return 0
+    params = FoxgloveParams()
+    host = args.host or params.host
+    if host != params.host:
+        print(f"protege foxglove: listening on {host}, not loopback: whoever reaches it sees the team's traffic",
+              file=sys.stderr)
+    settings = _settings(args)
+    run = _run_of(settings)
+    from .tools import run_field
+
+    try:
+        serve(settings, _team_prefix(args), run_dir=run, field=run_field(run) if run else None, params=params,
+              host=host, port=args.port, camera=not args.no_camera)
+    except FoxgloveMissing as exc:
+        print(f"protege foxglove: {exc}", file=sys.stderr)
+        return 2
+    return 0
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -274,7 +378,7 @@ def cmd_model(args: argparse.Namespace) -> int:
     from .model import model_command
 
     # the same router model_command picks: kept for main's one-line "no team at ..., found in ..." message
-    args.zenoh_settings = client_settings_for(args.router, getattr(args, "zenoh_config", None))
+    args.zenoh_settings = client_settings_for(args.router, getattr(args, "zenoh_config", None), fail_fast=True)
     return model_command(args)
 
 
@@ -286,7 +390,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("team_file", help="a team file (TOML), e.g. deploy/teams/soccer.toml")
     p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override a team-file field")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
-    p.add_argument("--run-dir", help="where logs and node configs go (default runs/<team>-<time>)")
+    p.add_argument("--run-dir", help="where logs and node configs go (default runs/<team>-<time>); runs/latest "
+                                     "points at it either way, so the tools started here find the team")
     p.add_argument("--zenoh-config", help=f"a zenoh config file for every node (replaces the loopback default; "
                                           f"same as zenoh.config in the team file, or ${CONFIG_ENV})")
     p.add_argument("--only", action="append", metavar="NODE[,NODE]",
@@ -306,7 +411,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_router)
 
     p = sub.add_parser("spy", help="print decoded samples, like `ros2 topic echo`")
-    p.add_argument("keyexpr", nargs="?", help="key expression (default: every key of the team but camera frames)")
+    p.add_argument("keyexpr", nargs="?", help="key expression, under the team unless it starts with protege/ "
+                                              "(robot/*/pose); default: every key of the team but camera frames")
     _add_team_arg(p)
     p.add_argument("--count", type=int, help="stop after this many samples (default: Ctrl-C)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
@@ -317,7 +423,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_spy)
 
     p = sub.add_parser("hz", help="print the rate of each key, like `ros2 topic hz` (sim time under a sim clock)")
-    p.add_argument("keyexpr", nargs="?", help="key expression (default: every key of the team but camera frames)")
+    p.add_argument("keyexpr", nargs="?", help="key expression, under the team unless it starts with protege/ "
+                                              "(robot/*/pose); default: every key of the team but camera frames")
     _add_team_arg(p)
     p.add_argument("--camera", action="store_true", help="with no key expression: camera frames too")
     p.add_argument("--window", type=float, default=1.0, help="s of wall time between reports")
@@ -332,11 +439,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_nodes)
 
     p = sub.add_parser("pub", help="publish one message, like `ros2 topic pub` (checked against its kind)")
-    p.add_argument("key", help="the zenoh key, e.g. protege/soccer/episode")
+    p.add_argument("key", help="the zenoh key, e.g. episode (under the team) or protege/soccer/episode")
     p.add_argument("kind", help="the message kind, e.g. episode_event (protege spy shows each key's kind)")
     p.add_argument("fields", help="its fields as a JSON object (bytes as hex); v and kind are filled in")
     p.add_argument("--count", type=int, default=1, help="publish it this many times")
     p.add_argument("--rate", type=float, default=1.0, help="repeats per second (wall time)")
+    _add_team_arg(p)
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_pub)
 
@@ -366,16 +474,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_can_dbc)
 
     p = sub.add_parser("record", help="record a team's traffic to an MCAP file, like `ros2 bag record`")
-    p.add_argument("keyexpr", nargs="?", help="key expression (default: every key of the team but camera frames)")
+    p.add_argument("keyexpr", nargs="?", help="key expression, under the team unless it starts with protege/ "
+                                              "(robot/*/pose); default: every key of the team but camera frames")
     _add_team_arg(p)
     p.add_argument("--out", "-o", help="MCAP file (default runs/<team>-<time>.mcap)")
-    p.add_argument("--camera", action="store_true", help="camera frames too (2.7 MB each)")
-    p.add_argument("--foxglove", action="store_true",
-                   help="also write camera images (JPEG) and detected robots and ball in Foxglove's schemas")
+    p.add_argument("--camera", nargs="?", const="jpeg", choices=("jpeg", "raw"),
+                   help="camera frames too: jpeg (a bare --camera) keeps each only as a Foxglove CompressedImage "
+                        "(JPEG, quality 80, half size: ~36 MB per minute of 30 Hz frames); raw also keeps the frames "
+                        "as sent (2.7 MB each) for replaying into a vision server")
+    p.add_argument("--jpeg-quality", type=int, help="with --camera: the images' JPEG quality, 1-100 (default 80)")
+    p.add_argument("--jpeg-scale", type=float,
+                   help="with --camera: the images' size as a fraction of the frames' (default 0.5; 1 = full size, "
+                        "about 3.5x the bytes)")
     p.add_argument("--count", type=int, help="stop after this many messages")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: Ctrl-C)")
     _add_zenoh_args(p)
     p.set_defaults(fn=cmd_record)
+
+    p = sub.add_parser("foxglove", help="serve the running team to Foxglove over its WebSocket protocol (loopback); "
+                                        "or write a layout (--layout) or a picture of a recording (--snapshot)")
+    _add_team_arg(p)
+    p.add_argument("--port", type=int, help="WebSocket port (default FoxgloveParams.port, Foxglove's 8765; "
+                                            "0 = any free one, printed)")
+    p.add_argument("--host", help="address to listen on (default 127.0.0.1: loopback only)")
+    p.add_argument("--no-camera", action="store_true", help="do not subscribe to camera frames at all")
+    p.add_argument("--layout", metavar="TEAM_FILE",
+                   help="instead: write a Foxglove layout for this team file (scene, camera, LPs, poses)")
+    p.add_argument("--snapshot", metavar="RECORDING",
+                   help="instead: draw the recording's scene (as Foxglove's 3D panel from above) and its camera "
+                        "image into -o PNG (matplotlib)")
+    p.add_argument("--at", type=float, help="with --snapshot: the scene at this sim time (default: the last)")
+    p.add_argument("--out", "-o", help="with --layout (default stdout) or --snapshot: the file to write")
+    _add_zenoh_args(p)
+    p.set_defaults(fn=cmd_foxglove)
 
     p = sub.add_parser("replay", help="republish an MCAP recording, like `ros2 bag play`")
     p.add_argument("file", help="an MCAP file written by protege record")
@@ -406,7 +537,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_learn_self)
 
     p = sub.add_parser("model", help="print an imitator's repertoire, LPs and accuracies (its model queryable)")
-    p.add_argument("--team", default=os.environ.get("PROTEGE_TEAM", "*"), help="team (default: any)")
+    _add_team_arg(p)
     p.add_argument("--imitator", default="*", help="imitator robot id (default: any)")
     p.add_argument("--timeout", type=float, default=3.0, help="s to wait for replies")
     p.add_argument("--json", action="store_true", help="one JSON line per imitator instead of the table")
@@ -497,6 +628,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args)
+    except NoTeamError as exc:  # nowhere to look: one line, exit 1 like a router that is not there
+        print(f"protege {args.command}: {exc}", file=sys.stderr)
+        return 1
+    except KeyExprError as exc:
+        print(f"protege {args.command}: {exc}", file=sys.stderr)
+        return 2
     except (ConfigError, ZenohConfigError) as exc:
         print(f"protege {args.command}: {exc}", file=sys.stderr)
         return 2

@@ -2,17 +2,19 @@
 
 Each zenoh key is one MCAP channel: its topic is the key, its message encoding ``msgpack``, and its
 metadata carries the key, the zenoh encoding (``application/msgpack;protege.<kind>/<v>``) and the kind,
-so a replay republishes byte for byte what was heard. Every message has two stamps: ``log_time`` is the
-wall clock at reception (strictly increasing, so the file's order is the order heard), ``publish_time``
-the team's sim time at reception (the last ``clock`` sample), or the wall clock before any clock.
-Camera frames (2.7 MB each at 30 Hz) are left out unless asked for; the file is zstd-compressed.
+so a replay republishes byte for byte what was heard. Beside it, the same sample as Foxglove reads it
+(console/foxglove.py: a JSON channel ``/<key>`` with a JSON Schema generated from its message type, the
+camera image, the scene, the transforms, the camera calibration), which replay leaves alone. Every message
+has two stamps: ``log_time`` is the wall clock at reception (strictly increasing, so the file's order is the
+order heard), ``publish_time`` the team's sim time at reception (the last ``clock`` sample), or the wall
+clock before any clock. Camera frames (2.7 MB each at 30 Hz) are left out unless asked for: ``jpeg`` keeps
+only their JPEG image, ``raw`` the frames as sent too; the file is zstd-compressed.
 Replay runs at the recorded pace (or faster), or stepped (``--step``): one sim tick per line typed, like a
 debugger's step, so a node under test can be watched on recorded traffic one frame at a time.
 """
 
 from __future__ import annotations
 
-import base64
 import io
 import json
 import math
@@ -21,19 +23,24 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Iterable, Iterator
+from typing import IO, Iterable, Iterator, Literal
 
 import zenoh
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from ..runtime.messages import CameraFrame, Clock, DecodeError, DetectionFrame
-from .tools import describe, team_keyexprs
+from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
+from ..runtime.messages import Clock, DecodeError
 from ..runtime.zconfig import ZenohSettings, open_session
+from .foxglove import FoxgloveParams, Translator, View, schema_for, team_robots
+from .tools import describe, run_field, team_keyexprs
 
 PROFILE = "protege"
 MESSAGE_ENCODING = "msgpack"
 NS = 1_000_000_000
+#: What `record --camera` keeps of each camera frame: its JPEG image only, or the frame as sent and the image.
+CameraMode = Literal["jpeg", "raw"]
+CAMERA_MODES: tuple[str, ...] = ("jpeg", "raw")
 
 
 @dataclass(frozen=True)
@@ -44,6 +51,8 @@ class RecordParams:
     speed: float = 1.0  # replay: 1 = as recorded, 2 = twice as fast, 0 = as fast as possible
     step_ticks: int = 1  # replay --step: ticks an empty line (Enter) advances
     progress_period: float = 5.0  # s of wall time between progress lines while recording or replaying
+    jpeg_quality: int = FoxgloveParams.jpeg_quality  # record --camera: the images' JPEG quality ...
+    image_scale: float = FoxgloveParams.image_scale  # ... and size (of the frame's; the calibration follows)
 
 
 @dataclass
@@ -53,211 +62,190 @@ class RecordStats:
     path: Path
     messages: int = 0
     channels: dict[str, int] = field(default_factory=dict)  # key -> messages
+    unviewed: int = 0  # samples Foxglove cannot be shown (malformed: kept in the msgpack channel only)
 
     def summary(self) -> str:
-        return f"{self.messages} messages on {len(self.channels)} keys in {self.path}"
+        dropped = f" ({self.unviewed} malformed: no Foxglove view)" if self.unviewed else ""
+        return f"{self.messages} messages on {len(self.channels)} keys in {self.path}{dropped}"
 
 
-# ------------------------------------------------------------------ Foxglove's well-known schemas
-# Written from the field lists of Foxglove's public message reference, so Foxglove Studio shows a recording's
-# camera image and the robots and ball on the field. JSON encoding: bytes as base64, times as {sec, nsec}.
-
-_TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
-_VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
-_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
-_POSE = {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}}
-FOXGLOVE_SCHEMAS: dict[str, dict[str, Any]] = {
-    "foxglove.CompressedImage": {"type": "object", "title": "foxglove.CompressedImage", "properties": {
-        "timestamp": _TIME, "frame_id": {"type": "string"},
-        "data": {"type": "string", "contentEncoding": "base64"}, "format": {"type": "string"}}},
-    "foxglove.PosesInFrame": {"type": "object", "title": "foxglove.PosesInFrame", "properties": {
-        "timestamp": _TIME, "frame_id": {"type": "string"}, "poses": {"type": "array", "items": _POSE}}},
-    "foxglove.PoseInFrame": {"type": "object", "title": "foxglove.PoseInFrame", "properties": {
-        "timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE}},
-}
-FIELD_FRAME = "field"  # the field frame of docs/protocol.md: origin at the centre, +x toward the attacked goal
-
-
-def _stamp(t: float) -> dict[str, int]:
-    ns = int(round(t * NS))
-    return {"sec": ns // NS, "nsec": ns % NS}
-
-
-def _pose(x: float, y: float, theta: float = 0.0) -> dict[str, Any]:
-    return {"position": {"x": x, "y": y, "z": 0.0},
-            "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(theta / 2), "w": math.cos(theta / 2)}}
-
-
-def foxglove_views(key: str, payload: bytes) -> list[tuple[str, str, dict[str, Any]]]:
-    """(topic, schema, message) in Foxglove's schemas for a camera frame or a detection frame; [] for the rest."""
-    kind, _ = describe(payload) if ("/camera/" in key or "/vision/" in key) else ("", None)
-    if kind == "camera_frame":
-        frame = CameraFrame.decode(payload)
-        if frame.format in ("jpeg", "png"):
-            data, fmt = frame.data, frame.format
-        else:
-            import cv2
-            import numpy as np
-
-            channels = 3 if frame.format == "bgr8" else 1
-            pixels = np.frombuffer(frame.data, np.uint8).reshape(frame.height, frame.width, channels)
-            ok, encoded = cv2.imencode(".jpg", pixels)
-            if not ok:
-                return []
-            data, fmt = encoded.tobytes(), "jpeg"
-        return [(f"/foxglove/{frame.camera}/image", "foxglove.CompressedImage",
-                 {"timestamp": _stamp(frame.t_capture), "frame_id": frame.camera,
-                  "data": base64.b64encode(data).decode(), "format": fmt})]
-    if kind == "detection_frame":
-        det = DetectionFrame.decode(payload)
-        out = [(f"/foxglove/{det.camera}/robots", "foxglove.PosesInFrame",
-                {"timestamp": _stamp(det.t_capture), "frame_id": FIELD_FRAME,
-                 "poses": [_pose(r.x, r.y, r.theta) for r in det.robots]})]
-        if det.balls:
-            ball = max(det.balls, key=lambda b: b.confidence)
-            out.append((f"/foxglove/{det.camera}/ball", "foxglove.PoseInFrame",
-                        {"timestamp": _stamp(det.t_capture), "frame_id": FIELD_FRAME, "pose": _pose(ball.x, ball.y)}))
-        return out
-    return []
+def _is_frame(key: str) -> bool:
+    return "/camera/" in key and key.endswith("/frame")
 
 
 class _McapSink:
-    """An MCAP writer fed from zenoh callbacks (any thread): one channel per key."""
+    """An MCAP writer fed from zenoh callbacks (any thread): one msgpack channel per key, and the Foxglove views
+    of each sample on their JSON channels (one schema record per schema name)."""
 
-    def __init__(self, out: IO[bytes], params: RecordParams, metadata: dict[str, str], foxglove: bool = False) -> None:
+    def __init__(self, out: IO[bytes], params: RecordParams, metadata: dict[str, str],
+                 translator: Translator | None = None, camera: CameraMode | None = None) -> None:
         self.writer = Writer(out, chunk_size=params.chunk_size, compression=CompressionType.ZSTD)
         self.writer.start(profile=PROFILE, library="protege")
         self.writer.add_metadata("protege", metadata)
         self.lock = threading.Lock()
         self.channels: dict[str, int] = {}
-        self.counts: dict[str, int] = {}
+        self.counts: dict[str, int] = {}  # key -> samples heard
         self.last_log = 0
         self.sim_t: float | None = None
-        self.foxglove = foxglove
+        self.translator = translator
+        self.camera = camera
         self.schemas: dict[str, int] = {}
         self.derived: dict[str, int] = {}  # Foxglove topic -> channel
+        self.finished = False
 
     def clock(self, t: float) -> None:
         with self.lock:
             self.sim_t = t
 
     def add(self, key: str, encoding: str, payload: bytes) -> None:
+        # the views first, outside the lock: a camera image's JPEG encoding must not hold up the other keys
+        views = self.translator.views(key, payload) if self.translator is not None else []
         with self.lock:
-            channel = self.channels.get(key)
-            if channel is None:
-                kind, _ = describe(payload)
-                channel = self.writer.register_channel(
-                    topic=key, message_encoding=MESSAGE_ENCODING, schema_id=0,
-                    metadata={"zenoh.key": key, "zenoh.encoding": encoding, "protege.kind": kind})
-                self.channels[key] = channel
-                self.counts[key] = 0
+            if self.finished:  # a callback still running as the recording ended
+                return
             now = max(time.time_ns(), self.last_log + 1)  # strictly increasing: the file order is the heard order
             self.last_log = now
             publish = now if self.sim_t is None else int(round(self.sim_t * NS))
-            self.writer.add_message(channel, log_time=now, data=payload, publish_time=publish,
-                                    sequence=self.counts[key])
-            self.counts[key] += 1
-            if self.foxglove:
-                self._add_foxglove(key, payload, now, publish)
+            self.counts[key] = self.counts.get(key, 0) + 1
+            if not (_is_frame(key) and self.camera == "jpeg"):  # jpeg: the image below is all that is kept
+                channel = self.channels.get(key)
+                if channel is None:
+                    channel = self.channels[key] = self.writer.register_channel(
+                        topic=key, message_encoding=MESSAGE_ENCODING, schema_id=0,
+                        metadata={"zenoh.key": key, "zenoh.encoding": encoding, "protege.kind": _kind(encoding, payload)})
+                self.writer.add_message(channel, log_time=now, data=payload, publish_time=publish,
+                                        sequence=self.counts[key] - 1)
+            for view in views:
+                self._add_view(view, now, publish)
 
-    def _add_foxglove(self, key: str, payload: bytes, log_time: int, publish: int) -> None:
-        try:
-            views = foxglove_views(key, payload)
-        except (DecodeError, ValueError):
-            return
-        for topic, schema, message in views:
-            if schema not in self.schemas:
-                self.schemas[schema] = self.writer.register_schema(
-                    name=schema, encoding="jsonschema", data=json.dumps(FOXGLOVE_SCHEMAS[schema]).encode())
-            if topic not in self.derived:
-                self.derived[topic] = self.writer.register_channel(
-                    topic=topic, message_encoding="json", schema_id=self.schemas[schema],
-                    metadata={"protege.from": key})
-            self.writer.add_message(self.derived[topic], log_time=log_time, data=json.dumps(message).encode(),
-                                    publish_time=publish)
+    def _add_view(self, view: View, log_time: int, publish: int) -> None:
+        if view.schema not in self.schemas:
+            self.schemas[view.schema] = self.writer.register_schema(
+                name=view.schema, encoding="jsonschema", data=json.dumps(schema_for(view.schema)).encode())
+        if view.topic not in self.derived:
+            self.derived[view.topic] = self.writer.register_channel(
+                topic=view.topic, message_encoding="json", schema_id=self.schemas[view.schema],
+                metadata={"protege.from": view.source, "protege.kind": view.kind})
+        self.writer.add_message(self.derived[view.topic], log_time=log_time, publish_time=publish,
+                                data=json.dumps(view.message, allow_nan=False).encode())
 
     def finish(self) -> None:
         with self.lock:
+            self.finished = True
             self.writer.finish()
 
 
+def _kind(encoding: str, payload: bytes) -> str:
+    """A sample's kind: the one its zenoh encoding names (``...;protege.<kind>/<v>``), else the decoded one."""
+    if ";protege." in encoding:
+        return encoding.rsplit(";protege.", 1)[1].split("/")[0]
+    return describe(payload)[0]
+
+
+def camera_options(camera: str | None, jpeg_quality: int | None = None, image_scale: float | None = None,
+                   params: RecordParams = RecordParams()) -> tuple[int, float]:
+    """The JPEG quality and image scale a recording uses (the defaults where None); ValueError naming a bad one."""
+    if camera is not None and camera not in CAMERA_MODES:
+        raise ValueError(f"camera {camera!r}: use one of {', '.join(CAMERA_MODES)}")
+    quality = params.jpeg_quality if jpeg_quality is None else jpeg_quality
+    scale = params.image_scale if image_scale is None else image_scale
+    if not 1 <= quality <= 100:
+        raise ValueError(f"JPEG quality {quality}: use 1..100")
+    if not (0 < scale <= 1):
+        raise ValueError(f"image scale {scale}: use a number in (0, 1]")
+    return quality, scale
+
+
 def record(settings: ZenohSettings, path: str | Path, keyexpr: str | list[str] | None = None, *,
-           team: str = "soccer", camera: bool = False, foxglove: bool = False, count: int | None = None,
-           duration: float | None = None,
-           stop: threading.Event | None = None, progress: IO[str] | None = None,
-           params: RecordParams = RecordParams()) -> RecordStats:
+           team: str = "soccer", camera: CameraMode | None = None, count: int | None = None,
+           duration: float | None = None, stop: threading.Event | None = None, progress: IO[str] | None = None,
+           run: str | Path | None = None, field: FieldSpec | None = None, jpeg_quality: int | None = None,
+           image_scale: float | None = None, params: RecordParams = RecordParams()) -> RecordStats:
     """Record `keyexpr` (default: every key of `team`, camera frames only with `camera`) until `count`
-    messages, `duration` s or `stop`; a line on `progress` every few seconds. With `foxglove`, camera frames
-    and detections are also written in Foxglove's schemas (``/foxglove/...`` channels, not replayed).
+    messages, `duration` s or `stop`; a line on `progress` every few seconds. Every sample is also written as
+    Foxglove reads it (console/foxglove.py), with the robots' bodies from the run folder `run` and its field
+    (or `field`). `camera`: "jpeg" keeps each camera frame as a JPEG image only (`jpeg_quality`, default
+    ``params.jpeg_quality``) scaled by `image_scale` (default ``params.image_scale``), "raw" the frames as sent
+    (replayable into a vision server) and the image.
     Returns what was written."""
     prefix = f"protege/{team}"
     keyexprs = ([keyexpr] if isinstance(keyexpr, str) else list(keyexpr)) if keyexpr else \
-        team_keyexprs(prefix, camera=camera)
+        team_keyexprs(prefix, camera=camera is not None)
     stop = stop or threading.Event()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    quality, scale = camera_options(camera, jpeg_quality, image_scale, params)
+    translator = Translator(team_robots(run), field or (run_field(run) if run else None) or DEFAULT_FIELD,
+                            FoxgloveParams(jpeg_quality=quality, image_scale=scale))
     # written beside `path` and moved there once finished: a recording that never reached a router leaves no
     # file (a previous one at `path` stays), and a half-written one never has the final name
     part = path.with_name(f".{path.name}.{os.getpid()}.part")
+    metadata = {"team": team, "keyexprs": " ".join(keyexprs), "camera": camera or "none",
+                "jpeg_quality": str(quality) if camera else "", "image_scale": f"{scale:g}" if camera else "",
+                "publish_time": "sim time (ns) at reception; wall time before any clock",
+                "log_time": "wall time (ns) at reception",
+                "foxglove": "every key K also as JSON on /K (schema protege.<kind>); camera images, scene, transforms "
+                            "and calibration on /foxglove/*"}
     try:
-        stats = _record_to(settings, part, keyexprs, prefix, team, camera, foxglove, count, duration, stop, progress,
-                           params)
+        with open(part, "wb") as out:
+            sink = _McapSink(out, params, metadata, translator, camera)
+            _record_to(settings, sink, keyexprs, prefix, camera is not None, count, duration, stop, progress, params)
     except BaseException:
         part.unlink(missing_ok=True)
         raise
     os.replace(part, path)
-    return RecordStats(path, stats.messages, stats.channels)
+    return RecordStats(path, sum(sink.counts.values()), dict(sink.counts), sum(translator.dropped.values()))
 
 
-def _record_to(settings: ZenohSettings, path: Path, keyexprs: list[str], prefix: str, team: str, camera: bool,
-               foxglove: bool, count: int | None, duration: float | None, stop: threading.Event,
-               progress: IO[str] | None, params: RecordParams) -> RecordStats:
+def _record_to(settings: ZenohSettings, sink: _McapSink, keyexprs: list[str], prefix: str, camera: bool,
+               count: int | None, duration: float | None, stop: threading.Event, progress: IO[str] | None,
+               params: RecordParams) -> None:
     total = [0]
-    with open(path, "wb") as out:
-        sink = _McapSink(out, params, {"team": team, "keyexprs": " ".join(keyexprs), "camera": str(camera),
-                                       "publish_time": "sim time (ns) at reception; wall time before any clock",
-                                       "log_time": "wall time (ns) at reception"}, foxglove=foxglove)
+    lock = threading.Lock()
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            if stop.is_set():
-                return
-            key = str(sample.key_expr)
-            if not camera and "/camera/" in key and key.endswith("/frame"):
-                return
-            sink.add(key, str(sample.encoding), sample.payload.to_bytes())
-            total[0] += 1
+    def on_sample(sample: zenoh.Sample) -> None:
+        if stop.is_set():
+            return
+        key = str(sample.key_expr)
+        if not camera and _is_frame(key):
+            return
+        with lock:  # counted before writing: `count` samples and not one more, whatever the callbacks' threads
             if count is not None and total[0] >= count:
-                stop.set()
+                return
+            total[0] += 1
+            last = count is not None and total[0] >= count
+        sink.add(key, str(sample.encoding), sample.payload.to_bytes())
+        if last:
+            stop.set()
 
-        def on_clock(sample: zenoh.Sample) -> None:
-            try:
-                sink.clock(Clock.decode(sample.payload.to_bytes()).t)
-            except DecodeError:
-                pass
+    def on_clock(sample: zenoh.Sample) -> None:
+        try:
+            sink.clock(Clock.decode(sample.payload.to_bytes()).t)
+        except DecodeError:
+            pass
 
-        with open_session(settings) as session:
-            clock_sub = session.declare_subscriber(f"{prefix}/clock", on_clock)
-            subs = [session.declare_subscriber(k, on_sample) for k in keyexprs]
-            t_end = None if duration is None else time.monotonic() + duration
-            try:
-                while not stop.is_set():
-                    left = None if t_end is None else t_end - time.monotonic()
-                    if left is not None and left <= 0:
-                        break
-                    stop.wait(params.progress_period if left is None else min(left, params.progress_period))
-                    if progress is not None and not stop.is_set():
-                        with sink.lock:
-                            heard, keys = sum(sink.counts.values()), len(sink.counts)
-                        progress.write(f"protege record: {heard} messages on {keys} keys so far\n")
-                        progress.flush()
-            except KeyboardInterrupt:  # Ctrl-C ends a recording; the file is still finished below
-                pass
-            finally:
-                stop.set()
-                for sub in subs + [clock_sub]:
-                    sub.undeclare()
-        sink.finish()
-    return RecordStats(path, sum(sink.counts.values()), dict(sink.counts))
+    with open_session(settings) as session:
+        clock_sub = session.declare_subscriber(f"{prefix}/clock", on_clock)
+        subs = [session.declare_subscriber(k, on_sample) for k in keyexprs]
+        t_end = None if duration is None else time.monotonic() + duration
+        try:
+            while not stop.is_set():
+                left = None if t_end is None else t_end - time.monotonic()
+                if left is not None and left <= 0:
+                    break
+                stop.wait(params.progress_period if left is None else min(left, params.progress_period))
+                if progress is not None and not stop.is_set():
+                    with sink.lock:
+                        heard, keys = sum(sink.counts.values()), len(sink.counts)
+                    progress.write(f"protege record: {heard} messages on {keys} keys so far\n")
+                    progress.flush()
+        except KeyboardInterrupt:  # Ctrl-C ends a recording; the file is still finished below
+            pass
+        finally:
+            stop.set()
+            for sub in subs + [clock_sub]:
+                sub.undeclare()
+    sink.finish()
 
 
 @dataclass(frozen=True)
@@ -281,9 +269,12 @@ def read(path: str | Path) -> Iterator[Recorded]:
     """The samples of a recording, in the order they were heard."""
     with open(path, "rb") as f:
         reader = make_reader(f)
-        for _schema, channel, message in reader.iter_messages(log_time_order=True):
+        summary = reader.get_summary()
+        # the msgpack channels only: the Foxglove views of the same samples are not traffic
+        topics = None if summary is None else [c.topic for c in summary.channels.values() if "zenoh.key" in c.metadata]
+        for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
             meta = channel.metadata
-            if "zenoh.key" not in meta:  # a Foxglove view of a recorded key, not traffic
+            if "zenoh.key" not in meta:
                 continue
             yield Recorded(meta.get("zenoh.key", channel.topic), meta.get("zenoh.encoding", ""), bytes(message.data),
                            message.log_time, message.publish_time)

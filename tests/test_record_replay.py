@@ -178,9 +178,10 @@ def test_replay_refuses_what_is_not_a_recording_and_record_names_a_bad_path(tmp_
     assert str(junk) in err.splitlines()[-1] and "Traceback" not in err
 
 
-def test_foxglove_views_of_camera_frames_and_detections(tmp_path, router):
-    """--foxglove: a camera frame as foxglove.CompressedImage (JPEG), the detections as robot poses and the ball
-    in the field frame; replay still republishes only the recorded traffic."""
+@pytest.mark.parametrize("camera", ["raw", "jpeg"])
+def test_foxglove_views_of_camera_frames_and_detections(tmp_path, router, camera):
+    """Every recording: a camera frame as foxglove.CompressedImage (JPEG, half size), the detections as robot poses
+    and the ball in the field frame; replay republishes only the recorded traffic (--camera jpeg: no frames)."""
     import base64
     import json
     import math
@@ -200,8 +201,8 @@ def test_foxglove_views_of_camera_frames_and_detections(tmp_path, router):
                          balls=[BallDetection(0.1, 0.2, 0.8)])
     path = tmp_path / "fox.mcap"
     stop = threading.Event()
-    thread = threading.Thread(target=lambda: record(settings, path, "protege/fox/**", team="fox", camera=True,
-                                                    foxglove=True, count=2, duration=30, stop=stop))
+    thread = threading.Thread(target=lambda: record(settings, path, "protege/fox/**", team="fox", camera=camera,
+                                                    count=2, duration=30, stop=stop))
     thread.start()
     with open_session(settings) as session:
         sent = [False]
@@ -222,7 +223,7 @@ def test_foxglove_views_of_camera_frames_and_detections(tmp_path, router):
     schema, image = messages["/foxglove/main/image"]
     assert schema.name == "foxglove.CompressedImage" and schema.encoding == "jsonschema" and image["format"] == "jpeg"
     decoded = cv2.imdecode(np.frombuffer(base64.b64decode(image["data"]), np.uint8), cv2.IMREAD_GRAYSCALE)
-    assert decoded.shape == (48, 64) and decoded[15, 35] > 200 and decoded[40, 5] < 50
+    assert decoded.shape == (24, 32) and decoded[7, 17] > 200 and decoded[20, 3] < 50  # half size (image_scale)
     assert image["timestamp"] == {"sec": 2, "nsec": 500_000_000}
     schema, robots = messages["/foxglove/main/robots"]
     assert schema.name == "foxglove.PosesInFrame" and robots["frame_id"] == "field"
@@ -230,7 +231,8 @@ def test_foxglove_views_of_camera_frames_and_detections(tmp_path, router):
     assert (pose["position"]["x"], pose["position"]["y"]) == (0.5, -0.25)
     assert math.isclose(2 * math.atan2(pose["orientation"]["z"], pose["orientation"]["w"]), math.pi / 2)
     assert messages["/foxglove/main/ball"][1]["pose"]["position"]["x"] == 0.1
-    assert {r.key for r in read(path)} == {"protege/fox/camera/main/frame", "protege/fox/vision/main/detections"}
+    replayed = {"protege/fox/vision/main/detections"} | ({"protege/fox/camera/main/frame"} if camera == "raw" else set())
+    assert {r.key for r in read(path)} == replayed
 
 
 # ------------------------------------------------------------------ replay --step
