@@ -4,7 +4,11 @@ The page (one HTML file with its script inline: no external assets, nothing fetc
 polls ``/state`` and draws the field from above: every robot the vision server sees at its pose with its
 hat id and heading, the ball, the piece the imitator last recognised for each demonstrator and what it
 predicts next, each demonstrator's learning preference, the episode and the score. ``/camera/<cam>.jpg``
-is the newest camera frame with the detections drawn on it.
+is the newest camera frame with the detections drawn on it, sized to fit the window.
+
+The score is the referee's record: the outcomes in the sim's journal of the run (``state/sim-episodes.jsonl``
+of the run folder the view found the team through), then each outcome event heard, one per episode; a view of a
+team whose run folder it cannot read counts the outcomes it heard (the page says which).
 
 Everything comes from the team's public keys (vision, imitator, episode), the same the imitator hears.
 """
@@ -16,6 +20,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import IO, Any
 
@@ -24,7 +29,9 @@ import zenoh
 from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
 from ..runtime.messages import (CameraFrame, DecodeError, DetectionFrame, EpisodeEvent, LearningPreference, Prediction,
                        Recognized)
+from ..runtime.node import SIM_JOURNAL
 from ..runtime.zconfig import LOOPBACK, ZenohSettings, open_session
+from .launcher import OUTCOMES, read_journal, summarize_episodes
 
 
 @dataclass(frozen=True)
@@ -50,7 +57,8 @@ class ViewParams:
 class FieldState:
     """The newest of everything the page shows, fed from zenoh callbacks (any thread)."""
 
-    def __init__(self, field: FieldSpec = DEFAULT_FIELD, params: ViewParams = ViewParams()) -> None:
+    def __init__(self, field: FieldSpec = DEFAULT_FIELD, params: ViewParams = ViewParams(),
+                 journal: Path | None = None) -> None:
         self.field = field
         self.params = params
         self.lock = threading.Lock()
@@ -62,10 +70,14 @@ class FieldState:
         self.prediction: dict[str, dict[str, Any]] = {}
         self.lp: dict[str, float] = {}
         self.episode: dict[str, Any] = {}
-        self.score: dict[str, int] = {"goal": 0, "own_goal": 0}
+        self.outcomes: dict[int, str] = {}  # episode -> its outcome (goal, own_goal, timeout): the referee's record
+        self.score_from = "heard since the view started"
         self.frames: dict[str, bytes] = {}  # camera -> newest frame payload (decoded only when asked for)
         self.detections: dict[str, DetectionFrame] = {}
-        self._counted: set[tuple[int, str, float]] = set()
+        if journal is not None and journal.is_file():
+            self.outcomes = {e["episode"]: e["outcome"] for e in summarize_episodes(read_journal(journal))["episodes"]
+                             if e["outcome"] in OUTCOMES}
+            self.score_from = f"the referee's journal, {journal}"
 
     def _pos(self, v: float) -> float:
         return round(v, self.params.position_digits)
@@ -132,10 +144,13 @@ class FieldState:
         with self.lock:
             # episode: as on the wire (from 0); the page shows it counted from 1, as the sim's and launcher's lines
             self.episode = {"episode": ev.episode, "event": ev.event, "robot": ev.robot, "t": self._time(ev.t)}
-            mark = (ev.episode, ev.event, ev.t)
-            if ev.event in self.score and mark not in self._counted:  # an event heard twice counts once
-                self._counted.add(mark)
-                self.score[ev.event] += 1
+            if ev.event in OUTCOMES:  # one outcome per episode: an event heard twice, or also journaled, counts once
+                self.outcomes[ev.episode] = ev.event
+
+    def score(self) -> dict[str, int]:
+        """Goals and own goals of the run so far (call with the lock held)."""
+        outcomes = list(self.outcomes.values())
+        return {"goal": outcomes.count("goal"), "own_goal": outcomes.count("own_goal")}
 
     def snapshot(self) -> dict[str, Any]:
         quiet = self.quiet_for()
@@ -145,7 +160,7 @@ class FieldState:
                               "goal_width": self.field.goal_width},
                     "robots": dict(self.robots), "ball": self.ball, "recognized": dict(self.recognized),
                     "prediction": dict(self.prediction), "lp": dict(self.lp), "episode": dict(self.episode),
-                    "score": dict(self.score), "cameras": sorted(self.frames)}
+                    "score": self.score(), "score_from": self.score_from, "cameras": sorted(self.frames)}
 
     def camera_jpeg(self, camera: str, quality: int) -> bytes | None:
         """The newest frame of `camera` as JPEG with each detected hat and the ball circled, or None."""
@@ -192,19 +207,19 @@ _PAGE = """<!doctype html>
 <style>
 body { font-family: sans-serif; margin: 12px; background: #f4f4f4; }
 #top { display: flex; gap: 16px; align-items: flex-start; flex-wrap: wrap; }
-svg { background: #2e7d32; }
+svg { background: #2e7d32; max-width: 100%; height: auto; }
 .robot text { fill: white; font-size: 13px; }
 #side div.bar { height: 12px; background: #1565c0; }
-#camera { max-width: 640px; border: 1px solid #999; }
+#camera { max-width: 100%; border: 1px solid #999; display: block; }
 </style></head>
 <body>
 <h3 id="episode">waiting for the team...</h3>
 <p id="stale" style="color: #b71c1c; font-weight: bold"></p>
 <div id="top">
   <svg id="field" xmlns="http://www.w3.org/2000/svg"></svg>
+  <div><img id="camera" alt="no camera frame yet"></div>
   <div id="side"><h4>learning preference</h4><div id="lps"></div><h4>recognised / predicted</h4><div id="pieces"></div></div>
 </div>
-<div><img id="camera" alt="no camera frame yet"></div>
 <script>
 const SCALE = @SCALE@, MARGIN = @MARGIN@;
 const NS = "http://www.w3.org/2000/svg";
@@ -216,10 +231,19 @@ function el(tag, attrs, parent) {
 }
 function X(f, x) { return MARGIN + (x + f.length / 2) * SCALE; }
 function Y(f, y) { return MARGIN + (f.width / 2 - y) * SCALE; }
+// the camera image fits the window: as tall as the space left below its top (at least a strip), as wide as the page
+function fit() {
+  const img = document.getElementById("camera"), top = img.getBoundingClientRect().top + window.scrollY;
+  img.style.maxHeight = Math.max(120, window.innerHeight - top - 16) + "px";
+  const r = img.getBoundingClientRect();
+  img.dataset.bottom = Math.round(r.bottom + window.scrollY); img.dataset.right = Math.round(r.right);
+  img.dataset.window = window.innerWidth + "x" + window.innerHeight;
+}
+window.addEventListener("resize", fit);
 function draw(s) {
   const f = s.field, svg = document.getElementById("field");
-  svg.setAttribute("width", f.length * SCALE + 2 * MARGIN);
-  svg.setAttribute("height", f.width * SCALE + 2 * MARGIN);
+  const w = f.length * SCALE + 2 * MARGIN, hgt = f.width * SCALE + 2 * MARGIN;
+  svg.setAttribute("width", w); svg.setAttribute("height", hgt); svg.setAttribute("viewBox", "0 0 " + w + " " + hgt);
   while (svg.firstChild) svg.removeChild(svg.firstChild);
   el("rect", {x: MARGIN, y: MARGIN, width: f.length * SCALE, height: f.width * SCALE, fill: "none",
               stroke: "white", "stroke-width": 2}, svg);
@@ -265,15 +289,17 @@ function draw(s) {
   h.textContent = (e.episode !== undefined ? "episode " + (e.episode + 1) + (e.robot ? " " + e.robot : "") + ": " + e.event +
                    " at " + e.t + " s" : "no episode yet") +
                   " | goals " + s.score.goal + ", own goals " + s.score.own_goal;
-  h.dataset.goals = s.score.goal;
+  h.dataset.goals = s.score.goal; h.title = "score from " + s.score_from;
   const stale = document.getElementById("stale");
   stale.textContent = s.stale ? "no data for " + Math.round(s.quiet_for) + " s: is the team running?" : "";
   stale.dataset.stale = s.stale;
   if (s.cameras.length && !window.cameraTimer) {
     const img = document.getElementById("camera");
     const reload = () => { img.src = "/camera/" + s.cameras[0] + ".jpg?" + Date.now(); };
+    img.addEventListener("load", fit);
     reload(); window.cameraTimer = setInterval(reload, @CAMERA@);
   }
+  fit();
 }
 async function poll() {
   try { draw(await (await fetch("/state")).json()); document.body.dataset.updated = Date.now(); }
@@ -319,8 +345,8 @@ class ViewServer:
     """The web view of one team: its zenoh subscriptions and its HTTP server (loopback)."""
 
     def __init__(self, settings: ZenohSettings, prefix: str, params: ViewParams = ViewParams(),
-                 field: FieldSpec = DEFAULT_FIELD) -> None:
-        self.state = FieldState(field, params)
+                 field: FieldSpec = DEFAULT_FIELD, run: Path | None = None) -> None:
+        self.state = FieldState(field, params, None if run is None else Path(run) / "state" / SIM_JOURNAL)
         self.params = params
         handler = type("Handler", (_Handler,), {"state": self.state, "params": params})
         self.httpd = ThreadingHTTPServer((params.host, params.port), handler)
@@ -361,10 +387,13 @@ class ViewServer:
 
 
 def serve(settings: ZenohSettings, prefix: str, *, params: ViewParams = ViewParams(), out: IO[str] = sys.stdout,
-          stop: threading.Event | None = None) -> None:
-    """Serve the view until `stop` (or Ctrl-C), printing its address."""
+          stop: threading.Event | None = None, run: Path | None = None) -> None:
+    """Serve the view until `stop` (or Ctrl-C), printing its address; `run`: the team's run folder (its field and
+    its referee's journal, for the score)."""
+    from .tools import run_field
+
     stop = stop or threading.Event()
-    with ViewServer(settings, prefix, params) as view:
+    with ViewServer(settings, prefix, params, (run_field(run) if run else None) or DEFAULT_FIELD, run) as view:
         say(out, f"protege view: {view.url} (Ctrl-C stops)")
         try:
             watch_quiet(view.state, stop, out, params)

@@ -11,6 +11,7 @@ import subprocess
 import threading
 import time
 import urllib.request
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -87,10 +88,17 @@ def _chromium() -> str:
     pytest.skip("no headless browser: install Debian's chromium (apt-get install chromium) to run this test")
 
 
-def _dump_dom(browser: str, url: str, profile) -> str:
-    """The page's DOM after its script ran for 3 s of (virtual) time, from headless chromium."""
-    return subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", f"--user-data-dir={profile}",
-                           "--virtual-time-budget=3000", "--dump-dom", url],
+def _dump_dom(browser: str, url: str, profile, window: tuple[int, int] | None = None) -> str:
+    """The page's DOM after its script ran for 3 s of (virtual) time, from headless chromium in a fresh profile
+    (a directory of its own under `profile`), with nothing of its own on the network (no updates, no sync)."""
+    import tempfile
+
+    Path(profile).mkdir(parents=True, exist_ok=True)
+    fresh = tempfile.mkdtemp(prefix="chromium-", dir=profile)
+    size = [f"--window-size={window[0]},{window[1]}"] if window else []
+    return subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                           "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={fresh}",
+                           *size, "--virtual-time-budget=3000", "--dump-dom", url],
                           capture_output=True, text=True, timeout=120).stdout
 
 
@@ -121,6 +129,52 @@ def test_a_headless_browser_draws_each_robot_where_its_pose_says(view, tmp_path)
     assert re.search(r'id="ball"[^>]*data-x="0.1"', dom) or re.search(r'data-x="0.1"[^>]*id="ball"', dom)
     assert 'id="lp-tank" data-lp="0.7"' in dom and "tank #2 -&gt; forward" in dom
     assert "episode 5 tank: goal at 26.6 s" in dom and "goals 1" in dom  # the wire's episode 4, counted from 1
+
+
+@pytest.mark.integration
+def test_the_camera_image_fits_a_900_px_window(view, router, tmp_path):
+    """In a 900 x 900 window the sim's 1280 x 720 camera image ends inside the window, below the field (it used to
+    run off it)."""
+    import cv2
+
+    browser = _chromium()
+    big = CameraFrame(seq=2, t_capture=3.1, camera="main", width=1280, height=720, format="bgr8",
+                      data=np.zeros((720, 1280, 3), np.uint8).tobytes())
+    with open_session(client_settings(router)) as session:
+        def shows_the_big_frame() -> bool:
+            session.put("protege/viewt/camera/main/frame", big.encode())
+            jpeg = cv2.imdecode(np.frombuffer(_get(view.url + "camera/main.jpg"), np.uint8), cv2.IMREAD_COLOR)
+            return jpeg.shape[1] == 1280
+        assert wait_until(shows_the_big_frame, 20)
+    dom = _dump_dom(browser, view.url, tmp_path, window=(900, 900))
+    img = re.search(r'<img id="camera"[^>]*>', dom)
+    assert img, dom[:3000]
+    attrs = dict(re.findall(r'data-([a-z]+)="([^"]*)"', img.group(0)))
+    width, height = map(int, attrs["window"].split("x"))  # the page's own view of it (headless keeps some chrome)
+    assert width == 900 and 0 < height <= 900, img.group(0)
+    assert 0 < int(attrs["bottom"]) <= height and 0 < int(attrs["right"]) <= width, img.group(0)
+
+
+def test_the_score_is_the_referees_record_not_what_the_page_heard(tmp_path):
+    """A view opened in episode 5 of a run with 2 goals and 1 own goal behind it shows them (from the sim's journal),
+    and counts each episode's outcome once more as it is heard, whether the journal has it yet or not."""
+    from protege.console.view import FieldState
+
+    journal = tmp_path / "state" / "sim-episodes.jsonl"
+    journal.parent.mkdir()
+    lines = [{"format": "protege-sim-journal", "version": 1}]
+    for i, outcome in enumerate(["goal", "own_goal", "goal", "timeout"]):
+        lines += [{"event": "start", "episode": i, "robot": "tank"},
+                  {"event": outcome, "episode": i, "robot": "tank", "episode_t": 20.0 + i}]
+    lines.append({"event": "start", "episode": 4, "robot": "tank"})
+    journal.write_text("".join(json.dumps(line) + "\n" for line in lines))
+    state = FieldState(journal=journal)
+    assert state.snapshot()["score"] == {"goal": 2, "own_goal": 1} and "journal" in state.snapshot()["score_from"]
+    state._episode(EpisodeEvent(episode=2, event="goal", t=22.0, robot="tank"))  # journaled already: once
+    state._episode(EpisodeEvent(episode=4, event="goal", t=30.0, robot="tank"))  # the one playing now
+    state._episode(EpisodeEvent(episode=4, event="goal", t=30.0, robot="tank"))  # heard twice
+    assert state.snapshot()["score"] == {"goal": 3, "own_goal": 1}
+    assert FieldState().snapshot()["score"] == {"goal": 0, "own_goal": 0}  # no run folder: what it hears
 
 
 @pytest.mark.integration
