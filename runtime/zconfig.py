@@ -215,14 +215,19 @@ class ZenohSettings:
     # a tool's session: fail at once (zenoh.ZError) when no router accepts a TCP connection, instead of after
     # zenoh's connect timeout; nodes keep waiting the timeout (their router may be restarting)
     fail_fast: bool = False
+    no_router: str = ""  # why there is no endpoint (find_router's NoTeamError), said when a session is opened
 
     @classmethod
     def from_env(cls, mode: str = "client") -> "ZenohSettings":
         """Settings from the environment the launcher (or a user) prepared: ``ZENOH_CONFIG`` if set,
-        else (for a client) the router :func:`find_router` picks."""
+        else (for a client) the router :func:`find_router` picks. With none, the settings say why only when a
+        session is opened from them (a node handed its session never opens one)."""
         if mode != "client":
             return cls(mode=mode, config_file=os.environ.get(CONFIG_ENV) or None)
-        return client_settings_for()
+        try:
+            return client_settings_for()
+        except NoTeamError as exc:
+            return cls(mode="client", no_router=str(exc))
 
     def build(self) -> zenoh.Config:
         return build_config(self)
@@ -269,6 +274,8 @@ def build_config(settings: ZenohSettings) -> zenoh.Config:
     if settings.mode not in ("client", "peer", "router"):
         raise ZenohConfigError(f"zenoh mode {settings.mode!r}: use client, peer or router")
     if settings.mode == "client" and not settings.connect:
+        if settings.no_router:
+            raise NoTeamError(settings.no_router)
         raise ZenohConfigError(
             f"a client needs a router to connect to: set {ROUTER_ENV}=tcp/127.0.0.1:<port>, "
             f"or pass a zenoh config file (--zenoh-config or {CONFIG_ENV})"

@@ -162,3 +162,36 @@ def test_every_doc_that_is_referenced_exists():
             if not (root / ref).is_file():
                 missing.setdefault(ref, []).append(str(path.relative_to(root)))
     assert not missing, f"referenced but not in docs/: {missing}"
+
+
+@pytest.mark.integration
+def test_the_imitator_subscribes_to_what_the_keys_section_says(router_endpoint):
+    """The Keys section's sentence on what the imitator subscribes to names every key it declares a subscriber on, in
+    each vision mode and clock (spied on its session), and nothing it never subscribes to."""
+    import numpy as np
+
+    from protege.agents.imitator.node import ImitatorNode
+    from protege.agents.recognition import synthetic as syn
+    from protege.agents.recognition.recognizer import PrimitiveRecognizer
+    from protege.hardware.profiles import profile
+    from protege.runtime.zconfig import client_settings, open_session
+    from support.spy_session import SpySession
+    from test_imitator import SOCCER, imitator_config
+
+    sentence = re.search(r"The imitator subscribes to (.*?) only;", DOC_PATH.read_text(), re.S).group(1)
+    documented = set(re.findall(r"`([a-z*<>/]+)`", sentence)) - {"poses"}
+    recognizer = PrimitiveRecognizer.fit_poses(syn.self_observation(profile("wheeled"), 30, np.random.default_rng(4)))
+    spied: set[str] = set()
+    for overrides, imitator in (((), {}), (("clock.mode=real",), {"vision": "poses"}), ((), {"camera": "main"})):
+        cfg = imitator_config(SOCCER, overrides, **imitator)
+        inner = open_session(client_settings(router_endpoint))
+        spy = SpySession(inner)
+        try:
+            with ImitatorNode(cfg, session=spy, recognizer=recognizer) as node:
+                node.spin(0.2)
+        finally:
+            inner.close()
+        prefix = f"protege/{cfg.team}/"
+        spied |= {k.removeprefix(prefix).replace(f"/{cfg.robot}/", "/<me>/").replace("/main/", "/<cam>/")
+                  for k in spy.subscribed}
+    assert spied == documented, f"subscribed {sorted(spied)}, documented {sorted(documented)}"
