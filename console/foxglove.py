@@ -585,14 +585,23 @@ class Bridge:
         self.lock = threading.Lock()
         self.channels: dict[str, Any] = {}
         self.sent: collections.Counter[str] = collections.Counter()
-        self.server = foxglove.start_server(name=f"protege {prefix}", host=host or params.host,
+        self.failed = 0  # messages the SDK refused
+        self.closed = threading.Event()
+        self.server = foxglove.start_server(name=f"protege {prefix.split('/', 1)[-1]}", host=host or params.host,
                                             port=params.port if port is None else port,
                                             capabilities=[foxglove.Capability.Time], context=self.context)
+        self.subs: list[Any] = []
+        self.session = None
         try:
             self.session = open_session(settings)
-            self.subs = [self.session.declare_subscriber(k, self._on_sample)
-                         for k in team_keyexprs(prefix, camera=camera)]
-        except BaseException:
+            for k in team_keyexprs(prefix, camera=camera):
+                self.subs.append(self.session.declare_subscriber(k, self._on_sample))
+        except BaseException:  # Ctrl-C or no router: nothing left open behind
+            self.closed.set()
+            for sub in self.subs:
+                sub.undeclare()
+            if self.session is not None:
+                self.session.close()
             self.server.stop()
             raise
 
@@ -620,14 +629,23 @@ class Bridge:
         return channel is None or channel.has_sinks()
 
     def _on_sample(self, sample: Any) -> None:
+        if self.closed.is_set():  # a callback still running while the bridge closes: the server is going
+            return
         views = self.translator.views(str(sample.key_expr), sample.payload.to_bytes(), self._wants)
         now = int(round(self.translator.now() * NS))
-        if views and views[0].kind == Clock.KIND:
-            self.server.broadcast_time(now)
-        for view in views:
-            self._channel(view).log(view.message, log_time=now)
+        try:
+            if views and views[0].kind == Clock.KIND:
+                self.server.broadcast_time(now)
+            for view in views:
+                self._channel(view).log(view.message, log_time=now)
+                with self.lock:
+                    self.sent[view.topic] += 1
+        except Exception as exc:  # noqa: BLE001 - the SDK refusing one message must not stop the bridge
             with self.lock:
-                self.sent[view.topic] += 1
+                self.failed += 1
+                first = self.failed == 1
+            if first and not self.closed.is_set():
+                print(f"protege foxglove: could not serve {sample.key_expr} (said once): {exc}", file=sys.stderr)
 
     def report(self) -> str:
         """One line: what the bridge has served, and what it could not read."""
@@ -635,9 +653,11 @@ class Bridge:
             sent, channels = sum(self.sent.values()), len(self.channels)
         dropped = sum(self.translator.dropped.values())
         return (f"{sent} messages on {channels} channels, sim {self.translator.now():.1f} s"
-                + (f"; {dropped} samples unreadable (dropped)" if dropped else ""))
+                + (f"; {dropped} samples unreadable (dropped)" if dropped else "")
+                + (f"; {self.failed} refused by the SDK" if self.failed else ""))
 
     def close(self) -> None:
+        self.closed.set()
         for sub in self.subs:
             sub.undeclare()
         self.session.close()
@@ -723,8 +743,41 @@ def layout_text(team_file: str | Path) -> str:
 # ------------------------------------------------------------------ a picture of a recording's scene
 
 
-def last_views(path: str | Path, until: float | None = None) -> dict[str, Any]:
-    """The last message of each Foxglove topic of a recording (at or before sim time `until`), JSON-decoded."""
+def _matrix_of(q: dict[str, float]) -> list[list[float]]:
+    """The rotation matrix of a unit quaternion."""
+    x, y, z, w = q["x"], q["y"], q["z"], q["w"]
+    return [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+
+
+def project(calibration: dict[str, Any], camera: dict[str, Any], points: list[tuple[float, float, float]]
+            ) -> list[tuple[float, float]]:
+    """Field points (m) -> pixels of the camera image, through a recorded ``foxglove.CameraCalibration`` and the
+    field -> camera ``foxglove.FrameTransform``: what Foxglove's image panel does to draw the scene on the image."""
+    import cv2
+    import numpy as np
+
+    rot, c = _matrix_of(camera["rotation"]), camera["translation"]
+    # the transform gives the camera's pose in the field (p_field = rot p_cam + c): p_cam = rot^T (p_field - c)
+    cam = [[sum(rot[j][i] * (p[j] - c["xyz"[j]]) for j in range(3)) for i in range(3)] for p in points]
+    pixels, _ = cv2.projectPoints(np.array(cam, float).reshape(-1, 1, 3), np.zeros(3), np.zeros(3),
+                                  np.array(calibration["K"], float).reshape(3, 3), np.array(calibration["D"], float))
+    return [(float(u), float(v)) for u, v in pixels.reshape(-1, 2)]
+
+
+def camera_transform(transforms: dict[str, Any] | None, camera: str) -> dict[str, Any] | None:
+    """The field -> ``camera/<camera>`` transform of a ``foxglove.FrameTransforms`` message, if it holds one."""
+    for t in (transforms or {}).get("transforms", []):
+        if t["child_frame_id"] == f"camera/{camera}":
+            return t
+    return None
+
+
+def last_views(path: str | Path, until: float | None = None,
+               keep: dict[str, Callable[[Any], bool]] | None = None) -> dict[str, Any]:
+    """The last message of each Foxglove topic of a recording (at or before sim time `until`), JSON-decoded;
+    `keep[topic]`: only the last one it accepts."""
     from mcap.reader import make_reader
 
     last: dict[str, Any] = {}
@@ -734,7 +787,9 @@ def last_views(path: str | Path, until: float | None = None) -> dict[str, Any]:
                 continue
             if until is not None and message.publish_time > until * NS:
                 break
-            last[channel.topic] = json.loads(message.data)
+            decoded = json.loads(message.data)
+            if keep is None or channel.topic not in keep or keep[channel.topic](decoded):
+                last[channel.topic] = decoded
     return last
 
 
@@ -750,7 +805,7 @@ def snapshot(path: str | Path, out: str | Path, until: float | None = None, came
     import numpy as np
     from matplotlib.patches import Circle, FancyArrow, Rectangle
 
-    views = last_views(path, until)
+    views = last_views(path, until, keep={TF_TOPIC: lambda m: camera_transform(m, camera) is not None})
     scene = views.get(SCENE_TOPIC)
     if scene is None:
         raise ValueError(f"{path} holds no {SCENE_TOPIC} (recorded without a vision server?)")
@@ -773,8 +828,8 @@ def snapshot(path: str | Path, out: str | Path, until: float | None = None, came
             ax.add_patch(Circle((pos["x"], pos["y"]), cyl["size"]["x"] / 2, color=rgb(cyl["color"]), zorder=3))
         for sphere in entity["spheres"]:
             pos = sphere["pose"]["position"]
-            ax.add_patch(Circle((pos["x"], pos["y"]), max(sphere["size"]["x"], 0.03), color=rgb(sphere["color"]),
-                                zorder=4))
+            ax.add_patch(Circle((pos["x"], pos["y"]), max(sphere["size"]["x"] / 2, 0.025),  # a golf ball, visible
+                                color=rgb(sphere["color"]), zorder=7))
         for arrow in entity["arrows"]:
             pos, q = arrow["pose"]["position"], arrow["pose"]["orientation"]
             yaw = 2 * math.atan2(q["z"], q["w"])
@@ -797,7 +852,17 @@ def snapshot(path: str | Path, out: str | Path, until: float | None = None, came
     if image:
         pixels = cv2.imdecode(np.frombuffer(base64.b64decode(image["data"]), np.uint8), cv2.IMREAD_COLOR)
         axes[0][1].imshow(cv2.cvtColor(pixels, cv2.COLOR_BGR2RGB))
-        axes[0][1].set_title(f"/foxglove/{camera}/image (foxglove.CompressedImage)")
+        title = f"/foxglove/{camera}/image (foxglove.CompressedImage)"
+        calibration, where = views.get(f"/foxglove/{camera}/calibration"), camera_transform(views.get(TF_TOPIC), camera)
+        if calibration is not None and where is not None:  # the scene's robots and ball drawn through the calibration
+            tops = [(c["pose"]["position"], c["size"]["z"]) for e in scene["entities"] for c in e["cylinders"]]
+            balls = [s["pose"]["position"] for e in scene["entities"] for s in e["spheres"]]
+            points = [(p["x"], p["y"], h) for p, h in tops] + [(p["x"], p["y"], p["z"]) for p in balls]
+            for k, (u, v) in enumerate(project(calibration, where, points) if points else []):
+                axes[0][1].add_patch(Circle((u, v), 9, fill=False, linewidth=1.5,
+                                            color="orange" if k >= len(tops) else "cyan"))
+            title += f"\nscene drawn through /foxglove/{camera}/calibration and {TF_TOPIC}"
+        axes[0][1].set_title(title)
         axes[0][1].axis("off")
     fig.tight_layout()
     out = Path(out)
