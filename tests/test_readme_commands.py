@@ -52,13 +52,24 @@ WATCHERS = {
     # on stderr: the team-wide bus names each robot's channel as it first hears it
     "python -m can.logger -i protege -c 'soccer/*' -f runs/soccer.asc --bus-kwargs robots=clumsy,imitator":
         r"robot clumsy is CAN channel 0 \(ASC/BLF channel 1\)",
+    # the same, written for any team (docs/foxglove.md; tests/test_find_the_team.py runs them on small.toml)
+    "protege spy 'robot/*/pose'": r"protege/soccer/robot/clumsy/pose robot_pose .*'x': ",
+    "protege hz": r"^protege/soccer/clock +[0-9.]+ +0\.0[0-9]+ ",
+    "python -m can.logger -i protege -c imitator": r"ID: *0*[0-9a-f]+",
+    "python -m can.logger -i protege -c '*' -f runs/team.asc --bus-kwargs robots=imitator":
+        r"robot imitator is CAN channel 0 \(ASC/BLF channel 1\)",
+    "protege foxglove": r"^protege foxglove: ws://127\.0\.0\.1:\d+ ",
 }
+#: README commands run with an argument added, and why: a fixed port would collide with whatever else listens there.
+REWRITES = {"protege foxglove": "protege foxglove --port 0"}
 
 #: Commands that end by themselves: what their output shows.
 FINITE = {
     "protege nodes": r"^sim .*state=running",
     "protege keys": r"^protege/soccer/clock +clock +[0-9.]+  sim -> .*clumsy",
     "protege show clumsy": r"^clumsy: robot, running",
+    "protege show sim": r"^  resolved config \(runs/latest/config/sim\.json",
+    "protege replay runs/team.mcap --speed 2 --router tcp/127.0.0.1:7500": r"^protege replay: [1-9]\d* messages from",
     "protege replay runs/soccer.mcap --speed 2 --router tcp/127.0.0.1:7500": r"^protege replay: [1-9]\d* messages from",
 }
 
@@ -66,6 +77,8 @@ FINITE = {
 RECORDERS = {
     "protege record -o runs/soccer.mcap": (r"record: [1-9]\d* messages on \d+ keys so far",
                                            r"^protege record: [1-9]\d* messages on \d+ keys in runs/soccer.mcap"),
+    "protege record -o runs/team.mcap --camera jpeg": (r"record: [1-9]\d* messages on \d+ keys so far",
+                                                       r"^protege record: [1-9]\d* messages on \d+ keys in runs/team"),
 }
 
 #: Started and left running until the end of the test (a router for the replay).
@@ -222,7 +235,7 @@ def test_readme_watching_commands_work_on_a_launched_team(checkout):
                     return code == 0 and shell.shows(FINITE[command])
                 assert wait_until(nodes_ok, 60), command
                 continue
-            shell = _Shell(checkout, command)
+            shell = _Shell(checkout, REWRITES.get(command, command))
             try:
                 def shows() -> bool:
                     return shell.shows(WATCHERS[command]) or shell.shows(WATCHERS[command], err=True)
@@ -234,8 +247,8 @@ def test_readme_watching_commands_work_on_a_launched_team(checkout):
             finally:
                 code = shell.interrupt()
             assert "Traceback" not in "".join(shell.err) or command.startswith("python "), shell.text()[-3000:]
-            if "-f runs/soccer.asc" in command:  # clumsy's frames on ASC channel 1
-                asc = (checkout / "runs" / "soccer.asc").read_text()
+            if " -f runs/" in command:  # the first robot's frames on ASC channel 1
+                asc = (checkout / command.split(" -f ")[1].split()[0]).read_text()
                 assert re.search(r"^\s*[0-9.]+ 1 +[0-9A-Fa-f]+x? +Rx", asc, re.M), asc[:2000]
             if command.startswith("protege "):
                 assert code in (0, 130), f"{command}: exit {code}\n{shell.text()[-2000:]}"

@@ -206,3 +206,38 @@ def test_hz_marks_a_key_without_sim_stamps(router):
     finally:
         stop.set()
         publisher.join(timeout=10)
+
+
+@pytest.mark.integration
+def test_hz_gives_a_key_slower_than_its_window_its_own_rate(router):
+    """A robot status every 0.9 s of sim time, reported on every 0.5 s of wall time while the sim runs at half
+    speed (0.25 s of sim time a report): 1.1 Hz in every report that shows it, not 4 Hz in one report out of four."""
+    from protege.runtime.messages import RobotStatus
+
+    settings = client_settings(router)
+    stop = threading.Event()
+
+    def publish() -> None:  # a tick of 0.05 s of sim time every 0.1 s of wall time; the status every 18 ticks
+        with open_session(settings) as session:
+            tick = 0
+            while not stop.wait(0.1):
+                tick += 1
+                t = round(tick * 0.05, 6)
+                session.put("protege/hzs/clock", Clock(tick=tick, t=t, dt=0.05).encode())
+                if tick % 18 == 0:
+                    session.put("protege/hzs/robot/tank/status", RobotStatus(
+                        robot="tank", t=t, state="playing", episode=0, body="tank", skill="expert",
+                        adapter="sim-ir").encode())
+
+    publisher = threading.Thread(target=publish, daemon=True)
+    publisher.start()
+    try:
+        out = io.StringIO()
+        hz(settings, team_keyexprs("protege/hzs"), window=0.5, duration=120, out=out, stop=_after_reports(out, 20))
+        rows = [line.split() for line in out.getvalue().splitlines() if line.startswith("protege/hzs/robot/tank/status")]
+        rated = [float(row[1]) for row in rows if float(row[3]) > 0]  # once two statuses were heard (a gap)
+        assert len(rated) >= 3 and all(abs(rate - 1 / 0.9) < 0.05 for rate in rated), out.getvalue()
+        assert all(abs(float(row[3]) - 0.9) < 1e-6 for row in rows if float(row[3]) > 0)  # max gap: 0.9 s
+    finally:
+        stop.set()
+        publisher.join(timeout=10)
