@@ -480,8 +480,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", "-o", help="MCAP file (default runs/<team>-<time>.mcap)")
     p.add_argument("--camera", nargs="?", const="jpeg", choices=("jpeg", "raw"),
                    help="camera frames too: jpeg (a bare --camera) keeps each only as a Foxglove CompressedImage "
-                        "(JPEG, quality 80, half size: ~36 MB per minute of 30 Hz frames); raw also keeps the frames "
-                        "as sent (2.7 MB each) for replaying into a vision server")
+                        "(JPEG, quality 80, half size: ~22 MB per minute of 30 Hz frames); raw also keeps the frames "
+                        "as sent (2.7 MB each, ~3.4 GB a minute) for replaying into a vision server")
     p.add_argument("--jpeg-quality", type=int, help="with --camera: the images' JPEG quality, 1-100 (default 80)")
     p.add_argument("--jpeg-scale", type=float,
                    help="with --camera: the images' size as a fraction of the frames' (default 0.5; 1 = full size, "
@@ -598,7 +598,11 @@ def vision_command(argv: list[str]) -> int:
     """``protege vision``: the vision server's own command, reading ``--team-file`` as the launcher would."""
     from ..vision_server.node import vision_command as serve
 
-    return serve(argv, team_config=team_vision_config)
+    try:
+        return serve(argv, team_config=team_vision_config)
+    except NoTeamError as exc:  # next to a team that is not there: the tools' one line, not a traceback
+        print(f"protege vision: {exc} (or run it with --own-router)", file=sys.stderr)
+        return 1
 
 
 def team_vision_config(path: str, camera: str | None) -> "VisionConfig":

@@ -45,6 +45,7 @@ from typing import IO, Any, Callable, Iterable, Union
 
 import msgpack
 
+from ..runtime.bounds import BoundsParams, Rejected, decode_bounded
 from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
 from ..runtime.messages import (BY_KIND, CameraCalibration, CameraFrame, Clock, DecodeError, DetectionFrame,
                                 Message, Prediction, RobotStatus)
@@ -61,7 +62,7 @@ class FoxgloveParams:
     """Defaults of the Foxglove views, the recorder's and the bridge's alike."""
 
     # camera images: JPEG at this quality, scaled by image_scale (the calibration scaled alike). The sim's 1280x720
-    # frames at 0.5 and 80: ~20 kB each, 36 MB a minute at 30 Hz; at full size ~73 kB (its film grain costs)
+    # frames at 0.5 and 80: ~20 kB each, a recording ~22 MB a minute at 30 Hz; at full size ~73 kB (film grain costs)
     jpeg_quality: int = 80
     image_scale: float = 0.5
     host: str = "127.0.0.1"  # the bridge listens on loopback only: it shows the team's traffic to whoever reaches it
@@ -265,6 +266,17 @@ def _quat_of(m: list[list[float]]) -> dict[str, float]:
     return dict(zip("xyzw", (v / norm for v in q)))
 
 
+def _finite(value: Any) -> bool:
+    """No NaN and no infinity anywhere in a JSON-ready message."""
+    if isinstance(value, float):
+        return math.isfinite(value)
+    if isinstance(value, dict):
+        return all(_finite(v) for v in value.values())
+    if isinstance(value, list):
+        return all(_finite(v) for v in value)
+    return True
+
+
 def _jsonable(value: Any) -> Any:
     """A msgpack-decoded value as JSON data: bytes as base64 (Foxglove's JSON bytes), a NaN or an infinity as
     null (JSON has neither; Foxglove plots a gap there)."""
@@ -282,10 +294,14 @@ def _jsonable(value: Any) -> Any:
 def json_message(payload: bytes) -> tuple[str, dict[str, Any]]:
     """(kind, JSON-ready message) of a protege payload, checked by its kind's strict decoder; DecodeError for
     a payload of no known kind, or of the wrong shape."""
+    limits = BoundsParams()  # the size limits every node applies, checked before anything is built
+    if len(payload) > limits.max_payload:
+        raise Rejected("too_large", f"{len(payload)} bytes")
     try:
-        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_array_len=limits.max_records,
+                              max_map_len=limits.max_map, max_str_len=limits.max_string, max_bin_len=limits.max_payload)
     except Exception as exc:  # msgpack raises several unrelated types
-        raise DecodeError(f"not msgpack: {exc}") from None
+        raise DecodeError(f"not msgpack, or beyond the size limits: {exc}") from None
     kind = obj.get("kind") if isinstance(obj, dict) else None
     cls = BY_KIND.get(kind) if isinstance(kind, str) else None
     if cls is None:
@@ -339,19 +355,27 @@ class Translator:
 
     def views(self, key: str, payload: bytes, wants: Callable[[str], bool] | None = None) -> list[View]:
         """The Foxglove messages of one sample on `key`; `wants(topic)` False skips a costly one (a camera image
-        no one watches)."""
+        no one watches). A sample too large, of the wrong shape or of no known kind gives none; a view of it with
+        a NaN or an infinity where a place should be (a detection's pose) is left out; both are counted."""
         try:
-            return self._views(key, payload, wants or (lambda topic: True))
+            out = self._views(key, payload, wants or (lambda topic: True))
         except Exception as exc:  # noqa: BLE001 - a malformed sample must never stop a recorder or a bridge
             with self.lock:
                 self.dropped[key] += 1
-            if not isinstance(exc, (DecodeError, ValueError, TypeError, KeyError)):
-                print(f"protege foxglove: no view of {key}: {type(exc).__name__}: {exc}", file=sys.stderr)
+                first = self.dropped[key] == 1
+            if first and not isinstance(exc, (DecodeError, Rejected, ValueError, TypeError, KeyError)):
+                print(f"protege foxglove: no view of {key} (said once): {type(exc).__name__}: {exc}", file=sys.stderr)
             return []
+        kept = [v for v in out if v.topic == f"/{key}" or _finite(v.message)]  # /key: non-finite as null
+        if len(kept) < len(out):
+            with self.lock:
+                self.dropped[key] += 1
+        return kept
 
     def _views(self, key: str, payload: bytes, wants: Callable[[str], bool]) -> list[View]:
         if "/camera/" in key and key.endswith("/frame"):
-            frame = CameraFrame.decode(payload)
+            frame = decode_bounded(CameraFrame, payload)
+            assert isinstance(frame, CameraFrame)
             topic = f"/foxglove/{frame.camera}/image"
             return [View(topic, "foxglove.CompressedImage", self._image(frame), key, frame.KIND)] if wants(topic) \
                 else []

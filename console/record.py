@@ -105,6 +105,9 @@ class _McapSink:
                 return
             now = max(time.time_ns(), self.last_log + 1)  # strictly increasing: the file order is the heard order
             self.last_log = now
+            tick = views[0].message.get("t") if views and views[0].kind == Clock.KIND else None
+            if isinstance(tick, (int, float)):  # a tick is stamped with its own time (whichever callback runs first)
+                self.sim_t = float(tick)
             publish = now if self.sim_t is None else int(round(self.sim_t * NS))
             self.counts[key] = self.counts.get(key, 0) + 1
             if not (_is_frame(key) and self.camera == "jpeg"):  # jpeg: the image below is all that is kept

@@ -23,7 +23,7 @@ from protege.console.foxglove import (FOXGLOVE_SCHEMAS, SCENE_TOPIC, TF_TOPIC, F
 from protege.console.launcher import Launcher
 from protege.console.record import record
 from protege.console.team import load_team
-from protege.runtime.messages import CATALOGUE, Message, RobotPose
+from protege.runtime.messages import CATALOGUE, DetectionFrame, Message, RobotDetection, RobotPose
 from protege.runtime.zconfig import client_settings, open_session
 
 from conftest import PACKAGE, TEAMS, wait_until
@@ -90,12 +90,22 @@ def test_a_malformed_sample_is_dropped_and_counted_never_raised():
     wrong_shape = msgpack.packb({"v": 1, "kind": "robot_pose", "robot": 5})
     frame = msgpack.packb({"v": 1, "kind": "camera_frame", "seq": 1, "t_capture": 0.0, "camera": "main",
                            "width": 64, "height": 48, "format": "bgr8", "data": b"\x00" * 10})  # not 64x48 pixels
+    huge = msgpack.packb({"v": 1, "kind": "detection_frame", "seq": 1, "t_capture": 0.0, "t_sent": 0.0,
+                          "camera": "main", "robots": [{}] * 100_000})  # a node refuses it before parsing it
     for key, payload in (("protege/t/robot/a/pose", b"\xc1"), ("protege/t/robot/a/pose", wrong_shape),
                          ("protege/t/robot/a/pose", msgpack.packb({"kind": "nobody_knows", "v": 1})),
-                         ("protege/t/camera/main/frame", frame), ("protege/t/vision/main/detections", b"")):
+                         ("protege/t/camera/main/frame", frame), ("protege/t/vision/main/detections", b""),
+                         ("protege/t/vision/main/detections", huge)):
         assert translator.views(key, payload) == []
-    assert sum(translator.dropped.values()) == 5
+    assert sum(translator.dropped.values()) == 6
     assert [v.topic for v in translator.views("protege/t/robot/a/pose", good)] == ["/protege/t/robot/a/pose"]
+    # a detection at NaN: its JSON view keeps it (null), the scene, poses and transforms leave it out, counted
+    nan = DetectionFrame(seq=1, t_capture=1.0, t_sent=1.0, camera="main",
+                         robots=[RobotDetection("a", 1, float("nan"), 0.0, 0.0, 0.9, 1.0, 1.0)])
+    views = translator.views("protege/t/vision/main/detections", nan.encode())
+    assert [v.topic for v in views] == ["/protege/t/vision/main/detections"] and translator.dropped[
+        "protege/t/vision/main/detections"] == 3
+    assert views[0].message["robots"][0]["x"] is None
 
 
 # ------------------------------------------------------------------ a launched team, recorded and bridged
