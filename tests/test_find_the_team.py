@@ -52,6 +52,7 @@ def watch_commands() -> list[str]:
     return commands(blocks(section, "sh")[0])
 
 
+@pytest.mark.source_tree
 def test_every_watch_command_is_known_to_this_test():
     found = watch_commands()
     assert found[0] == LAUNCH and set(found[1:]) == set(WATCHERS) | set(FINITE) | set(RECORDERS)
