@@ -215,6 +215,48 @@ def schema_for(name: str) -> dict[str, Any]:
     return FOXGLOVE_SCHEMAS[name]
 
 
+def channels_of(key: str, kind: str) -> list[tuple[str, str]]:
+    """(topic, schema) of every Foxglove channel the samples of `kind` on `key` are shown on (:class:`Translator`
+    makes exactly these), so a bridge can advertise a team's channels before its first sample."""
+    cam = key.split("/")[-2] if kind in ("camera_frame", "camera_calibration", "detection_frame") else ""
+    own = (f"/{key}", f"protege.{kind}")
+    if kind == "camera_frame":
+        return [(f"/foxglove/{cam}/image", "foxglove.CompressedImage")]
+    if kind == "camera_calibration":
+        return [own, (f"/foxglove/{cam}/calibration", "foxglove.CameraCalibration"), (TF_TOPIC, "foxglove.FrameTransforms")]
+    if kind == "detection_frame":
+        return [own, (f"/foxglove/{cam}/robots", "foxglove.PosesInFrame"), (f"/foxglove/{cam}/ball", "foxglove.PoseInFrame"),
+                (TF_TOPIC, "foxglove.FrameTransforms"), (SCENE_TOPIC, "foxglove.SceneUpdate")]
+    return [own]
+
+
+def team_keys(prefix: str, run_dir: str | Path | None) -> list[tuple[str, str]]:
+    """(key, kind) of every key the team of the run folder `run_dir` publishes, from the protocol's table
+    (runtime/keys.py KEY_KINDS) and the run's robots, cameras and nodes; [] without a readable run folder."""
+    from ..runtime.keys import KEY_KINDS, LIVELINESS
+
+    robots = team_robots(run_dir)
+    if not robots:
+        return []
+    try:
+        cameras = sorted(json.loads(Path(run_dir, "config", "sim.json").read_text()).get("cameras", {}))
+    except (OSError, ValueError, AttributeError):
+        cameras = []
+    nodes = sorted(p.stem for p in Path(run_dir, "config").glob("*.json"))
+    imitators = sorted(r for r, info in robots.items() if info.role == "imitator")
+    names = {"camera": cameras, "vision": cameras, "ack": nodes, "status": nodes, "imitator": imitators,
+             "robot/*/pose": sorted(robots), "robot/*/status": sorted(set(robots) - set(imitators)),
+             "robot/*/ir": sorted(r for r, info in robots.items() if "ir" in info.adapter),
+             "robot/*/can": sorted(r for r, info in robots.items() if "can" in info.adapter)}
+    out = []
+    for pattern, kind in KEY_KINDS:
+        if kind == LIVELINESS or kind not in BY_KIND or kind == "imitator_model":  # a queryable's reply: not published
+            continue
+        for name in (names.get(pattern, names.get(pattern.split("/")[0], [])) if "*" in pattern else [""]):
+            out.append((f"{prefix}/{pattern.replace('*', name)}", kind))
+    return out
+
+
 # ------------------------------------------------------------------ the translation
 
 
@@ -320,6 +362,7 @@ class RobotInfo:
     body: str = ""
     hat: int = -1
     role: str = ""  # "imitator" | "demonstrator" | ""
+    adapter: str = ""  # its link (sim-ir, sim-can, socketcan, serial-ir): which wire key it has
 
 
 def team_robots(run_dir: str | Path | None) -> dict[str, RobotInfo]:
@@ -333,7 +376,8 @@ def team_robots(run_dir: str | Path | None) -> dict[str, RobotInfo]:
     out = {}
     for rid, r in robots.items() if isinstance(robots, dict) else ():
         if isinstance(r, dict):
-            out[str(rid)] = RobotInfo(str(r.get("body", "")), int(r.get("hat", -1)), str(r.get("role", "")))
+            out[str(rid)] = RobotInfo(str(r.get("body", "")), int(r.get("hat", -1)), str(r.get("role", "")),
+                                      str(r.get("adapter", "")))
     return out
 
 
@@ -397,7 +441,7 @@ class Translator:
             calibration = CameraCalibration.decode(payload)
             with self.lock:
                 self.cameras[calibration.camera] = calibration
-            out += [self._calibration(calibration), self._transforms([], calibration)]
+            out += [self._calibration(calibration, key), self._transforms([], calibration, None, key, kind)]
         elif cls is DetectionFrame:
             out += self._detections(DetectionFrame.decode(payload), key)
         return out
@@ -432,7 +476,7 @@ class Translator:
         return {"timestamp": stamp(frame.t_capture), "frame_id": f"camera/{frame.camera}",
                 "data": base64.b64encode(data).decode(), "format": fmt}
 
-    def _calibration(self, c: CameraCalibration) -> View:
+    def _calibration(self, c: CameraCalibration, key: str) -> View:
         """The calibration of the camera's *image* (scaled as :meth:`_image` scales the frame), so Foxglove
         projects the scene onto it where the vision server saw things."""
         width, height = _scaled(c.width, c.height, self.params.image_scale)
@@ -446,12 +490,11 @@ class Translator:
                    "height": height, "distortion_model": model, "D": d, "K": k,
                    "R": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
                    "P": [k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, k[6], k[7], k[8], 0.0]}
-        return View(f"/foxglove/{c.camera}/calibration", "foxglove.CameraCalibration", message,
-                    f"camera/{c.camera}/calibration", c.KIND)
+        return View(f"/foxglove/{c.camera}/calibration", "foxglove.CameraCalibration", message, key, c.KIND)
 
     # -------------------------------------------------------------- field, robots, ball
-    def _transforms(self, robots: list[Any], calibration: CameraCalibration | None, t: float | None = None,
-                    source: str = "", kind: str = "") -> View:
+    def _transforms(self, robots: list[Any], calibration: CameraCalibration | None, t: float | None,
+                    source: str, kind: str) -> View:
         when = stamp(self.now() if t is None else t)
         transforms = [{"timestamp": when, "parent_frame_id": FIELD_FRAME, "child_frame_id": f"robot/{r.id}",
                        "translation": {"x": r.x, "y": r.y, "z": 0.0}, "rotation": _quat_z(r.theta)}
@@ -463,9 +506,7 @@ class Translator:
             transforms.append({"timestamp": when, "parent_frame_id": FIELD_FRAME,
                                "child_frame_id": f"camera/{calibration.camera}",
                                "translation": {"x": x, "y": y, "z": z}, "rotation": _quat_of(rt)})
-        return View(TF_TOPIC, "foxglove.FrameTransforms", {"transforms": transforms},
-                    source or f"camera/{calibration.camera if calibration else ''}/calibration",
-                    kind or CameraCalibration.KIND)
+        return View(TF_TOPIC, "foxglove.FrameTransforms", {"transforms": transforms}, source, kind)
 
     def _detections(self, det: DetectionFrame, key: str) -> list[View]:
         when = stamp(det.t_capture)
@@ -611,6 +652,11 @@ class Bridge:
         self.sent: collections.Counter[str] = collections.Counter()
         self.failed = 0  # messages the SDK refused
         self.closed = threading.Event()
+        # every channel the team's keys will be shown on exists before the first client connects: foxglove-sdk
+        # 0.30 can lose a client's subscription to a channel made while it connects ("Unknown channel ID")
+        for key, kind in team_keys(prefix, run_dir):
+            for topic, schema in channels_of(key, kind):
+                self._channel(View(topic, schema, {}, key, kind))
         self.server = foxglove.start_server(name=f"protege {prefix.split('/', 1)[-1]}", host=host or params.host,
                                             port=params.port if port is None else port,
                                             capabilities=[foxglove.Capability.Time], context=self.context)

@@ -108,6 +108,29 @@ def test_a_malformed_sample_is_dropped_and_counted_never_raised():
     assert views[0].message["robots"][0]["x"] is None
 
 
+def test_the_channels_a_bridge_advertises_first_are_those_the_samples_are_shown_on():
+    """channels_of (what the bridge creates before any client connects) names the topics and schemas the
+    translation then uses for each kind, so an early client's subscription is to the channel the data goes on."""
+    from protege.console.foxglove import channels_of
+    from protege.runtime.messages import BallDetection, CameraCalibration, CameraFrame
+
+    calibration = dataclasses.replace(_example(CameraCalibration), camera="main", K=[500.0, 0, 320, 0, 500, 240, 0, 0, 1],
+                                      R=[1.0, 0, 0, 0, 1, 0, 0, 0, 1], t=[0.0, 0.0, 2.0], width=640, height=480)
+    samples = {
+        "protege/t/camera/main/calibration": calibration,
+        "protege/t/vision/main/detections": DetectionFrame(seq=1, t_capture=1.0, t_sent=1.0, camera="main",
+                                                           robots=[RobotDetection("a", 1, 0.1, 0.2, 0.0, 0.9, 1, 1)],
+                                                           balls=[BallDetection(0.0, 0.0, 0.9)]),
+        "protege/t/camera/main/frame": CameraFrame(seq=1, t_capture=1.0, camera="main", width=8, height=4,
+                                                   format="gray8", data=bytes(32)),
+        "protege/t/robot/a/pose": RobotPose(robot="a", seq=1, t_capture=1.0, x=0.0, y=0.0, theta=0.0, confidence=1.0),
+    }
+    translator = Translator()
+    for key, message in samples.items():
+        views = translator.views(key, message.encode())
+        assert views and {(v.topic, v.schema) for v in views} == set(channels_of(key, message.KIND)), key
+
+
 # ------------------------------------------------------------------ a launched team, recorded and bridged
 
 
@@ -329,7 +352,8 @@ def test_the_bridge_serves_the_recorded_channels_and_schemas_to_a_websocket_clie
                 elif message[0] == 2:  # the server's time
                     times.append(struct.unpack_from("<Q", message, 1)[0])
                 return wanted <= set(got) and len(times) >= 2
-            assert wait_until(heard_everything, 120, interval=0.0), sorted(got)
+            assert wait_until(heard_everything, 120, interval=0.0), (sorted(wanted - set(got)), len(times),
+                                                                    launcher.echo.getvalue()[-2000:])
     for channel in channels.values():
         topic = channel["topic"]
         assert channel["encoding"] == "json" and channel["schemaEncoding"] == "jsonschema", channel
