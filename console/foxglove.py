@@ -49,7 +49,7 @@ from ..runtime.bounds import BoundsParams, Rejected, decode_bounded
 from ..runtime.geometry import DEFAULT_FIELD, FieldSpec
 from ..runtime.messages import (BY_KIND, CameraCalibration, CameraFrame, Clock, DecodeError, DetectionFrame,
                                 Message, Prediction, RobotStatus)
-from .tools import DECODERS, team_keyexprs
+from .tools import DECODERS, load_decoders, team_keyexprs
 
 NS = 1_000_000_000
 FIELD_FRAME = "field"  # the field frame of docs/protocol.md: origin at the centre, +x toward the attacked goal
@@ -396,6 +396,7 @@ class Translator:
         self.predictions: dict[str, tuple[str, float]] = {}  # demonstrator -> (item, confidence)
         self.cameras: dict[str, CameraCalibration] = {}
         self.dropped: collections.Counter[str] = collections.Counter()  # key -> samples without a Foxglove view
+        load_decoders()  # now, not in a zenoh callback that may still run while the interpreter ends
 
     def views(self, key: str, payload: bytes, wants: Callable[[str], bool] | None = None) -> list[View]:
         """The Foxglove messages of one sample on `key`; `wants(topic)` False skips a costly one (a camera image

@@ -209,13 +209,23 @@ def spy(settings: ZenohSettings, keyexpr: str | list[str], *, count: int | None 
                 stop.set()
 
     keyexprs = [keyexpr] if isinstance(keyexpr, str) else list(keyexpr)
+    load_decoders()  # here, not in a callback that may still run while Ctrl-C ends the interpreter
     with open_session(settings) as session:
         subs = [session.declare_subscriber(k, on_sample) for k in keyexprs]
-        stop.wait(duration)
-        stop.set()
-        for sub in subs:
-            sub.undeclare()
+        try:
+            stop.wait(duration)
+        finally:  # Ctrl-C too: no sample is handled once the tool is ending
+            stop.set()
+            for sub in subs:
+                sub.undeclare()
     return printed[0]
+
+
+def load_decoders() -> None:
+    """Import what DECODERS use (python-can, the wire protocols) before samples arrive."""
+    import can  # noqa: F401
+
+    from protege.hardware import can_protocol, ir_protocol  # noqa: F401
 
 
 @dataclass
