@@ -37,7 +37,7 @@ import math
 import os
 import threading
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import msgpack
 
@@ -55,6 +55,9 @@ from .messages import (
     RobotPose,
     Truth,
 )
+
+if TYPE_CHECKING:
+    from .clock import SimClock
 
 #: Environment variable through which the launcher hands every node the team's field (JSON of FieldSpec fields).
 FIELD_ENV = "PROTEGE_FIELD"
@@ -176,6 +179,11 @@ class InputBounds:
         self._lock = threading.Lock()
 
     # -------------------------------------------------------------- clock
+    def follow_clock(self, clock: "SimClock") -> None:
+        """Judge received ticks with `clock` (the node's own clock parameters) from now on."""
+        with self._lock:
+            self._received = clock
+
     def observe_clock(self, message: Clock) -> None:
         """A clock message as received: the newest plausible tick sets where the future begins."""
         with self._lock:

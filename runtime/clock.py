@@ -18,9 +18,12 @@ because it decodes:
   expected nodes are gone (a router outage, a crashed node being restarted)
   instead of free-running through episodes nobody sees, and says so;
 * a follower (:class:`LockstepParticipant`) refuses a tick that jumps ahead or
-  belongs to another run until the next clock message confirms it (a forged
-  tick 10^12 is one message; the real clock is a stream), and on a confirmed
-  new run (a restarted sim) resets and tells its node (:meth:`on_reset`).
+  belongs to another run unless (1) a *different* message of the same stream
+  confirms it, a later tick or the master's numbered re-send of the same tick
+  (a forged message sent twice is one message twice: no confirmation), and
+  (2) the run it follows has been silent for ``switch_quiet`` (a live clock is
+  never switched, however many messages a forger sends). On a confirmed new
+  run (a restarted sim) it resets and tells its node (:meth:`on_reset`).
 
 :class:`LockstepBarrier` is the pure bookkeeping (tested without zenoh);
 :class:`LockstepParticipant` and :class:`ClockMaster` wire nodes to it over the
@@ -29,6 +32,7 @@ because it decodes:
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import os
@@ -54,6 +58,8 @@ class ClockParams:
     join_timeout: float = 60.0  # s of wall time to wait for the expected nodes at start (an imitator may train first)
     real_time_factor: float = 0.0  # 0 = as fast as possible; 1 = pace sim time to wall time
     max_tick_jump: int = 150  # ticks a follower takes in one step; a bigger jump (or a new run) waits for confirmation
+    switch_quiet: float = 1.0  # s of wall time the followed run must be silent before a follower takes a jump or a
+    # new run: longer than any gap of a live master (it re-sends every resend_interval), shorter than a sim restart
     rejoin_wait: float = 20.0  # s of wall time the master waits for an expected member whose token vanished (restart)
     wait_report: float = 5.0  # s of wall time between "waiting for the team" warnings while the clock waits
     gap_report: float = 2.0  # s of wall time without a tick after which a follower reports the gap when ticks resume
@@ -76,6 +82,8 @@ def clock_params(table: object, where: str = "clock") -> ClockParams:
         raise ConfigError(f"{where}.dt", f"{clock.dt} must be positive")
     if clock.max_tick_jump < 1:
         raise ConfigError(f"{where}.max_tick_jump", f"{clock.max_tick_jump} must be at least 1")
+    if not clock.switch_quiet >= 0:
+        raise ConfigError(f"{where}.switch_quiet", f"{clock.switch_quiet} must not be negative")
     return clock
 
 
@@ -103,22 +111,39 @@ class WallClock:
         return time.time()
 
 
+def confirms(candidate: Clock, message: Clock, max_tick_jump: int) -> bool:
+    """`message` is a consistent successor of `candidate` in one stream: same run and dt, and a later tick (at
+    most `max_tick_jump` on) or the same tick re-sent with a higher ``resend``. Never the same message again."""
+    if message.run != candidate.run or message.dt != candidate.dt:
+        return False
+    if message.tick == candidate.tick:
+        return message.resend > candidate.resend
+    return candidate.tick < message.tick <= candidate.tick + max_tick_jump
+
+
 class SimClock:
     """Sim time: the time of the latest ``clock`` tick followed, and the rules for following one.
 
-    :meth:`judge` says what a clock message is to a follower (pure, so the node's
-    input bounds can keep a second follower on the receiving thread): ``follow``,
-    ``resend`` (a tick already followed), or why not: ``inconsistent`` (t is not
-    tick * dt), ``jump`` (too far ahead) or ``run`` (another run). A jump or a new
-    run is followed once the next message of the same stream confirms it.
+    :meth:`judge` says what a clock message is to a follower (pure but for the
+    wall clock, so the node's input bounds can keep a second follower on the
+    receiving thread): ``follow``, ``resend`` (a tick already followed), or why
+    not: ``inconsistent`` (t is not tick * dt), ``jump`` (too far ahead) or
+    ``run`` (another run). A jump or a new run is followed only when a different
+    message confirms it (:func:`confirms`) *and* the followed run has been silent
+    for ``switch_quiet`` s of `wall` time: while the real clock is live, nothing
+    anyone publishes moves a follower off it.
     """
 
-    def __init__(self, max_tick_jump: int = ClockParams.max_tick_jump) -> None:
+    def __init__(self, max_tick_jump: int = ClockParams.max_tick_jump, switch_quiet: float = ClockParams.switch_quiet,
+                 wall: Callable[[], float] = time.monotonic) -> None:
         self.tick = -1
         self.t = 0.0
         self.run = ""
         self.max_tick_jump = max_tick_jump
+        self.switch_quiet = switch_quiet
+        self._wall = wall
         self._candidate: Clock | None = None
+        self._heard = -math.inf  # wall time a message of the followed run last came (followed or re-sent)
 
     def judge(self, message: Clock) -> str:
         if not consistent(message):
@@ -126,19 +151,22 @@ class SimClock:
         following = self.tick >= 0
         if following and message.run == self.run:
             if message.tick <= self.tick:
+                self._heard = self._wall()
                 return "resend"
             if message.tick - self.tick <= self.max_tick_jump:
                 return "follow"
         elif not following and message.tick <= self.max_tick_jump:
             return "follow"  # a fresh start near tick 0
         c = self._candidate
-        if c is not None and c.run == message.run and c.tick <= message.tick <= c.tick + self.max_tick_jump:
-            return "follow"  # the next message of the same stream confirms the jump (or the new run)
         self._candidate = message
+        if c is not None and confirms(c, message, self.max_tick_jump) and (
+                not following or self._wall() - self._heard >= self.switch_quiet):
+            return "follow"  # confirmed, and the run we follow has gone quiet (a restarted sim, a lost backlog)
         return "run" if following and message.run != self.run else "jump"
 
     def update(self, message: Clock) -> None:
         self._candidate = None
+        self._heard = self._wall()
         if message.run != self.run:
             self.tick, self.t, self.run = message.tick, message.t, message.run
         elif message.tick > self.tick:
@@ -261,8 +289,9 @@ class LockstepBarrier:
 #: What a follower refuses, and what it logs.
 _REFUSALS = {
     "inconsistent": "its t is not tick * dt",
-    "jump": "a jump of more than {jump} ticks, until the next tick confirms it",
-    "run": "a new run, until its next tick confirms it",
+    "jump": "a jump of more than {jump} ticks: taken once a later message confirms it and the followed run has "
+            "been silent for {quiet} s",
+    "run": "a new run: taken once a later message confirms it and the followed run has been silent for {quiet} s",
 }
 
 
@@ -277,9 +306,11 @@ class LockstepParticipant:
     new run: time goes back to 0), before the first tick of the new run.
     """
 
-    def __init__(self, node, *, lockstep: bool = True, params: ClockParams = ClockParams()) -> None:
+    def __init__(self, node, *, lockstep: bool = True, params: ClockParams = ClockParams(),
+                 wall: Callable[[], float] = time.monotonic) -> None:
         self.node = node  # protege.runtime.node.Node
-        self.clock = SimClock(params.max_tick_jump)
+        self.clock = SimClock(params.max_tick_jump, params.switch_quiet, wall)
+        self._wall = wall
         self.lockstep = lockstep
         self.params = params
         self._handlers: list[Callable[[int, float], None]] = []
@@ -289,6 +320,9 @@ class LockstepParticipant:
         self._last_wall: float | None = None
         self._last_refusal_log = -math.inf
         self._clock_key = node.keys.clock()
+        bounds = getattr(node, "bounds", None)
+        if bounds is not None:  # the node's input bounds judge received ticks by the same rules
+            bounds.follow_clock(SimClock(params.max_tick_jump, params.switch_quiet, wall))
         self._ack_pub = node.publisher(node.keys.ack(node.name), Ack, express=True)
         node.subscribe(self._clock_key, Clock, self._on_clock, depth=4096)
         if lockstep:
@@ -312,7 +346,7 @@ class LockstepParticipant:
 
     def _refuse(self, reason: str, message: Clock, detail: str) -> None:
         self.node.counters.add(f"rejected/{self._clock_key}/{reason}")
-        now = time.monotonic()
+        now = self._wall()
         if now - self._last_refusal_log >= self.params.wait_report:
             self._last_refusal_log = now
             self.node.log.warning("clock: refused tick %d of run %r (%s); following tick %d of run %r",
@@ -321,7 +355,8 @@ class LockstepParticipant:
     def _on_clock(self, message: Clock, _key: str) -> None:
         verdict = self.clock.judge(message)
         if verdict in _REFUSALS:
-            self._refuse(verdict, message, _REFUSALS[verdict].format(jump=self.params.max_tick_jump))
+            self._refuse(verdict, message, _REFUSALS[verdict].format(jump=self.params.max_tick_jump,
+                                                                     quiet=self.params.switch_quiet))
             return
         if verdict == "resend":  # a re-sent tick: we did it already, just ack again
             with self._lock:
@@ -329,7 +364,7 @@ class LockstepParticipant:
             if not held:
                 self._ack(message.tick)
             return
-        now_wall = time.monotonic()
+        now_wall = self._wall()
         if self._last_wall is not None and now_wall - self._last_wall >= self.params.gap_report:
             self.node.counters.add("clock/gaps")
             self.node.log.warning("clock: ticks resumed after %.1f s without one (tick %d -> %d)",
@@ -501,7 +536,10 @@ class ClockMaster:
                 log.warning("lockstep: the clock waits at tick %d for %s (%.0f s so far)", self.tick, why,
                             now - self._waiting_since)
         if now - self._last_sent >= self.params.resend_interval and self._last is not None:
-            self._pub.put(self._last)  # a member may have joined after the tick went out
+            # a member may have joined after the tick went out; numbered, so a re-send is a different message
+            # (what confirms a new run to its followers: a message repeated by anyone else confirms nothing)
+            self._last = dataclasses.replace(self._last, resend=self._last.resend + 1)
+            self._pub.put(self._last)
             self._last_sent = now
         return False
 

@@ -237,6 +237,7 @@ class Clock(Message):
     dt: float  # tick length, s
     lockstep: bool = False
     run: str = ""  # id of the sim run (epoch): a new id means time restarted, so every follower resets
+    resend: int = 0  # how often the master has re-sent this tick (0: the first time): a re-send is another message
 
 
 @dataclass

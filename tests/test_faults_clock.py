@@ -110,19 +110,33 @@ class StubNode:
         fn(*args)
 
 
+class Wall:
+    """A wall clock the test moves by hand: the follower's "has the followed run gone quiet" without sleeping."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
 def _follower():
     node = StubNode()
-    p = LockstepParticipant(node, lockstep=False, params=ClockParams(max_tick_jump=10))
+    wall = Wall()
+    p = LockstepParticipant(node, lockstep=False, params=ClockParams(max_tick_jump=10, switch_quiet=1.0), wall=wall)
     p.lockstep = True  # acks on, without a liveliness token (no session here)
     ticks, resets = [], []
     p.on_tick(lambda tick, t: ticks.append(tick))
     p.on_reset(resets.append)
-    send = lambda tick, run="r1": node.on_clock(Clock(tick, tick * DT, DT, True, run), "")  # noqa: E731
-    return node, p, ticks, resets, send
+
+    def send(tick, run="r1", resend=0):
+        node.on_clock(Clock(tick, tick * DT, DT, True, run, resend), "")
+
+    return node, p, ticks, resets, send, wall
 
 
 def test_a_forged_tick_is_refused_and_the_real_clock_goes_on():
-    node, p, ticks, _resets, send = _follower()
+    node, p, ticks, _resets, send, _wall = _follower()
     for k in range(5):
         send(k)
     send(10 ** 12)  # forged: one message far ahead
@@ -134,35 +148,61 @@ def test_a_forged_tick_is_refused_and_the_real_clock_goes_on():
     assert node.counters.get("rejected/protege/stub/clock/inconsistent") == 1 and p.clock.tick == 6
 
 
-def test_a_real_jump_is_followed_once_the_next_tick_confirms_it():
-    node, p, ticks, _resets, send = _follower()
+def test_a_real_jump_is_followed_once_confirmed_and_the_followed_clock_is_quiet():
+    node, p, ticks, _resets, send, wall = _follower()
     send(0)
-    send(500)  # a follower whose queue overflowed: the clock really is there
-    send(501)
-    assert ticks == [0, 501] and node.counters.get("clock/skipped") == 500
+    send(500)  # a follower whose queue overflowed: the clock really is there ...
+    send(501)  # ... but the run it follows was heard just now: not yet
+    assert ticks == [0] and node.counters.get("rejected/protege/stub/clock/jump") == 2
+    wall.t = 1.0  # nothing of the followed run for switch_quiet
+    send(502)
+    assert ticks == [0, 502] and node.counters.get("clock/skipped") == 501
 
 
-def test_a_new_run_resets_the_follower_once_confirmed():
-    node, p, ticks, resets, send = _follower()
+def test_a_new_run_resets_the_follower_once_a_re_send_confirms_it():
+    node, p, ticks, resets, send, wall = _follower()
     for k in range(40):
         send(k)
-    send(0, "r2")  # a restarted sim: refused once ...
+    wall.t = 5.0  # the sim was killed and restarted
+    send(0, "r2")  # refused once ...
+    send(0, "r2")  # ... and the same message again is no confirmation
     assert p.clock.run == "r1" and resets == []
-    send(0, "r2")  # ... and followed when the master re-sends the un-acked tick
+    send(0, "r2", resend=1)  # the master's numbered re-send of the un-acked tick is
     assert p.clock.run == "r2" and p.clock.tick == 0 and resets == ["r2"] and ticks[-1] == 0
     assert [a.run for a in node.acks[-1:]] == ["r2"] and node.counters.get("clock/resets") == 1
     send(1, "r2")
     assert ticks[-2:] == [0, 1]
 
 
-def test_a_forged_run_never_takes_over_a_live_clock():
-    node, p, ticks, resets, send = _follower()
+def test_a_forged_message_sent_twice_never_switches_runs():
+    node, p, ticks, resets, send, wall = _follower()
     for k in range(20):
         send(k)
-    send(0, "forged")
-    for k in range(20, 25):
+    forged = Clock(10 ** 12, 10 ** 12 / 30, 1 / 30, True, "evil")  # the fault probe's message
+    node.on_clock(forged, "")
+    node.on_clock(forged, "")
+    wall.t = 100.0  # even once the real clock has gone quiet, a repeat confirms nothing
+    node.on_clock(forged, "")
+    assert p.clock.run == "r1" and resets == [] and ticks == list(range(20))
+    assert node.counters.get("rejected/protege/stub/clock/run") == 3
+
+
+def test_a_forged_stream_never_takes_over_a_live_clock():
+    node, p, ticks, resets, send, wall = _follower()
+    for k in range(20):
         send(k)
-    assert p.clock.run == "r1" and p.clock.tick == 24 and resets == []
+    for k in range(5):  # a consistent forged stream, interleaved with the live clock
+        send(10 ** 12 + k, "forged")
+        send(20 + k)
+        wall.t += 0.1
+    send(0, "forged")
+    for k in range(25, 30):
+        send(k)
+    assert p.clock.run == "r1" and p.clock.tick == 29 and resets == []
+    for run in ("a", "b") * 5:  # alternating runs confirm nothing, even on a quiet clock
+        wall.t += 2.0
+        send(10 ** 9, run)
+    assert p.clock.run == "r1" and resets == []
 
 
 # ------------------------------------------------------------------ over zenoh
