@@ -339,8 +339,11 @@ class BallTrack:
         if now <= self._t + 1e-9 or self.sightings == 0:
             return
         dt = now - self._t
-        n = max(1, math.ceil(dt / p.prediction_step))
-        h = dt / n
+        # rolled for at most the hold time: a ball stops well within it, and past it the prediction is not trusted,
+        # so a longer gap (a stall, a jump of the clock to tick 10^12) costs no more steps than that
+        span = min(dt, p.ball_hold_time)
+        n = max(1, math.ceil(span / p.prediction_step))
+        h = span / n
         x, y, vx, vy = self._x, self._y, self._vx, self._vy
         rolled = pushed = 0.0
         for _ in range(n):

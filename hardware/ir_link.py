@@ -121,9 +121,15 @@ class IRTransmitter:
 
     def due(self, now: float) -> list[ScheduledPacket]:
         """Packets whose time has come, oldest first (keep-alives are added as they fall due)."""
+        period = self.params.keepalive_period
+        if self._held is not None and self._next_keepalive is not None and \
+                now - self._next_keepalive > self.params.receiver_timeout:
+            # a stall or a jump of the clock: the receiver has timed out, and a burst of the keep-alives it missed
+            # (10^11 of them after a jump to tick 10^12) helps nobody; only the latest goes out
+            self._next_keepalive += (now - self._next_keepalive) // period * period
         while self._held is not None and self._next_keepalive is not None and self._next_keepalive <= now:
             self._queue.append(ScheduledPacket(self._next_keepalive, self._held, -1))
-            self._next_keepalive += self.params.keepalive_period
+            self._next_keepalive += period
         ready = [p for p in self._queue if p.t <= now]
         self._queue = [p for p in self._queue if p.t > now]
         return sorted(ready, key=lambda p: p.t)
