@@ -56,6 +56,11 @@ HEARTBEAT_DIR_ENV = "PROTEGE_HEARTBEAT_DIR"
 QUEUE_DEPTH = 256
 #: Exit status by which a node says its config is wrong: the launcher does not restart it (it cannot help).
 CONFIG_ERROR_EXIT = 2
+#: Seconds a handler may keep the loop after SIGINT/SIGTERM before the signal interrupts it: a node stops within
+#: about this long whatever a handler is stuck in (pure Python; a blocking C call ends first).
+STOP_GRACE = 1.0
+#: Exit status of a node whose handler had to be interrupted to stop it.
+STUCK_EXIT = 3
 
 
 class Counters:
@@ -183,6 +188,9 @@ class Node:
         self._timers: list[list[Any]] = []  # [next_due, period, fn]
         self._wake = threading.Event()
         self._stop = threading.Event()
+        self._round = 0  # dispatch rounds begun (spin_once): tells a handler stuck in one round from a busy loop
+        self._in_round = False
+        self._interrupting = False  # the stop watchdog re-delivered the signal: the handler raises SystemExit
         self._warned_keys: set[str] = set()
         self._warned_lock = threading.Lock()
         self._started = time.monotonic()
@@ -276,16 +284,41 @@ class Node:
             self._session.close()
             self._session = None
 
-    def install_signal_handlers(self) -> None:
-        """Make SIGINT and SIGTERM end :meth:`spin` (main thread only)."""
+    def install_signal_handlers(self, grace: float = STOP_GRACE) -> None:
+        """Make SIGINT and SIGTERM end :meth:`spin` (main thread only).
 
-        def _handler(signum: int, _frame: object) -> None:
+        The loop sees the stop between handlers; if a handler is still running `grace` s later (a loop over
+        10^12 ticks, a bug), the signal is delivered again to the main thread and raises SystemExit there, so the
+        node leaves its ``with`` block (undeclaring everything) instead of ignoring the signal until SIGKILL."""
+        main = threading.main_thread().ident
+
+        def _handler(signum: int, frame: Any) -> None:
+            if self._interrupting:
+                self._interrupting = False
+                where = f"{frame.f_code.co_filename}:{frame.f_lineno} ({frame.f_code.co_name})" if frame else "?"
+                self.log.error("still busy in a handler %.1f s after %s, at %s: interrupting it", grace,
+                               signal.Signals(signum).name, where)
+                raise SystemExit(STUCK_EXIT)
             # every node gets one when the team stops: news only when debugging
             self.log.debug("received %s, stopping", signal.Signals(signum).name)
+            first = not self._stop.is_set()
             self.stop()
+            if first and self._in_round:
+                threading.Thread(target=self._interrupt_if_stuck, args=(self._round, signum, grace, main),
+                                 name="stop-watchdog", daemon=True).start()
 
         signal.signal(signal.SIGINT, _handler)
         signal.signal(signal.SIGTERM, _handler)
+
+    def _interrupt_if_stuck(self, round_: int, signum: int, grace: float, main: int | None) -> None:
+        deadline = time.monotonic() + grace
+        while time.monotonic() < deadline:
+            if not (self._in_round and self._round == round_):
+                return  # the round ended: the loop has seen the stop
+            time.sleep(min(0.05, grace))
+        if self._in_round and self._round == round_ and main is not None:
+            self._interrupting = True
+            signal.pthread_kill(main, signum)
 
     def _check_parent(self, pid: int) -> None:
         if os.getppid() != pid:
@@ -408,6 +441,14 @@ class Node:
     # ------------------------------------------------------------ loop
     def spin_once(self, timeout: float = 0.05) -> int:
         """Dispatch what is queued and the timers that are due; wait up to `timeout` if idle."""
+        self._round += 1
+        self._in_round = True
+        try:
+            return self._dispatch(timeout)
+        finally:
+            self._in_round = False
+
+    def _dispatch(self, timeout: float) -> int:
         handled = 0
         for sub in self._subs:
             while sub.queue:
@@ -423,6 +464,7 @@ class Node:
                 handled += 1
             next_due = min(next_due, timer[0])
         if handled == 0 and not self._stop.is_set():
+            self._in_round = False  # waiting is not being stuck
             self._wake.wait(max(0.0, next_due - time.monotonic()))
             self._wake.clear()
         return handled
