@@ -9,7 +9,7 @@ the tick handler, so the command is on the wire before the tick is acked and a
 run does not depend on machine load.
 
 Each executed primitive is logged as a :class:`CommandRecord` on
-``truth/commands``: the demonstrator's own command log, which only the
+``truth/commands/<robot>``: the demonstrator's own command log, which only the
 evaluator reads (to score the imitator's recognition). Adapter errors are
 counted and reported in the status, and never end the loop.
 
@@ -364,7 +364,7 @@ class RobotNode(Node):
     # -------------------------------------------------- lifecycle
     def open(self) -> None:
         keys, params = self.keys, self.config.node_params
-        self._commands = self.publisher(keys.truth("commands"), CommandRecord)
+        self._commands = self.publisher(keys.commands(self.config.robot), CommandRecord)
         self._status = self.publisher(keys.robot_status(self.config.robot), RobotStatus)
         if params.vision == "detections":
             self.subscribe(keys.all_detections(), DetectionFrame, self._on_detections)

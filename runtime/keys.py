@@ -115,6 +115,13 @@ class Keys:
     def truth(self, what: str = "world") -> str:
         return f"{self.prefix}/truth/{check_chunk('truth', what)}"
 
+    def commands(self, robot: str) -> str:
+        """A robot's own command log (evaluator only): a key per robot, so the secure ACL lets each write only its own."""
+        return f"{self.prefix}/truth/commands/{check_chunk('robot', robot)}"
+
+    def all_commands(self) -> str:
+        return f"{self.prefix}/truth/commands/*"
+
     def all_truth(self) -> str:
         return f"{self.prefix}/truth/**"
 
@@ -158,7 +165,7 @@ KEY_KINDS: tuple[tuple[str, str], ...] = (
     ("imitator/*/model", "imitator_model"),
     ("episode", "episode_event"),
     ("truth/world", "truth"),
-    ("truth/commands", "command_record"),
+    ("truth/commands/*", "command_record"),
     ("alive/*", LIVELINESS),
     ("status/*", "node_status"),
 )

@@ -8,8 +8,9 @@ its part needs:
 * the sim alone publishes ``clock``, ``episode``, ``camera/**`` and ``truth/world``,
   answers ``episode`` queries, and reads every ack, IR and CAN key;
 * robot X alone publishes ``robot/X/{ir,can,status}`` (the sim's motor side also
-  answers on ``robot/X/can``), and reads only its own CAN key of the wires:
-  robot X cannot drive robot Y;
+  answers on ``robot/X/can``) and its own command log ``truth/commands/X``, and
+  reads only its own CAN key of the wires: robot X can neither drive robot Y
+  nor forge Y's command record (the evaluator takes a record's robot from its key);
 * vision-<cam> alone publishes ``vision/<cam>/detections`` and poses, reading its camera;
 * the imitator X also publishes under ``imitator/X/``;
 * every node publishes only its own ``status``, ``ack``, ``alive`` and ``lockstep`` keys;
@@ -187,8 +188,9 @@ def acl(team: "Team", specs: list["NodeSpec"] | None = None) -> dict[str, Any]:
                   read=[f"{p}/camera/{cam}/frame"])
         elif kind in ("robot", "imitator"):
             robot = spec.config.get("robot", n)
-            put = [f"{p}/robot/{robot}/ir", f"{p}/robot/{robot}/can", f"{p}/robot/{robot}/status",
-                   f"{p}/truth/commands"]
+            put = [f"{p}/robot/{robot}/ir", f"{p}/robot/{robot}/can", f"{p}/robot/{robot}/status"]
+            if kind == "robot":  # its own command log only: robot X cannot forge robot Y's record
+                put.append(f"{p}/truth/commands/{robot}")
             serve: list[str] = []
             if kind == "imitator":
                 put.append(f"{p}/imitator/{robot}/**")

@@ -181,7 +181,7 @@ def test_a_robot_killed_while_it_plays_is_restarted_and_plays_its_episode(tmp_pa
                 msgpack.unpackb(s.payload.to_bytes())["counters"]))
             session.declare_subscriber(f"protege/{team.name}/episode",
                                        lambda s: events.append(EpisodeEvent.decode(s.payload.to_bytes())))
-            session.declare_subscriber(f"protege/{team.name}/truth/commands",
+            session.declare_subscriber(f"protege/{team.name}/truth/commands/*",
                                        lambda s: commands.append(s.payload.to_bytes()))
             playing = lambda: [s for s in statuses if s["state"] == "playing" and s["episode"] == 0]  # noqa: E731
             assert wait_until(lambda: launcher.poll() is None and any(s["executed"] >= 5 for s in playing()), 90), \

@@ -231,7 +231,7 @@ def test_a_launched_team_publishes_recognized_segments_seen_by_plain_zenoh(tmp_p
     })
     keys = Keys("imitest")
     key = keys.recognized("imitator")
-    watched = [key, keys.truth("commands"), keys.status("imitator")]
+    watched = [key, keys.all_commands(), keys.status("imitator")]
     samples_path, watcher_log = tmp_path / "watched.jsonl", tmp_path / "watcher.log"
     with open(watcher_log, "w") as log:
         sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, endpoint, str(samples_path), "90", *watched],
@@ -289,7 +289,7 @@ def test_a_launched_team_publishes_recognized_segments_seen_by_plain_zenoh(tmp_p
 
     # recognition, checked against what the twin really did: its own command log (the random skill runs
     # the same four wheeled primitives the imitator knows)
-    commands = [s["msg"] for s in everything if s["key"] == watched[1] and s["msg"]["robot"] == "twin"]
+    commands = [s["msg"] for s in everything if s["key"] == keys.commands("twin") and s["msg"]["robot"] == "twin"]
     assert len(commands) >= 5 and {c["primitive"] for c in commands} <= prims, commands
     assert len({c["primitive"] for c in commands}) >= 3  # "random" really varies what it does
     labelled = [s["msg"] for s in samples if s["msg"]["label"] in prims]

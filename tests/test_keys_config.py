@@ -89,7 +89,7 @@ def test_key_kind_knows_what_each_key_carries():
                 k.can("tank"): "can_frame", k.robot_status("tank"): "robot_status",
                 k.recognized("imitator"): "recognized", k.prediction("imitator"): "prediction",
                 k.lp("imitator"): "learning_preference", k.model("imitator"): "imitator_model",
-                k.episode(): "episode_event", k.truth("world"): "truth", k.truth("commands"): "command_record",
+                k.episode(): "episode_event", k.truth("world"): "truth", k.commands("tank"): "command_record",
                 k.alive("sim"): LIVELINESS, k.status("sim"): "node_status"}
     assert {key: (key_kind(key) or ("", None))[1] for key in expected} == expected
     for unknown in ("protege/soccer/truth/other", "protege/soccer/robot/Tank/pose", "protege/soccer",

@@ -75,7 +75,7 @@ def test_sim_clock_robot_decides_when_each_primitive_ends_and_logs_it(zenoh_clie
     robot = RobotNode(cfg, zenoh_settings=zenoh_client)
     robot.adapter = RecordingAdapter("twin", body, clock=robot.now)
     with robot, Node("referee", keys=keys, zenoh_settings=zenoh_client) as ref:
-        collect(ref, keys.truth("commands"), CommandRecord, records)
+        collect(ref, keys.commands("twin"), CommandRecord, records)
         collect(ref, keys.robot_status("twin"), RobotStatus, statuses)
         clock = ref.publisher(keys.clock(), Clock)
         vision = ref.publisher(keys.detections("main"), DetectionFrame)
@@ -119,7 +119,7 @@ def test_adapter_errors_are_counted_reported_and_never_stop_the_loop(zenoh_clien
     robot = RobotNode(cfg, zenoh_settings=zenoh_client)
     robot.adapter = RecordingAdapter("twin", profile("wheeled"), clock=robot.now, fail_every=2)
     with robot, Node("referee", keys=keys, zenoh_settings=zenoh_client) as ref:
-        collect(ref, keys.truth("commands"), CommandRecord, records)
+        collect(ref, keys.commands("twin"), CommandRecord, records)
         clock = ref.publisher(keys.clock(), Clock)
         vision = ref.publisher(keys.detections("main"), DetectionFrame)
         assert routed(clock, vision, robot._commands), "subscriptions never propagated"
@@ -156,7 +156,7 @@ def test_robot_process_in_lockstep_with_sim_ir(router_endpoint, zenoh_client, tm
         ir: list[bytes] = []
         with Node("sim", keys=keys, zenoh_settings=zenoh_client) as sim:
             master = ClockMaster(sim, ClockParams(mode="lockstep", dt=1 / 30, ack_timeout=5.0))
-            collect(sim, keys.truth("commands"), CommandRecord, records)
+            collect(sim, keys.commands("twin"), CommandRecord, records)
             collect(sim, keys.ack("twin"), Ack, acks)
             sim.subscribe_raw(keys.ir("twin"), lambda payload, key: ir.append(payload))
             truth_pub = sim.session.declare_publisher(keys.truth("world"))

@@ -1,7 +1,8 @@
 """Issue #11, the ACL row: a secure team (TLS, one identity per node, a per-identity ACL) really limits each robot.
 
 No or wrong credentials cannot connect; robot "tank" can drive itself but not robot "clumsy" (clumsy's truth pose
-does not change), cannot read truth/** and cannot publish the clock; the evaluator reads truth.
+does not change), cannot read truth/** and cannot publish the clock; it writes its own command record
+(truth/commands/tank) and not clumsy's; the evaluator reads truth.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from protege.hardware.backends.sim_can import SimCANAdapter, SimCANParams
 from protege.hardware.profiles import profile
 from protege.runtime.config import ConfigError
 from protege.runtime.keys import Keys
-from protege.runtime.messages import Clock, Truth
+from protege.runtime.messages import Clock, CommandRecord, Truth
 from protege.runtime.secure import CREDENTIALS, client_config, credentials, init_secure, run_configs, write_json5
 from protege.runtime.team import parse_team
 from protege.runtime.zconfig import LOOPBACK, ZenohSettings, free_port, open_session
@@ -141,6 +142,45 @@ def test_a_robot_cannot_drive_another_read_truth_or_publish_the_clock(secure_dir
                     proc.wait(10)
                 except subprocess.TimeoutExpired:
                     proc.kill()
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_a_robot_can_write_its_own_command_record_and_not_another_robots(secure_dir, tmp_path):
+    team = parse_team(TEAM)
+    keys = Keys(team.name)
+    endpoint = f"tls/{LOOPBACK}:{free_port()}"
+    configs = run_configs(secure_dir, tmp_path / "zenoh", team, team.node_specs(), endpoint)
+    env = {k: v for k, v in os.environ.items() if k not in ("PROTEGE_ROUTER", "ZENOH_CONFIG")}
+    router = subprocess.Popen([sys.executable, "-m", "protege.runtime.router", "--zenoh-config",
+                               str(configs["router"])], env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                              text=True)
+    sessions: list[zenoh.Session] = []
+    try:
+        assert router.stdout.readline().startswith("ready")
+        evaluator, tank = _session(configs["evaluator"]), _session(configs["tank"])
+        sessions += [evaluator, tank]
+        heard: list[tuple[str, CommandRecord]] = []
+        evaluator.declare_subscriber(keys.all_commands(), lambda s: heard.append(
+            (str(s.key_expr), CommandRecord.decode(s.payload.to_bytes()))))
+        own = tank.declare_publisher(keys.commands("tank"))
+        forged = [tank.declare_publisher(key) for key in (keys.commands("clumsy"), keys.truth("commands"))]
+        assert wait_until(lambda: own.matching_status.matching, 10)
+        for n in range(3):
+            for pub in forged:  # first, so that the own record after it shows it would have arrived by then
+                pub.put(CommandRecord("clumsy", "forward", float(n), 0.3).encode())
+            own.put(CommandRecord("tank", "forward", float(n), 0.3).encode())
+        assert wait_until(lambda: len(heard) >= 3, 10), heard
+        assert [(key, r.robot, r.t_start) for key, r in heard] == [(keys.commands("tank"), "tank", float(n))
+                                                                   for n in range(3)]
+    finally:
+        for s in sessions:
+            s.close()
+        router.terminate()
+        try:
+            router.wait(10)
+        except subprocess.TimeoutExpired:
+            router.kill()
 
 
 @pytest.mark.integration

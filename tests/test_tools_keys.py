@@ -132,7 +132,7 @@ def test_pub_refuses_a_key_that_carries_another_kind_before_connecting(capsys):
 def test_pub_key_checks_follow_the_protocols_keys():
     assert check_key("protege/soccer/robot/tank/pose", "robot_pose") == ""
     assert check_key("protege/other/imitator/im-1/lp", "learning_preference") == ""
-    assert check_key("protege/soccer/truth/commands", "command_record") == ""
+    assert check_key("protege/soccer/truth/commands/tank", "command_record") == ""
     with pytest.raises(PubError, match=r"carries truth \(truth/world"):
         check_key("protege/soccer/truth/world", "command_record")
     with pytest.raises(PubError, match="no wildcards"):

@@ -886,10 +886,10 @@ class _Evaluator:
         from ...runtime.zconfig import client_settings, open_session
 
         keys = Keys(team)
-        self._queue: deque[bytes] = deque()
+        self._queue: deque[tuple[str, bytes]] = deque()
         self._lock = threading.Lock()
         self.session = open_session(client_settings(endpoint))
-        exprs = [keys.episode(), keys.truth("world"), keys.truth("commands"), keys.all_detections(),
+        exprs = [keys.episode(), keys.truth("world"), keys.all_commands(), keys.all_detections(),
                  keys.recognized(imitator), keys.lp(imitator)]
         self._subs = [self.session.declare_subscriber(k, self._on_sample) for k in exprs]
         self.events: list[EpisodeEvent] = []
@@ -904,7 +904,7 @@ class _Evaluator:
     def _on_sample(self, sample: Any) -> None:
         data = sample.payload.to_bytes()
         with self._lock:
-            self._queue.append(data)
+            self._queue.append((str(sample.key_expr), data))
 
     def drain(self) -> list[EpisodeEvent]:
         """Decode what arrived; the episode events among it."""
@@ -912,11 +912,14 @@ class _Evaluator:
             batch = list(self._queue)
             self._queue.clear()
         events = []
-        for raw in batch:
+        for key, raw in batch:
             try:
                 m = decode_any(raw)
             except Exception:
                 self.bad += 1
+                continue
+            if isinstance(m, CommandRecord) and m.robot != key.rsplit("/", 1)[-1]:
+                self.bad += 1  # a record on one robot's key about another: the robot is its key's, never its payload's
                 continue
             if isinstance(m, EpisodeEvent):
                 self.events.append(m)
