@@ -13,6 +13,7 @@ The catalogue below is the single source for docs/protocol.md.
 from __future__ import annotations
 
 import dataclasses
+import threading
 import types
 import typing
 from dataclasses import dataclass, field
@@ -42,9 +43,21 @@ class Message:
         return msgpack.unpackb(self.encode(), raw=False)
 
     def encode(self) -> bytes:
-        # a (non-slotted) dataclass instance's __dict__ holds exactly its fields, in declaration order
-        return msgpack.packb({"v": self.VERSION, "kind": self.KIND, **self.__dict__}, use_bin_type=True,
-                             default=_record_to_map)
+        # a (non-slotted) dataclass instance's __dict__ holds exactly its fields, in declaration order; lists of
+        # records become lists of their maps here (what `default` would do one call at a time, a third slower)
+        obj = {"v": self.VERSION, "kind": self.KIND, **self.__dict__}
+        for name, record in _record_lists(type(self)):
+            items = obj[name]
+            if type(items) is list:
+                obj[name] = [x.__dict__ if type(x) is record else x for x in items]
+        packer = getattr(_packers, "packer", None)
+        if packer is None:
+            packer = _packers.packer = msgpack.Packer(use_bin_type=True, default=_record_to_map)
+        try:
+            return packer.pack(obj)
+        except BaseException:
+            _packers.packer = None  # never reuse a packer an error left half-way
+            raise
 
     @classmethod
     def zenoh_encoding(cls) -> str:
@@ -53,10 +66,20 @@ class Message:
 
     @classmethod
     def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
-        try:
-            obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-        except Exception as exc:  # msgpack raises several unrelated types
-            raise DecodeError(f"not msgpack: {exc}") from None
+        return cls.from_payload(payload, _unpack)
+
+    @classmethod
+    def from_payload(cls: type[M], payload: bytes | bytearray | memoryview, unpack: Any) -> M:
+        """Decode `payload` with ``unpack(payload)`` (msgpack with the caller's limits; its errors are the
+        caller's to name). The maps it returns are this call's own, so the fast path makes them the records'
+        attribute dicts instead of copying them; on anything unusual the payload is unpacked again and
+        :meth:`from_dict` decides, naming the problem."""
+        obj = unpack(payload)
+        if type(obj) is dict and obj.get("kind") == cls.KIND and obj.get("v") == cls.VERSION:
+            try:
+                return _fast_decoder(cls, True)(obj)
+            except _Slow:
+                obj = unpack(payload)  # the fast path may have changed it half-way
         return cls.from_dict(obj)
 
     @classmethod
@@ -70,9 +93,36 @@ class Message:
         if version != cls.VERSION:
             raise DecodeError(f"{cls.KIND}: unknown schema version {version!r} (this reader knows {cls.VERSION})")
         try:
+            return _fast_decoder(cls, False)(obj)
+        except _Slow:  # something the fast path does not take: the checked decoder decides and names the problem
+            pass
+        try:
             return _record_decoder(cls)(obj)
         except _Bad as bad:
             raise DecodeError(f"{cls.KIND}{bad.path}: {bad.problem}") from None
+
+
+#: One msgpack packer per thread (a packer is not thread-safe; making one per message costs a third of a frame's).
+_packers = threading.local()
+
+
+@lru_cache(maxsize=None)
+def _record_lists(cls: type) -> tuple[tuple[str, type], ...]:
+    """(field, record type) of every field of `cls` that is a list of records."""
+    hints = typing.get_type_hints(cls)
+    out = []
+    for f in dataclasses.fields(cls):
+        hint = hints[f.name]
+        if typing.get_origin(hint) is list and dataclasses.is_dataclass(typing.get_args(hint)[0]):
+            out.append((f.name, typing.get_args(hint)[0]))
+    return tuple(out)
+
+
+def _unpack(payload: bytes | bytearray | memoryview) -> Any:
+    try:
+        return msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise DecodeError(f"not msgpack: {exc}") from None
 
 
 # ------------------------------------------------------------------ codec internals
@@ -222,6 +272,117 @@ def _record_decoder(cls: type):
         return cls(**kwargs)
 
     return decode_record
+
+
+# ------------------------------------------------------------------ the fast path
+# Why a second decoder: the checked one above costs a closure call per field and per list item (about 13 us of a
+# 5-robot detection frame, a quarter of what a node spends per message). This one is generated as straight-line
+# code per record type and builds instances without running __init__. It only ever accepts a subset of what the
+# checked decoder accepts, giving the same result (tests/test_codec_fast.py); on anything else (a wrong type, a
+# missing field, a union) it raises _Slow and the checked decoder runs, so errors are named exactly as before.
+
+
+class _Slow(Exception):
+    pass
+
+
+_FAST_SCALARS = {int: "int", str: "str", bool: "bool"}
+
+
+def _fast_float(v: Any) -> float:
+    if type(v) is int:
+        return float(v)
+    raise _Slow
+
+
+def _fast_floats(v: Any) -> list:
+    if type(v) is not list:
+        raise _Slow
+    return [x if type(x) is float else _fast_float(x) for x in v]
+
+
+def _fast_bytes(v: Any) -> bytes:
+    if type(v) is bytearray:
+        return bytes(v)
+    raise _Slow
+
+
+def _fast_delegate(conv: Any) -> Any:
+    def run(v: Any) -> Any:
+        try:
+            return conv(v)
+        except _Bad:
+            raise _Slow from None
+
+    return run
+
+
+@lru_cache(maxsize=None)
+def _fast_decoder(cls: type, adopt: bool):
+    """Straight-line decoder of record type `cls`: the instance, or _Slow (which includes a missing field,
+    optional or not: what protege writes has every field). With `adopt` the map is the caller's to give away:
+    when it holds exactly the fields (and, for a message, ``v`` and ``kind``), it becomes the instance's
+    ``__dict__``, converted values written back; without, it is left as it was."""
+    hints = typing.get_type_hints(cls)
+    env: dict[str, Any] = {"_Slow": _Slow, "_new": object.__new__, "_cls": cls, "_fast_float": _fast_float,
+                           "_fast_floats": _fast_floats, "_fast_bytes": _fast_bytes}
+    params = getattr(cls, "__dataclass_params__", None)
+    by_init = ("__post_init__" in dir(cls) or getattr(cls, "__slots__", None) is not None
+               or (params is not None and params.frozen))
+    adopt = adopt and not by_init
+    fields = dataclasses.fields(cls)
+    take = "; ".join(f"v{i} = obj[{f.name!r}]" for i, f in enumerate(fields))
+    lines = ["def decode(obj):", "    if type(obj) is not dict:", "        raise _Slow", "    try:",
+             f"        {take}", "    except KeyError:", "        raise _Slow from None"]
+    put_back: list[str] = []  # fields whose value the checks may replace (written back into an adopted map)
+    for i, f in enumerate(fields):
+        v = f"v{i}"
+        hint = hints[f.name]
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+        if hint is float:
+            lines += [f"    if type({v}) is not float:", f"        {v} = _fast_float({v})"]
+            if adopt:
+                lines.append(f"        obj[{f.name!r}] = {v}")
+        elif hint in _FAST_SCALARS:
+            lines += [f"    if type({v}) is not {_FAST_SCALARS[hint]}:", "        raise _Slow"]
+        elif hint is bytes:
+            lines += [f"    if type({v}) is not bytes:", f"        {v} = _fast_bytes({v})"]
+            if adopt:
+                lines.append(f"        obj[{f.name!r}] = {v}")
+        elif hint is Any:
+            pass
+        elif origin is list and dataclasses.is_dataclass(args[0]):
+            env[f"r{i}"] = _fast_decoder(args[0], adopt)
+            lines += [f"    if type({v}) is not list:", "        raise _Slow", f"    {v} = [r{i}(x) for x in {v}]"]
+            put_back.append(f.name)
+        elif origin is list and args[0] is float:
+            lines += [f"    {v} = _fast_floats({v})"]
+            put_back.append(f.name)
+        elif origin is list and args[0] in _FAST_SCALARS:
+            lines += [f"    if type({v}) is not list:", "        raise _Slow", f"    for x in {v}:",
+                      f"        if type(x) is not {_FAST_SCALARS[args[0]]}:", "            raise _Slow"]
+        elif dataclasses.is_dataclass(hint):
+            env[f"r{i}"] = _fast_decoder(hint, adopt)
+            lines += [f"    {v} = r{i}({v})"]
+            put_back.append(f.name)
+        else:  # unions, maps, lists of lists: the checked converter, its errors turned into _Slow
+            env[f"c{i}"] = _fast_delegate(_converter(hint))
+            lines += [f"    {v} = c{i}({v})"]
+            put_back.append(f.name)
+    values = ", ".join(f"{f.name!r}: v{i}" for i, f in enumerate(fields))
+    if by_init:
+        lines.append(f"    return _cls(**{{{values}}})")
+    else:  # what __init__ would do for a plain dataclass: its fields in declaration order, nothing else
+        if adopt:
+            message = issubclass(cls, Message)
+            lines.append(f"    if len(obj) == {len(fields) + 2 * message}:  # exactly the fields: the map is the record's")
+            if message:
+                lines.append("        del obj['v'], obj['kind']")
+            lines += [f"        obj[{name!r}] = v{[f.name for f in fields].index(name)}" for name in put_back]
+            lines += ["        inst = _new(_cls)", "        inst.__dict__ = obj", "        return inst"]
+        lines += ["    inst = _new(_cls)", f"    inst.__dict__ = {{{values}}}", "    return inst"]
+    exec("\n".join(lines), env)  # noqa: S102 - code generated from the class' own type hints, no input in it
+    return env["decode"]
 
 
 # ------------------------------------------------------------------ catalogue
@@ -541,11 +702,8 @@ def register(message_type: type[M]) -> type[M]:
 
 
 def decode_any(payload: bytes | bytearray | memoryview) -> Message:
-    """Decode a payload of any known kind (for generic tools like `protege spy`)."""
-    try:
-        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-    except Exception as exc:
-        raise DecodeError(f"not msgpack: {exc}") from None
+    """Decode a payload of any known kind (for generic tools like `protege spy`); unknown fields are ignored."""
+    obj = _unpack(payload)
     if type(obj) is not dict:
         raise DecodeError(f"payload is a {type(obj).__name__}, not a map")
     kind = obj.get("kind")
