@@ -32,11 +32,13 @@ counted by the node as ``rejected/<key>/<reason>`` (shown by ``protege nodes``).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
 import threading
 from dataclasses import dataclass
+from math import hypot, isfinite
 from typing import TYPE_CHECKING, Any, Callable
 
 import msgpack
@@ -112,23 +114,33 @@ def field_env(spec: FieldSpec) -> str:
     return json.dumps(dataclasses.asdict(spec))
 
 
-def decode_bounded(message_type: type[Message], payload: bytes, params: BoundsParams = BoundsParams()) -> Message:
+def decode_bounded(message_type: type[Message], payload: bytes, params: BoundsParams = BoundsParams(),
+                   unpack: Callable[[bytes], Any] | None = None) -> Message:
     """Decode `payload` as `message_type` within the size limits: :class:`Rejected` for a payload or a part
-    too large (checked before anything is built), :class:`DecodeError` for a payload of the wrong shape."""
+    too large (checked before anything is built), :class:`DecodeError` for a payload of the wrong shape.
+    `unpack`: ``unpacker(params, limit)`` made once by a caller that decodes many (hashing the params is not free)."""
     limit = params.max_camera_payload if message_type is CameraFrame else params.max_payload
     if len(payload) > limit:
         raise Rejected("too_large", f"{len(payload)} bytes, more than the {limit} a {message_type.KIND} may have")
-    try:
-        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_array_len=params.max_records,
-                              max_map_len=params.max_map, max_str_len=params.max_string, max_bin_len=limit,
-                              max_ext_len=0)
-    except ValueError as exc:
-        if "exceeds max" in str(exc):
-            raise Rejected("too_many_records", str(exc)) from None
-        raise DecodeError(f"not msgpack: {exc}") from None
-    except Exception as exc:  # msgpack raises several unrelated types
-        raise DecodeError(f"not msgpack: {exc}") from None
-    return message_type.from_dict(obj)
+    return message_type.from_payload(payload, unpack or unpacker(params, limit))
+
+
+@functools.lru_cache(maxsize=16)
+def unpacker(params: BoundsParams, limit: int) -> Callable[[bytes], Any]:
+    """msgpack within `params`' limits: lists, maps and strings too long are refused while it parses."""
+    def unpack(data: bytes) -> Any:
+        try:
+            return msgpack.unpackb(data, raw=False, strict_map_key=True, max_array_len=params.max_records,
+                                   max_map_len=params.max_map, max_str_len=params.max_string, max_bin_len=limit,
+                                   max_ext_len=0)
+        except ValueError as exc:
+            if "exceeds max" in str(exc):
+                raise Rejected("too_many_records", str(exc)) from None
+            raise DecodeError(f"not msgpack: {exc}") from None
+        except Exception as exc:  # msgpack raises several unrelated types
+            raise DecodeError(f"not msgpack: {exc}") from None
+
+    return unpack
 
 
 def _finite_everywhere(value: Any) -> bool:
@@ -149,11 +161,8 @@ def _finite_everywhere(value: Any) -> bool:
 _RAW_CHANNELS = {"gray8": 1, "bgr8": 3}
 
 
-@dataclass
-class _Seen:
-    t: float
-    x: float
-    y: float
+#: A sighting: (t, x, y). A plain tuple: one is made for every robot and ball of every frame.
+_Seen = tuple[float, float, float]
 
 
 class InputBounds:
@@ -170,7 +179,7 @@ class InputBounds:
         from .clock import SimClock  # clock imports messages only; bounds is imported by node
 
         self.params = params
-        self.field = field
+        self.field = field  # a property: sets the limits _inside compares with
         self._now = now
         self._sim_clock = sim_clock or (lambda: False)
         self._received = SimClock()
@@ -266,43 +275,66 @@ class InputBounds:
         return None
 
     def _detections(self, frame: DetectionFrame, count: Callable[[str], None]) -> DetectionFrame | None:
-        if not (math.isfinite(frame.t_capture) and math.isfinite(frame.t_sent)):
+        # the hot path of every robot and the imitator (30 frames/s, each robot and the ball): straight-line checks
+        # and one lock for the whole frame (the rules of _reason and _place, record by record)
+        if not (isfinite(frame.t_capture) and isfinite(frame.t_sent)):
             count("not_finite")
             return None
         horizon = self.horizon()
-        if horizon is not None and frame.t_capture > horizon:
+        t = frame.t_capture
+        if horizon is not None and t > horizon:
             count("future")
             return None
+        p = self.params
+        refused: list[str] = []
         robots: list[RobotDetection] = []
-        for det in frame.robots:
-            reason = self._record(det.id, frame.t_capture, det.x, det.y, (det.theta, det.px, det.py),
-                                  det.confidence, self.params.max_robot_speed, det.theta)
-            if reason is None:
-                robots.append(det)
-            else:
-                count(reason)
         balls: list[BallDetection] = []
-        for ball in frame.balls:
-            reason = self._record("ball", frame.t_capture, ball.x, ball.y, (ball.px, ball.py), ball.confidence,
-                                  self.params.max_ball_speed, 0.0)
-            if reason is None:
-                balls.append(ball)
-            else:
-                count(reason)
-        if len(robots) != len(frame.robots) or len(balls) != len(frame.balls):
+        with self._lock:
+            for det in frame.robots:
+                if not (isfinite(det.x) and isfinite(det.y) and isfinite(det.theta) and isfinite(det.confidence)
+                        and isfinite(det.px) and isfinite(det.py)):
+                    refused.append("not_finite")
+                elif not 0.0 <= det.confidence <= 1.0 or abs(det.theta) > p.max_heading:
+                    refused.append("out_of_range")
+                else:
+                    reason = self._place_locked(det.id, t, det.x, det.y, p.max_robot_speed) if det.id else (
+                        None if self._inside(det.x, det.y) else "out_of_field")
+                    if reason is None:
+                        robots.append(det)
+                    else:
+                        refused.append(reason)
+            for ball in frame.balls:
+                if not (isfinite(ball.x) and isfinite(ball.y) and isfinite(ball.confidence) and isfinite(ball.px)
+                        and isfinite(ball.py)):
+                    refused.append("not_finite")
+                elif not 0.0 <= ball.confidence <= 1.0:
+                    refused.append("out_of_range")
+                else:
+                    reason = self._place_locked("ball", t, ball.x, ball.y, p.max_ball_speed)
+                    if reason is None:
+                        balls.append(ball)
+                    else:
+                        refused.append(reason)
+        for reason in refused:  # outside the lock: counting may log
+            count(reason)
+        if refused:
             frame = dataclasses.replace(frame, robots=robots, balls=balls)
         return frame
 
-    def _record(self, ident: str, t: float, x: float, y: float, others: tuple[float, ...], confidence: float,
-                max_speed: float, theta: float) -> str | None:
-        if not all(math.isfinite(v) for v in (x, y, confidence, *others)):
-            return "not_finite"
-        if not 0.0 <= confidence <= 1.0 or abs(theta) > self.params.max_heading:
-            return "out_of_range"
-        return self._place(ident, t, x, y, max_speed) if ident else (
-            None if self._inside(x, y) else "out_of_field")
-
     # -------------------------------------------------------------- place
+    @property
+    def field(self) -> FieldSpec | None:
+        return self._field
+
+    @field.setter
+    def field(self, spec: FieldSpec | None) -> None:
+        self._field = spec
+        if spec is None:
+            self._max_x = self._max_y = self.params.max_abs_coordinate
+        else:
+            m = self.params.field_margin
+            self._max_x, self._max_y = spec.half_length + spec.goal_depth + m, spec.half_width + m
+
     def _reach(self) -> float:
         """The longest displacement anything on the field can have (its diagonal plus the margins)."""
         if self.field is None:
@@ -311,35 +343,35 @@ class InputBounds:
         return math.hypot(f.length + 2 * (f.goal_depth + self.params.field_margin), f.width + 2 * self.params.field_margin)
 
     def _inside(self, x: float, y: float) -> bool:
-        if self.field is None:
-            limit = self.params.max_abs_coordinate
-            return abs(x) <= limit and abs(y) <= limit
-        m = self.params.field_margin
-        return abs(x) <= self.field.half_length + self.field.goal_depth + m and abs(y) <= self.field.half_width + m
+        return abs(x) <= self._max_x and abs(y) <= self._max_y
 
     def _place(self, ident: str, t: float, x: float, y: float, max_speed: float) -> str | None:
-        if not self._inside(x, y):
-            return "out_of_field"
-        here = _Seen(t, x, y)
-        p = self.params
         with self._lock:
-            last = self._seen.get(ident)
-            if last is None or t - last.t > p.speed_window:
-                self._seen[ident] = here
-                return None
-            if t < last.t:
-                return None  # older than what we have: the world view judges order
-            if _reachable(last, here, max_speed, p.speed_jitter):
-                self._seen[ident] = here
+            return self._place_locked(ident, t, x, y, max_speed)
+
+    def _place_locked(self, ident: str, t: float, x: float, y: float, max_speed: float) -> str | None:
+        if not (abs(x) <= self._max_x and abs(y) <= self._max_y):
+            return "out_of_field"
+        p = self.params
+        here = (t, x, y)
+        last = self._seen.get(ident)
+        if last is None or t - last[0] > p.speed_window:
+            self._seen[ident] = here
+            return None
+        if t < last[0]:
+            return None  # older than what we have: the world view judges order
+        if _reachable(last, here, max_speed, p.speed_jitter):
+            self._seen[ident] = here
+            if self._pending:
                 self._pending.pop(ident, None)
-                return None
-            pending = self._pending.get(ident)
-            if pending is not None and t >= pending.t and _reachable(pending, here, max_speed, p.speed_jitter):
-                self._seen[ident] = here  # a second sighting there: it really moved (or was moved)
-                del self._pending[ident]
-                return None
-            self._pending[ident] = here
-            return "too_fast"
+            return None
+        pending = self._pending.get(ident)
+        if pending is not None and t >= pending[0] and _reachable(pending, here, max_speed, p.speed_jitter):
+            self._seen[ident] = here  # a second sighting there: it really moved (or was moved)
+            del self._pending[ident]
+            return None
+        self._pending[ident] = here
+        return "too_fast"
 
     def _event_places(self, event: EpisodeEvent) -> str | None:
         places: list[Any] = []
@@ -358,8 +390,9 @@ class InputBounds:
 
 
 def _reachable(a: _Seen, b: _Seen, max_speed: float, jitter: float) -> bool:
-    return math.hypot(b.x - a.x, b.y - a.y) <= max_speed * max(0.0, b.t - a.t) + jitter
+    dt = b[0] - a[0]
+    return hypot(b[1] - a[1], b[2] - a[2]) <= max_speed * (dt if dt > 0.0 else 0.0) + jitter
 
 
 __all__ = ["BoundsParams", "InputBounds", "Rejected", "REASONS", "FIELD_ENV", "decode_bounded", "field_env",
-           "field_from_env"]
+           "field_from_env", "unpacker"]
