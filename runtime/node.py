@@ -3,7 +3,12 @@
 A :class:`Node` opens one zenoh session, declares its liveliness token, publishes
 a heartbeat (:class:`~protege.runtime.messages.NodeStatus`) and dispatches
 subscriptions on its own thread, never on zenoh's: the zenoh callback only
-decodes and enqueues, so a slow handler cannot stall the network. Malformed
+bounds the size, copies the payload out and enqueues it, so neither a slow
+handler nor decoding stalls the network (zenoh's thread goes back to the
+socket while the node thread decodes). The node thread decodes and checks
+what arrived in arrival order across its subscriptions (the input bounds are
+stateful: an episode reset or a new clock run changes what a pose may be),
+then hands each subscription's messages to its handler. Malformed
 payloads are dropped and counted per key (logged once per key). SIGINT/SIGTERM
 stop :meth:`Node.spin`, and leaving the ``with`` block undeclares everything
 and closes the session.
@@ -21,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import itertools
 import logging
 import os
 import signal
@@ -32,7 +38,7 @@ from typing import TYPE_CHECKING, Any, Callable, Generic, Iterable, Sequence, Ty
 
 import zenoh
 
-from .bounds import BoundsParams, InputBounds, Rejected, decode_bounded, field_from_env
+from .bounds import BoundsParams, InputBounds, Rejected, decode_bounded, field_from_env, unpacker
 from .config import ConfigError
 from .keys import Keys
 from .messages import CameraFrame, Message, NodeStatus
@@ -54,6 +60,9 @@ PARENT_ENV = "PROTEGE_PARENT_PID"
 HEARTBEAT_DIR_ENV = "PROTEGE_HEARTBEAT_DIR"
 #: Default depth of a subscription's queue; the oldest sample is dropped (and counted) past it.
 QUEUE_DEPTH = 256
+#: Samples decoded at a time before their handlers run: few decoded messages are alive at once (a backlog stays
+#: undecoded bytes, which the garbage collector does not walk), and the handlers are not starved by a flood.
+DECODE_BATCH = 64
 #: Exit status by which a node says its config is wrong: the launcher does not restart it (it cannot help).
 CONFIG_ERROR_EXIT = 2
 #: Seconds a handler may keep the loop after SIGINT/SIGTERM before the signal interrupts it: a node stops within
@@ -155,7 +164,8 @@ class _Subscription:
     key: str
     message_type: type[Message] | None  # None: raw bytes
     handler: Callable[[Any, str], None]
-    queue: collections.deque = field(default_factory=collections.deque)
+    arrived: collections.deque  # (arrival number, payload, key) as zenoh delivered them, not yet decoded
+    queue: collections.deque  # (message, key) decoded and within bounds, for the handler
     zsub: Any = None
 
 
@@ -184,6 +194,7 @@ class Node:
         self._owns_session = session is None
         self._heartbeat_period = heartbeat_period
         self._subs: list[_Subscription] = []
+        self._arrivals = itertools.count()  # numbers every sample as it arrives, across subscriptions
         self._declared: list[Any] = []
         self._timers: list[list[Any]] = []  # [next_due, period, fn]
         self._wake = threading.Event()
@@ -202,6 +213,7 @@ class Node:
         #: from the launcher ($PROTEGE_FIELD); a node that knows it from its config sets ``bounds.field``.
         self.bounds = InputBounds(bounds, field=field_from_env(), now=self.now,
                                   sim_clock=lambda: self.participant is not None)
+        self._unpack = {False: unpacker(bounds, bounds.max_payload), True: unpacker(bounds, bounds.max_camera_payload)}
 
     # ------------------------------------------------------------ lifecycle
     @property
@@ -375,7 +387,8 @@ class Node:
                 return None
             return payload
         try:
-            message = decode_bounded(message_type, payload, self.bounds.params)
+            message = decode_bounded(message_type, payload, self.bounds.params,
+                                     self._unpack[message_type is CameraFrame])
         except Rejected as exc:
             self._reject(key, exc.reason, str(exc))
             return None
@@ -392,32 +405,74 @@ class Node:
 
     def _subscribe(self, key: str, message_type: type[Message] | None, handler: Callable[[Any, str], None],
                    depth: int) -> None:
-        sub = _Subscription(key, message_type, handler, collections.deque(maxlen=depth))
+        sub = _Subscription(key, message_type, handler, collections.deque(maxlen=depth),
+                            collections.deque(maxlen=depth))
         p = self.bounds.params
         limit = p.max_camera_payload if message_type in (None, CameraFrame) else p.max_payload
+        arrived, number, wake = sub.arrived, self._arrivals.__next__, self._wake
+        exact = key if "*" not in key and "$" not in key else None  # a key without wildcards is every sample's key
 
         def on_sample(sample: zenoh.Sample) -> None:
-            # runs on a zenoh thread: bound, decode, enqueue, wake; never block, never raise
-            sample_key = str(sample.key_expr)
+            # runs on a zenoh thread: bound the size, copy out, enqueue, wake; never block, never raise
             try:
+                sample_key = exact or str(sample.key_expr)
                 size = len(sample.payload)
                 if size > limit:  # before even copying it out of zenoh
                     self._reject(sample_key, "too_large", f"{size} bytes, more than {limit}")
                     return
-                message = self.accept(sub.message_type, sample.payload.to_bytes(), sample_key)
-            except Exception:  # a bug in the bounds must not reach zenoh's thread either
-                self.counters.add(f"dropped/{sample_key}")
+                if len(arrived) == depth:
+                    self.counters.add(f"overflow/{sample_key}")  # the oldest goes
+                arrived.append((number(), sample.payload.to_bytes(), sample_key))
+            except Exception:  # nothing from a sample may reach zenoh's thread
+                self.counters.add(f"dropped/{key}")
                 return
-            if message is None:
-                return
-            if len(sub.queue) == sub.queue.maxlen:
-                self.counters.add(f"overflow/{sample_key}")
-            sub.queue.append((message, sample_key))
-            if not self._wake.is_set():  # setting an already-set Event still takes its lock
-                self._wake.set()
+            if not wake.is_set():  # setting an already-set Event still takes its lock
+                wake.set()
 
         sub.zsub = self.session.declare_subscriber(key, on_sample)
         self._subs.append(sub)
+
+    def _take_arrivals(self, batch: int = DECODE_BATCH) -> bool:
+        """Decode and check up to `batch` samples that have arrived (False: none had), in arrival order across
+        the subscriptions: the input bounds remember (last sightings, the newest tick, an episode reset), so
+        they judge samples in the order they came, as if on arrival. Each good message joins its
+        subscription's queue; the handlers run in :meth:`spin_once`'s order, as before."""
+        waiting = [sub for sub in self._subs if sub.arrived]
+        if not waiting:
+            return False
+        if len(waiting) == 1:  # the common case: nothing to merge
+            sub = waiting[0]
+            for _ in range(min(len(sub.arrived), batch)):
+                _, payload, key = sub.arrived.popleft()
+                self._accept_into(sub, payload, key)
+            return True
+        before = next(self._arrivals)  # what arrives while this runs is taken next time: the pass ends
+        for _ in range(batch):
+            first, first_n = None, before
+            for sub in waiting:
+                try:
+                    n = sub.arrived[0][0]
+                except IndexError:
+                    continue
+                if n < first_n:
+                    first, first_n = sub, n
+            if first is None:
+                break
+            _, payload, key = first.arrived.popleft()
+            self._accept_into(first, payload, key)
+        return True
+
+    def _accept_into(self, sub: _Subscription, payload: bytes, key: str) -> None:
+        try:
+            message = self.accept(sub.message_type, payload, key)
+        except Exception:  # a bug in the bounds must not stop the loop either
+            self.counters.add(f"dropped/{key}")
+            return
+        if message is None:
+            return
+        if len(sub.queue) == sub.queue.maxlen:
+            self.counters.add(f"overflow/{key}")
+        sub.queue.append((message, key))
 
     def query(self, key: str, message_type: type[M], timeout: float = 2.0) -> list[M]:
         """Ask whoever serves `key` (a queryable) and return its replies that decode within the node's bounds.
@@ -451,7 +506,7 @@ class Node:
     def _dispatch(self, timeout: float) -> int:
         handled = 0
         for sub in self._subs:
-            while sub.queue:
+            while sub.queue or (self._take_arrivals() and sub.queue):
                 message, key = sub.queue.popleft()
                 self._call(sub.handler, message, key)
                 handled += 1

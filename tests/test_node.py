@@ -99,7 +99,10 @@ def test_malformed_samples_are_logged_once_per_key(zenoh_client, caplog):
         with caplog.at_level("WARNING"):
             for key in ("a", "b", "a", "b", "a"):
                 writer.session.put(f"{keys.prefix}/junk/{key}", b"\xc1")
-            assert wait_until(lambda: reader.counters.get(f"dropped/{keys.prefix}/junk/a") == 3, 20)
-            assert wait_until(lambda: reader.counters.get(f"dropped/{keys.prefix}/junk/b") == 2, 20)
+            # samples are decoded (and counted) on the node's thread, as it spins
+            assert wait_until(lambda: reader.spin_once(0.01) >= 0
+                              and reader.counters.get(f"dropped/{keys.prefix}/junk/a") == 3, 20)
+            assert wait_until(lambda: reader.spin_once(0.01) >= 0
+                              and reader.counters.get(f"dropped/{keys.prefix}/junk/b") == 2, 20)
     warnings = [r.getMessage() for r in caplog.records if "dropping malformed sample" in r.getMessage()]
     assert len(warnings) == 2 and any("/junk/a" in w for w in warnings) and any("/junk/b" in w for w in warnings)
