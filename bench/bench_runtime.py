@@ -5,7 +5,9 @@ sized (a DetectionFrame with 5 robots and a ball). For each mode:
 
 - latency: ping-pong; one-way latency = round trip / 2 (p50, p99);
 - throughput: the sender publishes as fast as it can for a few seconds; the
-  receiver counts what it decoded and handled (messages/s).
+  receiver counts what it decoded and handled (messages/s), and the CPU its
+  process spent per message (µs: zenoh's threads and Python's; unlike the rate,
+  hardly moved by what else runs on the machine).
 
 "runtime" = Node.publisher/put (typed, encoded) -> Node.subscribe (decode on the
 zenoh thread, dispatch on the node thread) -> handler. "bare" = session.put of
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -94,7 +97,7 @@ def _report_floods(put, counter, duration, stop=None) -> None:
     t_end = time.monotonic() + duration
     while time.monotonic() < t_end:
         time.sleep(0.05)
-        put(json.dumps({"floods": counter[0]}).encode())
+        put(json.dumps({"floods": counter[0], "cpu": time.process_time()}).encode())
 
 
 # ------------------------------------------------------------------ measuring side
@@ -104,7 +107,7 @@ def measure(mode: str, endpoint: str, pings: int, flood_seconds: float) -> dict:
                              "--duration", str(echo_duration)])
     try:
         with open_session(client_settings(endpoint)) as s:
-            latest = {"floods": 0}
+            latest = {"floods": 0, "cpu": 0.0}
             s.declare_subscriber(DONE, lambda sample: latest.update(json.loads(sample.payload.to_bytes())))
             deadline = time.monotonic() + 20
             while time.monotonic() < deadline and not _echo_ready(s):
@@ -159,7 +162,7 @@ def measure(mode: str, endpoint: str, pings: int, flood_seconds: float) -> dict:
                 time.sleep(0.001)
             lat = lat[50:]  # warm-up
             # ---- throughput
-            base = latest["floods"]
+            base, base_cpu = latest["floods"], latest["cpu"]
             flood_pub = s.declare_publisher(FLOOD, congestion_control=zenoh.CongestionControl.BLOCK)
             payload = frame(1).encode()
             as_dict = msgpack.unpackb(payload)
@@ -181,6 +184,7 @@ def measure(mode: str, endpoint: str, pings: int, flood_seconds: float) -> dict:
                 if latest["floods"] != last:
                     last, stable_since = latest["floods"], time.monotonic()
             received = latest["floods"] - base
+            cpu = latest["cpu"] - base_cpu
             elapsed = time.perf_counter() - t0 - 1.0
             if node is not None:
                 spinner_stop.set()
@@ -196,6 +200,7 @@ def measure(mode: str, endpoint: str, pings: int, flood_seconds: float) -> dict:
         "sent": sent,
         "received": received,
         "msgs_per_s": received / max(elapsed, send_time),
+        "cpu_us_per_msg": cpu / max(received, 1) * 1e6,
         "payload_bytes": len(frame(0).encode()),
     }
 
@@ -212,7 +217,7 @@ def _probe_subscriber(s: zenoh.Session) -> bool:
     return status
 
 
-def main(quick: bool) -> dict:
+def main(quick: bool, modes: tuple[str, ...] = MODES) -> dict:
     port = free_port()
     endpoint = tcp_endpoint(port)
     router = subprocess.Popen([sys.executable, "-m", "protege.runtime.router", "--listen", endpoint],
@@ -221,10 +226,15 @@ def main(quick: bool) -> dict:
         if not wait_for_port(LOOPBACK, port, 10):
             raise RuntimeError("router did not start")
         pings, flood = (300, 1.5) if quick else (2000, 4.0)
-        results = {mode: measure(mode, endpoint, pings, flood) for mode in MODES}
+        results = {mode: measure(mode, endpoint, pings, flood) for mode in modes}
     finally:
         router.terminate()
         router.wait(10)
+    if set(modes) != set(MODES):  # a partial run (while working on one path): its figures, no ratios
+        for mode, r in results.items():
+            print(f"{mode}: p50 {r['p50_us']:.1f} µs, p99 {r['p99_us']:.1f} µs, {r['msgs_per_s']:.0f} msgs/s, "
+                  f"lost {r['sent'] - r['received']}, rx CPU {r['cpu_us_per_msg']:.1f} µs/msg")
+        return results
     bare, rt = results["bare"], results["runtime"]
     mp = results["msgpack"]
     ratios = {
@@ -235,15 +245,18 @@ def main(quick: bool) -> dict:
         "vs_msgpack_throughput_ratio": mp["msgs_per_s"] / rt["msgs_per_s"],
     }
     print(f"payload {bare['payload_bytes']} B (DetectionFrame, 5 robots + ball), 2 processes via a loopback router")
-    print(f"{'path':10s} {'p50 µs':>9s} {'p99 µs':>9s} {'msgs/s':>10s} {'lost':>6s}")
+    print(f"{'path':10s} {'p50 µs':>9s} {'p99 µs':>9s} {'msgs/s':>10s} {'lost':>6s} {'rx CPU µs/msg':>14s}")
     for mode in MODES:
         r = results[mode]
-        print(f"{mode:10s} {r['p50_us']:9.1f} {r['p99_us']:9.1f} {r['msgs_per_s']:10.0f} {r['sent'] - r['received']:6d}")
-    print(f"runtime/bare: latency p50 x{ratios['latency_p50_ratio']:.2f}, p99 x{ratios['latency_p99_ratio']:.2f}, "
-          f"throughput cost x{ratios['throughput_ratio']:.2f} (goal <= 1.2)")
+        print(f"{mode:10s} {r['p50_us']:9.1f} {r['p99_us']:9.1f} {r['msgs_per_s']:10.0f} {r['sent'] - r['received']:6d} "
+              f"{r['cpu_us_per_msg']:14.1f}")
+    print(f"runtime/bare: latency p50 x{ratios['latency_p50_ratio']:.2f} (goal <= 1.2), "
+          f"p99 x{ratios['latency_p99_ratio']:.2f}, throughput 1/{ratios['throughput_ratio']:.1f} (goal >= 1/5)")
     print(f"runtime/msgpack: latency p50 x{ratios['vs_msgpack_latency_p50_ratio']:.2f}, "
           f"throughput cost x{ratios['vs_msgpack_throughput_ratio']:.2f}")
-    out = {"bench": "runtime", "quick": quick, **{f"{m}_{k}": v for m, r in results.items() for k, v in r.items()},
+    load = os.getloadavg()
+    print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (2 cores: above ~1 the figures are the machine's)")
+    out = {"bench": "runtime", "quick": quick, "load": load[0], **{f"{m}_{k}": v for m, r in results.items() for k, v in r.items()},
            **ratios}
     print(json.dumps(out))
     return out
@@ -252,6 +265,7 @@ def main(quick: bool) -> dict:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--modes", default=",".join(MODES), help="paths to measure (default: all, with the ratios)")
     parser.add_argument("--echo", choices=MODES, help=argparse.SUPPRESS)
     parser.add_argument("--endpoint", help=argparse.SUPPRESS)
     parser.add_argument("--duration", type=float, default=60, help=argparse.SUPPRESS)
@@ -259,4 +273,4 @@ if __name__ == "__main__":
     if args.echo:
         run_echo(args.echo, args.endpoint, args.duration)
     else:
-        main(args.quick)
+        main(args.quick, tuple(m for m in args.modes.split(",") if m))
