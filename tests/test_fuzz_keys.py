@@ -36,7 +36,8 @@ P = "protege/fuzz"
 DT = 1 / 30
 NAN, INF = float("nan"), float("inf")
 BAD_FLOATS = st.sampled_from([NAN, INF, -INF])
-WRONG = st.one_of(st.text(max_size=5), st.lists(st.integers(), max_size=3), st.none(), st.binary(max_size=4))
+INTS = st.integers(-2 ** 63, 2 ** 64 - 1)  # what msgpack can carry (a bigger int cannot even be sent)
+WRONG = st.one_of(st.text(max_size=5), st.lists(INTS, max_size=3), st.none(), st.binary(max_size=4))
 
 # a template per key, and the fields whose poisoning keeps it bad whatever else is drawn
 _det = {"id": "tank", "hat": 2, "x": 0.0, "y": 0.0, "theta": 0.0, "confidence": 0.9, "px": 1.0, "py": 1.0}
@@ -65,7 +66,7 @@ def bad_sample(draw):
     if how == "bytes":
         return key, draw(st.binary(min_size=0, max_size=64).filter(lambda b: not b.startswith(b"\x87")))
     if how == "junk":  # msgpack that is no message: never a map with the key's kind
-        junk = draw(st.recursive(st.one_of(st.integers(), st.floats(), st.text(max_size=8), st.none()),
+        junk = draw(st.recursive(st.one_of(INTS, st.floats(), st.text(max_size=8), st.none()),
                                  lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=4),
                                                                                              inner, max_size=4),
                                  max_leaves=10))
