@@ -215,11 +215,23 @@ def make_aruco_detector(params: MarkerParams = MarkerParams(),
 
 def estimate_noise(image: np.ndarray, row_step: int = 4) -> float:
     """The frame's pixel noise (standard deviation, grey levels) from neighbouring pixels of every
-    `row_step`-th row: robust (median) and cheap, since most of a frame is flat."""
+    `row_step`-th row: robust (median) and cheap, since most of a frame is flat.
+
+    The median of the |differences| (0..255) is read off their histogram: the value np.median gives, in a
+    twentieth of its time (it sorted 230 000 of them, 2 ms, on every noise_every-th frame of a 720p camera)."""
     rows = image[::row_step]
-    gray = to_gray(rows) if rows.ndim == 3 else rows
-    d = np.abs(np.diff(gray.astype(np.int16), axis=1))
-    return float(np.median(d)) / (0.6745 * math.sqrt(2.0))
+    gray = np.ascontiguousarray(to_gray(rows) if rows.ndim == 3 else rows)
+    if gray.shape[1] < 2:
+        return float("nan")  # what np.median of nothing gives
+    d = cv2.absdiff(gray[:, 1:], gray[:, :-1])
+    if d.size < 2 ** 24:  # calcHist counts in float32: exact below 2^24, and ten times faster than bincount
+        counts = cv2.calcHist([d], [0], None, [256], [0, 256]).ravel().astype(np.int64)
+    else:
+        counts = np.bincount(d.ravel(), minlength=256)
+    cum = np.cumsum(counts)
+    n = int(cum[-1])
+    lo, hi = np.searchsorted(cum, [(n - 1) // 2 + 1, n // 2 + 1])
+    return (float(lo) + float(hi)) / 2.0 / (0.6745 * math.sqrt(2.0))
 
 
 def check_frame(image: np.ndarray) -> None:
