@@ -103,10 +103,11 @@ class ActuationHost(Protocol):
     def step(self, t: float) -> dict[str, Actuation]: ...
 
 
-def encode_frame(image: np.ndarray, fmt: str, jpeg_quality: int = 90) -> tuple[bytes, str]:
-    """Pixels of a BGR image in a CameraFrame format: (data, format)."""
+def encode_frame(image: np.ndarray, fmt: str, jpeg_quality: int = 90) -> tuple[bytes | memoryview, str]:
+    """Pixels of a BGR image in a CameraFrame format: (data, format). bgr8 is a view of `image` (msgpack packs
+    it as it packs bytes): no copy of 2.7 MB per frame; the renderer's frames are new arrays nobody changes."""
     if fmt == "bgr8":
-        return image.tobytes(), fmt
+        return memoryview(np.ascontiguousarray(image)).cast("B"), fmt
     if fmt == "gray8":
         return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY).tobytes(), fmt
     if fmt == "jpeg":

@@ -9,6 +9,7 @@ dropped and counted, and the next one is read.
 
 from __future__ import annotations
 
+import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -61,16 +62,91 @@ def decode_camera_frame(msg: CameraFrame, expected_size: tuple[int, int] | None 
     return Frame(msg.seq, msg.t_capture, image, msg.camera)
 
 
+# ------------------------------------------------------------------ a camera frame without copying its pixels
+# Why: msgpack copies a frame's 2.7 MB of pixels into a new bytes object, a third of a millisecond (more when
+# memory is busy) on the path from the camera to every robot's decision. A frame is a flat map of scalars and one
+# bin; reading that map here lets `data` stay a view into the payload. Anything else the map holds (an array, a
+# nested map, an extension) and the checked decoder decides, so what is accepted and refused does not change.
+
+_FIXED = {0xc0: None, 0xc2: False, 0xc3: True}
+_SIZED = {0xcc: ">B", 0xcd: ">H", 0xce: ">I", 0xcf: ">Q", 0xd0: ">b", 0xd1: ">h", 0xd2: ">i", 0xd3: ">q",
+          0xca: ">f", 0xcb: ">d"}
+_LENGTH = {0xd9: ">B", 0xda: ">H", 0xdb: ">I", 0xc4: ">B", 0xc5: ">H", 0xc6: ">I"}  # str8/16/32, bin8/16/32
+
+
+class _NotFlat(Exception):
+    pass
+
+
+def _value(buf: memoryview, i: int) -> tuple[Any, int]:
+    """The msgpack scalar, str or bin (a view) at `i`, and where the next one starts."""
+    tag = buf[i]
+    if tag <= 0x7f:
+        return tag, i + 1
+    if tag >= 0xe0:
+        return tag - 0x100, i + 1
+    if 0xa0 <= tag <= 0xbf:
+        n, i = tag - 0xa0, i + 1
+        return str(buf[i:i + n], "utf-8"), i + n
+    if tag in _FIXED:
+        return _FIXED[tag], i + 1
+    fmt = _SIZED.get(tag)
+    if fmt is not None:
+        return struct.unpack_from(fmt, buf, i + 1)[0], i + 1 + struct.calcsize(fmt)
+    fmt = _LENGTH.get(tag)
+    if fmt is None:
+        raise _NotFlat
+    n = struct.unpack_from(fmt, buf, i + 1)[0]
+    i += 1 + struct.calcsize(fmt)
+    if i + n > len(buf):
+        raise _NotFlat
+    return (str(buf[i:i + n], "utf-8") if tag >= 0xd9 else buf[i:i + n]), i + n
+
+
+def camera_frame_view(payload: bytes) -> CameraFrame:
+    """The CameraFrame in `payload`, its ``data`` a read-only view into `payload` (no copy of the pixels).
+
+    Accepts and refuses what ``CameraFrame.decode`` does (DecodeError), with the same message."""
+    buf = memoryview(payload)
+    try:
+        tag = buf[0]
+        if 0x80 <= tag <= 0x8f:
+            count, i = tag - 0x80, 1
+        elif tag == 0xde:
+            count, i = struct.unpack_from(">H", buf, 1)[0], 3
+        else:
+            raise _NotFlat
+        fields: dict[str, Any] = {}
+        for _ in range(count):
+            key, i = _value(buf, i)
+            if type(key) is not str:
+                raise _NotFlat
+            value, i = _value(buf, i)
+            fields[key] = bytes(value) if type(value) is memoryview and key != "data" else value
+        if i != len(buf) or type(fields.get("data")) is not memoryview:
+            raise _NotFlat
+    except (_NotFlat, IndexError, struct.error, UnicodeDecodeError):
+        return CameraFrame.decode(payload)
+    data = fields["data"]
+    fields["data"] = b""  # checked as the rest of the map is, then the view goes in its place
+    message = CameraFrame.from_dict(fields)
+    message.data = data  # type: ignore[assignment]  # a bytes-like view: np.frombuffer and len() take it
+    return message
+
+
 def encode_camera_frame(image: np.ndarray, seq: int, t_capture: float, camera: str, fmt: str = "bgr8",
                         jpeg_quality: int = 95) -> CameraFrame:
-    """A CameraFrame carrying `image` (for the sim camera, a camera bridge, and tests)."""
+    """A CameraFrame carrying `image` (for a camera bridge, benches and tests). For bgr8 and gray8, ``data`` is a
+    view of the image's pixels, not a copy (msgpack packs a view as it packs bytes): encode or publish the frame
+    before changing `image`."""
+    data: bytes | memoryview
     if fmt == "bgr8":
         if image.ndim != 3 or image.shape[2] != 3:
             raise ValueError("bgr8 needs an (H, W, 3) image")
-        data = np.ascontiguousarray(image, dtype=np.uint8).tobytes()
+        data = memoryview(np.ascontiguousarray(image, dtype=np.uint8)).cast("B")
     elif fmt == "gray8":
         g = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-        data = np.ascontiguousarray(g, dtype=np.uint8).tobytes()
+        data = memoryview(np.ascontiguousarray(g, dtype=np.uint8)).cast("B")
     elif fmt in ("jpeg", "png"):
         params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if fmt == "jpeg" else [cv2.IMWRITE_PNG_COMPRESSION, 1]
         ok, buf = cv2.imencode(".jpg" if fmt == "jpeg" else ".png", image, params)
@@ -80,7 +156,7 @@ def encode_camera_frame(image: np.ndarray, seq: int, t_capture: float, camera: s
     else:
         raise ValueError(f"unknown format {fmt!r} (use one of {', '.join(FORMATS)})")
     return CameraFrame(seq=seq, t_capture=t_capture, camera=camera, width=int(image.shape[1]),
-                       height=int(image.shape[0]), format=fmt, data=data)
+                       height=int(image.shape[0]), format=fmt, data=data)  # type: ignore[arg-type]  # bytes-like
 
 
 class FrameSource:
@@ -310,7 +386,7 @@ class ZenohFrameSource(FrameSource):
     def decode(self, payload: bytes) -> Frame | None:
         """One payload to a Frame, or None (dropped and counted) when it is malformed."""
         try:
-            frame = decode_camera_frame(CameraFrame.decode(payload), self.expected_size)
+            frame = decode_camera_frame(camera_frame_view(payload), self.expected_size)
         except (DecodeError, FrameFormatError) as exc:
             self.dropped += 1
             self.last_error = str(exc)
