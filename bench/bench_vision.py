@@ -210,6 +210,9 @@ def latency(camera: CameraSpec, calibration, frames: int, seed: int, node_thread
     renderer = Renderer()
     motion = Motion(rng)
     images = [renderer.render(camera, motion.step(), rng) for _ in range(60)]
+    # played forward and back (0..59, 58..1, 0..): the robots turn round at the ends instead of jumping back to
+    # where they were 2 s before, which no camera sees and which costs a tracker a whole-image search each time
+    images += images[-2:0:-1]
     fmt = "jpeg" if transport == "jpeg" else "bgr8"
     team = "benchvision"
     keys = Keys(team)
