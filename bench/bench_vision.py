@@ -302,6 +302,7 @@ def latency(camera: CameraSpec, calibration, frames: int, seed: int, node_thread
                 raise RuntimeError("the vision server never answered")
             time.sleep(0.3)
             start_seq = seq + 1000
+            cpu0 = _server_cpu(proc)
             t_next = time.perf_counter()
             for i in range(frames):
                 now = time.perf_counter()
@@ -311,6 +312,7 @@ def latency(camera: CameraSpec, calibration, frames: int, seed: int, node_thread
                 hand_over(start_seq + i, images[i % len(images)])
                 t_next += DT
             time.sleep(0.5)
+            cpu = _server_cpu(proc) - cpu0
         finally:
             stop.set()
             if worker is not None:
@@ -324,9 +326,20 @@ def latency(camera: CameraSpec, calibration, frames: int, seed: int, node_thread
     with lock:
         lat = np.array([(received[s] - t) * 1000 for s, t in sent.items() if s in received])
     return {"transport": transport, "latency_frames": frames, "latency_received": int(len(lat)),
+            "server_cpu_ms_per_frame": round(1000 * cpu / max(len(lat), 1), 2) if proc is not None else None,
             "latency_ms_p50": round(float(np.percentile(lat, 50)), 2) if len(lat) else None,
             "latency_ms_p99": round(float(np.percentile(lat, 99)), 2) if len(lat) else None,
             "latency_ms_max": round(float(lat.max()), 2) if len(lat) else None}
+
+
+def _server_cpu(proc: subprocess.Popen | None) -> float:
+    """CPU seconds the vision server's process has used (user + system; 0 when it is a thread of this one).
+
+    Beside a latency it says what the latency is made of: on a busy machine the wait for a core, not the work."""
+    if proc is None:
+        return 0.0
+    fields = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def pose_delivery(setting: str, frames: int = 300) -> dict:
@@ -388,11 +401,14 @@ def print_latency(rows: list[dict], camera: CameraSpec) -> None:
     print(f"frame latency, hand-over -> DetectionFrame received, {camera.width}x{camera.height} frames at 30 fps "
           f"(loopback router, vision server on 1 OpenCV thread):")
     w = max(len(t) for t in TRANSPORTS)
-    print(f"  {'transport':<{w}}  {'p50 ms':>7}  {'p99 ms':>7}  {'max ms':>7}  {'received':>9}  how")
+    print(f"  {'transport':<{w}}  {'p50 ms':>7}  {'p99 ms':>7}  {'max ms':>7}  {'received':>9}  {'CPU ms':>6}  how")
     for r in rows:
         print(f"  {r['transport']:<{w}}  {r['latency_ms_p50']!s:>7}  {r['latency_ms_p99']!s:>7}  "
               f"{r['latency_ms_max']!s:>7}  {r['latency_received']:>4}/{r['latency_frames']:<4}  "
+              f"{r['server_cpu_ms_per_frame'] if r['server_cpu_ms_per_frame'] is not None else '-'!s:>6}  "
               f"{TRANSPORTS[r['transport']]}")
+    print("  (CPU ms: the vision server process' mean CPU per frame, zenoh's threads included; a latency above it is "
+          "transport and the wait for a core)")
 
 
 # ------------------------------------------------------------------ real-camera conditions
