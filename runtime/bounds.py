@@ -5,7 +5,8 @@ the right shape and do lasting damage: a detection stamped 10^9 s in the future
 makes every later pose look stale forever, a pose of 1e308 m turns into
 recognised pieces of that size, a 39 MB detection frame stalls every robot
 while it is parsed. So every subscription of a :class:`~protege.runtime.node.Node`
-goes through :class:`InputBounds` on the zenoh thread, before anything is queued:
+goes through :class:`InputBounds` before its handler sees anything (on the node's thread, in the order the
+samples arrived, so what the bounds remember is as if judged on arrival):
 
 1. size: a payload longer than its kind's limit is refused before it is parsed
    (``too_large``); lists, maps and strings longer than the limits are refused

@@ -125,8 +125,8 @@ class SimClock:
     """Sim time: the time of the latest ``clock`` tick followed, and the rules for following one.
 
     :meth:`judge` says what a clock message is to a follower (pure but for the
-    wall clock, so the node's input bounds can keep a second follower on the
-    receiving thread): ``follow``, ``resend`` (a tick already followed), or why
+    wall clock, so the node's input bounds can keep a second follower judging
+    samples in arrival order): ``follow``, ``resend`` (a tick already followed), or why
     not: ``inconsistent`` (t is not tick * dt), ``jump`` (too far ahead) or
     ``run`` (another run). A jump or a new run is followed only when a different
     message confirms it (:func:`confirms`) *and* the followed run has been silent
