@@ -506,7 +506,11 @@ class Node:
     def _dispatch(self, timeout: float) -> int:
         handled = 0
         for sub in self._subs:
-            while sub.queue or (self._take_arrivals() and sub.queue):
+            # at most a queue's worth per round: a flood on one key (faster than its handler) starves neither the
+            # other keys nor the timers, the heartbeat among them; what cannot wait overflows, counted
+            budget = sub.queue.maxlen or QUEUE_DEPTH
+            while budget and (sub.queue or (self._take_arrivals() and sub.queue)):
+                budget -= 1
                 message, key = sub.queue.popleft()
                 self._call(sub.handler, message, key)
                 handled += 1

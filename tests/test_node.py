@@ -106,3 +106,52 @@ def test_malformed_samples_are_logged_once_per_key(zenoh_client, caplog):
                               and reader.counters.get(f"dropped/{keys.prefix}/junk/b") == 2, 20)
     warnings = [r.getMessage() for r in caplog.records if "dropping malformed sample" in r.getMessage()]
     assert len(warnings) == 2 and any("/junk/a" in w for w in warnings) and any("/junk/b" in w for w in warnings)
+
+
+class _FakeSession:
+    """Just enough of a zenoh session for a node's subscriptions: the test calls the callback itself."""
+
+    def declare_subscriber(self, key, callback):
+        self.callback = callback
+        return self
+
+    def undeclare(self):
+        pass
+
+
+class _FakeSample:
+    def __init__(self, key, payload):
+        self.key_expr = key
+        self.payload = type("Payload", (), {"__len__": lambda s: len(payload), "to_bytes": lambda s: payload})()
+
+
+@pytest.mark.parametrize("payload", [Clock(1, 0.1, 0.1).encode(), b"\xc1 junk"], ids=["valid", "malformed"])
+def test_a_flood_faster_than_its_handler_starves_neither_the_timers_nor_other_keys(payload):
+    keys = Keys("nodeflood")
+    session = _FakeSession()
+    node = Node("flooded", keys=keys, session=session)
+    flood_key, other_key = f"{keys.prefix}/flood", f"{keys.prefix}/other"
+    handled = {"flood": 0, "other": 0}
+
+    def on_flood(msg, key):  # every sample handled brings the next: a flood far longer than a round
+        handled["flood"] += 1
+        if handled["flood"] < 10_000:
+            flood(_FakeSample(flood_key, payload))
+
+    node.subscribe(flood_key, Clock, on_flood, depth=50)
+    flood = session.callback
+    node.subscribe(other_key, Clock, lambda msg, key: handled.__setitem__("other", handled["other"] + 1))
+    other = session.callback
+    beats = []
+    node.every(0.0, lambda: beats.append(1))  # due at every round, as a heartbeat is once a second
+    for _ in range(60):
+        flood(_FakeSample(flood_key, payload))
+    other(_FakeSample(other_key, Clock(2, 0.2, 0.1).encode()))
+    for _ in range(3):
+        node.spin_once(0.0)  # returns: each round is bounded
+    assert beats == [1, 1, 1] and handled["other"] == 1
+    if payload.startswith(b"\xc1"):
+        assert handled["flood"] == 0 and node.counters.get(f"dropped/{flood_key}") >= 50
+    else:
+        assert 0 < handled["flood"] <= 3 * 50
+    assert node.counters.get(f"overflow/{flood_key}") >= 10  # the oldest of the 60 went at once, counted
