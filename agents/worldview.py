@@ -72,6 +72,11 @@ class Observation:
         return max(0.0, now - self.last_seen)
 
 
+#: s of an unseen ball's motion integrated at most in one go: far beyond its stop (from 2 m/s it rolls under 4 s)
+#: and the prediction's hold time, so only a gap that is no real gap (a forged clock jump) is shortened.
+MAX_ROLL_SPAN = 60.0
+
+
 @dataclass(frozen=True)
 class WorldViewParams:
     """How vision messages are folded into the view."""
@@ -339,9 +344,9 @@ class BallTrack:
         if now <= self._t + 1e-9 or self.sightings == 0:
             return
         dt = now - self._t
-        # rolled for at most the hold time: a ball stops well within it, and past it the prediction is not trusted,
-        # so a longer gap (a stall, a jump of the clock to tick 10^12) costs no more steps than that
-        span = min(dt, p.ball_hold_time)
+        # rolled for at most MAX_ROLL_SPAN: a ball stops within seconds, and a longer gap (a jump of the clock to
+        # tick 10^12: 10^12 steps) costs no more steps than that; below it, the same steps as ever
+        span = min(dt, MAX_ROLL_SPAN)
         n = max(1, math.ceil(span / p.prediction_step))
         h = span / n
         x, y, vx, vy = self._x, self._y, self._vx, self._vy

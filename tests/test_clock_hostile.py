@@ -13,6 +13,7 @@ and, once the real clock has gone quiet, a consistent forged stream they do foll
 from __future__ import annotations
 
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -111,9 +112,13 @@ def test_every_follower_keeps_its_heartbeat_under_hostile_clock_input_and_stops_
 
             def spin_until(condition, timeout: float, what: str) -> None:
                 deadline = time.monotonic() + timeout
+                heard = -1
                 while not condition():
                     assert time.monotonic() < deadline, f"{what}\n{_logs(tmp_path)}"
-                    vision.put(_frame(max(master.tick, 0) * DT))
+                    total = sum(len(b) for b in beats.values())
+                    if total != heard:  # vision goes on, a frame per heartbeat heard (not a flood: 30 Hz is real)
+                        heard = total
+                        vision.put(_frame(max(master.tick, 0) * DT))
                     sim.spin_once(0.01)
 
             def tick() -> None:
@@ -176,6 +181,40 @@ def test_every_follower_keeps_its_heartbeat_under_hostile_clock_input_and_stops_
                 proc.kill()
                 proc.wait(10)
         stop_process(router)
+
+
+def test_a_clock_jump_costs_no_loop_over_its_length(monkeypatch):
+    """The two loops over elapsed time a follower runs: the ball's prediction and the IR keep-alives."""
+    from protege.agents import worldview
+    from protege.hardware.ir_link import IRLinkParams, IRTransmitter
+    from protege.hardware.profiles import MotorCommand
+
+    steps = [0]
+
+    class CountingMath:  # each step of the prediction takes the ball's speed: count those
+        def __getattr__(self, name):
+            return getattr(math, name)
+
+        def hypot(self, *args):
+            steps[0] += 1
+            return math.hypot(*args)
+
+    monkeypatch.setattr(worldview, "math", CountingMath())
+    view = worldview.WorldView()
+    view.observe_ball(0.0, 0.0, 5.0)
+    view.observe_ball(0.02, 0.0, 5.0 + DT)  # rolling at 0.6 m/s: every step of the prediction moves it
+    most = worldview.MAX_ROLL_SPAN / view.params.prediction_step + 50  # and a few outside the loop
+    for now in (10 ** 4, 10 ** 12 * DT):  # three hours on (300 000 steps, as it was), then the forged tick 10^12
+        steps[0] = 0
+        view.advance(now)
+        assert view.ball is not None  # the last sighting: the prediction is not trusted that far on
+        assert steps[0] <= most
+    params = IRLinkParams()
+    tx = IRTransmitter(params, channel=0, max_speed=1.0)
+    tx.command(MotorCommand(0.5, 0.5), 0.0)  # held: re-sent every keepalive_period while it runs
+    packets = tx.due(10 ** 12 * DT)
+    assert 1 <= len(packets) <= params.repeats  # the repeats still due and one keep-alive, not 10^11 of them
+    assert len(tx.due(10 ** 12 * DT + 0.1)) <= 1
 
 
 STUCK = textwrap.dedent("""
