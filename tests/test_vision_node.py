@@ -129,9 +129,12 @@ def test_lockstep_acks_each_tick_after_its_frame(zenoh_client):
                 # calibrate the camera instead of publishing)
                 if tick.tick > 0:
                     assert wait_until(lambda: (sim.spin_once(0.0), tick.tick in got)[1], 10.0), tick.tick
-        assert sorted(got)[1:] == list(range(1, 6))  # tick 0's frame may calibrate instead of publishing
-        for det in list(got.values())[1:]:
-            _check(det)
+        # tick 0's frame may calibrate instead of publishing (or miss a subscription still being routed): the
+        # ticks after it must each have theirs
+        assert sorted(set(got) - {0}) == list(range(1, 6)), sorted(got)
+        for seq, det in got.items():
+            if seq > 0:
+                _check(det)
     finally:
         stop.set()
         worker.join(timeout=10)
