@@ -241,6 +241,18 @@ class WorldView:
             return None
         return ball
 
+    def ball_estimate(self, now: float | None = None, hold: float | None = None) -> tuple[float, float, float] | None:
+        """The ball to learn and act on, as (x, y, seconds unseen): a sighting, the tracker's trusted
+        prediction while a robot hides it, else the last sighting (its age says how old); None when never seen
+        or unseen for longer than `hold` (default ``ball_hold_time``). The one estimate the imitator's
+        situations use, for what demonstrators met and for what it plays on."""
+        t = self.now if now is None else now
+        hold = self.params.ball_hold_time if hold is None else hold
+        if self.track is None or t - self.track.last.t > hold:
+            return None
+        b = self.ball
+        return None if b is None else (b.x, b.y, b.seen_age(t))
+
     def staleness(self) -> dict[str, float]:
         """Seconds since every robot and the ball (key "ball") were last actually seen."""
         out = {rid: obs.age(self.now) for rid, obs in self.robots.items()}

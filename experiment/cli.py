@@ -74,6 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", help="experiment seeds, e.g. 1,2,3 (default: the role's)")
     p.add_argument("--demos", type=int, help="K: demonstration episodes per demonstrator")
     p.add_argument("--evals", type=int, help="E: evaluation starts per seed")
+    p.add_argument("--practice", type=int, help="P: practice episodes before each practising agent's evaluation "
+                                                "(default 10; 0: none)")
     p.add_argument("--time-limit", type=float, help="s per episode (default: the team file's)")
     p.add_argument("--together", action="store_true", default=None,
                    help="every demonstrator at once on one ball (default: the team file's rotation decides)")
@@ -94,7 +96,8 @@ def params_from_args(args: argparse.Namespace) -> ExperimentParams:
         kw["seeds"] = tuple(int(s) for s in args.seeds.split(",") if s.strip())
     elif args.quick and args.role == "tuning":
         kw["seeds"] = (101,)
-    for flag, name in (("demos", "demo_episodes"), ("evals", "eval_episodes"), ("time_limit", "time_limit"),
+    for flag, name in (("demos", "demo_episodes"), ("evals", "eval_episodes"), ("practice", "practice_episodes"),
+                       ("time_limit", "time_limit"),
                        ("self_model", "self_model"), ("out", "out"), ("jobs", "jobs"), ("cluster", "cluster")):
         if getattr(args, flag) is not None:
             kw[name] = getattr(args, flag)

@@ -31,7 +31,7 @@ from ..runtime.modelfile import write_atomically
 from .checkpoints import Checkpoints, Demonstrations, run_key
 from .combine import SeedResult, combine
 from .params import ExperimentParams
-from .parts import LAUNCHED_TEAM, PartJob, PartOutput
+from .parts import LAUNCHED_TEAM, POLICY_AGENTS, PartJob, PartOutput
 from .plan import Plan, plan_team, self_model, self_model_key
 from .progress import Progress
 from .report import ExperimentResults
@@ -55,7 +55,8 @@ def evaluation_parts(plan: Plan, params: ExperimentParams) -> list[str]:
 def episode_total(plan: Plan, params: ExperimentParams) -> int:
     demo = params.demo_episodes * (1 if plan.together else len(plan.demonstrators))
     agents = 1 + len(plan.demonstrators) + len(params.baselines)
-    return len(params.run_seeds) * (demo + params.eval_episodes * agents)
+    practising = sum(POLICY_AGENTS[a].practises for a in ("imitator", *params.baselines) if a in POLICY_AGENTS)
+    return len(params.run_seeds) * (demo + params.eval_episodes * agents + params.practice_episodes * practising)
 
 
 def run_experiment(team: Team, params: ExperimentParams = ExperimentParams(), *,

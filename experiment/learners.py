@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import bisect
 import dataclasses
+import math
 from typing import Iterable, Mapping, Sequence
 
 import numpy as np
@@ -24,7 +25,8 @@ from ..agents.learning.learner import Piece
 from ..agents.learning.params import LearningParams
 from ..agents.learning.situation import Situation
 from ..runtime.geometry import FieldSpec
-from ..runtime.messages import EpisodeEvent, Message
+from ..agents.worldview import WorldView
+from ..runtime.messages import BallDetection, DetectionFrame, EpisodeEvent, Message, RobotDetection
 from .checkpoints import Watched
 
 #: What the pooled baseline changes in the imitator's learning: trust everyone alike, compare nothing.
@@ -64,7 +66,27 @@ def _situation(poses: np.ndarray, ball: np.ndarray, t: float, tolerance: float) 
         return None
     b = _lookup(ball, t, tolerance)
     return Situation(float(p[1]), float(p[2]), float(p[3]), (float(b[1]), float(b[2])) if b is not None else None,
-                     t=t)
+                     t=t, ball_age=float(b[3]) if b is not None else 0.0)
+
+
+def tracked_ball(w: Watched, field_spec: FieldSpec) -> np.ndarray:
+    """What the watching brain's one tracker made of the episode's frames: rows [t, x, y, unseen_s], the ball
+    followed while a demonstrator hid it (agents/worldview.py), as its situations use it."""
+    times = sorted({float(t) for rows in w.poses.values() for t in rows[:, 0]} | {float(t) for t in w.ball[:, 0]})
+    poses = {d: {float(r[0]): r for r in rows} for d, rows in w.poses.items()}
+    balls = {float(r[0]): r for r in w.ball}
+    view = WorldView(field_spec)
+    out = []
+    for seq, t in enumerate(times):
+        robots = [RobotDetection(d, 0, float(r[1]), float(r[2]), float(r[3]), 1.0, 0.0, 0.0)
+                  for d, rows in poses.items() if (r := rows.get(t)) is not None]
+        b = balls.get(t)
+        frame = DetectionFrame(seq, t, t, "", robots, [] if b is None else [BallDetection(float(b[1]), float(b[2]), 1.0)])
+        view.update_detections(frame)
+        est = view.ball_estimate(t, hold=math.inf)
+        if est is not None:
+            out.append((t, *est))
+    return np.asarray(out, dtype=float).reshape(-1, 4)
 
 
 def replay_learning(watched: Sequence[Watched], effects: Mapping[str, PrimitiveEffect],
@@ -79,11 +101,12 @@ def replay_learning(watched: Sequence[Watched], effects: Mapping[str, PrimitiveE
         t0 = min((p.start_t for _, _, p in pieces), default=0.0)
         part.on_episode(EpisodeEvent(episode, "start", t0, seed=w.seed, robot=w.robot), host)
         t_end = t0
+        ball = tracked_ball(w, field_spec)
         for _, d, rec in pieces:
             poses = w.poses.get(d, np.zeros((0, 4)))
             try:
                 piece = Piece(rec.label, rec.start_t, rec.end_t, (rec.dx, rec.dy, rec.dtheta),
-                              _situation(poses, w.ball, rec.start_t, tol), _situation(poses, w.ball, rec.end_t, tol))
+                              _situation(poses, ball, rec.start_t, tol), _situation(poses, ball, rec.end_t, tol))
             except ValueError:
                 continue  # the live brain refused it too
             part.on_piece(d, piece, host)

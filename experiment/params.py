@@ -21,10 +21,12 @@ from .report import ReportParams
 HEADLINE_SEEDS: tuple[int, ...] = (1, 2, 3, 4, 5)
 TUNING_SEEDS: tuple[int, ...] = tuple(range(101, 111))
 ROLE_RANGES: dict[str, range] = {"headline": range(1, 100), "tuning": range(100, 1000)}
+#: A headline seed s practises from the starts of tuning seed PRACTICE_BASE + s (never an evaluation start).
+PRACTICE_BASE = 900
 
 #: Every agent the experiment knows besides the imitator and the demonstrators, in table order.
-BASELINE_NAMES: tuple[str, ...] = ("primitives_only", "pooled", "awknn", "bc", "bc_best", "mimic_best", "random",
-                                   "oracle")
+BASELINE_NAMES: tuple[str, ...] = ("no_behaviours", "no_practice", "no_conditioning", "pooled", "primitives_only",
+                                   "awknn", "bc", "bc_best", "mimic_best", "random", "oracle")
 
 
 def seed_role(seed: int) -> str:
@@ -57,6 +59,9 @@ class ExperimentParams:
     seed_stride: int = 1000  # placement seeds of experiment seed s start at s * seed_stride
     demo_offset: int = 1  # ... demonstrations at + demo_offset
     eval_offset: int = 500  # ... evaluation at + eval_offset (never a demonstration's start)
+    practice_episodes: int = 10  # P: episodes the imitator (and each ablation that practises) plays, learning from
+    # its own play, before its evaluation (0: none; the evaluation itself is always frozen)
+    practice_offset: int = 800  # practice placements at + practice_offset, of a tuning-role seed (practice_seed)
     out: str = ""  # report folder; "" = runs/experiment-<team>-<mode>-<time>
     self_model: str = ""  # a recogniser file to use as is ("" = the cache, else self-observation now)
     cache_dir: str = "runs/experiment-cache"  # where matching self-models are kept
@@ -95,6 +100,12 @@ class ExperimentParams:
             raise ValueError("experiment: the evaluation seeds must not overlap the demonstrations'")
         if self.eval_offset + self.eval_episodes > self.seed_stride:
             raise ValueError("experiment: seed_stride too small for the evaluation starts")
+        if self.practice_episodes < 0:
+            raise ValueError("experiment: practice_episodes must be >= 0")
+        if not (self.eval_offset + self.eval_episodes <= self.practice_offset
+                and self.practice_offset + self.practice_episodes <= self.seed_stride):
+            raise ValueError("experiment: the practice starts must come after the evaluation starts and fit in "
+                             "seed_stride (practice_offset, practice_episodes)")
         if self.jobs < 1:
             raise ValueError("experiment: jobs must be >= 1")
 
@@ -116,6 +127,12 @@ class ExperimentParams:
         """Placement seed of the first evaluation start of experiment seed `seed`."""
         return seed * self.seed_stride + self.eval_offset
 
+    def practice_seed(self, seed: int) -> int:
+        """Placement seed of the first practice start of experiment seed `seed`: always of a tuning-role seed
+        (a headline seed s practises on tuning seed 900 + s), at an offset no demonstration or evaluation uses."""
+        base = seed if seed_role(seed) == "tuning" else PRACTICE_BASE + seed
+        return base * self.seed_stride + self.practice_offset
+
 
 #: --quick: one seed, few short episodes (make demo).
-QUICK = {"seeds": (1,), "demo_episodes": 2, "eval_episodes": 2, "time_limit": 45.0}
+QUICK = {"seeds": (1,), "demo_episodes": 2, "eval_episodes": 2, "practice_episodes": 2, "time_limit": 45.0}

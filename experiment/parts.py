@@ -31,6 +31,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from ..agents.acting.policy import ActingParams
 from ..agents.demonstrators.skills import make_skill
 from ..agents.imitator.brain import ImitatorBrain
 from ..agents.imitator.learning import LearningPart, effects_from
@@ -56,8 +57,27 @@ from .metrics import OUTCOMES, EpisodeRecord, Start, TrajectoryPoint, failure_ca
 from .params import ExperimentError, ExperimentParams
 from .plan import Plan, evaluation_starts, plan_team
 
-#: Agents played as the imitator's own brain or node with other settings (the rest are skills).
-POLICY_AGENTS: tuple[str, ...] = ("imitator", "primitives_only", "pooled", "awknn")
+@dataclass(frozen=True)
+class PolicyAgent:
+    """An agent played as the imitator's own brain (or node) with other settings: what it learned from,
+    whether it practises before its evaluation, and how its acting differs (ActingParams fields)."""
+
+    learned: str  # "demonstrations" (the seed's learner), "pooled" (replayed, LPs fixed) or "nothing"
+    practises: bool
+    acting: tuple[tuple[str, Any], ...] = ()
+    repertoire: str = "learned"
+
+
+#: The imitator and its ablations and policy baselines (the rest of the table are skills).
+POLICY_AGENTS: dict[str, PolicyAgent] = {
+    "imitator": PolicyAgent("demonstrations", True),
+    "no_behaviours": PolicyAgent("demonstrations", True, (("behaviours", False),)),
+    "no_conditioning": PolicyAgent("demonstrations", True, (("conditioned", False),)),
+    "no_practice": PolicyAgent("demonstrations", False),
+    "pooled": PolicyAgent("pooled", True),
+    "primitives_only": PolicyAgent("nothing", True, (), "primitives_only"),
+    "awknn": PolicyAgent("demonstrations", False, (("policy", "awknn"),)),
+}
 #: The part that plays the imitator and every demonstrator in one launched rotation.
 LAUNCHED_TEAM = "team"
 
@@ -339,19 +359,53 @@ def _play_in_process(ctx: _Context, agent: str, robot: str, brain: Brain, *, tru
                        "decisions": decisions, **counts, "seconds": time.monotonic() - t0})
 
 
-def _policy_brain(ctx: _Context, agent: str, cfg: SimConfig) -> ImitatorBrain:
+def _agent_acting(plan: Plan, agent: str) -> ActingParams:
+    spec = POLICY_AGENTS[agent]
+    return dataclasses.replace(plan.imitator_params.acting, **dict(spec.acting))
+
+
+def _agent_learning(ctx: _Context, agent: str) -> LearningPart:
+    """What a policy agent starts from: a fresh copy of the seed's learner, the pooled replay, or nothing."""
+    spec = POLICY_AGENTS[agent]
+    if spec.learned == "pooled":
+        return pooled_learning(ctx)
+    if spec.learned == "nothing":
+        ip = ctx.plan.imitator_params
+        return LearningPart(effects_from(ctx.rec), (), ip.learning, _agent_acting(ctx.plan, agent), ctx.plan.field)
+    return ctx.learning()
+
+
+def practised(ctx: _Context, agent: str) -> tuple[LearningPart, list[EpisodeRecord]]:
+    """A policy agent's learner after its practice: P episodes of its own play (learning from it) from the
+    seed's practice starts, which are tuning-role placements no demonstration or evaluation uses."""
+    plan, params, spec = ctx.plan, ctx.params, POLICY_AGENTS[agent]
+    learning = _agent_learning(ctx, agent)
+    if not spec.practises or params.practice_episodes <= 0:
+        return learning, []
+    truth = params.truth
+    mode = "in-process, truth" if truth else "in-process, vision"
+    cfg = plan.sim_config(robot=plan.imitator, count=params.practice_episodes, seed=params.practice_seed(ctx.seed))
+    brain = _imitator_brain(plan, ctx.rec, cfg, learning=learning, learn=True, acting=_agent_acting(plan, agent),
+                            repertoire=spec.repertoire)
+    records: list[EpisodeRecord] = []
+    ctx.say.begin(f"seed {ctx.seed}: practice of {agent} ({mode})", params.practice_episodes)
+
+    def done(ep: EpisodeResult) -> None:
+        r = _record(agent, plan.body, plan.imitator, ep, mode, cfg.episodes.time_limit, plan, params, cfg.clock.dt)
+        if r is not None:
+            records.append(r)
+        ctx.say.episode(f"{agent} (practice)", ep.outcome, ep.episode_t)
+
+    EpisodeRunner(cfg, {plan.imitator: brain}, _runner_params(params, vision=not truth, seed=ctx.seed)).run(done)
+    assert brain.learning is not None
+    return brain.learning, records
+
+
+def _policy_brain(ctx: _Context, agent: str, learning: LearningPart) -> ImitatorBrain:
     """The imitator's own brain as `agent` plays it, learning frozen."""
-    plan, rec = ctx.plan, ctx.rec
-    if agent == "imitator":
-        return _imitator_brain(plan, rec, cfg, learning=ctx.learning(), learn=False)
-    if agent == "awknn":
-        return _imitator_brain(plan, rec, cfg, learning=ctx.learning(), learn=False,
-                               acting=dataclasses.replace(plan.imitator_params.acting, policy="awknn"))
-    if agent == "primitives_only":  # the same machinery, no demonstrator experience
-        return _imitator_brain(plan, rec, cfg, learning=None, learn=False, repertoire="primitives_only")
-    if agent == "pooled":
-        return _imitator_brain(plan, rec, cfg, learning=pooled_learning(ctx), learn=False)
-    raise ValueError(f"{agent!r} is not a policy agent")
+    cfg = ctx.plan.sim_config(robot=ctx.plan.imitator, count=1, seed=ctx.params.eval_seed(ctx.seed))
+    return _imitator_brain(ctx.plan, ctx.rec, cfg, learning=learning, learn=False,
+                           acting=_agent_acting(ctx.plan, agent), repertoire=POLICY_AGENTS[agent].repertoire)
 
 
 def pooled_learning(ctx: _Context) -> LearningPart:
@@ -372,13 +426,14 @@ def _evaluate(ctx: _Context, agent: str) -> PartOutput:
         return _evaluate_launched(ctx, agent)
     if agent in plan.demonstrators:
         return _play_in_process(ctx, agent, agent, _demonstrator_brain(plan, agent, ctx.seed), truth=params.truth)
-    cfg = plan.sim_config(robot=plan.imitator, count=1, seed=params.eval_seed(ctx.seed))
     if agent in POLICY_AGENTS:
-        brain: Brain = _policy_brain(ctx, agent, cfg)
-    else:
-        skill = make_baseline(agent, ctx.training(), best=ctx.best(), params=params.baseline)
-        brain = RobotBrain(plan.imitator, body_profile(plan.body), skill, seed=ctx.seed,
-                           view=WorldView(field_spec=plan.field))
+        learning, practice = practised(ctx, agent)
+        out = _play_in_process(ctx, agent, plan.imitator, _policy_brain(ctx, agent, learning), truth=params.truth)
+        out.payload["practice"] = [r.to_dict() for r in practice]
+        return out
+    skill = make_baseline(agent, ctx.training(), best=ctx.best(), params=params.baseline)
+    brain = RobotBrain(plan.imitator, body_profile(plan.body), skill, seed=ctx.seed,
+                       view=WorldView(field_spec=plan.field))
     return _play_in_process(ctx, agent, plan.imitator, brain, truth=params.truth)
 
 
@@ -634,30 +689,26 @@ def _evaluate_launched(ctx: _Context, agent: str) -> PartOutput:
     mode = "launched, vision"
     imitator_settings: dict[str, Any]
     robot_entry: dict[str, Any] | None = None
-    if agent == LAUNCHED_TEAM:
-        rotation = (plan.imitator, *plan.demonstrators)
-        imitator_settings = _imitator_settings(ctx.model, ctx.state, learn=False)
-    else:
+    practice: list[EpisodeRecord] = []
+    if agent == LAUNCHED_TEAM or agent in POLICY_AGENTS:
+        name = "imitator" if agent == LAUNCHED_TEAM else agent
+        learning, practice = practised(ctx, name)  # in-process, in the table's vision mode: the node plays from it
+        path = ctx.folder / f"{name}-state.npz"
+        save_learning(path, learning, robot=plan.imitator, body=plan.body, t=0.0)
+        spec = POLICY_AGENTS[name]
+        imitator_settings = _imitator_settings(ctx.model, path.resolve(), learn=False, repertoire=spec.repertoire)
+        if spec.acting:
+            imitator_settings["acting"] = {k: v for k, v in spec.acting}
+        rotation = (plan.imitator, *plan.demonstrators) if agent == LAUNCHED_TEAM else (plan.imitator,)
+    elif agent in SKILL_TARGETS:
         rotation = (plan.imitator,)
-        if agent == "imitator":
-            imitator_settings = _imitator_settings(ctx.model, ctx.state, learn=False)
-        elif agent == "awknn":
-            imitator_settings = _imitator_settings(ctx.model, ctx.state, learn=False)
-            imitator_settings.setdefault("acting", {})["policy"] = "awknn"
-        elif agent == "primitives_only":
-            imitator_settings = _imitator_settings(ctx.model, "", learn=False, repertoire="primitives_only")
-        elif agent == "pooled":
-            path = ctx.folder / "pooled-state.npz"
-            save_learning(path, pooled_learning(ctx), robot=plan.imitator, body=plan.body, t=0.0)
-            imitator_settings = _imitator_settings(ctx.model, path.resolve(), learn=False)
-        elif agent in SKILL_TARGETS:
-            data = ctx.training() if agent == "bc" else ctx.training().of([ctx.best()])
-            path = write_training(data, ctx.folder / f"{agent}-training.json")
-            imitator_settings = {}
-            robot_entry = {"role": "demonstrator", "skill": SKILL_TARGETS[agent],
-                           "skill_params": {"data": str(path.resolve())} if agent != "random" else {}}
-        else:
-            raise ExperimentError(f"no agent {agent!r} to play in a launched team")
+        data = ctx.training() if agent == "bc" else ctx.training().of([ctx.best()])
+        path = write_training(data, ctx.folder / f"{agent}-training.json")
+        imitator_settings = {}
+        robot_entry = {"role": "demonstrator", "skill": SKILL_TARGETS[agent],
+                       "skill_params": {"data": str(path.resolve())} if agent != "random" else {}}
+    else:
+        raise ExperimentError(f"no agent {agent!r} to play in a launched team")
     n = params.eval_episodes * len(rotation)
     team = _launch_team(plan, rotation=rotation, count=n, seed=params.eval_seed(seed), imitator=imitator_settings,
                         robot=robot_entry)
@@ -668,4 +719,4 @@ def _evaluate_launched(ctx: _Context, agent: str) -> PartOutput:
     return PartOutput({"records": [r.to_dict(with_trajectory=True) for r in records], "mode": mode,
                        "decisions": decisions, "pinned": 0, "drawn": sum(r.agent in plan.demonstrators
                                                                          for r in records),
-                       "seconds": time.monotonic() - t0})
+                       "practice": [r.to_dict() for r in practice], "seconds": time.monotonic() - t0})

@@ -171,7 +171,8 @@ def test_primitives_only_approaches_the_ball():
 
 
 def test_executor_departs_when_the_robot_leaves_its_path():
-    ex = Executor()
+    """Off the predicted path by more than depart_distance: decide again (a turn made the robot veer)."""
+    ex = Executor(ActingParams(depart_progress=0.0))
     opt = make_option("forward x3", ("forward",) * 3, EFFECTS)
     policy = Policy([opt], usefulness)
     v = Situation(0.0, 0.0, 0.0, (1.0, 0.0))
@@ -182,6 +183,23 @@ def test_executor_departs_when_the_robot_leaves_its_path():
     assert (name, why) == ("forward", "")
     name, why = ex.next_primitive(Situation(0.045, 0.0, 0.0, (1.0, 0.0)))  # still stuck: 9 cm short of the prediction
     assert name is None and why == "robot"
+
+
+def test_executor_departs_when_a_primitive_makes_no_progress():
+    """A primitive that moved the robot less than depart_progress of its predicted step failed (a wall, a pinned
+    ball), however near the path it still is; one that made most of its step goes on. Turns alike."""
+    ex = Executor(ActingParams(depart_progress=0.4))
+    policy = Policy([make_option("forward x3", ("forward",) * 3, EFFECTS)], usefulness)
+    v = Situation(0.0, 0.0, 0.0, (1.0, 0.0))
+    ex.begin(policy.choose(v), v)
+    assert ex.next_primitive(v) == ("forward", "")
+    assert ex.next_primitive(Situation(0.030, 0.0, 0.0, (1.0, 0.0))) == ("forward", "")  # 2/3 of its step
+    name, why = ex.next_primitive(Situation(0.035, 0.0, 0.0, (1.0, 0.0)))  # 0.5 cm of 4.5: blocked
+    assert name is None and why == "robot"
+    turn = Policy([make_option("turn_left x2", ("turn_left",) * 2, EFFECTS)], usefulness)
+    ex.begin(turn.choose(v), v)
+    assert ex.next_primitive(v) == ("turn_left", "")
+    assert ex.next_primitive(Situation(0.0, 0.0, 0.05, (1.0, 0.0))) == (None, "robot")  # 0.05 of 0.4 rad
 
 
 def test_learning_is_used_learned_scores_more_than_primitives_only():

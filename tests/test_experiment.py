@@ -42,7 +42,7 @@ def model(tmp_path_factory) -> Path:
 
 
 def _short(model: Path, **kw) -> ExperimentParams:
-    base = dict(seeds=(3,), demo_episodes=1, eval_episodes=2, time_limit=6.0, self_model=str(model))
+    base = dict(seeds=(3,), demo_episodes=1, eval_episodes=2, practice_episodes=1, time_limit=6.0, self_model=str(model))
     return ExperimentParams(**{**base, **kw})
 
 
@@ -148,7 +148,7 @@ def test_in_process_on_truth_with_everyone_at_once_is_repeatable(model, tmp_path
 
 def test_the_command_prints_the_table_and_where_the_report_is(model, tmp_path, capsys):
     out = tmp_path / "report"
-    code = main([str(SMALL), "--in-process", "--truth", "--seeds", "2", "--demos", "1", "--evals", "1",
+    code = main([str(SMALL), "--in-process", "--truth", "--seeds", "2", "--demos", "1", "--evals", "1", "--practice", "1",
                  "--time-limit", "6", "--self-model", str(model), "--out", str(out)])
     captured = capsys.readouterr()
     text = captured.out
@@ -168,7 +168,7 @@ def test_a_stopped_command_prints_and_writes_what_it_played_and_how_to_resume(mo
     from protege.experiment import progress as exp
 
     out = tmp_path / "stopped"
-    args = [str(SMALL), "--in-process", "--truth", "--seeds", "2", "--demos", "1", "--evals", "2",
+    args = [str(SMALL), "--in-process", "--truth", "--seeds", "2", "--demos", "1", "--evals", "2", "--practice", "1",
             "--time-limit", "6", "--baselines", "random", "--self-model", str(model), "--out", str(out)]
     real_episode = exp.Progress.episode
 
@@ -184,9 +184,10 @@ def test_a_stopped_command_prints_and_writes_what_it_played_and_how_to_resume(mo
     assert summary["status"] == "interrupted"
     assert summary["evaluation"] == {"imitator": {**summary["evaluation"]["imitator"], "episodes": 1}}
     assert set(summary["demonstrations"]) == {"tank", "saboteur"}
-    assert [e["agent"] for e in summary["episodes"]] == ["tank", "saboteur", "imitator"]
-    assert summary["episodes_done"] == 3 and summary["episodes_planned"] == 2 + 2 * 4  # 4 agents evaluated
-    assert "interrupted: 3 of 10 episodes played" in text and f"summary: {out / 'summary.json'}" in text
+    # the imitator practised once (from tuning-role starts) before its evaluation
+    assert [e["agent"] for e in summary["episodes"]] == ["tank", "saboteur", "imitator (practice)", "imitator"]
+    assert summary["episodes_done"] == 4 and summary["episodes_planned"] == 2 + 2 * 4 + 1  # 4 agents, 1 practice
+    assert "interrupted: 4 of 11 episodes played" in text and f"summary: {out / 'summary.json'}" in text
     assert "  imitator " in text and summary["resume"] in text and "  demonstrations: tank " in text
     # the printed command resumes the run where it stopped
     monkeypatch.setattr(exp.Progress, "episode", real_episode)

@@ -75,7 +75,8 @@ def test_observe_mode_recognises_a_demonstrator_and_hands_every_piece_with_its_s
             assert sit is not None and sit.ball is not None
             k = int(np.argmin(np.abs(times - sit.t)))
             assert (sit.x, sit.y, sit.theta) == pytest.approx(tuple(stream.poses[k, 1:]), abs=1e-9)
-            assert sit.ball == pytest.approx(_ball_at(times[k]), abs=1e-9)
+            # the one tracker's estimate of the ball (what play uses too): within mm of the sighting
+            assert sit.ball == pytest.approx(_ball_at(times[k]), abs=5e-3)
         assert piece.before.t == piece.start_t and piece.after.t == piece.end_t
 
 

@@ -73,3 +73,44 @@ def test_primitives_only_plays_the_same_episode_without_the_memory(recognizer, l
     assert result.episodes[0].commands["imitator"]
     assert ablation.acting.policy is not None and not ablation.acting.policy.learned
     assert len(imitator.learning.memory) == before  # learn=False: playing adds nothing
+
+
+def test_practice_changes_the_main_model_and_a_frozen_imitator_changes_nothing(learned, recognizer, tmp_path):
+    """Its own play, learning on, is predicted, checked and credited like a demonstrator's: the main model's
+    links and usefulness move, its items and pieces join the memory as "self", and the next policy is built from
+    them. With learning off the same episode leaves everything as it was."""
+    from protege.agents.imitator.learning import effects_from
+    from protege.agents.imitator.store import learning_part, save_learning
+
+    imitator, _ = learned
+    path = tmp_path / "state.npz"
+    save_learning(path, imitator.learning, robot="imitator", body="wheeled", t=0.0)
+
+    def copy():
+        part, _ = learning_part(path, effects_from(recognizer), ["twin"], imitator.params.learning,
+                                imitator.params.acting)
+        return part
+
+    for learn in (True, False):
+        part = copy()
+        before_self = sum(e.demonstrator == "self" for e in part.memory.stream)
+        main_before = {n: (s.uses, s.usefulness) for n, s in part.learner.models()["main"].stats.items()}
+        pieces_before = sum(e.demonstrator == "self" for e in part.memory.experiences)
+        practised_before = part.learner.counts.get("practised", 0)
+        brain = ImitatorBrain("imitator", WHEELED, ImitatorParams(learn=learn), demonstrators=["twin"],
+                              recognizer=recognizer, learning=part)
+        result = run_episodes(_config(["imitator"], 1, 33), {"imitator": brain}, RunnerParams(vision=False))
+        played = result.episodes[0].commands["imitator"]
+        assert len(played) > 10
+        own = [e for e in part.memory.stream if e.demonstrator == "self"]
+        main_after = {n: (s.uses, s.usefulness) for n, s in part.learner.models()["main"].stats.items()}
+        if learn:
+            assert len(own) > before_self and part.learner.counts["practised"] > practised_before
+            assert sum(e.demonstrator == "self" for e in part.memory.experiences) > pieces_before
+            assert main_after != main_before  # usefulness and uses of what it played moved
+            policy = part.policy("learned", imitator.params.acting, radius=WHEELED.radius)
+            assert "self" in policy.radii and policy.predictions is not None
+            assert any(k[0] == own[-1].previous for k in policy.predictions.tables["self"])
+        else:
+            assert len(own) == before_self and main_after == main_before
+            assert part.learner.counts.get("practised", 0) == practised_before

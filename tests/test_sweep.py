@@ -14,7 +14,7 @@ pytestmark = pytest.mark.slow  # each run plays two seeds through every agent
 
 
 def _params(model, **kw) -> ExperimentParams:
-    return ExperimentParams(seeds=(6, 7), demo_episodes=1, eval_episodes=2, time_limit=6.0, in_process=True,
+    return ExperimentParams(seeds=(6, 7), demo_episodes=1, eval_episodes=2, practice_episodes=1, time_limit=6.0, in_process=True,
                             truth=True, baselines=("pooled", "bc", "oracle"), self_model=str(model), **kw)
 
 

@@ -46,8 +46,21 @@ Change = tuple[float, float, float]  # (dx, dy, dtheta) in the robot frame at th
 class ActingParams:
     """How the imitator chooses and executes items; the team file's [imitator.acting] table."""
 
-    policy: Literal["awknn"] = "awknn"  # the decision rule (docs/acting.md): awknn = advantage-weighted
-    # nearest-neighbour cloning of the recognised items, with a model-based fallback
+    policy: Literal["predictive", "awknn"] = "predictive"  # the decision rule (docs/acting.md): predictive = act on
+    # the forward models' predictions and the items' predicted effects; awknn = the earlier advantage-weighted
+    # nearest-neighbour cloning of the recognised items, with a model-based fallback (a baseline)
+    situation_codes: int = 32  # predictive: codewords of the situation codebook the predictions are conditioned on
+    prediction_weight: float = 0.2  # predictive: usefulness/s a model-predicted share of 1 is worth in the score
+    main_weight: float = 1.0  # predictive: the main model's weight among the predicting models (a demonstrator's:
+    # its LP)
+    self_weight: float = 1.0  # predictive: how much the imitator's own practice counts, as a demonstrator's LP
+    behaviours: bool = True  # predictive: behaviours are candidates (False: the no-behaviours ablation)
+    conditioned: bool = True  # predictive: predictions conditioned on the situation code (False: the bare n x n)
+    value_half_life: float = 4.0  # predictive: s; the approach map's horizon (usefulness this far ahead counts half)
+    approach_extent: float = 0.9  # predictive: m; the approach map covers places this far from the ball ...
+    approach_cell: float = 0.03  # ... on a grid of this (m) ...
+    approach_headings: int = 16  # ... and this many heading bins (one turn primitive is about one)
+    approach_sweeps: int = 150  # predictive: value-iteration sweeps at most (it stops earlier once settled)
     discount_half_life: float = 20.0  # s; what followed an item counts half after this long (long enough that a
     # goal credits the pushes that set it up, not only the last one: 4 s scored 6 of 16, 20 s 13 of 16)
     range_scale: float = 0.075  # m; one scaled unit of the ball's distance from the robot
@@ -58,6 +71,8 @@ class ActingParams:
     max_repeat: int = 8  # parameterized behaviours are considered for k = 1 .. this
     depart_distance: float = 0.06  # m; the robot this far from its predicted path -> decide again
     depart_angle: float = 0.35  # rad; likewise for heading
+    depart_progress: float = 0.4  # a primitive that moved (or turned) the robot less than this fraction of its
+    # predicted step failed (a wall, a pinned ball): decide again, the item held back (0: off)
     ball_moved: float = 0.05  # m; the ball moved this far since the decision -> decide again
     failure_penalty: float = 0.5  # gain per second subtracted from an item that departed from its prediction ...
     failure_memory: int = 3  # ... for this many following decisions
@@ -131,6 +146,13 @@ def compose(x: float, y: float, theta: float, change: Change) -> tuple[float, fl
     return x + c * change[0] - s * change[1], y + s * change[0] + c * change[1], wrap_angle(theta + change[2])
 
 
+def _relative(a: Change, b: Change) -> Change:
+    """The change from pose `a` to pose `b` (both relative to one frame), in `a`'s frame."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[2] - a[2])
+
+
 def compose_changes(changes: Iterable[Change]) -> Change:
     """Chain robot-frame changes (SE(2)), as executing them one after the other does."""
     x = y = th = 0.0
@@ -151,6 +173,8 @@ class Option:
     change: Change  # predicted net change (robot frame), from self-observation
     duration: float  # s, predicted
     steps: tuple[Change, ...] = ()  # predicted change after each primitive (cumulative), for departure checks
+    ball_path: tuple[tuple[float, float], ...] = ()  # predicted ball (field frame) after each primitive ((): the
+    # ball is expected to stay where it was)
 
 
 def make_option(name: str, primitives: Sequence[str], effects: dict[str, tuple[Change, float]]) -> Option:
@@ -176,6 +200,11 @@ class Experience:
     ret: float  # discounted usefulness of the item and of all that followed in the episode
     duration: float  # s, as observed
     ball_shift: tuple[float, float] = (0.0, 0.0)  # how the ball moved over the item, robot frame at its start
+    item: str = ""  # its name in the repertoire ("" = its primitives' own)
+    previous: str = ""  # the item before it in that stream ("" at an episode's start)
+    situation: tuple[float, ...] = ()  # [x, y, theta, ball_x, ball_y, unseen_s] at its start (field frame)
+    after: tuple[float, ...] = ()  # the same at its end
+    change: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the robot's observed change, its frame at the start
 
 
 @dataclass(frozen=True)
@@ -188,6 +217,11 @@ class EpisodeItem:
     duration: float
     usefulness: float  # of its own outcome
     ball_shift: tuple[float, float] = (0.0, 0.0)  # ball motion over it, robot frame at its start
+    item: str = ""
+    previous: str = ""
+    situation: tuple[float, ...] = ()
+    after: tuple[float, ...] = ()
+    change: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 def mirror_map(effects: dict[str, tuple[Change, float]], tolerance: float = 0.3) -> dict[str, str]:
@@ -211,6 +245,13 @@ def mirror_map(effects: dict[str, tuple[Change, float]], tolerance: float = 0.3)
     return out
 
 
+def _mirror_state(s: Sequence[float]) -> tuple[float, ...]:
+    """[x, y, theta, ball_x, ball_y, unseen] mirrored about the field's long axis."""
+    if len(s) != 6:
+        return tuple(s)
+    return (s[0], -s[1], -s[2], s[3], -s[4], s[5])
+
+
 @dataclass
 class ExperienceMemory:
     """Experiences of every demonstrator, with the kernel regressions the policy needs.
@@ -221,7 +262,9 @@ class ExperienceMemory:
 
     params: ActingParams = field(default_factory=ActingParams)
     mirror: dict[str, str] | None = None
-    experiences: list[Experience] = field(default_factory=list)
+    experiences: list[Experience] = field(default_factory=list)  # primitive pieces and behaviours (awknn's)
+    stream: list[Experience] = field(default_factory=list)  # every item as the learner parsed each stream, with
+    # the item before it (what the predictive policy's values and predictions learn from)
     _cache: tuple | None = field(default=None, repr=False)
     _adv: tuple | None = field(default=None, repr=False)
 
@@ -234,8 +277,16 @@ class ExperienceMemory:
         self._cache = None
         self._adv = None
 
-    def add_episode(self, demonstrator: str, items: Sequence[EpisodeItem]) -> int:
-        """One episode of a demonstrator, its items in order.
+    def add_stream(self, experience: Experience) -> None:
+        if not math.isfinite(experience.ret):
+            raise ValueError("an experience must be finite")
+        self.stream.append(experience)
+        if len(self.stream) > self.params.max_experiences:
+            del self.stream[: len(self.stream) - self.params.max_experiences]
+
+    def add_episode(self, demonstrator: str, items: Sequence[EpisodeItem], *, stream: bool = False) -> int:
+        """One episode of a demonstrator, its items in order (`stream`: every item of its parsed stream, kept
+        apart from the pieces and behaviours).
 
         Each item's return is its own usefulness plus the discounted usefulness of every later item
         (discounted by the time from this item's start). Items without a situation (no ball seen) add none.
@@ -247,15 +298,32 @@ class ExperienceMemory:
         for item in reversed(items):
             ret = item.usefulness + (ret * math.exp(-lam * (t_next - item.start_t)) if t_next is not None else 0.0)
             t_next = item.start_t
-            if item.features is not None and item.primitives:
-                feats = np.asarray(item.features, dtype=float)
-                self.add(Experience(demonstrator, tuple(item.primitives), feats, ret, item.duration, item.ball_shift))
-                added += 1
-                mirrored = self._mirrored(item.primitives)
-                if mirrored is not None:
-                    self.add(Experience(demonstrator, mirrored, feats * MIRROR_SIGNS, ret,
-                                        item.duration, (item.ball_shift[0], -item.ball_shift[1])))
+            if not item.primitives:
+                continue
+            if stream and len(item.situation) != 6:
+                continue
+            if not stream and item.features is None:
+                continue
+            feats = np.asarray(item.features if item.features is not None else np.full(4, np.nan), dtype=float)
+            keep = self.add_stream if stream else self.add
+            keep(Experience(demonstrator, tuple(item.primitives), feats, ret, item.duration, item.ball_shift,
+                            item.item, item.previous, item.situation, item.after, item.change))
+            added += 1
+            mirrored = self._mirrored(item.primitives)
+            if mirrored is not None:  # the field's mirror image about its long axis (y -> -y)
+                keep(Experience(demonstrator, mirrored, feats * MIRROR_SIGNS, ret, item.duration,
+                                (item.ball_shift[0], -item.ball_shift[1]), self._mirror_name(item.item),
+                                self._mirror_name(item.previous), _mirror_state(item.situation),
+                                _mirror_state(item.after), (item.change[0], -item.change[1], -item.change[2])))
         return added
+
+    def _mirror_name(self, name: str) -> str:
+        """An item's name with every primitive mirrored (the names are built from the primitives' names)."""
+        if not name or not self.mirror:
+            return name
+        import re
+
+        return re.sub(r"[A-Za-z_][A-Za-z0-9_]*", lambda m: self.mirror.get(m.group(0), m.group(0)), name)  # type: ignore[union-attr]
 
     def _mirrored(self, primitives: Sequence[str]) -> tuple[str, ...] | None:
         if not self.mirror:
@@ -344,7 +412,9 @@ class Choice:
     candidates: int  # options compared
     path: str = "model"  # what decided: "vote" (the demonstrators' experiences), "model" (predicted gain), "stall"
     scores: tuple[tuple[str, float], ...] = ()  # the best-scored candidates (name, score), best first
-    features: tuple[float, ...] = ()  # the situation's features at the decision (features_of; () without a ball)
+    features: tuple[float, ...] = ()  # the situation's features at the decision (() without a ball)
+    model: str = ""  # whose forward model's prediction weighed most ("" where no prediction decided)
+    item: str = ""  # the repertoire item it ran (its name without k; "" = the option's own name)
 
 
 Usefulness = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (d_ball_goal, d_robot_ball) arrays -> usefulness
@@ -580,9 +650,10 @@ class Executor:
     index: int = 0  # primitives of the option already sent
     departed: int = 0  # options abandoned because the situation left the prediction
     completed: int = 0
+    step_start: Situation | None = None  # where the last primitive sent started
 
     def begin(self, choice: Choice, view: Situation) -> None:
-        self.choice, self.start, self.index = choice, view, 0
+        self.choice, self.start, self.index, self.step_start = choice, view, 0, view
 
     @property
     def active(self) -> bool:
@@ -598,7 +669,8 @@ class Executor:
             return None, "done"
         option = self.choice.option
         if self.index > 0:
-            why = self._departed(view, option.steps[self.index - 1])
+            ball = option.ball_path[self.index - 1] if self.index - 1 < len(option.ball_path) else None
+            why = self._departed(view, option.steps[self.index - 1], ball) or self._blocked(view, option)
             if why:
                 self.departed += 1
                 self.choice = None
@@ -609,9 +681,31 @@ class Executor:
             return None, "done"
         name = option.primitives[self.index]
         self.index += 1
+        self.step_start = view
         return name, ""
 
-    def _departed(self, view: Situation, expected: Change) -> str:
+    def _blocked(self, view: Situation, option: Option) -> str:
+        """"robot" when the last primitive moved the robot less than `depart_progress` of its predicted step
+        (a wall, a pinned ball): the prediction failed even if the robot is still near its path."""
+        s, k, frac = self.step_start, self.index - 1, self.params.depart_progress
+        if s is None or frac <= 0 or k < 0:
+            return ""
+        before = option.steps[k - 1] if k > 0 else (0.0, 0.0, 0.0)
+        ex, ey, turn = _relative(before, option.steps[k])
+        c, sn = math.cos(s.theta), math.sin(s.theta)
+        dx, dy = view.x - s.x, view.y - s.y
+        ax, ay = c * dx + sn * dy, -sn * dx + c * dy
+        step = math.hypot(ex, ey)
+        if step >= 0.01 and (ax * ex + ay * ey) / step < frac * step:
+            return "robot"
+        if abs(turn) >= 0.1 and wrap_angle(view.theta - s.theta) * math.copysign(1.0, turn) < frac * abs(turn):
+            return "robot"
+        return ""
+
+    def _departed(self, view: Situation, expected: Change, ball: tuple[float, float] | None = None) -> str:
+        """Why the situation left the option's prediction ("" if it did not): the robot off its predicted
+        path, the ball appearing or vanishing, or the ball away from where it was predicted (`ball`; else from
+        where it was at the decision)."""
         s, p = self.start, self.params
         assert s is not None
         ex, ey, eth = compose(s.x, s.y, s.theta, expected)
@@ -619,9 +713,10 @@ class Executor:
             return "robot"
         if (s.ball is None) != (view.ball is None):
             return "ball"
-        if s.ball is not None and view.ball is not None and \
-                math.hypot(view.ball[0] - s.ball[0], view.ball[1] - s.ball[1]) > p.ball_moved:
-            return "ball"
+        if view.ball is not None:
+            at = ball if ball is not None and all(map(math.isfinite, ball)) else s.ball
+            if at is not None and math.hypot(view.ball[0] - at[0], view.ball[1] - at[1]) > p.ball_moved:
+                return "ball"
         return ""
 
     def abandon(self) -> None:

@@ -265,7 +265,8 @@ class ImitatorBrain:
                 if params.learn:
                     self.add_listener(self.learning)
             self.acting = ActingPart(effects, params.acting, params.repertoire, self.learning, robot=robot,
-                                     emit=self.emit, count=self.counters.add)
+                                     emit=self.emit, count=self.counters.add, radius=profile.radius,
+                                     learn=params.learn)
         else:
             self.mode = SelfObserveMode(self, profile, params.self_observation, frame_period, field_spec)
         self.recognizer = recognizer
@@ -280,9 +281,12 @@ class ImitatorBrain:
         for r in frame.robots:
             if r.id and r.confidence >= self.params.min_confidence:
                 self._robot(r.id, t, r.x, r.y, r.theta)
+        tracked = self._tracked_ball(t)
         best = max(frame.balls, key=lambda b: b.confidence, default=None)
-        if best is not None and best.confidence >= self.params.min_confidence:
-            self.ball.add(t, best.x, best.y)
+        if tracked is not None:  # one tracker for what demonstrators met and what the imitator plays on
+            self.ball.add(t, *tracked)
+        elif best is not None and best.confidence >= self.params.min_confidence:
+            self.ball.add(t, best.x, best.y, 0.0)
         for b in frame.balls:
             if b.confidence >= self.params.min_confidence:
                 self.mode.on_ball(t, b.x, b.y)
@@ -326,7 +330,7 @@ class ImitatorBrain:
                 self.acting.start(event)
                 self.counters.add("episodes_played")
             elif event.event in END_EVENTS or event.event in ("reset", "start"):
-                self.acting.stop()
+                self.acting.stop(event)
 
     def control(self, now: float) -> list[str]:
         """Primitives to execute now (self-observe: one per episode start; playing: the policy's next one)."""
@@ -382,14 +386,17 @@ class ImitatorBrain:
     def playing(self) -> bool:
         return self.acting is not None and self.acting.playing
 
-    def latest_ball(self, now: float, max_age: float = 0.5) -> tuple[float, float] | None:
-        """The ball to act on: seen, or followed by the world view's tracker while a robot hides it."""
-        track = self.view.track
-        if track is None or now - track.last.t > self.view.params.ball_hold_time:
-            return None  # never seen, or too long ago to predict (and never integrated over a clock jump)
+    def _tracked_ball(self, t: float) -> tuple[float, float, float] | None:
+        """The world view's ball at `t` (:meth:`WorldView.ball_estimate`, however long unseen: where it was last
+        seen, and how long ago, is a situation too); None when the view keeps no track (self-observation)."""
+        if self.acting is None:
+            return None
+        return self.view.ball_estimate(t, hold=math.inf)
+
+    def latest_ball(self, now: float) -> tuple[float, float, float] | None:
+        """The ball to act on (x, y, seconds unseen), from the same tracker the learning's situations use."""
         self.view.advance(now)
-        b = self.view.ball_seen(max_age=max_age)
-        return None if b is None else (b.x, b.y)
+        return self.view.ball_estimate(now, hold=math.inf)
 
     # ------------------------------------------------------------ outputs
     def take_outputs(self) -> list[Message]:
@@ -450,7 +457,8 @@ class ImitatorBrain:
         if p is None:
             return None
         b = self.ball.at(t, tol)
-        return Situation(p[0], p[1], p[2], (b[0], b[1]) if b is not None else None, t=t)
+        return Situation(p[0], p[1], p[2], (b[0], b[1]) if b is not None else None, t=t,
+                         ball_age=b[2] if b is not None else 0.0)
 
     # ------------------------------------------------------------ internals
     def _saw(self, t: float) -> None:

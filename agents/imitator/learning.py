@@ -14,7 +14,7 @@ from typing import Mapping
 
 from ...runtime.geometry import DEFAULT_FIELD, FieldSpec
 from ...runtime.messages import EpisodeEvent, LearningPreference, Prediction
-from ..acting.policy import ActingParams, EpisodeItem, ExperienceMemory, Policy, mirror_map
+from ..acting.policy import ActingParams, EpisodeItem, ExperienceMemory, mirror_map
 from ..acting.repertoire import Repertoire, build_policy, episode_items, piece_experience
 from ..learning.items import PrimitiveEffect
 from ..learning.learner import ItemSeen, Learner, Piece
@@ -94,10 +94,13 @@ class LearningPart:
         the finest grain); every item of more than one primitive (a behaviour) is one too, at its start.
         """
         pieces = self.episode_pieces.pop(demonstrator, [])
-        items = [s for s in self.episode_items.pop(demonstrator, []) if len(s.primitives) > 1]
+        stream = episode_items(self.episode_items.pop(demonstrator, []), self.params, self.field)
         n = self.memory.add_episode(demonstrator, pieces) if pieces else 0
-        if items:
-            n += self.memory.add_episode(demonstrator, episode_items(items, self.params, self.field))
+        behaviours = [s for s in stream if len(s.primitives) > 1]
+        if behaviours:
+            n += self.memory.add_episode(demonstrator, behaviours)
+        if stream:
+            self.memory.add_episode(demonstrator, stream, stream=True)
         return n
 
     def finish(self, host: Host) -> None:
@@ -128,6 +131,6 @@ class LearningPart:
         host.emit(LearningPreference(t=t, imitator=host.robot, lp=lp))
         self.lp_history.append((t, lp))
 
-    def policy(self, repertoire: Repertoire, acting: ActingParams, seed: int = 0) -> Policy:
+    def policy(self, repertoire: Repertoire, acting: ActingParams, seed: int = 0, radius: float = 0.075):
         return build_policy(self.learner, self.memory, self.effects, repertoire, acting, self.params,
-                            field_spec=self.field, seed=seed)
+                            field_spec=self.field, seed=seed, radius=radius)

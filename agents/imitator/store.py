@@ -22,6 +22,7 @@ Layout (format ``protege-imitator-state``, version 1):
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -89,46 +90,89 @@ def _join(value: Any, arrays: Mapping[str, np.ndarray]) -> Any:
 
 # ------------------------------------------------------------------ memory <-> arrays
 
+#: The arrays of one list of experiences, by suffix, and each row's shape (n = the list's length).
+_EXP_SHAPES: dict[str, tuple[int, ...]] = {"features": (4,), "returns": (), "durations": (), "ball_shifts": (2,),
+                                           "demonstrator": (), "sequence": (), "situations": (6,), "after": (6,),
+                                           "changes": (3,), "item": (), "previous": ()}
 
-def _memory_arrays(memory: ExperienceMemory) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    exps = memory.experiences
+
+def _pad(values: Any, width: int) -> list[float]:
+    v = [float(x) for x in values]
+    return v if len(v) == width else [math.nan] * width
+
+
+def _exp_arrays(exps: list[Experience], prefix: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     demos: dict[str, int] = {}
     seqs: dict[tuple[str, ...], int] = {}
+    names: dict[str, int] = {"": 0}
     for e in exps:
         demos.setdefault(e.demonstrator, len(demos))
         seqs.setdefault(tuple(e.primitives), len(seqs))
+        names.setdefault(e.item, len(names))
+        names.setdefault(e.previous, len(names))
     n = len(exps)
     arrays = {
-        "exp_features": np.array([e.features for e in exps], dtype=float).reshape(n, 4),
-        "exp_returns": np.array([e.ret for e in exps], dtype=float),
-        "exp_durations": np.array([e.duration for e in exps], dtype=float),
-        "exp_ball_shifts": np.array([e.ball_shift for e in exps], dtype=float).reshape(n, 2),
-        "exp_demonstrator": np.array([demos[e.demonstrator] for e in exps], dtype=np.int32),
-        "exp_sequence": np.array([seqs[tuple(e.primitives)] for e in exps], dtype=np.int32),
+        f"{prefix}_features": np.array([e.features for e in exps], dtype=float).reshape(n, 4),
+        f"{prefix}_returns": np.array([e.ret for e in exps], dtype=float),
+        f"{prefix}_durations": np.array([e.duration for e in exps], dtype=float),
+        f"{prefix}_ball_shifts": np.array([e.ball_shift for e in exps], dtype=float).reshape(n, 2),
+        f"{prefix}_demonstrator": np.array([demos[e.demonstrator] for e in exps], dtype=np.int32),
+        f"{prefix}_sequence": np.array([seqs[tuple(e.primitives)] for e in exps], dtype=np.int32),
+        f"{prefix}_situations": np.array([_pad(e.situation, 6) for e in exps], dtype=float).reshape(n, 6),
+        f"{prefix}_after": np.array([_pad(e.after, 6) for e in exps], dtype=float).reshape(n, 6),
+        f"{prefix}_changes": np.array([_pad(e.change, 3) for e in exps], dtype=float).reshape(n, 3),
+        f"{prefix}_item": np.array([names[e.item] for e in exps], dtype=np.int32),
+        f"{prefix}_previous": np.array([names[e.previous] for e in exps], dtype=np.int32),
     }
-    header = {"demonstrators": list(demos), "sequences": [list(s) for s in seqs], "count": n}
+    header = {"demonstrators": list(demos), "sequences": [list(s) for s in seqs], "names": list(names), "count": n}
     return header, arrays
 
 
-def _experiences(path: Path, header: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> list[Experience]:
+def _memory_arrays(memory: ExperienceMemory) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    header, arrays = _exp_arrays(memory.experiences, "exp")
+    stream_header, stream_arrays = _exp_arrays(memory.stream, "stream")
+    return {**header, "stream": stream_header}, {**arrays, **stream_arrays}
+
+
+def _experiences(path: Path, header: Mapping[str, Any], arrays: Mapping[str, np.ndarray],
+                 prefix: str = "exp") -> list[Experience]:
     try:
         demos = [str(d) for d in header["demonstrators"]]
         seqs = [tuple(str(p) for p in s) for s in header["sequences"]]
+        names = [str(x) for x in header.get("names", [""])]
         n = int(header["count"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ModelFileError(path, f"malformed experience memory in the header ({exc!r})") from None
-    shapes = {"exp_features": (n, 4), "exp_returns": (n,), "exp_durations": (n,), "exp_ball_shifts": (n, 2),
-              "exp_demonstrator": (n,), "exp_sequence": (n,)}
-    for name, shape in shapes.items():
-        if arrays[name].shape != shape:
-            raise ModelFileError(path, f"array {name!r} has shape {arrays[name].shape}, expected {shape}")
-    di, si = arrays["exp_demonstrator"], arrays["exp_sequence"]
+    got: dict[str, np.ndarray] = {}
+    for suffix, row in _EXP_SHAPES.items():
+        name = f"{prefix}_{suffix}"
+        if name not in arrays:
+            if suffix in ("situations", "after", "changes", "item", "previous") and prefix == "exp":
+                continue  # written before acting kept them (version 1): they stay empty
+            raise ModelFileError(path, f"array {name!r} is missing")
+        if arrays[name].shape != (n, *row):
+            raise ModelFileError(path, f"array {name!r} has shape {arrays[name].shape}, expected {(n, *row)}")
+        got[suffix] = arrays[name]
+    di, si = got["demonstrator"], got["sequence"]
     if n and (di.min() < 0 or di.max() >= len(demos) or si.min() < 0 or si.max() >= len(seqs)):
         raise ModelFileError(path, "an experience refers to a demonstrator or sequence the header does not list")
-    feats, rets = arrays["exp_features"].astype(float), arrays["exp_returns"].astype(float)
-    durs, shifts = arrays["exp_durations"].astype(float), arrays["exp_ball_shifts"].astype(float)
+    for key in ("item", "previous"):
+        if key in got and n and (got[key].min() < 0 or got[key].max() >= len(names)):
+            raise ModelFileError(path, f"an experience's {key} is not among the header's names")
+    feats, rets = got["features"].astype(float), got["returns"].astype(float)
+    durs, shifts = got["durations"].astype(float), got["ball_shifts"].astype(float)
+
+    def row(key: str, j: int) -> tuple[float, ...]:
+        if key not in got or not np.all(np.isfinite(got[key][j])):
+            return ()
+        return tuple(float(v) for v in got[key][j])
+
     return [Experience(demos[int(di[j])], seqs[int(si[j])], feats[j].copy(), float(rets[j]), float(durs[j]),
-                       (float(shifts[j, 0]), float(shifts[j, 1]))) for j in range(n)]
+                       (float(shifts[j, 0]), float(shifts[j, 1])),
+                       names[int(got["item"][j])] if "item" in got else "",
+                       names[int(got["previous"][j])] if "previous" in got else "",
+                       row("situations", j), row("after", j), row("changes", j) or (0.0, 0.0, 0.0))  # type: ignore[arg-type]
+            for j in range(n)]
 
 
 # ------------------------------------------------------------------ public API
@@ -179,8 +223,12 @@ def load_learning(path: str | os.PathLike, effects: Mapping[str, PrimitiveEffect
         raise ModelFileError(path, f"not a usable imitator state ({exc})") from None
     memory = new_memory(effects, acting)
     try:
-        for e in _experiences(path, header.get("memory", {}), arrays):
+        mem = header.get("memory", {})
+        for e in _experiences(path, mem, arrays):
             memory.add(e)
+        if "stream" in mem:
+            for e in _experiences(path, mem["stream"], arrays, "stream"):
+                memory.add_stream(e)
     except ValueError as exc:
         raise ModelFileError(path, f"bad experience ({exc})") from None
     behaviours = sum(len(m.behaviours) for m in learner.models().values())

@@ -25,7 +25,7 @@ from .situation import Outcome, Situation, _finite, outcome, usefulness
 STATE_VERSION = 1
 REFEREE_EVENTS = ("goal", "own_goal", "timeout", "reset", "start")
 COUNTS = ("created", "adopted", "removed_decay", "removed_unused", "removed_evicted", "permanent", "buffered",
-          "promoted", "killed", "comparisons")
+          "promoted", "killed", "comparisons", "practised")
 
 
 @dataclass(frozen=True)
@@ -203,6 +203,29 @@ class Learner:
                 out.append(credited)
         self._break(st)
         return out
+
+    def practised(self, previous: str, item: str, primitives: tuple[str, ...], useful: float) -> bool:
+        """The imitator itself did `item` after `previous` and `useful` came of it: its main model learns from its
+        own play as it learns from a demonstrator's stream (the link's confidence, the item's usefulness, a
+        candidate behaviour's permanency up when useful, down when harmful). False: the main model has no such
+        item (any more)."""
+        m, p = self._main, self.params
+        name = item if item in m else (primitives[0] if len(primitives) == 1 and primitives[0] in m else None)
+        if name is None:
+            return False
+        if previous and previous in m:
+            m.learn(previous, name, p.confidence_step * p.main_rate)
+        s = m.stats[name]
+        s.uses += 1
+        s.add(useful, p.usefulness_memory, 1.0)
+        b = m.behaviours.get(name)
+        if b is not None and not b.permanent:
+            if useful > p.useful_min:
+                self._raise(m, b, p.perm_step)
+            elif useful < -p.useful_min:
+                self._lower(m, b, p.perm_step)
+        self.counts["practised"] += 1
+        return True
 
     def flush(self, demonstrator: str) -> list[ItemSeen]:
         """Finish every pending item now (end of the data); the context is kept."""

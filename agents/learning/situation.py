@@ -28,13 +28,14 @@ class Situation:
     x: float
     y: float
     theta: float
-    ball: tuple[float, float] | None = None  # None: the ball was not seen
+    ball: tuple[float, float] | None = None  # None: the ball was not seen (nor is its track trusted)
     t: float = 0.0  # s (sim time under a sim clock): when
+    ball_age: float = 0.0  # s since the ball was last actually seen (0: seen now; more: the tracker's estimate)
 
     def __post_init__(self) -> None:
-        if not _finite(self.x, self.y, self.theta, self.t):
+        if not _finite(self.x, self.y, self.theta, self.t, self.ball_age):
             raise ValueError(f"non-finite robot pose in a situation: {(self.x, self.y, self.theta, self.t)!r}")
-        for name in ("x", "y", "theta", "t"):
+        for name in ("x", "y", "theta", "t", "ball_age"):
             object.__setattr__(self, name, float(getattr(self, name)))
         if self.ball is not None:
             if len(self.ball) != 2 or not _finite(*self.ball):
@@ -54,14 +55,20 @@ class Situation:
         return math.hypot(self.ball[0] - self.x, self.ball[1] - self.y)
 
     def to_list(self) -> list[float | None]:
-        """Plain values for a save file: [x, y, theta, ball_x, ball_y] (ball entries None when unseen)."""
+        """Plain values for a save file: [x, y, theta, ball_x, ball_y, ball_age] (ball entries None when unseen)."""
         bx, by = self.ball if self.ball is not None else (None, None)
-        return [self.x, self.y, self.theta, bx, by]
+        return [self.x, self.y, self.theta, bx, by, self.ball_age]
 
     @classmethod
     def from_list(cls, v: list[float | None]) -> "Situation":
         ball = None if v[3] is None else (float(v[3]), float(v[4]))  # type: ignore[arg-type]
-        return cls(float(v[0]), float(v[1]), float(v[2]), ball)  # type: ignore[arg-type]
+        age = float(v[5]) if len(v) > 5 and v[5] is not None else 0.0  # type: ignore[arg-type]
+        return cls(float(v[0]), float(v[1]), float(v[2]), ball, ball_age=age)  # type: ignore[arg-type]
+
+    def state(self) -> tuple[float, ...]:
+        """[x, y, theta, ball_x, ball_y, ball_age] as acting reads a situation (NaN ball when there is none)."""
+        bx, by = self.ball if self.ball is not None else (math.nan, math.nan)
+        return (self.x, self.y, self.theta, bx, by, self.ball_age)
 
 
 @dataclass(frozen=True)
