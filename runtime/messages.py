@@ -586,6 +586,8 @@ class Recognized(Message):
     """One recognized piece of a demonstrator's motion, in the imitator's own primitives."""
 
     KIND: ClassVar[str] = "recognized"
+    #: The score of an idle or gap piece with no rejected candidate: finite, so every node's bounds accept it.
+    NO_SCORE: ClassVar[float] = -1.0e6
     t: float
     imitator: str
     demonstrator: str
@@ -596,7 +598,7 @@ class Recognized(Message):
     dx: float  # state change over the piece, robot frame at its start
     dy: float
     dtheta: float
-    score: float  # length-normalised log-likelihood (gap/idle: the best rejected score)
+    score: float  # length-normalised log-likelihood (gap/idle: the best rejected score, else NO_SCORE)
 
 
 @dataclass

@@ -77,7 +77,7 @@ def test_every_kind_has_a_schema_its_messages_meet_and_a_wrong_one_fails():
             jsonschema.validate({**data, required: {"not": "this"}}, schema)
     for schema in FOXGLOVE_SCHEMAS.values():
         jsonschema.Draft202012Validator.check_schema(schema)
-    # JSON has no NaN or infinity: null, which the schema allows (an idle piece's score is -inf)
+    # JSON has no NaN or infinity: null, which the schema allows (a message a node refuses can still be recorded)
     pose = RobotPose(robot="a", seq=1, t_capture=1.0, x=float("nan"), y=0.0, theta=float("-inf"), confidence=1.0)
     _, data = json_message(pose.encode())
     assert data["x"] is None and data["theta"] is None

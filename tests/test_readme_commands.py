@@ -101,8 +101,6 @@ WATCHERS = {
     "protege spy 'robot/*/pose'": r"protege/soccer/robot/clumsy/pose robot_pose .*'x': ",
     "protege hz": r"^protege/soccer/clock +[0-9.]+ +0\.0[0-9]+ ",
     "python -m can.logger -i protege -c imitator": r"ID: *0*[0-9a-f]+",
-    "python -m can.logger -i protege -c '*' -f runs/team.asc --bus-kwargs robots=imitator":
-        r"robot imitator is CAN channel 0 \(ASC/BLF channel 1\)",
     "protege foxglove": r"^protege foxglove: ws://127\.0\.0\.1:\d+ ",
 }
 #: README commands run with an argument added, and why: a fixed port would collide with whatever else listens there.
@@ -114,7 +112,6 @@ FINITE = {
     "protege keys": r"^protege/soccer/clock +clock +[0-9.]+  sim -> .*clumsy",
     "protege show clumsy": r"^clumsy: robot, running",
     "protege show sim": r"^  resolved config \(runs/latest/config/sim\.json",
-    "protege replay runs/team.mcap --speed 2 --router tcp/127.0.0.1:7500": r"^protege replay: [1-9]\d* messages from",
     "protege replay runs/soccer.mcap --speed 2 --router tcp/127.0.0.1:7500": r"^protege replay: [1-9]\d* messages from",
 }
 
@@ -124,6 +121,13 @@ RECORDERS = {
                                            r"^protege record: [1-9]\d* messages on \d+ keys in runs/soccer.mcap"),
     "protege record -o runs/team.mcap --camera jpeg": (r"record: [1-9]\d* messages on \d+ keys so far",
                                                        r"^protege record: [1-9]\d* messages on \d+ keys in runs/team"),
+}
+
+#: docs/foxglove.md's "Finding the team" block, which tests/test_find_the_team.py runs as written on its own team
+#: (deploy/teams/small.toml, with --run-dir elsewhere); here only the commands it shares with the other pages run.
+RUN_ON_SMALL_TEAM = {
+    "protege launch deploy/teams/small.toml",
+    "protege foxglove --snapshot runs/team.mcap -o runs/scene.png",
 }
 
 #: Started and left running until the end of the test (a router for the replay).
@@ -170,8 +174,8 @@ def watching_snippet() -> tuple[Path, str]:
 
 
 def test_every_readme_command_is_known_to_this_test():
-    known = (set(SKIP) | set(RUN_BY) | CHECKED_LAUNCHES | set(ALONE) | set(WATCHERS) | set(FINITE) | set(RECORDERS)
-             | BACKGROUND | {ACTIVATE, LAUNCH})
+    known = (set(SKIP) | set(RUN_BY) | CHECKED_LAUNCHES | RUN_ON_SMALL_TEAM | set(ALONE) | set(WATCHERS) | set(FINITE)
+             | set(RECORDERS) | BACKGROUND | {ACTIVATE, LAUNCH})
     found = readme_commands()
     assert LAUNCH in found and ACTIVATE in found
     assert [c for c in found if c not in known] == []
@@ -307,7 +311,7 @@ def test_readme_watching_commands_work_on_a_launched_team(checkout):
         assert wait_until(lambda: (checkout / "runs" / "latest" / "endpoint").is_file(), 60), launch.text()
         for command in found:
             if command in SKIP or command in RUN_BY or command in CHECKED_LAUNCHES or command in ALONE \
-                    or command in (ACTIVATE, LAUNCH):
+                    or command in RUN_ON_SMALL_TEAM or command in (ACTIVATE, LAUNCH):
                 continue
             if command in BACKGROUND:
                 background.append(_Shell(checkout, command.replace(README_PORT, port)))

@@ -12,8 +12,10 @@ from protege.agents.recognition.evaluation import (TruthStream, evaluate, frame_
 from protege.agents.recognition.recognizer import PrimitiveRecognizer
 from protege.agents.recognition.segmenter import GAP, IDLE, MultiSegmenter, OnlineSegmenter, Segment, SegmenterParams
 from protege.hardware.profiles import profile
+from protege.runtime.bounds import InputBounds
 from protege.runtime.geometry import body_frame_delta
 from protege.runtime.messages import Recognized
+
 
 WHEELED = profile("wheeled")
 PIECES = ["forward", "forward", "turn_left", "backward", (GAP, 12), "turn_right", (IDLE, 15), "forward",
@@ -158,7 +160,8 @@ def test_segment_becomes_a_recognized_message():
     assert back.label == "forward" and back.demonstrator == "twin" and back.frames == 9
     assert back.t == 1.3 and back.dx == pytest.approx(0.045)
     gap = Segment(GAP, 2.0, 2.4, 12, 0.0, 0.05, 0.0, -math.inf).to_recognized("imitator", "humanoid", t=2.5)
-    assert Recognized.decode(gap.encode()).score == -math.inf
+    assert Recognized.decode(gap.encode()).score == Recognized.NO_SCORE  # finite: the bounds would refuse -inf
+    assert InputBounds().check(Recognized.decode(gap.encode()), lambda reason: None) is not None
 
 
 def test_segment_metrics_on_hand_made_labels():

@@ -1,6 +1,6 @@
 """Learning: recognised primitives -> behaviours, forward models, learning preference, candidate buffer.
 
-A pure library (no zenoh, no files, no clock): the imitator node and the in-process harness feed a
+A pure library (no zenoh, no files, no clock): the imitator's brain (in its node or in the in-process runner) feeds a
 :class:`Learner` the pieces the segmenter recognised in every demonstrator's stream and the referee's
 events, and read back items seen (for acting), predictions, LPs and the main repertoire.
 docs/learning.md explains the mechanisms.

@@ -128,7 +128,8 @@ class Segment:
     def to_recognized(self, imitator: str, demonstrator: str, t: float | None = None) -> Recognized:
         return Recognized(t=self.end_t if t is None else t, imitator=imitator, demonstrator=demonstrator,
                           label=self.label, start_t=self.start_t, end_t=self.end_t, frames=self.frames,
-                          dx=self.dx, dy=self.dy, dtheta=self.dtheta, score=self.score)
+                          dx=self.dx, dy=self.dy, dtheta=self.dtheta,
+                          score=self.score if math.isfinite(self.score) else Recognized.NO_SCORE)
 
 
 @dataclass
