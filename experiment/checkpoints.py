@@ -119,8 +119,9 @@ class Checkpoints:
 
 def run_key(team_raw: Mapping[str, Any], params: Any, model: str, together: bool) -> str:
     """What a finished part's figures depend on (the team file, the self-model, every setting but the seed list,
-    the folder and how the parts are scheduled): a part is resumed only when its key matches."""
-    skip = ("seeds", "out", "lp_history_seed", "jobs", "cluster", "extra")
+    the baselines chosen, the folder and how the parts are scheduled): a part is resumed only when its key
+    matches, so a run given more baselines or seeds later reuses every part it already played."""
+    skip = ("seeds", "baselines", "out", "lp_history_seed", "jobs", "cluster", "extra")
     fields = {k: v for k, v in params_to_dict(params).items() if k not in skip}
     blob = {"version": PART_VERSION, "team": team_raw, "model": model, "params": fields, "together": together}
     return hashlib.sha1(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()[:16]

@@ -195,6 +195,13 @@ def test_a_stopped_command_prints_and_writes_what_it_played_and_how_to_resume(mo
     assert main(resume) == 0
     assert "demonstrations: resumed from" in capsys.readouterr().out
     assert json.loads((out / "summary.json").read_text())["status"] == "complete"
+    # given one more baseline, the same run plays only that one: every finished part is reused
+    more = [a if a != "random" else "random,mimic_best" for a in args]
+    assert main(more) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "complete"
+    assert [e["agent"] for e in summary["episodes"]] == ["mimic_best", "mimic_best"]
+    assert {"imitator", "random", "mimic_best"} <= set(json.loads((out / "results.json").read_text())["agents"])
 
 
 def test_seeds_have_roles_and_a_run_has_one():
