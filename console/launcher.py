@@ -351,7 +351,9 @@ class Launcher:
         path = self.run_dir / "config" / f"{spec.name}.json"
         return [self.python, "-m", spec.module, "--config", str(path)]
 
-    def start(self) -> None:
+    def start(self, before_nodes: Callable[[str], None] | None = None) -> None:
+        """Start the router, then every node. `before_nodes(endpoint)` runs once the router listens and before
+        any node starts: a listener that must hear the run's first message subscribes there."""
         from .selfmodel import SelfModelError, ensure_self_models  # loads the sim and the learning: only now
 
         try:  # before anything runs: an imitator never starts without its self-model
@@ -396,6 +398,8 @@ class Launcher:
         # what every tool finds the team by (runtime/zconfig.py find_run): its router and its name
         (self.run_dir / ENDPOINT_FILE).write_text(self.endpoint + "\n")
         (self.run_dir / TEAM_FILE).write_text(self.team.name + "\n")
+        if before_nodes is not None:
+            before_nodes(self.endpoint)
         linked = self._link_latest()  # only now: a launch that failed never hides the running one
         self.say(f"team {self.team.name}: router {self.endpoint}, logs in {self.run_dir}")
         if linked:
@@ -410,6 +414,12 @@ class Launcher:
             self.say(f"started {spec.name} (pid {child.process.pid}): python -m {spec.module}")
 
     # ------------------------------------------------------------ supervise
+    def main_exited(self) -> bool:
+        """Whether a main node (the sim) has exited and the next :meth:`poll` will end the run: a listener
+        can take its last messages first, while the router still runs."""
+        return any(c.spec.main and not c.done and c.process is not None and c.process.poll() is not None
+                   for c in self.children.values())
+
     def poll(self) -> LaunchResult | None:
         """Check every child once; restart per policy. Returns a result when the run is over."""
         now = time.monotonic()

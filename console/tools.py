@@ -416,8 +416,9 @@ def rejections(counters: dict[str, int]) -> dict[str, int]:
     return dict(out)
 
 
-def nodes(settings: ZenohSettings, prefix: str, *, listen: float = 1.5, out: IO[str] = sys.stdout) -> dict[str, dict]:
-    """List live nodes (liveliness tokens under ``<prefix>/alive/*``) with their latest heartbeat."""
+def nodes(settings: ZenohSettings, prefix: str, *, listen: float = 5.0, out: IO[str] = sys.stdout) -> dict[str, dict]:
+    """List live nodes (liveliness tokens under ``<prefix>/alive/*``) with their latest heartbeat, waiting up to
+    `listen` s for every live node's status (each node sends one about every second; a busy one later)."""
     status: dict[str, NodeStatus] = {}
 
     def on_status(sample: zenoh.Sample) -> None:
@@ -431,7 +432,9 @@ def nodes(settings: ZenohSettings, prefix: str, *, listen: float = 1.5, out: IO[
         sub = session.declare_subscriber(f"{prefix}/status/*", on_status)
         alive = sorted(str(r.ok.key_expr).rsplit("/", 1)[-1]
                        for r in session.liveliness().get(f"{prefix}/alive/*", timeout=2.0) if r.ok is not None)
-        time.sleep(listen)
+        deadline = time.monotonic() + listen
+        while time.monotonic() < deadline and not all(name in status for name in alive):
+            time.sleep(0.05)
         sub.undeclare()
     table = {}
     for name in alive:

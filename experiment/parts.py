@@ -80,6 +80,8 @@ POLICY_AGENTS: dict[str, PolicyAgent] = {
 }
 #: The part that plays the imitator and every demonstrator in one launched rotation.
 LAUNCHED_TEAM = "team"
+#: Seconds a launched part waits, once the sim has exited, for episode events still on their way to it.
+LAST_EVENTS_TIMEOUT = 5.0
 
 
 @dataclass(frozen=True)
@@ -589,17 +591,29 @@ def _launch(team: Team, run_dir: Path, imitator: str, expected: int, sim_seconds
     if problems:
         raise ExperimentError("the generated team does not load: " + "; ".join(str(p) for p in problems))
     launcher = Launcher(team, run_dir, quiet=True)
-    launcher.start()
     ev: Evaluator | None = None
     result = None
+
+    def listen(endpoint: str) -> None:  # before the sim starts: its first episode's start is heard
+        nonlocal ev
+        ev = Evaluator(team.name, imitator, endpoint)
+
     try:
-        ev = Evaluator(team.name, imitator, launcher.endpoint)
+        launcher.start(before_nodes=listen)
+        assert ev is not None
         deadline = time.monotonic() + params.launch_slack + params.launch_wall_factor * sim_seconds
+        main_gone: float | None = None
         while result is None:
-            result = launcher.poll()
             for e in ev.drain():
                 if e.event in OUTCOMES:
                     say.episode(e.robot or "everyone", e.event, float(e.detail.get("episode_t", 0.0)))
+            if launcher.main_exited() and len(ev.episodes()) < expected:
+                # the sim's last events may still be in the router, which poll() stops with the team
+                main_gone = time.monotonic() if main_gone is None else main_gone
+                if time.monotonic() - main_gone < LAST_EVENTS_TIMEOUT:
+                    time.sleep(0.05)
+                    continue
+            result = launcher.poll()
             if result is None and time.monotonic() > deadline:
                 launcher.request_stop(f"the experiment's wall-time bound for this part passed; logs: {run_dir}")
             time.sleep(0.05)

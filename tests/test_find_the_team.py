@@ -91,7 +91,7 @@ def test_the_watch_commands_work_as_written_on_small_toml_with_run_dir(checkout,
         assert export, launch.text()[-2000:]
         (tmp_path / ".venv").symlink_to(checkout / ".venv")  # the same install, in a directory with no runs/
         other = _Shell(tmp_path, f"env {export.group(1)} protege nodes")
-        assert other.proc.wait(timeout=60) == 0 and other.shows(r"^tank .*state=running"), other.text()
+        assert other.finish(60) == 0 and other.shows(r"^tank .*state=running"), other.text()
         other.interrupt()
         assert any("PROTEGE_RUN" in line and "team small" in line for line in other.err), other.text()
     finally:

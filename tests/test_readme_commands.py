@@ -228,6 +228,13 @@ class _Shell:
             for t in self._threads:
                 t.join(timeout=5)
 
+    def finish(self, timeout: float = 60.0) -> int:
+        """Wait for a command that ends by itself, and for its last lines: its exit code."""
+        code = self.proc.wait(timeout=timeout)
+        for t in self._threads:
+            t.join(timeout=5)
+        return code
+
     def text(self) -> str:
         return "".join(self.out) + "".join(self.err)
 
