@@ -36,9 +36,9 @@ def start_router(port: int | None = None) -> tuple[subprocess.Popen, str]:
     endpoint = tcp_endpoint(port)
     proc = subprocess.Popen([sys.executable, "-m", "protege.runtime.router", "--listen", endpoint],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    if not wait_for_port(LOOPBACK, port, 10.0):
+    if not wait_for_port(LOOPBACK, port, 60.0):  # a router starts in about a second; a saturated machine, later
         proc.kill()
-        raise RuntimeError("router did not start")
+        raise RuntimeError(f"router did not start on {endpoint} within 60 s (exit code {proc.poll()})")
     return proc, endpoint
 
 
