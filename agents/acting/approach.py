@@ -182,16 +182,5 @@ def _corners(u: np.ndarray, v: np.ndarray, phi: np.ndarray, axis: np.ndarray,
 def _interpolate(values: np.ndarray, u: np.ndarray, v: np.ndarray, phi: np.ndarray, axis: np.ndarray,
                  p: ApproachParams) -> np.ndarray:
     """Trilinear interpolation of the grid (positions clipped to it, heading wrapped)."""
-    n, h = len(axis), p.headings
-    fu = np.clip((u - axis[0]) / p.cell, 0, n - 1 - 1e-9)
-    fv = np.clip((v - axis[0]) / p.cell, 0, n - 1 - 1e-9)
-    fk = ((phi + math.pi) / (2 * math.pi / h)) % h
-    i0, j0, k0 = fu.astype(np.int64), fv.astype(np.int64), fk.astype(np.int64)
-    du, dv, dk = fu - i0, fv - j0, fk - k0
-    k1 = (k0 + 1) % h
-    out = np.zeros(len(u))
-    for i, wi in ((i0, 1 - du), (i0 + 1, du)):
-        for j, wj in ((j0, 1 - dv), (j0 + 1, dv)):
-            for k, wk in ((k0, 1 - dk), (k1, dk)):
-                out += wi * wj * wk * values[np.minimum(i, n - 1), np.minimum(j, n - 1), k]
-    return out
+    idx, w = _corners(u, v, phi, axis, p)
+    return (values.reshape(-1)[idx] * w).sum(axis=1)
