@@ -25,14 +25,9 @@ from protege.runtime.config import ConfigError
 from protege.runtime.geometry import DEFAULT_FIELD, Pose2D
 from protege.runtime.messages import BallDetection, DetectionFrame, RobotDetection, RobotPose
 
+from support.skills import view_of
+
 WHEELED, TANK, HUMANOID = profile("wheeled"), profile("tank"), profile("humanoid")
-
-
-def view_of(me: tuple[float, float, float], ball: tuple[float, float], t: float = 1.0, robot: str = "me") -> WorldView:
-    v = WorldView()
-    v.observe_robot(robot, *me, t=t)
-    v.observe_ball(*ball, t=t)
-    return v
 
 
 def rng(seed: int = 0) -> np.random.Generator:

@@ -3,7 +3,6 @@ they are still demonstrators the robot node can run (the conformance checker, th
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,9 +14,7 @@ from protege.agents.demonstrators.weak import HesitantSkill, NudgerSkill
 from protege.hardware.profiles import profile
 from protege.console.team import load_team
 
-sys.path.insert(0, str(Path(__file__).parent))
-from test_skills import view_of  # noqa: E402
-from test_skills_harness import play  # noqa: E402
+from support.skills import play, view_of
 
 HESITANT = "protege.agents.demonstrators.weak:HesitantSkill"
 NUDGER = "protege.agents.demonstrators.weak:NudgerSkill"
