@@ -290,12 +290,15 @@ class Predictions:
 
 
 def build_predictions(seen: Sequence[Seen], codes: np.ndarray, lp: Mapping[str, float], main_weight: float,
-                      self_weight: float) -> Predictions:
+                      self_weight: float, self_credit: str = "all") -> Predictions:
     """Count, per model, which item followed which in each situation code (and in any code: key -1). A
     demonstrator's own model counts its items alike; the main model counts everyone's by LP and the imitator's
-    own by `self_weight`."""
+    own by `self_weight` (with `self_credit` "useful", only its items whose discounted return was positive: what
+    it did and led nowhere is not a habit to predict)."""
     tables: dict[str, dict[tuple[str, int], dict[str, float]]] = {}
     for s, c in zip(seen, codes):
+        if s.who == "self" and self_credit == "useful" and not s.ret > 0:
+            continue
         who_weight = self_weight if s.who == "self" else lp.get(s.who, 0.5)
         for model, w in ((s.who, 1.0), ("main", who_weight)):
             t = tables.setdefault(model, {})
@@ -356,7 +359,7 @@ class PredictivePolicy:
             self.situations = SituationCodes.fit(feats, params.situation_codes)
             if self.situations is not None:
                 self.predictions = build_predictions(usable, self.situations.codes(feats), lp, params.main_weight,
-                                                     params.self_weight)
+                                                     params.self_weight, params.self_credit)
 
     # ------------------------------------------------------------ rollouts
     def rollout(self, view: Situation, candidates: Sequence[Candidate]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -426,6 +429,8 @@ class PredictivePolicy:
         if self.predictions is not None and self.situations is not None:
             code = int(self.situations.codes(here)[0]) if p.conditioned else -1
             share, model = self.predictions.share(self.last, code, items)
+        if p.prediction_gate:  # a model's expectation does not take an item predicted to lose value
+            share = np.where(gain[idx] > 0, share, 0.0)
         score = gain[idx] + p.prediction_weight * share
         for j, item in enumerate(items):
             if item in self._penalties:
