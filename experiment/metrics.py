@@ -238,8 +238,9 @@ def paired(records: Sequence[EpisodeRecord], a: str, b: str) -> Comparison | Non
 
 # ---------------------------------------------------------------- why an episode failed
 
-#: Failure causes, in the order they are tested (the first that fits names the miss).
-CAUSES: tuple[str, ...] = ("own_goal", "stalled", "ball_in_corner", "ball_at_wall", "ball_unseen", "elsewhere")
+#: Failure causes, in the order they are tested (the first that fits names the miss). Where the ball ended comes
+#: before "stalled": a robot that stopped against a ball in a corner missed because of the corner.
+CAUSES: tuple[str, ...] = ("own_goal", "ball_in_corner", "ball_at_wall", "stalled", "ball_unseen", "elsewhere")
 
 
 @dataclass(frozen=True)
@@ -266,16 +267,16 @@ def failure_cause(record: EpisodeRecord, half_length: float, half_width: float,
     if not traj:
         return "elsewhere"
     end = traj[-1]
-    recent = [p for p in traj if p.t >= end.t - params.stall_seconds]
-    if end.t >= params.stall_seconds and recent and max(
-            math.hypot(p.x - recent[0].x, p.y - recent[0].y) for p in recent) < params.stall_distance:
-        return "stalled"
     near_end = abs(end.ball_x) > half_length - params.wall
     near_side = abs(end.ball_y) > half_width - params.wall
     if near_end and near_side:
         return "ball_in_corner"
     if near_end or near_side:
         return "ball_at_wall"
+    recent = [p for p in traj if p.t >= end.t - params.stall_seconds]
+    if end.t >= params.stall_seconds and recent and max(
+            math.hypot(p.x - recent[0].x, p.y - recent[0].y) for p in recent) < params.stall_distance:
+        return "stalled"
     if ball_seen is not None:
         window = [t for t in ball_seen if t >= end.t - params.unseen_seconds]
         frames = params.unseen_seconds / frame_period
