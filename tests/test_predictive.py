@@ -145,6 +145,31 @@ def test_lp_weights_each_model_and_the_main_model_counts_the_imitators_own_play(
     assert model == "good"  # the model whose prediction is the most confident, times its weight
 
 
+def _habit(n: int = 60) -> list[Seen]:
+    """A demonstrator that only ever turns left after turning left, wherever it is and the ball."""
+    rng = np.random.default_rng(1)
+    out = []
+    for _ in range(n):
+        x, y, th = rng.uniform(-0.8, 0.5), rng.uniform(-0.4, 0.4), rng.uniform(-3.0, 3.0)
+        bx, by = rng.uniform(-0.5, 0.8), rng.uniform(-0.5, 0.5)
+        out.append(Seen("demo", "turn_left", "turn_left", ("turn_left",), (x, y, th, bx, by, 0.0),
+                        (x, y, th + 0.4, bx, by, 0.0), (0.0, 0.0, 0.4), 0.3, 0.0))
+    return out
+
+
+def test_the_prediction_gate_keeps_a_predicted_habit_from_spinning_the_robot_in_place():
+    """The spin trap: after a turn, the models predict another turn so strongly that the share outweighs the
+    gain of driving at the ball it faces; gated, a share counts only for an item predicted to gain."""
+    facing_the_ball = Situation(-0.5, 0.0, 0.0, (0.2, 0.0), t=0.0)
+    chosen = {}
+    for gate in (False, True):
+        policy = PredictivePolicy(candidates_for(_items(), EFFECTS), EFFECTS, _habit(), {"demo": 1.0},
+                                  ActingParams(prediction_gate=gate), radius=RADIUS, pieces=_pushes())
+        policy.executed("turn_left")
+        chosen[gate] = policy.choose(facing_the_ball).option.name
+    assert chosen == {False: "turn_left", True: "forward"}
+
+
 def test_walls_stop_the_robot_and_the_ball_but_the_goal_mouth_lets_them_in():
     f = DEFAULT_FIELD
     x, y = walls(np.array([2.0, 2.0, 0.0]), np.array([0.0, 0.6, 2.0]), RADIUS)

@@ -54,9 +54,8 @@ class ActingParams:
     main_weight: float = 1.0  # predictive: the main model's weight among the predicting models (a demonstrator's:
     # its LP)
     self_weight: float = 1.0  # predictive: how much the imitator's own practice counts, as a demonstrator's LP
-    self_credit: Literal["all", "useful"] = "all"  # predictive: which of its own items the predictions count
-    # (useful: only those whose discounted return was positive, so a habit that led nowhere is not predicted)
-    prediction_gate: bool = False  # predictive: a predicted share counts only for an item predicted to gain
+    prediction_gate: bool = True  # predictive: a predicted share counts only for an item predicted to gain (off:
+    # a habit the models predict, such as one more turn, can outweigh driving at the ball and spin the robot)
     behaviours: bool = True  # predictive: behaviours are candidates (False: the no-behaviours ablation)
     conditioned: bool = True  # predictive: predictions conditioned on the situation code (False: the bare n x n)
     value_half_life: float = 4.0  # predictive: s; the approach map's horizon (usefulness this far ahead counts half)

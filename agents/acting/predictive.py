@@ -16,7 +16,8 @@ unseen, what it did last):
    next-item confidences per (last item, situation code), the situation coded by a codebook learned from every
    situation an item was seen to start in, as the primitives use a codebook of motions);
 4. each item scores ``(usefulness + discounted end value - value here) / its duration`` (usefulness per unit
-   of time) at the k that scores best, plus ``prediction_weight`` x its predicted share; the best runs as a
+   of time) at the k that scores best, plus ``prediction_weight`` x its predicted share (an item predicted to
+   lose value gets no share: a predicted habit does not take it); the best runs as a
    closed-loop option, primitive by primitive, until it ends or the robot or the ball leaves its rollout.
 
 Nothing here knows soccer strategy: what is worth doing comes from the usefulness criteria and the models
@@ -290,15 +291,12 @@ class Predictions:
 
 
 def build_predictions(seen: Sequence[Seen], codes: np.ndarray, lp: Mapping[str, float], main_weight: float,
-                      self_weight: float, self_credit: str = "all") -> Predictions:
+                      self_weight: float) -> Predictions:
     """Count, per model, which item followed which in each situation code (and in any code: key -1). A
     demonstrator's own model counts its items alike; the main model counts everyone's by LP and the imitator's
-    own by `self_weight` (with `self_credit` "useful", only its items whose discounted return was positive: what
-    it did and led nowhere is not a habit to predict)."""
+    own by `self_weight`."""
     tables: dict[str, dict[tuple[str, int], dict[str, float]]] = {}
     for s, c in zip(seen, codes):
-        if s.who == "self" and self_credit == "useful" and not s.ret > 0:
-            continue
         who_weight = self_weight if s.who == "self" else lp.get(s.who, 0.5)
         for model, w in ((s.who, 1.0), ("main", who_weight)):
             t = tables.setdefault(model, {})
@@ -359,7 +357,7 @@ class PredictivePolicy:
             self.situations = SituationCodes.fit(feats, params.situation_codes)
             if self.situations is not None:
                 self.predictions = build_predictions(usable, self.situations.codes(feats), lp, params.main_weight,
-                                                     params.self_weight, params.self_credit)
+                                                     params.self_weight)
 
     # ------------------------------------------------------------ rollouts
     def rollout(self, view: Situation, candidates: Sequence[Candidate]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
