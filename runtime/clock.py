@@ -43,6 +43,7 @@ from typing import Callable, Iterable, Protocol
 
 from .config import ConfigError, build_params
 from .messages import Ack, Clock
+from .trace import tracer
 
 log = logging.getLogger("protege.clock")
 
@@ -320,6 +321,7 @@ class LockstepParticipant:
         self._last_wall: float | None = None
         self._last_refusal_log = -math.inf
         self._clock_key = node.keys.clock()
+        self.trace = tracer(node.name)  # bench_team's hop timestamps (runtime/trace.py); None: off
         bounds = getattr(node, "bounds", None)
         if bounds is not None:  # the node's input bounds judge received ticks by the same rules
             bounds.follow_clock(SimClock(params.max_tick_jump, params.switch_quiet, wall))
@@ -338,6 +340,8 @@ class LockstepParticipant:
     def hold(self, tick: int) -> None:
         with self._lock:
             self._held.add(tick)
+        if self.trace is not None:
+            self.trace.mark("hold", tick)
 
     def release(self, tick: int) -> None:
         with self._lock:
@@ -370,6 +374,8 @@ class LockstepParticipant:
             self.node.log.warning("clock: ticks resumed after %.1f s without one (tick %d -> %d)",
                                   now_wall - self._last_wall, self.clock.tick, message.tick)
         self._last_wall = now_wall
+        if self.trace is not None:
+            self.trace.mark("tick_in", message.tick)
         if self.clock.tick >= 0 and message.run != self.clock.run:
             self.node.log.warning("clock: a new run %r (was %r at tick %d): time restarts at tick %d; resetting",
                                   message.run, self.clock.run, self.clock.tick, message.tick)
@@ -393,6 +399,8 @@ class LockstepParticipant:
     def _ack(self, tick: int) -> None:
         if self.lockstep:
             self._ack_pub.put(Ack(node=self.node.name, tick=tick, run=self.clock.run))
+            if self.trace is not None:
+                self.trace.mark("ack", tick)
 
 
 class ClockMaster:
@@ -418,6 +426,7 @@ class ClockMaster:
                                        rejoin_wait=params.rejoin_wait)
         self.tick = -1
         self.t = 0.0
+        self.trace = tracer(node.name)  # bench_team's hop timestamps (runtime/trace.py); None: off
         self._pub = node.publisher(node.keys.clock(), Clock, express=True)
         node.subscribe(node.keys.acks(), Ack, self._on_ack, depth=4096)
         self._lock = threading.Lock()
@@ -487,6 +496,8 @@ class ClockMaster:
         with self._lock:
             refused = self.barrier.ack(sender, message.tick)
             current = self.tick
+        if refused is None and self.trace is not None:
+            self.trace.mark(f"ack_in/{sender}", message.tick)
         if refused == "ahead":
             self._reject(key, refused, f"{sender} acked tick {message.tick}, ahead of the current tick {current}")
         elif refused:
@@ -552,6 +563,8 @@ class ClockMaster:
         message = Clock(tick=self.tick, t=self.t, dt=self.params.dt, lockstep=self.lockstep, run=self.run)
         self._pub.put(message)
         self._last, self._last_sent = message, time.monotonic()
+        if self.trace is not None:
+            self.trace.mark("clock", self.tick)
         return message
 
     def dropped(self) -> set[str]:

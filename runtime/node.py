@@ -41,7 +41,8 @@ import zenoh
 from .bounds import BoundsParams, InputBounds, Rejected, decode_bounded, field_from_env, unpacker
 from .config import ConfigError
 from .keys import Keys
-from .messages import CameraFrame, Message, NodeStatus
+from .messages import CameraFrame, DetectionFrame, Message, NodeStatus
+from .trace import tracer
 from .zconfig import ZenohSettings, open_session
 
 if TYPE_CHECKING:
@@ -211,6 +212,7 @@ class Node:
         self._warned_lock = threading.Lock()
         self._started = time.monotonic()
         self._status_pub: TypedPublisher[NodeStatus] | None = None
+        self.trace = tracer(name)  # bench_team's hop timestamps (runtime/trace.py); None: off
         #: Set by a subclass that follows the sim clock; then :meth:`now` is sim time.
         self.participant: LockstepParticipant | None = None
         self._closers: list[tuple[Callable[[], None], str]] = []
@@ -517,7 +519,13 @@ class Node:
             while budget and (sub.queue or (self._take_arrivals() and sub.queue)):
                 budget -= 1
                 message, key = sub.queue.popleft()
-                self._call(sub.handler, message, key)
+                if self.trace is not None and sub.message_type is DetectionFrame:
+                    ms = round(1000 * message.t_capture)
+                    self.trace.mark("det_in_ms", ms)
+                    self._call(sub.handler, message, key)
+                    self.trace.mark("det_done_ms", ms)
+                else:
+                    self._call(sub.handler, message, key)
                 handled += 1
         now = time.monotonic()
         next_due = now + timeout

@@ -39,6 +39,7 @@ from ..hardware.profiles import Actuation, profile
 from ..runtime.clock import ClockMaster
 from ..runtime.keys import Keys
 from ..runtime.messages import CameraFrame, EpisodeEvent, EpisodeTruth, Truth, TruthRobot, TruthView
+from ..runtime.trace import tracer
 from ..runtime.node import PARENT_ENV, SIM_JOURNAL, STATE_DIR_ENV, Node, configure_logging, run_node_cli
 from ..runtime.zconfig import ZenohSettings
 from .bodies import DifferentialBody
@@ -180,6 +181,7 @@ class SimNode:
         self.publish_seconds = 0.0
         self.frames = 0
         self.frame_bytes = 0
+        self.trace = tracer(node.name)  # bench_team's hop timestamps (runtime/trace.py); None: off
 
     # ------------------------------------------------------------ hosts
     def _default_hosts(self) -> list[ActuationHost]:
@@ -336,9 +338,13 @@ class SimNode:
             image = self.renderer.render(cam.spec, scene, self.render_rng, self.config.sim.render)
             data, fmt = encode_frame(image, self.config.sim.frame_format, self.config.sim.jpeg_quality)
             t1 = time.perf_counter()
+            if self.trace is not None:
+                self.trace.mark("render", tick)
             cam.publisher.put(CameraFrame(seq=cam.seq, t_capture=t, camera=cam.spec.name, width=cam.spec.width,
                                           height=cam.spec.height, format=fmt, data=data))
             t2 = time.perf_counter()
+            if self.trace is not None:
+                self.trace.mark("frame", tick)
             if self.truth_pub is not None:  # what this frame could show: detection rates from the outside
                 params = self.config.sim.render
                 shown = self.renderer.visible_hats(cam.spec, scene, params=params)
@@ -356,11 +362,15 @@ class SimNode:
 
     def advance(self) -> None:
         """One tick: physics, referee, outputs, clock."""
+        if self.trace is not None:
+            self.trace.mark("begin", self.world.tick + 1)
         events = self.world.step(self._on_substep)
         self._report_wheels()
         self._handle(events)
         if self.done:
             return
+        if self.trace is not None:
+            self.trace.mark("step", self.world.tick)
         self.publish_state()
         self._publish_tick()
 

@@ -157,8 +157,11 @@ def run(config: VisionConfig, zenoh_settings: ZenohSettings | None = None, *, du
             st.detail = self.detail
             return st
 
+    from ..runtime.trace import tracer
+
     keys = Keys(config.team)
     pipeline = VisionPipeline(config)
+    trace = tracer(config.node_name)  # bench_team's hop timestamps, keyed by capture time in ms; None: off
     v = config.vision
     if v.cv_threads > 0:
         cv2.setNumThreads(v.cv_threads)
@@ -222,8 +225,13 @@ def run(config: VisionConfig, zenoh_settings: ZenohSettings | None = None, *, du
                         seen[name] = now
                 if frame is not None:
                     node.counters.add("frames_in")
+                    ms = round(1000 * frame.t_capture)
+                    if trace is not None:
+                        trace.mark("frame_in_ms", ms)
                     bad_before = pipeline.counters["bad_frames"]
                     out = pipeline.process(frame)
+                    if trace is not None:
+                        trace.mark("detected_ms", ms)
                     if pipeline.counters["bad_frames"] > bad_before:
                         node.counters.add("frames_bad", pipeline.counters["bad_frames"] - bad_before)
                     publish_calibration()
@@ -237,6 +245,8 @@ def run(config: VisionConfig, zenoh_settings: ZenohSettings | None = None, *, du
                             if pub is not None:
                                 pub.put(pose)
                         node.counters.add("detections_out")
+                        if trace is not None:
+                            trace.mark("published_ms", ms)
                     else:
                         node.counters.add("frames_not_published")
                     if gate is not None:
