@@ -325,7 +325,10 @@ class LockstepParticipant:
         bounds = getattr(node, "bounds", None)
         if bounds is not None:  # the node's input bounds judge received ticks by the same rules
             bounds.follow_clock(SimClock(params.max_tick_jump, params.switch_quiet, wall))
-        self._ack_pub = node.publisher(node.keys.ack(node.name), Ack, express=True)
+        # block, not drop: the members' acks of one tick reach the router together, and zenoh's default drops
+        # an express sample whose queue toward the sim is full for 1 ms (a descheduled router on a busy host);
+        # a lost ack stalls the whole team until the tick's re-send (resend_interval). An ack is ~40 bytes.
+        self._ack_pub = node.publisher(node.keys.ack(node.name), Ack, express=True, block=True)
         node.subscribe(self._clock_key, Clock, self._on_clock, depth=4096)
         if lockstep:
             node._declared.append(node.session.liveliness().declare_token(node.keys.lockstep(node.name)))

@@ -2,6 +2,7 @@ import threading
 import time
 
 import pytest
+import zenoh
 
 from protege.runtime.clock import ClockMaster, ClockParams, LockstepBarrier, LockstepParticipant
 from protege.runtime.keys import Keys
@@ -71,6 +72,8 @@ def test_lockstep_over_zenoh(zenoh_client):
     ready.wait(5)
     with Node("sim", keys=keys, zenoh_settings=zenoh_client) as sim:
         master = ClockMaster(sim, ClockParams(ack_timeout=5.0))
+        qos: list[object] = []  # how each ack was sent: never dropped (a lost ack stalls the team a re-send long)
+        raw = sim.session.declare_subscriber(keys.acks(), lambda smp: qos.append(smp.congestion_control))
         assert master.wait_for({"slowpoke"}, timeout=5) == set()
         published = 0
         while published < 30:
@@ -82,9 +85,11 @@ def test_lockstep_over_zenoh(zenoh_client):
         while not master.ready():
             sim.spin_once(0.002)
         assert not master.dropped()
+        raw.undeclare()
     done.set()
     thread.join(5)
-    assert seen == list(range(30))  # every tick, in order, none skipped while the master waited
+    assert seen == list(range(30))
+    assert qos and all(c == zenoh.CongestionControl.BLOCK for c in qos)  # every tick, in order, none skipped while the master waited
 
 
 @pytest.mark.integration
