@@ -28,6 +28,7 @@ import argparse
 import collections
 import itertools
 import logging
+import math
 import os
 import signal
 import sys
@@ -69,6 +70,9 @@ QUEUE_DEPTH = 256
 #: Samples decoded at a time before their handlers run: few decoded messages are alive at once (a backlog stays
 #: undecoded bytes, which the garbage collector does not walk), and the handlers are not starved by a flood.
 DECODE_BATCH = 64
+#: s of sim time: a capture stamped at most this far after a lockstep node's current tick waits for its tick
+#: (Node._due); farther ones are not held (another run's time, or a forgery the input bounds let through).
+FRAME_HOLD_HORIZON = 1.0
 #: Exit status by which a node says its config is wrong: the launcher does not restart it (it cannot help).
 CONFIG_ERROR_EXIT = 2
 #: Seconds a handler may keep the loop after SIGINT/SIGTERM before the signal interrupts it: a node stops within
@@ -171,7 +175,7 @@ class _Subscription:
     message_type: type[Message] | None  # None: raw bytes
     handler: Callable[[Any, str], None]
     arrived: collections.deque  # (arrival number, payload, key) as zenoh delivered them, not yet decoded
-    queue: collections.deque  # (message, key) decoded and within bounds, for the handler
+    queue: collections.deque  # (arrival number, message, key) decoded and within bounds, for the handler
     zsub: Any = None
 
 
@@ -450,8 +454,8 @@ class Node:
         if len(waiting) == 1:  # the common case: nothing to merge
             sub = waiting[0]
             for _ in range(min(len(sub.arrived), batch)):
-                _, payload, key = sub.arrived.popleft()
-                self._accept_into(sub, payload, key)
+                n, payload, key = sub.arrived.popleft()
+                self._accept_into(sub, n, payload, key)
             return True
         before = next(self._arrivals)  # what arrives while this runs is taken next time: the pass ends
         for _ in range(batch):
@@ -465,11 +469,11 @@ class Node:
                     first, first_n = sub, n
             if first is None:
                 break
-            _, payload, key = first.arrived.popleft()
-            self._accept_into(first, payload, key)
+            n, payload, key = first.arrived.popleft()
+            self._accept_into(first, n, payload, key)
         return True
 
-    def _accept_into(self, sub: _Subscription, payload: bytes, key: str) -> None:
+    def _accept_into(self, sub: _Subscription, number: int, payload: bytes, key: str) -> None:
         try:
             message = self.accept(sub.message_type, payload, key)
         except Exception:  # a bug in the bounds must not stop the loop either
@@ -479,7 +483,7 @@ class Node:
             return
         if len(sub.queue) == sub.queue.maxlen:
             self.counters.add(f"overflow/{key}")
-        sub.queue.append((message, key))
+        sub.queue.append((number, message, key))
 
     def query(self, key: str, message_type: type[M], timeout: float = 2.0) -> list[M]:
         """Ask whoever serves `key` (a queryable) and return its replies that decode within the node's bounds.
@@ -510,15 +514,55 @@ class Node:
         finally:
             self._in_round = False
 
+    def _due(self, message: Any) -> bool:
+        """May `message` be handled now? A capture (detections, a pose, a camera frame) waits until this node
+        has handled the last tick before it: what a node following the sim clock (:attr:`participant`) knows
+        when it acts on tick k is exactly what was captured before t_k (a lockstep frame of t_k is seen at
+        k + 1: one frame late, as a real camera's is), whichever of the tick and the capture reached it first.
+        A capture more than ``FRAME_HOLD_HORIZON`` ahead of the tick (another run's time, a forgery the input
+        bounds let through) is not held: its handler judges it."""
+        p = self.participant
+        if p is None:
+            return True
+        t = getattr(message, "t_capture", None)
+        if t is None:
+            return True
+        if p.clock.tick < 0:  # before the first tick: what the first ticks are about waits for them
+            return t < -1e-9 or t > FRAME_HOLD_HORIZON
+        now = p.clock.t
+        return t < now + p.params.dt - 1e-9 or t > now + FRAME_HOLD_HORIZON
+
     def _dispatch(self, timeout: float) -> int:
         handled = 0
-        for sub in self._subs:
-            # at most a queue's worth per round: a flood on one key (faster than its handler) starves neither the
-            # other keys nor the timers, the heartbeat among them; what cannot wait overflows, counted
-            budget = sub.queue.maxlen or QUEUE_DEPTH
-            while budget and (sub.queue or (self._take_arrivals() and sub.queue)):
-                budget -= 1
-                message, key = sub.queue.popleft()
+        # the handlers in arrival order across the subscriptions (a clock tick before the detections that came
+        # after it), at most a queue's worth per subscription and round: a flood on one key (faster than its
+        # handler) starves neither the other keys nor the timers, the heartbeat among them; what cannot wait
+        # overflows, counted. A capture stamped after this node's tick waits for the tick (_due).
+        slots = [[sub, sub.queue.maxlen or QUEUE_DEPTH, False] for sub in self._subs]  # [sub, budget, held]
+        passes = sum(s[1] for s in slots) // DECODE_BATCH + 1  # decoding is bounded by the budgets too
+        held = False
+        while True:
+            best = None
+            best_n = 0
+            for slot in slots:
+                q = slot[0].queue
+                if q and slot[1] > 0 and not slot[2] and (best is None or q[0][0] < best_n):
+                    best, best_n = slot, q[0][0]
+            if best is None:
+                if passes <= 0 or not self._take_arrivals():
+                    break
+                passes -= 1
+                continue
+            sub = best[0]
+            q = sub.queue
+            # alone with samples (queues fill only in _take_arrivals, above): a run of them without looking again
+            run = 1 if held or any(s is not best and s[0].queue for s in slots) else min(len(q), best[1])
+            for _ in range(run):
+                if not self._due(q[0][1]):
+                    best[2] = held = True  # this key waits for a tick (later samples too, in order); others go on
+                    break
+                best[1] -= 1
+                _, message, key = q.popleft()
                 if self.trace is not None and sub.message_type is DetectionFrame:
                     ms = round(1000 * message.t_capture)
                     self.trace.mark("det_in_ms", ms)
@@ -527,6 +571,10 @@ class Node:
                 else:
                     self._call(sub.handler, message, key)
                 handled += 1
+                if held:  # that handler may have been the tick a held key waits for: look at it again
+                    held = False
+                    for slot in slots:
+                        slot[2] = False
         now = time.monotonic()
         next_due = now + timeout
         for timer in self._timers:

@@ -155,3 +155,51 @@ def test_a_flood_faster_than_its_handler_starves_neither_the_timers_nor_other_ke
     else:
         assert 0 < handled["flood"] <= 3 * 50
     assert node.counters.get(f"overflow/{flood_key}") >= 10  # the oldest of the 60 went at once, counted
+
+
+def test_handlers_run_in_arrival_order_and_a_capture_waits_for_its_tick():
+    """A lockstep member acts on tick k knowing exactly what was captured before t_k, however the samples raced:
+    handlers run in arrival order across keys, and detections captured at t_k, even when they came first, wait
+    until the node has handled tick k (so a busy machine cannot make a robot see a frame a tick early)."""
+    from types import SimpleNamespace
+
+    from protege.runtime.clock import ClockParams, SimClock
+    from protege.runtime.messages import DetectionFrame
+
+    keys = Keys("nodeorder")
+    session = _FakeSession()
+    node = Node("robot", keys=keys, session=session)
+    node.participant = SimpleNamespace(clock=SimClock(), params=ClockParams(dt=0.1))  # what a follower has
+    seen: list[tuple] = []
+    node.subscribe(keys.detections("main"), DetectionFrame,
+                   lambda m, k: seen.append(("frame", round(m.t_capture, 3))))
+    frames = session.callback
+
+    def on_clock(m, k):
+        node.participant.clock.update(m)
+        seen.append(("tick", m.tick))
+
+    node.subscribe(keys.clock(), Clock, on_clock)
+    clocks = session.callback
+
+    def frame(t):
+        return _FakeSample(keys.detections("main"), DetectionFrame(0, t, t, "main", [], []).encode())
+
+    def tick(k):
+        return _FakeSample(keys.clock(), Clock(k, 0.1 * k, 0.1).encode())
+
+    frames(frame(-0.05))  # before the first tick: seen before it
+    frames(frame(0.0))  # the frame of tick 0, in before tick 0: waits for it
+    clocks(tick(0))
+    frames(frame(0.1))  # of tick 1 ...
+    clocks(tick(1))  # ... arriving before tick 1
+    frames(frame(0.15))  # captured between ticks 1 and 2: seen at tick 2
+    clocks(tick(2))
+    while node.spin_once(0.0):
+        pass
+    assert seen == [("frame", -0.05), ("tick", 0), ("frame", 0.0), ("tick", 1), ("frame", 0.1), ("frame", 0.15),
+                    ("tick", 2)]
+    # far ahead of the tick (another run's time): not held, its handler judges it (the input bounds refuse what
+    # is more than 1 s ahead of the newest tick received)
+    assert node._due(DetectionFrame(0, 50.0, 50.0, "main", [], [])) and not node._due(
+        DetectionFrame(0, 0.35, 0.35, "main", [], []))

@@ -50,8 +50,9 @@ def test_sim_clock_robot_decides_when_each_primitive_ends_and_logs_it(zenoh_clie
         dt = 1 / 30
         for tick in range(40):  # 1.33 s of sim time
             t = tick * dt
-            vision.put(detections(t))
-            # like a lockstep vision server: the frame of a tick is in before the tick
+            vision.put(detections(t - dt / 2))
+            # a frame captured before the tick is in before the tick (one captured at the tick would be seen at
+            # the next: a lockstep member knows at tick k what was captured before t_k, runtime/node.py _due)
             assert wait_until(lambda: robot.spin_once(0.01) >= 0 and robot.brain.view.frames > tick, 2)
             clock.put(Clock(tick=tick, t=t, dt=dt))
             deadline = time.monotonic() + 2

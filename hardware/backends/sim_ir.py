@@ -80,7 +80,11 @@ class SimIRAdapter(HardwareAdapter):
                 where = settings.where()
                 session = open_session(settings)
             self._session = session
-            self._pub = session.declare_publisher(key, encoding=zenoh.Encoding(IRPacket.zenoh_encoding()))
+            # express and block, like the node's lockstep ack that follows it on the same session: the same queue,
+            # so the sim has the packet before the ack of its tick (a batched packet could trail the ack and land
+            # a tick late, by how busy the machine is), and never a loss the IR model did not decide
+            self._pub = session.declare_publisher(key, encoding=zenoh.Encoding(IRPacket.zenoh_encoding()),
+                                                  express=True, congestion_control=zenoh.CongestionControl.BLOCK)
         except (ZenohConfigError, zenoh.ZError) as exc:
             raise AdapterInitError(f"sim-ir adapter of {robot_id} cannot reach the zenoh router at {where}: "
                                    f"{exc}") from exc

@@ -184,8 +184,12 @@ class ZenohCanBus(can.BusABC):
         self._session = session
         try:
             self._sub = session.declare_subscriber(self.key, self._on_sample)
+            # express and block, like a node's lockstep ack on the same session: the same queue, so a command
+            # frame reaches the sim before the ack of its tick (not a tick late when the machine is busy), and a
+            # frame is never lost to zenoh's congestion drop (a CAN bus does not lose frames)
             self._pub = None if self.listen_only else session.declare_publisher(
-                self.key, encoding=zenoh.Encoding(CanFrame.zenoh_encoding()))
+                self.key, encoding=zenoh.Encoding(CanFrame.zenoh_encoding()), express=True,
+                congestion_control=zenoh.CongestionControl.BLOCK)
         except zenoh.ZError as exc:
             if self._owns_session:
                 session.close()
