@@ -525,6 +525,7 @@ class Renderer:
         self._optics: OrderedDict[tuple, _Optics] = OrderedDict()  # distorted cameras: canvas and remap
         self._board_levels: OrderedDict[int, tuple[np.ndarray, list[np.ndarray]]] = OrderedDict()
         self._lock = threading.Lock()  # the canvases are shared working state: one frame at a time
+        self._last_drawn: tuple[PinholeModel, Scene, RenderParams, list[_Drawable]] | None = None
 
     # ---------------------------------------------------------- public
     def render(self, camera: CameraSpec | PinholeModel, scene: Scene, rng: np.random.Generator,
@@ -856,6 +857,17 @@ class Renderer:
         return b
 
     def _drawables(self, model: PinholeModel, scene: Scene, params: RenderParams) -> list[_Drawable]:
+        """:meth:`_project_drawables`, once per scene: the sim renders a frame and then asks what it shows
+        (visible_hats, ball_visible) of the same scene, camera and params; the last answer is kept (with the
+        objects it is for, so their ids cannot be reused) and nobody changes the items it hands out."""
+        last = self._last_drawn
+        if last is not None and last[0] is model and last[1] is scene and last[2] is params:
+            return last[3]
+        items = self._project_drawables(model, scene, params)
+        self._last_drawn = (model, scene, params, items)
+        return items
+
+    def _project_drawables(self, model: PinholeModel, scene: Scene, params: RenderParams) -> list[_Drawable]:
         """Everything that moves, far to near, with its pixels; all robots' points go through one projection."""
         items: list[_Drawable] = []
         cam_centre = model.centre
