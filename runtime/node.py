@@ -28,7 +28,6 @@ import argparse
 import collections
 import itertools
 import logging
-import math
 import os
 import signal
 import sys
@@ -70,9 +69,6 @@ QUEUE_DEPTH = 256
 #: Samples decoded at a time before their handlers run: few decoded messages are alive at once (a backlog stays
 #: undecoded bytes, which the garbage collector does not walk), and the handlers are not starved by a flood.
 DECODE_BATCH = 64
-#: s of sim time: a capture stamped at most this far after a lockstep node's current tick waits for its tick
-#: (Node._due); farther ones are not held (another run's time, or a forgery the input bounds let through).
-FRAME_HOLD_HORIZON = 1.0
 #: Exit status by which a node says its config is wrong: the launcher does not restart it (it cannot help).
 CONFIG_ERROR_EXIT = 2
 #: Seconds a handler may keep the loop after SIGINT/SIGTERM before the signal interrupts it: a node stops within
@@ -519,18 +515,20 @@ class Node:
         has handled the last tick before it: what a node following the sim clock (:attr:`participant`) knows
         when it acts on tick k is exactly what was captured before t_k (a lockstep frame of t_k is seen at
         k + 1: one frame late, as a real camera's is), whichever of the tick and the capture reached it first.
-        A capture more than ``FRAME_HOLD_HORIZON`` ahead of the tick (another run's time, a forgery the input
-        bounds let through) is not held: its handler judges it."""
+        A capture farther ahead of the tick than the input bounds' ``max_future`` (another run's time, a forgery
+        they let through: they judge by the newest tick received, this by the one handled) is not held: its
+        handler judges it."""
         p = self.participant
         if p is None:
             return True
         t = getattr(message, "t_capture", None)
         if t is None:
             return True
+        horizon = self.bounds.params.max_future
         if p.clock.tick < 0:  # before the first tick: what the first ticks are about waits for them
-            return t < -1e-9 or t > FRAME_HOLD_HORIZON
+            return t < -1e-9 or t > horizon
         now = p.clock.t
-        return t < now + p.params.dt - 1e-9 or t > now + FRAME_HOLD_HORIZON
+        return t < now + p.params.dt - 1e-9 or t > now + horizon
 
     def _dispatch(self, timeout: float) -> int:
         handled = 0

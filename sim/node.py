@@ -155,12 +155,16 @@ class SimNode:
         self._can_hosts = [h for h in self.hosts if isinstance(h, SimCANControllerHost)]
         keys = node.keys
         # express like the clock (no batching delay), so a tick's frame and truth do not trail its clock tick.
-        # Episode events and truth (small) block rather than drop under congestion. Camera frames (2.7 MB) are
-        # dropped, as a real camera's would be: blocking on them would let any slow subscriber (a `protege spy`
-        # on **) stall the whole team.
+        # Episode events and truth (small) block rather than drop under congestion. Camera frames (2.7 MB): in
+        # lockstep they block too, since the frame is part of its tick (a frame zenoh dropped left the vision
+        # server to ack after lockstep_frame_wait, 0.5 s, and the robots a frame short: the episode then depended
+        # on the machine's load); the team already waits for its slowest member, and a slow subscriber of frames
+        # slows it the same way. Outside lockstep they drop, as a real camera's would: blocking on them would let
+        # any slow subscriber (a `protege spy` on **) stall a free-running team.
+        block_frames = self.master.lockstep
         self.cameras = [
             _CameraOut(spec, max(1, round(1.0 / (spec.fps * config.clock.dt))), node.publisher(
-                keys.camera_frame(name), CameraFrame, express=True))
+                keys.camera_frame(name), CameraFrame, express=True, block=block_frames))
             for name, spec in config.cameras.items()
         ]
         for cam in self.cameras:
