@@ -39,6 +39,7 @@ from ..hardware.profiles import Actuation, profile
 from ..runtime.clock import ClockMaster
 from ..runtime.keys import Keys
 from ..runtime.messages import CameraFrame, EpisodeEvent, EpisodeTruth, Truth, TruthRobot, TruthView
+from ..runtime.trace import tracer
 from ..runtime.node import PARENT_ENV, SIM_JOURNAL, STATE_DIR_ENV, Node, configure_logging, run_node_cli
 from ..runtime.zconfig import ZenohSettings
 from .bodies import DifferentialBody
@@ -154,12 +155,16 @@ class SimNode:
         self._can_hosts = [h for h in self.hosts if isinstance(h, SimCANControllerHost)]
         keys = node.keys
         # express like the clock (no batching delay), so a tick's frame and truth do not trail its clock tick.
-        # Episode events and truth (small) block rather than drop under congestion. Camera frames (2.7 MB) are
-        # dropped, as a real camera's would be: blocking on them would let any slow subscriber (a `protege spy`
-        # on **) stall the whole team.
+        # Episode events and truth (small) block rather than drop under congestion. Camera frames (2.7 MB): in
+        # lockstep they block too, since the frame is part of its tick (a frame zenoh dropped left the vision
+        # server to ack after lockstep_frame_wait, 0.5 s, and the robots a frame short: the episode then depended
+        # on the machine's load); the team already waits for its slowest member, and a slow subscriber of frames
+        # slows it the same way. Outside lockstep they drop, as a real camera's would: blocking on them would let
+        # any slow subscriber (a `protege spy` on **) stall a free-running team.
+        block_frames = self.master.lockstep
         self.cameras = [
             _CameraOut(spec, max(1, round(1.0 / (spec.fps * config.clock.dt))), node.publisher(
-                keys.camera_frame(name), CameraFrame, express=True))
+                keys.camera_frame(name), CameraFrame, express=True, block=block_frames))
             for name, spec in config.cameras.items()
         ]
         for cam in self.cameras:
@@ -180,6 +185,7 @@ class SimNode:
         self.publish_seconds = 0.0
         self.frames = 0
         self.frame_bytes = 0
+        self.trace = tracer(node.name)  # bench_team's hop timestamps (runtime/trace.py); None: off
 
     # ------------------------------------------------------------ hosts
     def _default_hosts(self) -> list[ActuationHost]:
@@ -336,9 +342,13 @@ class SimNode:
             image = self.renderer.render(cam.spec, scene, self.render_rng, self.config.sim.render)
             data, fmt = encode_frame(image, self.config.sim.frame_format, self.config.sim.jpeg_quality)
             t1 = time.perf_counter()
+            if self.trace is not None:
+                self.trace.mark("render", tick)
             cam.publisher.put(CameraFrame(seq=cam.seq, t_capture=t, camera=cam.spec.name, width=cam.spec.width,
                                           height=cam.spec.height, format=fmt, data=data))
             t2 = time.perf_counter()
+            if self.trace is not None:
+                self.trace.mark("frame", tick)
             if self.truth_pub is not None:  # what this frame could show: detection rates from the outside
                 params = self.config.sim.render
                 shown = self.renderer.visible_hats(cam.spec, scene, params=params)
@@ -356,11 +366,15 @@ class SimNode:
 
     def advance(self) -> None:
         """One tick: physics, referee, outputs, clock."""
+        if self.trace is not None:
+            self.trace.mark("begin", self.world.tick + 1)
         events = self.world.step(self._on_substep)
         self._report_wheels()
         self._handle(events)
         if self.done:
             return
+        if self.trace is not None:
+            self.trace.mark("step", self.world.tick)
         self.publish_state()
         self._publish_tick()
 
