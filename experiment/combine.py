@@ -310,9 +310,10 @@ def experiment_goals(plan: Plan, stats: Mapping[str, AgentStats], comparisons: M
         if me is None or base not in stats or c is None:
             continue
         s = stats[base]
-        higher = me.success_rate > s.success_rate
-        out.append(GoalCheck(f"higher success than {base}", me.success_rate, s.success_rate, higher,
-                             c["success_verdict"]))
+        # met only when the paired test tells the two apart: a higher count on a small sample is not a win
+        higher = me.success_rate > s.success_rate and bool(c["success"]["distinguishable"])
+        out.append(GoalCheck(f"higher success than {base}, distinguishable", me.success_rate, s.success_rate,
+                             higher, c["success_verdict"]))
     low = [d for d in plan.demonstrators if plan.skills[d] in LOW_LP_SKILLS]
     if low and len(plan.demonstrators) > len(low):
         held = [s for s, lp in lps.items() if set(Ranking(lp).lowest(len(low))) == set(low)]

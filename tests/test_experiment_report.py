@@ -121,7 +121,8 @@ def test_goals_are_measured_honestly_and_marked():
     assert not ci.met and ci.measured == pytest.approx(stats["imitator"].success_low)  # 3 starts prove little
     oracle = goals["median time over all starts <= 1.25 x the oracle's"]
     assert oracle.target == pytest.approx(1.25 * 16.0) and not oracle.met
-    assert goals["higher success than bc"].met and "not distinguishable" in goals["higher success than bc"].detail
+    bc = goals["higher success than bc, distinguishable"]
+    assert not bc.met and "not distinguishable" in bc.detail  # 3 starts: a higher count is not yet a win
     assert goals["saboteur end with the lowest LPs in every seed"].met
 
 
