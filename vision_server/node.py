@@ -32,6 +32,7 @@ from ..runtime.config import ConfigError, build_params, read_config_file
 from ..runtime.geometry import FieldSpec
 from ..runtime.keys import Keys
 from ..runtime.messages import CameraCalibration, DetectionFrame, NodeStatus, RobotPose
+from ..runtime.trace import tracer
 from ..runtime.zconfig import ZenohSettings
 from .calibration import Calibration, CalibrationParams
 from .detect import DetectorParams
@@ -156,8 +157,6 @@ def run(config: VisionConfig, zenoh_settings: ZenohSettings | None = None, *, du
             st = super().status()
             st.detail = self.detail
             return st
-
-    from ..runtime.trace import tracer
 
     keys = Keys(config.team)
     pipeline = VisionPipeline(config)
