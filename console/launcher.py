@@ -521,20 +521,34 @@ class Launcher:
         # the sim (the clock master) first: it stops ticking before its lockstep members leave, so their
         # leaving is no news to it even when this launcher is descheduled between two signals
         children.sort(key=lambda c: c.spec.kind != "sim")
-        if self._router is not None and self._router.process is not None:
-            children.append(self._router)
         signalled = set()
         for c in children:
             if c.process.poll() is None:
                 _signal_group(c.process, signal.SIGTERM)
                 signalled.add(c.spec.name)
         deadline = time.monotonic() + self.grace_period
+        self._reap(children, deadline, signalled)
+        # the router only once the nodes are gone: a node closing its session (or blocked in a lockstep ack) while
+        # the router shuts down could wait on a link nobody drains, past the grace period
+        if self._router is not None and self._router.process is not None:
+            if self._router.process.poll() is None:
+                _signal_group(self._router.process, signal.SIGTERM)
+                signalled.add(self._router.spec.name)
+            self._reap([self._router], time.monotonic() + self.grace_period, signalled)
+        for c in list(self.children.values()) + ([self._router] if self._router else []):
+            if c.reader is not None:
+                c.reader.join(timeout=1.0)
+        if self.children and self.summary_path is None:
+            self._summarize(*(self._end or (None, reason or "stopped", "stopped")))
+
+    def _reap(self, children: list["_Child"], deadline: float, signalled: set[str]) -> None:
+        """Wait for the signalled `children` until `deadline`, SIGKILL the ones still there; record how each ended."""
         for c in children:
             p = c.process
             try:
                 p.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                self.say(f"pid {p.pid} ignored SIGTERM; killing it")
+                self.say(f"{c.spec.name} (pid {p.pid}) ignored SIGTERM; killing it")
                 _signal_group(p, signal.SIGKILL)
                 p.wait()
                 c.end_state = "killed"
@@ -542,11 +556,6 @@ class Launcher:
                 c.end_state = "stopped" if c.spec.name in signalled else "failed" if c.next_start else "exited"
             if c.exit_code is None or c.spec.name in signalled:
                 c.exit_code = p.returncode
-        for c in list(self.children.values()) + ([self._router] if self._router else []):
-            if c.reader is not None:
-                c.reader.join(timeout=1.0)
-        if self.children and self.summary_path is None:
-            self._summarize(*(self._end or (None, reason or "stopped", "stopped")))
 
     def summary(self, code: int | None, reason: str, result: str) -> dict[str, Any]:
         """What :func:`write_summary` writes for this launch, as it stands now."""

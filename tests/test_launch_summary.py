@@ -198,7 +198,7 @@ def test_a_launch_stopped_by_ctrl_c_mid_episode_still_writes_its_summary(tmp_pat
     assert summary["episodes"] == [{"episode": 0, "robot": "tank", "seed": 1, "outcome": "unfinished", "time_s": None,
                                     "replays": 0}]
     assert summary["schedule"]["finished"] == 0 and not summary["schedule"]["complete"]
-    assert {v["state"] for v in summary["nodes"].values()} == {"stopped"}
+    assert {v["state"] for v in summary["nodes"].values()} == {"stopped"}, (summary["nodes"], stop)
     assert "[launcher] done: interrupted, SIGINT (exit 130)" in stop and "episode 1/2 tank: unfinished" in stop
 
 

@@ -97,6 +97,19 @@ def test_ctrl_c_stops_every_process(tmp_path):
     assert "ignored SIGTERM" not in rest, rest  # every node stopped on SIGTERM, none had to be killed
 
 
+def test_the_router_is_stopped_only_after_the_nodes_have_closed(tmp_path):
+    # a node that takes a while to close (a lockstep ack in flight, a session with a lot to undeclare) must still
+    # find its router there: stopped together, the node could wait on a dying link past the grace period
+    report = tmp_path / "slow.json"
+    launcher, out = make_launcher(tmp_path, [ticker_spec("slow", stop_report=str(report), stop_delay=0.6)])
+    result = launcher.run(install_signals=False,
+                          on_poll=lambda l: (l.request_stop("test over") if (tmp_path / "run").is_dir()
+                                             and "ticking" in out.getvalue() else None))
+    assert result.reason == "test over", out.getvalue()
+    assert json.loads(report.read_text())["routers"], out.getvalue()  # the router was still up as it closed
+    assert launcher.children["slow"].end_state == "stopped" and "ignored SIGTERM" not in out.getvalue()
+
+
 def test_a_node_rejecting_its_configuration_is_not_restarted(tmp_path):
     bad = ticker_spec("badconf", exit_after=0.1, exit_code=2, policy=RestartPolicy("on-failure", 3, True))
     launcher, out = make_launcher(tmp_path, [bad])

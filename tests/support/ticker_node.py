@@ -24,6 +24,12 @@ def main(config: dict) -> int:
             node.spin_once(0.05)
             if exit_after is not None and time.monotonic() - t0 > exit_after:
                 return int(config.get("exit_code", 0))
+        report = config.get("stop_report")  # a node slow to close: is its router still there when it closes?
+        if report:
+            time.sleep(float(config.get("stop_delay", 0.0)))
+            routers = [str(z) for z in node.session.info.routers_zid()]
+            with open(report, "w") as f:
+                json.dump({"routers": routers}, f)
     return 0
 
 
