@@ -541,7 +541,7 @@ class Launcher:
         if self.children and self.summary_path is None:
             self._summarize(*(self._end or (None, reason or "stopped", "stopped")))
 
-    def _reap(self, children: list["_Child"], deadline: float, signalled: set[str]) -> None:
+    def _reap(self, children: list[_Child], deadline: float, signalled: set[str]) -> None:
         """Wait for the signalled `children` until `deadline`, SIGKILL the ones still there; record how each ended."""
         for c in children:
             p = c.process
