@@ -21,7 +21,7 @@ from protege.hardware.backends.zenoh_can import CanFrame, ZenohCanBus, register_
 from protege.hardware.adapter import make_adapter
 from protege.hardware.profiles import profile
 from protege.runtime.keys import Keys
-from protege.runtime.zconfig import client_settings, open_session
+from protege.runtime.zconfig import DEFAULT_PORT, client_settings, open_session
 
 from conftest import start_router, stop_process, wait_until
 
@@ -113,7 +113,7 @@ def test_bad_channel_and_missing_router_are_init_errors(unreachable_router, monk
     monkeypatch.delenv("PROTEGE_ROUTER", raising=False)
     with pytest.raises(can.CanInitializationError, match="no team found") as no_team:
         ZenohCanBus("gamma")
-    assert "7447" not in str(no_team.value)
+    assert str(DEFAULT_PORT) not in str(no_team.value)  # never a guess at zenoh's default port
 
 
 def test_python_can_bus_factory_after_in_process_registration(router):

@@ -15,7 +15,7 @@ from protege.console.cli import main as cli_main
 from protege.console.tools import KeyExprError, PubError, check_bounds, resolve_keyexpr
 from protege.runtime.geometry import DEFAULT_FIELD
 from protege.runtime.messages import RobotPose
-from protege.runtime.zconfig import ANY_TEAM, TeamChoice
+from protege.runtime.zconfig import ANY_TEAM, DEFAULT_PORT, TeamChoice
 
 from conftest import PACKAGE, wait_until
 from test_readme_commands import _Shell, blocks, checkout, commands  # noqa: F401 - checkout is a fixture
@@ -133,7 +133,7 @@ def test_no_team_anywhere_is_one_line_and_exit_1_at_once(argv, nowhere, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith(f"protege {argv[0]}: no team found: no --router, $PROTEGE_ROUTER unset, "
                               "no runs/latest/endpoint"), err
-    assert "7447" not in "\n".join(err) and "Traceback" not in "\n".join(err)
+    assert str(DEFAULT_PORT) not in "\n".join(err) and "Traceback" not in "\n".join(err)
 
 
 @pytest.mark.parametrize("argv", TOOLS[:7] + TOOLS[8:9], ids=lambda argv: argv[0])

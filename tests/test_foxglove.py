@@ -24,7 +24,7 @@ from protege.console.launcher import Launcher
 from protege.console.record import record
 from protege.console.team import load_team
 from protege.runtime.messages import CATALOGUE, DetectionFrame, Message, RobotDetection, RobotPose
-from protege.runtime.zconfig import client_settings, open_session
+from protege.runtime.zconfig import DEFAULT_PORT, client_settings, open_session
 
 from conftest import PACKAGE, TEAMS, wait_until
 
@@ -328,7 +328,7 @@ def test_the_bridge_serves_the_recorded_channels_and_schemas_to_a_websocket_clie
     wanted = {SCENE_TOPIC, TF_TOPIC, "/foxglove/main/image", f"/{PREFIX}/clock", f"/{PREFIX}/robot/tank/pose",
               f"/{PREFIX}/robot/imitator/can", f"/{PREFIX}/imitator/imitator/lp"}
     with Bridge(settings, PREFIX, run_dir=launcher.run_dir, port=0) as bridge:
-        assert bridge.url.startswith("ws://127.0.0.1:") and bridge.port not in (0, 7447)
+        assert bridge.url.startswith("ws://127.0.0.1:") and bridge.port not in (0, DEFAULT_PORT)
         with websockets.connect(bridge.url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"],
                                 proxy=None, max_size=None) as ws:
             info = json.loads(ws.recv(timeout=30))

@@ -103,8 +103,7 @@ def test_the_router_is_stopped_only_after_the_nodes_have_closed(tmp_path):
     report = tmp_path / "slow.json"
     launcher, out = make_launcher(tmp_path, [ticker_spec("slow", stop_report=str(report), stop_delay=0.6)])
     result = launcher.run(install_signals=False,
-                          on_poll=lambda l: (l.request_stop("test over") if (tmp_path / "run").is_dir()
-                                             and "ticking" in out.getvalue() else None))
+                          on_poll=lambda l: l.request_stop("test over") if "ticking" in out.getvalue() else None)
     assert result.reason == "test over", out.getvalue()
     assert json.loads(report.read_text())["routers"], out.getvalue()  # the router was still up as it closed
     assert launcher.children["slow"].end_state == "stopped" and "ignored SIGTERM" not in out.getvalue()

@@ -5,7 +5,9 @@ from __future__ import annotations
 import pytest
 
 from protege.console.cli import main as cli_main
-from protege.runtime.zconfig import ANY_TEAM, NoTeamError, ZenohSettings, client_settings_for, find_router, find_team
+from protege.runtime.zconfig import (
+    ANY_TEAM, DEFAULT_PORT, NoTeamError, ZenohSettings, client_settings_for, find_router, find_team,
+)
 
 pytestmark = pytest.mark.installed  # also run against the wheel (make test-wheel)
 
@@ -43,7 +45,7 @@ def test_the_order_and_what_each_rule_says(tmp_path):
     (run / "endpoint").write_text("  \n")  # an empty file is no endpoint
     with pytest.raises(NoTeamError) as no_team:
         find_router(None, env={"PROTEGE_ROUTER": ""}, latest=latest)
-    assert "no team found" in str(no_team.value) and "7447" not in str(no_team.value)
+    assert "no team found" in str(no_team.value) and str(DEFAULT_PORT) not in str(no_team.value)
     assert "\n" not in str(no_team.value)
     assert find_team(None, env={}, latest=latest).name == ANY_TEAM  # every team on the router given
 
