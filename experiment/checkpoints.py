@@ -18,10 +18,12 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from ..agents.acting.policy import ActingParams
 from ..runtime.config import params_to_dict
 from ..runtime.messages import Recognized
 from ..runtime.modelfile import write_atomically
 from ..sim.runner import LoggedCommand
+from .params import ExperimentError
 
 #: Version of the part files a run resumes from.
 PART_VERSION = 2
@@ -78,30 +80,42 @@ class Demonstrations:
 
 
 class Checkpoints:
-    """The finished parts of one seed under ``seed-<s>/``, each stamped with the run's key."""
+    """The finished parts of one seed under ``seed-<s>/``, each stamped with the run's key; the demonstrations
+    with the demonstrations' key (:func:`demonstrations_key`) and the settings it was made of."""
 
-    def __init__(self, folder: Path, seed: int, key: str) -> None:
+    def __init__(self, folder: Path, seed: int, key: str, watching: WatchingKey | None = None) -> None:
         self.dir = Path(folder) / f"seed-{seed}"
         self.key = key
+        self.watching = watching
         self.state = self.dir / "imitator-state.npz"
 
     def path(self, part: str) -> Path:
         return self.dir / f"{part}.json"
 
-    def load(self, part: str) -> dict[str, Any] | None:
-        """A finished part of this run (None: missing, another run's, or unreadable)."""
+    def _read(self, part: str) -> dict[str, Any] | None:
         try:
             data = json.loads(self.path(part).read_text())
         except (OSError, ValueError):
             return None
-        if not isinstance(data, dict) or data.get("version") != PART_VERSION or data.get("key") != self.key:
-            return None
-        return data.get("part")
+        return data if isinstance(data, dict) and data.get("version") == PART_VERSION else None
+
+    def _ours(self, data: Mapping[str, Any], part: str) -> bool:
+        keys = {self.key} | ({self.watching.key} if part == "demonstrations" and self.watching else set())
+        return data.get("key") in keys
+
+    def load(self, part: str) -> dict[str, Any] | None:
+        """A finished part of this run (None: missing, another run's, or unreadable). Demonstrations count as
+        this run's when they were watched with the same settings, whatever the evaluations' settings."""
+        data = self._read(part)
+        return data.get("part") if data is not None and self._ours(data, part) else None
 
     def save(self, part: str, payload: Mapping[str, Any]) -> None:
         """Write a finished part (atomically: a stopped run never leaves half a file)."""
         self.dir.mkdir(parents=True, exist_ok=True)
-        write_atomically(self.path(part), json.dumps({"version": PART_VERSION, "key": self.key, "part": payload}))
+        stamp: dict[str, Any] = {"version": PART_VERSION, "key": self.key}
+        if part == "demonstrations" and self.watching is not None:
+            stamp.update(key=self.watching.key, settings=self.watching.settings)
+        write_atomically(self.path(part), json.dumps({**stamp, "part": payload}))
 
     def save_demonstrations(self, demo: Demonstrations) -> None:
         """The state file first, then the part: a part on disk always has its state beside it."""
@@ -116,15 +130,96 @@ class Checkpoints:
             return None
         return Demonstrations.from_dict(part, self.state.read_bytes())
 
+    def borrow(self, other: Checkpoints) -> Demonstrations:
+        """Another folder's demonstrations of this seed, for this run (``--demonstrations-from``), copied here.
+
+        Raises :class:`~.params.ExperimentError` naming what differs when they were watched with other
+        settings, or when there are none."""
+        data = other._read("demonstrations")
+        where = other.path("demonstrations")
+        if data is None or not other.state.exists():
+            raise ExperimentError(f"--demonstrations-from: no finished demonstrations at {where} (and its state "
+                                  f"file {other.state.name}); run them there first, or leave the seed out")
+        if not self._ours(data, "demonstrations"):
+            theirs = data.get("settings")
+            if not isinstance(theirs, dict):
+                raise ExperimentError(f"--demonstrations-from: {where} has no record of the settings it was watched "
+                                      f"with (written before demonstrations were keyed apart) and its run's key is "
+                                      f"not this run's; watch them again")
+            ours = self.watching.settings if self.watching else {}
+            diff = [f"{k}: {_short(a)} here, {_short(b)} there" for k, a, b in _differences(ours, theirs)]
+            raise ExperimentError(f"--demonstrations-from: {where} was watched with other settings "
+                                  f"({'; '.join(diff[:4]) or 'another self-model or format'}); use the same settings "
+                                  f"for watching, or leave out --demonstrations-from")
+        demo = Demonstrations.from_dict(data["part"], other.state.read_bytes())
+        self.save_demonstrations(demo)
+        return demo
+
+
+#: Settings that change neither what any part plays nor what it reports.
+SCHEDULING = ("seeds", "baselines", "out", "lp_history_seed", "jobs", "cluster", "extra", "demonstrations_from")
+#: Settings only the evaluations read: demonstrations watched under other values of these are this run's too.
+EVALUATION_ONLY = ("eval_episodes", "eval_offset", "practice_episodes", "practice_offset", "baseline", "causes",
+                   "report")
+
+
+@dataclass(frozen=True)
+class WatchingKey:
+    """What a seed's demonstrations depend on: the key, and the settings it hashes (to say what differs)."""
+
+    key: str
+    settings: dict[str, Any]
+
+
+def _blob(team_raw: Mapping[str, Any], params: Any, model: str, together: bool, skip: Sequence[str]) -> dict[str, Any]:
+    fields = {k: v for k, v in params_to_dict(params).items() if k not in skip}
+    return {"version": PART_VERSION, "team": team_raw, "model": model, "params": fields, "together": together}
+
+
+def _hash(blob: Mapping[str, Any]) -> str:
+    return hashlib.sha1(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
 
 def run_key(team_raw: Mapping[str, Any], params: Any, model: str, together: bool) -> str:
     """What a finished part's figures depend on (the team file, the self-model, every setting but the seed list,
     the baselines chosen, the folder and how the parts are scheduled): a part is resumed only when its key
     matches, so a run given more baselines or seeds later reuses every part it already played."""
-    skip = ("seeds", "baselines", "out", "lp_history_seed", "jobs", "cluster", "extra")
-    fields = {k: v for k, v in params_to_dict(params).items() if k not in skip}
-    blob = {"version": PART_VERSION, "team": team_raw, "model": model, "params": fields, "together": together}
-    return hashlib.sha1(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return _hash(_blob(team_raw, params, model, together, SCHEDULING))
+
+
+def demonstrations_key(team_raw: Mapping[str, Any], params: Any, model: str, together: bool) -> WatchingKey:
+    """What a seed's demonstrations depend on: the run key's settings less those only the evaluations read
+    (:data:`EVALUATION_ONLY`, and every ``[imitator.acting]`` field but ``ActingParams.WATCHING``). So a run that
+    changes only how the imitator plays or is evaluated watches nothing again."""
+    team = json.loads(json.dumps(team_raw, default=str))
+    acting = team.get("imitator", {}).get("acting") if isinstance(team.get("imitator"), dict) else None
+    if isinstance(acting, dict):
+        kept = {k: v for k, v in acting.items() if k in ActingParams.WATCHING}
+        if kept:
+            team["imitator"]["acting"] = kept
+        else:  # as if the table were not there
+            del team["imitator"]["acting"]
+            if not team["imitator"]:
+                del team["imitator"]
+    blob = json.loads(json.dumps(_blob(team, params, model, together, SCHEDULING + EVALUATION_ONLY),
+                                 sort_keys=True, default=str))
+    return WatchingKey(_hash(blob), blob)
+
+
+def _differences(a: Any, b: Any, path: str = "") -> list[tuple[str, Any, Any]]:
+    """(dotted path, value in a, value in b) wherever two JSON-like trees differ (a missing table is empty)."""
+    if isinstance(a, dict) or isinstance(b, dict):
+        if not all(isinstance(v, dict) or v is None for v in (a, b)):
+            return [(path or "(all)", a, b)]
+        a, b = a or {}, b or {}
+        return [d for k in sorted(set(a) | set(b))
+                for d in _differences(a.get(k), b.get(k), f"{path}.{k}" if path else k)]
+    return [] if a == b else [(path or "(all)", a, b)]
+
+
+def _short(v: Any) -> str:
+    text = json.dumps(v, default=str) if v is not None else "unset"
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def save_json(path: Path, data: Any) -> None:

@@ -33,6 +33,10 @@ def write_experiment(results: ExperimentResults, folder: str | Path,
               f"Demonstrations: K = {x.get('demo_episodes')} per demonstrator"
               f"{' (all at once on one ball)' if x.get('together') else ' (one at a time)'}, "
               f"E = {x.get('eval_episodes')} evaluation starts per seed, {x.get('time_limit')} s per episode.", ""]
+    reused = x.get("demonstrations_from")
+    if reused:
+        lines += [f"The demonstrations of seeds {reused['seeds']} were watched by an earlier run with the same "
+                  f"settings for watching ({reused['folder']}) and reused, not watched again.", ""]
     g = x.get("gaps", {})
     if g:
         by = ", ".join(f"{k} {v}" for k, v in sorted(g.get("by", {}).items())) or "none"
@@ -86,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
                                      "needs pip install 'protege[cluster]')")
     p.add_argument("--self-model", help="a recogniser file to use as is (default: a matching saved one, or observe)")
     p.add_argument("--out", help="report folder (default: runs/experiment-<team>-<role>-<mode>-<time>)")
+    p.add_argument("--demonstrations-from", metavar="FOLDER",
+                   help="reuse this earlier run's demonstrations of the same seeds (watched with the same settings: "
+                        "only [imitator.acting] fields and evaluation settings may differ) instead of watching again")
     p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override a team-file field")
     return p
 
@@ -98,7 +105,8 @@ def params_from_args(args: argparse.Namespace) -> ExperimentParams:
         kw["seeds"] = (101,)
     for flag, name in (("demos", "demo_episodes"), ("evals", "eval_episodes"), ("practice", "practice_episodes"),
                        ("time_limit", "time_limit"),
-                       ("self_model", "self_model"), ("out", "out"), ("jobs", "jobs"), ("cluster", "cluster")):
+                       ("self_model", "self_model"), ("out", "out"), ("jobs", "jobs"), ("cluster", "cluster"),
+                       ("demonstrations_from", "demonstrations_from")):
         if getattr(args, flag) is not None:
             kw[name] = getattr(args, flag)
     if args.baselines is not None:

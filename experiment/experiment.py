@@ -28,7 +28,7 @@ from typing import Callable, Iterable
 
 from ..console.team import Team
 from ..runtime.modelfile import write_atomically
-from .checkpoints import Checkpoints, Demonstrations, run_key
+from .checkpoints import Checkpoints, Demonstrations, demonstrations_key, run_key
 from .combine import SeedResult, combine
 from .params import ExperimentParams
 from .parts import LAUNCHED_TEAM, POLICY_AGENTS, PartJob, PartOutput
@@ -83,9 +83,11 @@ def run_experiment(team: Team, params: ExperimentParams = ExperimentParams(), *,
     rec, model, source = self_model(plan, params, progress.say)
     progress.say(f"self-model: {source}")
     model_bytes = Path(model).read_bytes()
-    key = run_key(team.raw, params, self_model_key(plan)[1] if not params.self_model else str(model), plan.together)
+    model_key = self_model_key(plan)[1] if not params.self_model else str(model)
+    key = run_key(team.raw, params, model_key, plan.together)
+    watching = demonstrations_key(team.raw, params, model_key, plan.together)
     parts = evaluation_parts(plan, params)
-    checkpoints = {s: Checkpoints(folder, s, key) for s in seeds}
+    checkpoints = {s: Checkpoints(folder, s, key, watching) for s in seeds}
     found: dict[int, SeedResult] = {}
 
     def job(seed: int, part: str, demo: Demonstrations | None = None) -> PartJob:
@@ -106,9 +108,18 @@ def run_experiment(team: Team, params: ExperimentParams = ExperimentParams(), *,
                 yield job(seed, part, demo)
 
     ready: list[PartJob] = []
+    borrowed: list[int] = []
     for seed in seeds:
         demo = checkpoints[seed].demonstrations()
-        if demo is None:
+        if demo is None and params.demonstrations_from:
+            source = Checkpoints(Path(params.demonstrations_from), seed, key, watching)
+            demo = checkpoints[seed].borrow(source)
+            borrowed.append(seed)
+            progress.total = max(1, progress.total - len(demo.watched))
+            progress.say(f"seed {seed}: demonstrations: reused from {source.path('demonstrations')} (watched with "
+                         f"the same settings), copied to {checkpoints[seed].path('demonstrations')}")
+            ready.extend(evaluations(seed, demo))
+        elif demo is None:
             ready.append(job(seed, "demonstrations"))
         else:
             progress.skip(len(demo.watched), f"seed {seed}: demonstrations", checkpoints[seed].path("demonstrations"))
@@ -128,5 +139,7 @@ def run_experiment(team: Team, params: ExperimentParams = ExperimentParams(), *,
     run_parts(backend_for(params.jobs, params.cluster, out, progress), ready, on_done)
     results = combine(plan, params, [found[s] for s in seeds], rec, self_model_source=source)
     results.extra["wall_seconds"] = round(time.monotonic() - t0, 1)
+    if borrowed:
+        results.extra["demonstrations_from"] = {"folder": str(params.demonstrations_from), "seeds": borrowed}
     write_atomically(folder / "run-key.txt", key + "\n")
     return results

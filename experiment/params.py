@@ -64,6 +64,8 @@ class ExperimentParams:
     practice_offset: int = 800  # practice placements at + practice_offset, of a tuning-role seed (practice_seed)
     out: str = ""  # report folder; "" = runs/experiment-<team>-<mode>-<time>
     self_model: str = ""  # a recogniser file to use as is ("" = the cache, else self-observation now)
+    demonstrations_from: str = ""  # a run folder whose demonstrations of these seeds this run reuses, when they
+    # were watched with the same settings (only how the imitator plays or is evaluated may differ)
     cache_dir: str = "runs/experiment-cache"  # where matching self-models are kept
     trajectory_every: int = 3  # keep every n-th frame of the truth trajectories (runner and evaluator)
     lp_history_seed: int | None = None  # whose LP history and repertoire the pictures show (None = the first seed)

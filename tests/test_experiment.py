@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from protege.experiment.cli import main, write_experiment
+from protege.experiment.cli import build_parser, main, params_from_args, write_experiment
 from protege.experiment.combine import check_one_mode
 from protege.experiment.experiment import run_experiment
 from protege.experiment.metrics import EpisodeRecord, Start
@@ -139,11 +139,44 @@ def test_in_process_on_truth_with_everyone_at_once_is_repeatable(model, tmp_path
     assert played == {"bc"} and any("demonstrations: resumed from" in s for s in lines)
     assert [(r.agent, r.seed, r.outcome, r.time) for r in again.episodes] == \
         [(r.agent, r.seed, r.outcome, r.time) for r in first.episodes]
-    # ... but not with other settings
+    # ... but not with other settings: other evaluation settings keep the demonstrations only
     lines.clear()
     run_experiment(_team(), _short(model, in_process=True, truth=True, together=True, eval_episodes=1), out=lines.append,
                    folder=tmp_path / "a")
+    resumed_parts = [s for s in lines if "resumed from" in s]
+    assert len(resumed_parts) == 1 and "demonstrations: resumed from" in resumed_parts[0]
+    lines.clear()
+    run_experiment(_team(), _short(model, in_process=True, truth=True, together=True, demo_episodes=2),
+                   out=lines.append, folder=tmp_path / "a")
     assert not any("resumed from" in s for s in lines)
+
+
+def test_a_run_reuses_another_runs_demonstrations_only_when_they_were_watched_alike(model, tmp_path):
+    """--demonstrations-from: a run that changes only how the imitator plays watches nothing again and plays what
+    a run watching afresh would; one that changes what watching reads is refused, naming the field."""
+    params = _short(model, in_process=True, truth=True, together=True, baselines=(), practice_episodes=0)
+    run_experiment(_team(), params, out=None, folder=tmp_path / "first")
+    playing = _team("imitator.acting.prediction_weight=0.5")
+    lines: list[str] = []
+    reusing = ExperimentParams(**{**vars(params), "demonstrations_from": str(tmp_path / "first")})
+    reused = run_experiment(playing, reusing, out=lines.append, folder=tmp_path / "reused")
+    assert any("demonstrations: reused from" in s for s in lines)
+    assert not any("demonstrations" in s and "episode 1/" in s for s in lines)  # nothing watched again
+    assert reused.extra["demonstrations_from"] == {"folder": str(tmp_path / "first"), "seeds": [3]}
+    state = "seed-3/imitator-state.npz"
+    assert (tmp_path / "reused" / state).read_bytes() == (tmp_path / "first" / state).read_bytes()
+    fresh = run_experiment(playing, params, out=None, folder=tmp_path / "fresh")
+    assert [(r.agent, r.seed, r.start, r.outcome, r.time) for r in reused.episodes] == \
+        [(r.agent, r.seed, r.start, r.outcome, r.time) for r in fresh.episodes]
+    with pytest.raises(ExperimentError, match=r"imitator\.acting\.discount_half_life: 5\.0 here, unset there"):
+        run_experiment(_team("imitator.acting.discount_half_life=5.0"), reusing, out=None, folder=tmp_path / "refused")
+    assert not (tmp_path / "refused" / "seed-3").exists()  # refused before anything was played
+    with pytest.raises(ExperimentError, match="no finished demonstrations"):
+        run_experiment(_team(), ExperimentParams(**{**vars(params), "seeds": (4,),
+                                                    "demonstrations_from": str(tmp_path / "first")}),
+                       out=None, folder=tmp_path / "missing")
+    args = build_parser().parse_args([str(SMALL), "--demonstrations-from", str(tmp_path / "first")])
+    assert params_from_args(args).demonstrations_from == str(tmp_path / "first")
 
 
 def test_the_command_prints_the_table_and_where_the_report_is(model, tmp_path, capsys):

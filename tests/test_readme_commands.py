@@ -64,6 +64,12 @@ SKIP = {
     "protege experiment deploy/teams/soccer-crowd.toml --in-process --seeds 1,2 --demos 6 --evals 10 --baselines "
     '""': "two seeds of the crowd team under vision: over an hour (tests/test_weak_skills.py checks the team and "
           "its two newcomers)",
+    "protege experiment deploy/teams/soccer.toml --in-process --role tuning --seeds 101,102,103 --baselines '' "
+    "--out runs/tune-base": "three tuning seeds under vision: about 50 min on one core "
+                            "(tests/test_experiment.py reuses demonstrations small)",
+    "protege experiment deploy/teams/soccer.toml --in-process --role tuning --seeds 101,102,103 --baselines '' "
+    "--demonstrations-from runs/tune-base --set imitator.acting.value_half_life=8 --out runs/tune-half-life-8":
+        "needs the run above; about 10 min on one core (tests/test_experiment.py reuses demonstrations small)",
     "protege check-skill my_package.skills:Chaser": "my_package is the reader's own (tests/test_conformance.py "
                                                     "checks built-in and broken skills)",
 }

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Literal, Sequence
+from typing import Callable, ClassVar, Iterable, Literal, Sequence
 
 import numpy as np
 
@@ -45,6 +45,11 @@ Change = tuple[float, float, float]  # (dx, dy, dtheta) in the robot frame at th
 @dataclass(frozen=True)
 class ActingParams:
     """How the imitator chooses and executes items; the team file's [imitator.acting] table."""
+
+    #: The fields that watching reads (the experience memory: returns, mirroring, size); every other field
+    #: matters only once the imitator plays, so demonstrations watched under other values of those are reused
+    #: (experiment/checkpoints.py demonstrations_key).
+    WATCHING: ClassVar[tuple[str, ...]] = ("discount_half_life", "mirror", "max_experiences")
 
     policy: Literal["predictive", "awknn"] = "predictive"  # the decision rule (docs/acting.md): predictive = act on
     # the forward models' predictions and the items' predicted effects; awknn = the earlier advantage-weighted
