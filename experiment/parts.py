@@ -12,7 +12,8 @@ How each agent is played (one table, one mode: every row the same way, the oracl
 * in-process (the runner: the same sim, renderer, vision pipeline and brains in one process) or
 * launched (the real team over zenoh, each evaluation its own launch on its own free port): the imitator and
   every demonstrator in one rotation; a policy baseline as the imitator node with the baseline's state and
-  settings; a cloner as the skill of the imitator's robot, its training in a file;
+  settings; a cloner as the skill of the imitator's robot, its training in a file (a practising agent's
+  practice runs in-process under vision first: the node evaluates from the state it leaves);
 * the oracle always in-process on truth (the upper bound; marked).
 """
 
