@@ -70,6 +70,11 @@ SKIP = {
     "protege experiment deploy/teams/soccer.toml --in-process --role tuning --seeds 101,102,103 --baselines '' "
     "--demonstrations-from runs/tune-base --set imitator.acting.value_half_life=8 --out runs/tune-half-life-8":
         "needs the run above; about 10 min on one core (tests/test_experiment.py reuses demonstrations small)",
+    "protege experiment deploy/teams/soccer.toml --seeds 1,2 --demos 6 --evals 10 --baselines '' "
+    "--out runs/cross-launched": "the launched cross-check: about an hour (tests/test_experiment.py runs a launched "
+                                 "experiment small)",
+    "protege experiment-compare runs/headline runs/cross-launched": "needs two long runs (tests/test_crosscheck.py "
+                                                                    "runs it on two made ones)",
     "protege check-skill my_package.skills:Chaser": "my_package is the reader's own (tests/test_conformance.py "
                                                     "checks built-in and broken skills)",
 }
