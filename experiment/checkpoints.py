@@ -109,19 +109,25 @@ class Checkpoints:
         data = self._read(part)
         return data.get("part") if data is not None and self._ours(data, part) else None
 
-    def save(self, part: str, payload: Mapping[str, Any]) -> None:
+    def save(self, part: str, payload: Mapping[str, Any], **stamp: Any) -> None:
         """Write a finished part (atomically: a stopped run never leaves half a file)."""
         self.dir.mkdir(parents=True, exist_ok=True)
-        stamp: dict[str, Any] = {"version": PART_VERSION, "key": self.key}
+        stamp = {"version": PART_VERSION, "key": self.key, **stamp}
         if part == "demonstrations" and self.watching is not None:
             stamp.update(key=self.watching.key, settings=self.watching.settings)
         write_atomically(self.path(part), json.dumps({**stamp, "part": payload}))
 
-    def save_demonstrations(self, demo: Demonstrations) -> None:
-        """The state file first, then the part: a part on disk always has its state beside it."""
+    def save_demonstrations(self, demo: Demonstrations, copied_from: str = "") -> None:
+        """The state file first, then the part: a part on disk always has its state beside it. `copied_from`:
+        the run folder they were watched in, when not this one."""
         self.dir.mkdir(parents=True, exist_ok=True)
         write_atomically(self.state, demo.state)
-        self.save("demonstrations", demo.to_dict())
+        self.save("demonstrations", demo.to_dict(), **({"copied_from": copied_from} if copied_from else {}))
+
+    def copied_from(self) -> str:
+        """The run folder this seed's demonstrations were copied from ("": watched here)."""
+        data = self._read("demonstrations")
+        return str(data.get("copied_from") or "") if data is not None else ""
 
     def demonstrations(self) -> Demonstrations | None:
         """What the finished demonstrations left (None: not finished, or its state file is gone)."""
@@ -131,7 +137,7 @@ class Checkpoints:
         return Demonstrations.from_dict(part, self.state.read_bytes())
 
     def borrow(self, other: Checkpoints) -> Demonstrations:
-        """Another folder's demonstrations of this seed, for this run (``--demonstrations-from``), copied here.
+        """Another folder's demonstrations of this seed, checked for this run (``--demonstrations-from``).
 
         Raises :class:`~.params.ExperimentError` naming what differs when they were watched with other
         settings, or when there are none."""
@@ -151,9 +157,7 @@ class Checkpoints:
             raise ExperimentError(f"--demonstrations-from: {where} was watched with other settings "
                                   f"({'; '.join(diff[:4]) or 'another self-model or format'}); use the same settings "
                                   f"for watching, or leave out --demonstrations-from")
-        demo = Demonstrations.from_dict(data["part"], other.state.read_bytes())
-        self.save_demonstrations(demo)
-        return demo
+        return Demonstrations.from_dict(data["part"], other.state.read_bytes())
 
 
 #: Settings that change neither what any part plays nor what it reports.

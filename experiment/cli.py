@@ -36,7 +36,7 @@ def write_experiment(results: ExperimentResults, folder: str | Path,
     reused = x.get("demonstrations_from")
     if reused:
         lines += [f"The demonstrations of seeds {reused['seeds']} were watched by an earlier run with the same "
-                  f"settings for watching ({reused['folder']}) and reused, not watched again.", ""]
+                  f"settings for watching ({', '.join(reused['folders'])}) and reused, not watched again.", ""]
     g = x.get("gaps", {})
     if g:
         by = ", ".join(f"{k} {v}" for k, v in sorted(g.get("by", {}).items())) or "none"

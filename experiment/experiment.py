@@ -108,17 +108,17 @@ def run_experiment(team: Team, params: ExperimentParams = ExperimentParams(), *,
                 yield job(seed, part, demo)
 
     ready: list[PartJob] = []
-    borrowed: list[int] = []
+    borrowed = {s: checkpoints[s].borrow(Checkpoints(Path(params.demonstrations_from), s, key, watching))
+                for s in seeds if params.demonstrations_from and checkpoints[s].demonstrations() is None}
+    for seed, demo in borrowed.items():  # every seed's checked before any is copied
+        checkpoints[seed].save_demonstrations(demo, copied_from=str(params.demonstrations_from))
+        progress.total = max(1, progress.total - len(demo.watched))
+        progress.say(f"seed {seed}: demonstrations: reused from {params.demonstrations_from} (watched with the "
+                     f"same settings), copied to {checkpoints[seed].path('demonstrations')}")
     for seed in seeds:
         demo = checkpoints[seed].demonstrations()
-        if demo is None and params.demonstrations_from:
-            source = Checkpoints(Path(params.demonstrations_from), seed, key, watching)
-            demo = checkpoints[seed].borrow(source)
-            borrowed.append(seed)
-            progress.total = max(1, progress.total - len(demo.watched))
-            progress.say(f"seed {seed}: demonstrations: reused from {source.path('demonstrations')} (watched with "
-                         f"the same settings), copied to {checkpoints[seed].path('demonstrations')}")
-            ready.extend(evaluations(seed, demo))
+        if seed in borrowed:
+            ready.extend(evaluations(seed, borrowed[seed]))
         elif demo is None:
             ready.append(job(seed, "demonstrations"))
         else:
@@ -139,7 +139,9 @@ def run_experiment(team: Team, params: ExperimentParams = ExperimentParams(), *,
     run_parts(backend_for(params.jobs, params.cluster, out, progress), ready, on_done)
     results = combine(plan, params, [found[s] for s in seeds], rec, self_model_source=source)
     results.extra["wall_seconds"] = round(time.monotonic() - t0, 1)
-    if borrowed:
-        results.extra["demonstrations_from"] = {"folder": str(params.demonstrations_from), "seeds": borrowed}
+    copied = {s: checkpoints[s].copied_from() for s in seeds}
+    if any(copied.values()):
+        results.extra["demonstrations_from"] = {
+            "folders": sorted({f for f in copied.values() if f}), "seeds": [s for s in seeds if copied[s]]}
     write_atomically(folder / "run-key.txt", key + "\n")
     return results

@@ -162,19 +162,22 @@ def test_a_run_reuses_another_runs_demonstrations_only_when_they_were_watched_al
     reused = run_experiment(playing, reusing, out=lines.append, folder=tmp_path / "reused")
     assert any("demonstrations: reused from" in s for s in lines)
     assert not any("demonstrations" in s and "episode 1/" in s for s in lines)  # nothing watched again
-    assert reused.extra["demonstrations_from"] == {"folder": str(tmp_path / "first"), "seeds": [3]}
+    assert reused.extra["demonstrations_from"] == {"folders": [str(tmp_path / "first")], "seeds": [3]}
     state = "seed-3/imitator-state.npz"
     assert (tmp_path / "reused" / state).read_bytes() == (tmp_path / "first" / state).read_bytes()
+    resumed = run_experiment(playing, params, out=lines.append, folder=tmp_path / "reused")  # no flag: resumed
+    assert resumed.extra["demonstrations_from"] == reused.extra["demonstrations_from"]  # ... and still said
     fresh = run_experiment(playing, params, out=None, folder=tmp_path / "fresh")
     assert [(r.agent, r.seed, r.start, r.outcome, r.time) for r in reused.episodes] == \
         [(r.agent, r.seed, r.start, r.outcome, r.time) for r in fresh.episodes]
     with pytest.raises(ExperimentError, match=r"imitator\.acting\.discount_half_life: 5\.0 here, unset there"):
         run_experiment(_team("imitator.acting.discount_half_life=5.0"), reusing, out=None, folder=tmp_path / "refused")
     assert not (tmp_path / "refused" / "seed-3").exists()  # refused before anything was played
-    with pytest.raises(ExperimentError, match="no finished demonstrations"):
-        run_experiment(_team(), ExperimentParams(**{**vars(params), "seeds": (4,),
+    with pytest.raises(ExperimentError, match="no finished demonstrations at .*seed-4"):
+        run_experiment(_team(), ExperimentParams(**{**vars(params), "seeds": (3, 4),
                                                     "demonstrations_from": str(tmp_path / "first")}),
                        out=None, folder=tmp_path / "missing")
+    assert not (tmp_path / "missing" / "seed-3").exists()  # every seed is checked before any is copied
     args = build_parser().parse_args([str(SMALL), "--demonstrations-from", str(tmp_path / "first")])
     assert params_from_args(args).demonstrations_from == str(tmp_path / "first")
 
