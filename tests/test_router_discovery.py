@@ -1,4 +1,5 @@
-"""One way to find the router: explicit argument > PROTEGE_ROUTER > newest run's endpoint file > loopback:7447."""
+"""One way to find the router: explicit argument > PROTEGE_ROUTER > newest run's endpoint file > loopback on
+runtime/zconfig.DEFAULT_PORT. No test here connects to anything."""
 
 from __future__ import annotations
 

@@ -25,7 +25,7 @@ from protege.runtime.keys import Keys
 from protege.runtime.messages import Clock, CommandRecord, Truth
 from protege.console.secure import CREDENTIALS, client_config, credentials, init_secure, run_configs, write_json5
 from protege.console.team import parse_team
-from protege.runtime.zconfig import LOOPBACK, ZenohSettings, free_port, open_session
+from protege.runtime.zconfig import DEFAULT_PORT, LOOPBACK, ZenohSettings, free_port, open_session
 
 from conftest import ROOT, wait_until
 
@@ -232,7 +232,7 @@ def test_protege_secure_init_and_acl_on_the_command_line(secure_dir, tmp_path, c
                                  capture_output=True, text=True).stdout
     assert "IP Address:10.0.0.5" in router_cert
     node = json.loads((tmp_path / "s" / "nodes" / "tank.json5").read_text().split("\n", 1)[1])
-    assert node["connect"]["endpoints"] == ["tls/10.0.0.5:7447"]
+    assert node["connect"]["endpoints"] == [f"tls/10.0.0.5:{DEFAULT_PORT}"]  # a config string: nothing connects
     assert main(["secure", "init", str(TEAMS / "small.toml"), "--out", str(tmp_path / "s")]) == 2  # no overwrite
     assert main(["secure", "acl", str(TEAMS / "small.toml")]) == 0
     assert json.loads(capsys.readouterr().out)["default_permission"] == "deny"
