@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -67,6 +67,7 @@ class Demonstrations:
     lp_history: list[tuple[float, dict[str, float]]]
     state: bytes  # the imitator's learned-state file (agents/imitator/store.py format)
     seconds: float = 0.0
+    copied_from: str = ""  # the run folder they were watched in, when another run's (--demonstrations-from)
 
     def to_dict(self) -> dict[str, Any]:
         return {"watched": [w.to_dict() for w in self.watched],
@@ -117,24 +118,19 @@ class Checkpoints:
             stamp.update(key=self.watching.key, settings=self.watching.settings)
         write_atomically(self.path(part), json.dumps({**stamp, "part": payload}))
 
-    def save_demonstrations(self, demo: Demonstrations, copied_from: str = "") -> None:
-        """The state file first, then the part: a part on disk always has its state beside it. `copied_from`:
-        the run folder they were watched in, when not this one."""
+    def save_demonstrations(self, demo: Demonstrations) -> None:
+        """The state file first, then the part: a part on disk always has its state beside it."""
         self.dir.mkdir(parents=True, exist_ok=True)
         write_atomically(self.state, demo.state)
-        self.save("demonstrations", demo.to_dict(), **({"copied_from": copied_from} if copied_from else {}))
-
-    def copied_from(self) -> str:
-        """The run folder this seed's demonstrations were copied from ("": watched here)."""
-        data = self._read("demonstrations")
-        return str(data.get("copied_from") or "") if data is not None else ""
+        self.save("demonstrations", demo.to_dict(), **({"copied_from": demo.copied_from} if demo.copied_from else {}))
 
     def demonstrations(self) -> Demonstrations | None:
         """What the finished demonstrations left (None: not finished, or its state file is gone)."""
-        part = self.load("demonstrations")
-        if part is None or not self.state.exists():
+        data = self._read("demonstrations")
+        if data is None or not self._ours(data, "demonstrations") or not self.state.exists():
             return None
-        return Demonstrations.from_dict(part, self.state.read_bytes())
+        return replace(Demonstrations.from_dict(data["part"], self.state.read_bytes()),
+                       copied_from=str(data.get("copied_from") or ""))
 
     def borrow(self, other: Checkpoints) -> Demonstrations:
         """Another folder's demonstrations of this seed, checked for this run (``--demonstrations-from``).
@@ -157,7 +153,8 @@ class Checkpoints:
             raise ExperimentError(f"--demonstrations-from: {where} was watched with other settings "
                                   f"({'; '.join(diff[:4]) or 'another self-model or format'}); use the same settings "
                                   f"for watching, or leave out --demonstrations-from")
-        return Demonstrations.from_dict(data["part"], other.state.read_bytes())
+        demo = Demonstrations.from_dict(data["part"], other.state.read_bytes())
+        return replace(demo, copied_from=str(other.dir.parent))
 
 
 #: Settings that change neither what any part plays nor what it reports.

@@ -16,22 +16,38 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from .stats import Paired, all_starts_times, mcnemar, wilson
+from .metrics import AgentStats, EpisodeRecord, agent_stats, paired
+from .report import _cell, success_cell
+from .stats import Paired
 
 
 @dataclass(frozen=True)
 class Side:
     """One agent's episodes of one run on the shared starts."""
 
-    goals: int
-    starts: int
-    interval: tuple[float, float]
-    median_all: float | None  # s, a miss counted as never (None unless more than half scored)
+    stats: AgentStats
     mode: str
+
+    @property
+    def goals(self) -> int:
+        return self.stats.goals
+
+    @property
+    def starts(self) -> int:
+        return self.stats.episodes
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        return self.stats.success_low, self.stats.success_high
+
+    @property
+    def median_all(self) -> float | None:
+        """s, a miss counted as never (None unless more than half scored)."""
+        return self.stats.median_time_all
 
 
 @dataclass(frozen=True)
@@ -39,7 +55,7 @@ class Row:
     agent: str
     a: Side
     b: Side
-    paired: Paired  # A = the first run
+    paired: Paired  # success, McNemar; A = the first run
 
     @property
     def overlap(self) -> bool:
@@ -47,19 +63,16 @@ class Row:
         return self.a.interval[0] <= self.b.interval[1] and self.b.interval[0] <= self.a.interval[1]
 
 
-def _episodes(results: Mapping[str, Any]) -> dict[str, dict[int, Mapping[str, Any]]]:
-    out: dict[str, dict[int, Mapping[str, Any]]] = {}
+def _episodes(results: Mapping[str, Any]) -> dict[str, dict[int, EpisodeRecord]]:
+    out: dict[str, dict[int, EpisodeRecord]] = {}
     for e in results.get("episodes", []):
-        out.setdefault(str(e["agent"]), {})[int(e["seed"])] = e
+        r = EpisodeRecord.from_dict(e)
+        out.setdefault(r.agent, {})[r.seed] = r
     return out
 
 
-def _side(episodes: Sequence[Mapping[str, Any]]) -> Side:
-    scored = [e["outcome"] == "goal" for e in episodes]
-    limit = max((float(e.get("limit") or e["time"]) for e in episodes), default=0.0)
-    times = all_starts_times([float(e["time"]) for e in episodes], scored, limit)
-    modes = sorted({str(e.get("mode", "")) for e in episodes})
-    return Side(sum(scored), len(scored), wilson(sum(scored), len(scored)), times.median_all, ", ".join(modes))
+def _side(records: Sequence[EpisodeRecord]) -> Side:
+    return Side(agent_stats(records), ", ".join(sorted({r.mode for r in records})))
 
 
 def compare(a: Mapping[str, Any], b: Mapping[str, Any], agents: Sequence[str] | None = None) -> list[Row]:
@@ -74,18 +87,11 @@ def compare(a: Mapping[str, Any], b: Mapping[str, Any], agents: Sequence[str] | 
         if not shared:
             continue
         left, right = [ea[name][s] for s in shared], [eb[name][s] for s in shared]
-        rows.append(Row(name, _side(left), _side(right), mcnemar([e["outcome"] == "goal" for e in left],
-                                                                  [e["outcome"] == "goal" for e in right])))
+        both = [replace(r, agent="A") for r in left] + [replace(r, agent="B") for r in right]
+        comparison = paired(both, "A", "B")
+        assert comparison is not None  # the starts are shared
+        rows.append(Row(name, _side(left), _side(right), comparison.success))
     return rows
-
-
-def _rate(s: Side) -> str:
-    lo, hi = s.interval
-    return f"{s.goals}/{s.starts} = {s.goals / max(s.starts, 1):.0%} ({lo:.0%}–{hi:.0%})"
-
-
-def _time(v: float | None) -> str:
-    return "–" if v is None else f"{v:.1f}"
 
 
 def markdown(rows: Sequence[Row], a_name: str, b_name: str) -> str:
@@ -95,9 +101,10 @@ def markdown(rows: Sequence[Row], a_name: str, b_name: str) -> str:
              "| median time, all starts A / B (s) | scored only in A / only in B | McNemar |",
              "|---|---:|---:|---:|---|---:|---:|---|"]
     for r in rows:
-        lines.append(f"| {r.agent} | {r.paired.pairs} | {_rate(r.a)} | {_rate(r.b)} | {'yes' if r.overlap else 'no'} "
-                     f"| {_time(r.a.median_all)} / {_time(r.b.median_all)} | {r.paired.a_better} / "
-                     f"{r.paired.b_better} | {r.paired.verdict('A', 'B')} |")
+        lines.append(f"| {r.agent} | {r.paired.pairs} | {success_cell(r.a.stats)} | {success_cell(r.b.stats)} "
+                     f"| {'yes' if r.overlap else 'no'} | {_cell(r.a.median_all, '.1f')} / "
+                     f"{_cell(r.b.median_all, '.1f')} | {r.paired.a_better} / {r.paired.b_better} "
+                     f"| {r.paired.verdict('A', 'B')} |")
     modes = sorted({f"A {r.a.mode}" for r in rows} | {f"B {r.b.mode}" for r in rows})
     return "\n".join(lines + ["", "Modes: " + "; ".join(modes)])
 
@@ -134,7 +141,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("protege experiment-compare: the two runs share no agent and start", file=sys.stderr)
         return 1
     if args.json:
-        print(json.dumps([{"agent": r.agent, "a": vars(r.a), "b": vars(r.b), "paired": r.paired.to_dict(),
+        print(json.dumps([{"agent": r.agent, "a": {**r.a.stats.to_dict(), "mode": r.a.mode},
+                           "b": {**r.b.stats.to_dict(), "mode": r.b.mode}, "paired": r.paired.to_dict(),
                            "overlap": r.overlap} for r in rows]))
     else:
         print(markdown(rows, f"{args.a} ({a.get('mode', '?')})", f"{args.b} ({b.get('mode', '?')})"))

@@ -108,15 +108,16 @@ def run_experiment(team: Team, params: ExperimentParams = ExperimentParams(), *,
                 yield job(seed, part, demo)
 
     ready: list[PartJob] = []
+    own = {s: checkpoints[s].demonstrations() for s in seeds}
     borrowed = {s: checkpoints[s].borrow(Checkpoints(Path(params.demonstrations_from), s, key, watching))
-                for s in seeds if params.demonstrations_from and checkpoints[s].demonstrations() is None}
+                for s in seeds if params.demonstrations_from and own[s] is None}
     for seed, demo in borrowed.items():  # every seed's checked before any is copied
-        checkpoints[seed].save_demonstrations(demo, copied_from=str(params.demonstrations_from))
+        checkpoints[seed].save_demonstrations(demo)
         progress.total = max(1, progress.total - len(demo.watched))
-        progress.say(f"seed {seed}: demonstrations: reused from {params.demonstrations_from} (watched with the "
-                     f"same settings), copied to {checkpoints[seed].path('demonstrations')}")
+        progress.say(f"seed {seed}: demonstrations: reused from {demo.copied_from} (watched with the same "
+                     f"settings), copied to {checkpoints[seed].path('demonstrations')}")
     for seed in seeds:
-        demo = checkpoints[seed].demonstrations()
+        demo = own[seed]
         if seed in borrowed:
             ready.extend(evaluations(seed, borrowed[seed]))
         elif demo is None:
@@ -139,7 +140,7 @@ def run_experiment(team: Team, params: ExperimentParams = ExperimentParams(), *,
     run_parts(backend_for(params.jobs, params.cluster, out, progress), ready, on_done)
     results = combine(plan, params, [found[s] for s in seeds], rec, self_model_source=source)
     results.extra["wall_seconds"] = round(time.monotonic() - t0, 1)
-    copied = {s: checkpoints[s].copied_from() for s in seeds}
+    copied = {s: found[s].demo.copied_from for s in seeds}
     if any(copied.values()):
         results.extra["demonstrations_from"] = {
             "folders": sorted({f for f in copied.values() if f}), "seeds": [s for s in seeds if copied[s]]}

@@ -300,6 +300,11 @@ def _cell(v: float | None, fmt: str) -> str:
     return "–" if v is None else format(v, fmt)
 
 
+def success_cell(s: AgentStats) -> str:
+    """'goals/episodes = rate (low–high)': a success rate with its 95 % interval."""
+    return f"{s.goals}/{s.episodes} = {s.success_rate:.0%} ({s.success_low:.0%}–{s.success_high:.0%})"
+
+
 def _ordered_agents(results: ExperimentResults) -> list[str]:
     order = {"imitator": 0, "demonstrator": 1, "baseline": 2}
     names = list(results.agents)
@@ -314,8 +319,7 @@ def results_table(results: ExperimentResults) -> list[str]:
     for a in _ordered_agents(results):
         s = results.agents[a]
         name = f"{a} (truth)" if a == "oracle" else a
-        lines.append(f"| {name} | {results.role(a)} | {s.goals}/{s.episodes} = {s.success_rate:.0%} "
-                     f"({s.success_low:.0%}–{s.success_high:.0%}) | {_cell(s.median_time_all, '.1f')} | "
+        lines.append(f"| {name} | {results.role(a)} | {success_cell(s)} | {_cell(s.median_time_all, '.1f')} | "
                      f"{_cell(s.mean_time_capped, '.1f')} | {_cell(s.median_time_to_goal, '.1f')} | "
                      f"{s.own_goals} | {_cell(s.path_length, '.2f')} |")
     return lines

@@ -11,7 +11,8 @@ from protege.experiment.crosscheck import compare, main
 
 def _run(mode: str, outcomes: dict[str, dict[int, float | None]]) -> dict:
     """A results.json payload: agent -> {placement seed: goal time, or None for a timeout}."""
-    episodes = [{"agent": agent, "seed": seed, "start": {}, "outcome": "goal" if t is not None else "timeout",
+    start = {"robot": [0.0, 0.0, 0.0], "ball": [0.3, 0.0]}
+    episodes = [{"agent": agent, "seed": seed, "start": start, "outcome": "goal" if t is not None else "timeout",
                  "time": t if t is not None else 45.0, "limit": 45.0, "mode": mode}
                 for agent, by_seed in outcomes.items() for seed, t in by_seed.items()]
     return {"mode": mode, "episodes": episodes}
