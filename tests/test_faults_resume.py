@@ -155,7 +155,10 @@ def test_a_robot_killed_while_it_plays_is_restarted_and_plays_its_episode(tmp_pa
 
     team = parse_team({
         "team": "fault-robotrestart", "zenoh": {"port": 0},
-        "clock": {"mode": "lockstep", "ack_timeout": 5.0},
+        # paced at 4x: unpaced, this one-robot team plays its 40 s episode in about a second of wall time, so the
+        # kill below could land after the goal (or just before it); paced, the episode spans ~10 s of wall time
+        # and a slower machine only widens that window
+        "clock": {"mode": "lockstep", "ack_timeout": 5.0, "real_time_factor": 4.0},
         "episodes": {"count": 1, "time_limit": 120.0},
         "camera": {"main": {"width": 160, "height": 90, "fps": 2}},
         "sim": {"episode_robot": "tank", "ball_start": [0.3, 0.2]},
@@ -167,6 +170,13 @@ def test_a_robot_killed_while_it_plays_is_restarted_and_plays_its_episode(tmp_pa
             spec.module, spec.kind, spec.config = "support.truth_relay", "", {"node": spec.name, "team": team.name}
     env = {"PYTHONPATH": os.pathsep.join([str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")])}
     out = io.StringIO()
+    logs = tmp_path / "run" / "logs"
+
+    def said() -> str:  # what a failure shows: the launcher's output and the two logs that tell why
+        tails = [f"--- {name}\n" + (logs / name).read_text()[-2500:] for name in ("sim.log", "tank.log")
+                 if (logs / name).exists()]
+        return "\n".join([out.getvalue()[-2000:], *tails])
+
     launcher = Launcher(team, tmp_path / "run", echo=out, extra_env=env, specs=specs)
     launcher.start()
     statuses: list[dict] = []
@@ -185,7 +195,7 @@ def test_a_robot_killed_while_it_plays_is_restarted_and_plays_its_episode(tmp_pa
                                        lambda s: commands.append(s.payload.to_bytes()))
             playing = lambda: [s for s in statuses if s["state"] == "playing" and s["episode"] == 0]  # noqa: E731
             assert wait_until(lambda: launcher.poll() is None and any(s["executed"] >= 5 for s in playing()), 90), \
-                out.getvalue()[-3000:]
+                said()
             victim = launcher.children["tank"].process
             victim.send_signal(signal.SIGKILL)
             commands_at_kill = len(commands)
@@ -193,11 +203,11 @@ def test_a_robot_killed_while_it_plays_is_restarted_and_plays_its_episode(tmp_pa
             deadline = time.monotonic() + 120
             while (result := launcher.poll()) is None and time.monotonic() < deadline:
                 time.sleep(0.1)
-            assert result is not None and result.exit_code == 0, out.getvalue()[-3000:]
+            assert result is not None and result.exit_code == 0, said()
             assert launcher.children["tank"].total_restarts == 1
-            assert len(commands) > commands_at_kill  # the new process drove
+            assert len(commands) > commands_at_kill, said()  # the new process drove
             outcome = [e for e in events if e.event in ("goal", "own_goal", "timeout")]
-            assert [(e.episode, e.event) for e in outcome] == [(0, "goal")], outcome  # not a timeout nobody played
+            assert [(e.episode, e.event) for e in outcome] == [(0, "goal")], said()  # not a timeout nobody played
             assert sim_status.get("clock/waits", 0) >= 1  # the clock waited for the restart
     finally:
         launcher.stop()
