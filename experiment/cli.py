@@ -4,6 +4,7 @@ entry-point group), the report it writes and the table it prints."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import shlex
 import sys
 from pathlib import Path
@@ -81,6 +82,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--practice", type=int, help="P: practice episodes before each practising agent's evaluation "
                                                 "(default 10; 0: none)")
     p.add_argument("--time-limit", type=float, help="s per episode (default: the team file's)")
+    p.add_argument("--frame-delay", type=int, help="in-process: frames between a capture and the agents seeing it "
+                                                   "(default 1, as in the launched team; 0: the frame of the instant "
+                                                   "they act)")
     p.add_argument("--together", action="store_true", default=None,
                    help="every demonstrator at once on one ball (default: the team file's rotation decides)")
     p.add_argument("--baselines", help=f"comma-separated subset of {','.join(BASELINE_NAMES)}")
@@ -111,6 +115,8 @@ def params_from_args(args: argparse.Namespace) -> ExperimentParams:
             kw[name] = getattr(args, flag)
     if args.baselines is not None:
         kw["baselines"] = tuple(b for b in args.baselines.split(",") if b.strip())
+    if args.frame_delay is not None:
+        kw["runner"] = dataclasses.replace(ExperimentParams.runner, frame_delay=args.frame_delay)
     return ExperimentParams(in_process=args.in_process, truth=args.truth, together=args.together, role=args.role,
                             **kw)
 

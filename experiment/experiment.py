@@ -40,7 +40,7 @@ from .sweep import backend_for, run_parts
 
 def default_folder(team: Team, params: ExperimentParams) -> Path:
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-    mode = params.mode.replace(", ", "-")
+    mode = params.mode.replace(", ", "-").replace(" ", "-")
     return Path("runs") / f"experiment-{team.name}-{params.role}-{mode}-{stamp}"
 
 

@@ -41,6 +41,13 @@ class ExperimentError(RuntimeError):
     """The experiment cannot run as asked (a bad team for it, a launch that failed)."""
 
 
+def delay_mark(frame_delay: int) -> str:
+    """What a mode says about the in-process runner's frame delay ("" for the default, as the launched team's)."""
+    if frame_delay == RunnerParams.frame_delay:
+        return ""
+    return ", no frame delay" if frame_delay == 0 else f", {frame_delay} frames late"
+
+
 @dataclass(frozen=True)
 class ExperimentParams:
     """Every default of the experiment (the CLI's flags override them by name)."""
@@ -119,7 +126,8 @@ class ExperimentParams:
     @property
     def mode(self) -> str:
         """How every row of this run's table is played (the oracle's own row says truth)."""
-        return ("in-process" if self.in_process else "launched") + (", truth" if self.truth else ", vision")
+        return (("in-process" if self.in_process else "launched") + (", truth" if self.truth else ", vision")
+                + delay_mark(self.runner.frame_delay if self.in_process else 0))
 
     def demo_seed(self, seed: int) -> int:
         """Placement seed of the first demonstration round of experiment seed `seed`."""

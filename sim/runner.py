@@ -12,7 +12,10 @@ Per camera frame (one world step):
 1. the frame of the current instant is rendered and goes through the vision
    server's own pipeline (or, with ``vision=False``, the truth poses stand in
    for vision: a fast mode for tests and sweeps);
-2. every agent gets the :class:`~protege.runtime.messages.DetectionFrame`;
+2. every agent gets the :class:`~protege.runtime.messages.DetectionFrame`
+   captured ``frame_delay`` frames ago: 1 by default, as a launched lockstep
+   team's robots see a frame one tick after its capture (a skill that needs
+   fresh poses plays here as it plays there; docs/experiment.md);
 3. every agent is asked what to execute now; each primitive is executed
    through the harness, i.e. the robot's link (lossy IR for ``sim-ir``
    robots, a perfect wire otherwise) and logged;
@@ -29,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, NamedTuple
 
@@ -57,10 +61,15 @@ class RunnerParams:
     max_calibration_frames: int = 50  # give up (RuntimeError) when calibration has not succeeded by then
     trajectory_every: int = 3  # keep every n-th frame of the truth trajectory in the results (1 = all)
     confidence: float = 1.0  # confidence of a truth stand-in detection (vision=False)
+    frame_delay: int = 1  # frames between a capture and the agents seeing it: 1, as in a launched lockstep team (a
+    # frame of t_k reaches its members at tick k + 1, docs/protocol.md) and from a real camera; 0, the frame of the
+    # very instant they act
 
     def __post_init__(self) -> None:
         if self.trajectory_every < 1 or self.calibration_frames < 1:
             raise ValueError("runner: trajectory_every and calibration_frames must be >= 1")
+        if self.frame_delay < 0:
+            raise ValueError("runner: frame_delay must not be negative")
         if self.time_limit < 0 or self.max_seconds < 0:
             raise ValueError("runner: time_limit and max_seconds must not be negative")
 
@@ -205,10 +214,14 @@ class EpisodeRunner:
         episodes: list[EpisodeResult] = []
         stopped = ""
         t_end = h.t + p.max_seconds if p.max_seconds > 0 else math.inf
+        in_flight: deque[tuple[DetectionFrame, list[RobotPose]] | None] = deque()
         self._deliver(self.referee.start(h.t))
         while not self.referee.done:
             out = self.look()
             self._record_frame(out)
+            if p.frame_delay:  # the frame reaches the agents frame_delay steps after its capture
+                in_flight.append(out)
+                out = in_flight.popleft() if len(in_flight) > p.frame_delay else None
             if out is not None:
                 for agent in self.agents.values():
                     agent.on_detections(out[0])

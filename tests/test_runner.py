@@ -153,3 +153,45 @@ def test_each_robot_gets_the_wire_its_adapter_says():
 def test_agents_must_be_robots_of_the_config():
     with pytest.raises(ValueError, match="ghost"):
         EpisodeRunner(_two(), {"ghost": _demonstrator("ghost", "wheeled", "random")})
+
+
+class _Watcher:
+    """A brain that only records, at each control call, the capture time of the newest frame it was given."""
+
+    def __init__(self) -> None:
+        self.newest = math.nan
+        self.seen: list[tuple[float, float]] = []  # (now, t_capture of the newest frame)
+
+    def on_detections(self, frame) -> None:
+        self.newest = frame.t_capture
+
+    def on_pose(self, pose) -> None: ...
+
+    def on_episode(self, event) -> None: ...
+
+    def control(self, now: float) -> list[str]:
+        self.seen.append((now, self.newest))
+        return []
+
+    def executed(self, name: str, t_sent: float, t_end: float) -> None: ...
+
+    def take_outputs(self) -> list:
+        return []
+
+    def clock_reset(self) -> None: ...
+
+    def finish(self) -> None: ...
+
+
+@pytest.mark.parametrize("delay", [0, 1, 3])
+def test_the_agents_see_each_frame_frame_delay_frames_after_its_capture(delay):
+    cfg = SimConfig.from_dict({"robots": {"me": {"body": "wheeled", "hat": 1, "adapter": "sim-can"}},
+                               "episodes": {"count": 1, "seed": 2, "time_limit": 1.0}})
+    watcher = _Watcher()
+    run_episodes(cfg, {"me": watcher}, RunnerParams(vision=False, frame_delay=delay))
+    dt = cfg.clock.dt
+    lags = [round((now - t) / dt) for now, t in watcher.seen if not math.isnan(t)]
+    assert len(lags) >= 25 and set(lags) == {delay}  # as a launched team's robot sees a frame a tick late (delay 1)
+    assert sum(math.isnan(t) for _, t in watcher.seen) == delay  # nothing to see before the first frame arrives
+    with pytest.raises(ValueError, match="frame_delay"):
+        RunnerParams(frame_delay=-1)

@@ -34,8 +34,10 @@ SIM_LOOK_FIELDS: tuple[str, ...] = ("render", "bodies", "world", "render_seed")
 def self_observation_config(params: SelfObservationParams, *, body: str = "wheeled", robot: str = "imitator",
                             hat: int = 0, camera: Mapping[str, Any] | None = None,
                             ir: Mapping[str, Any] | bool | None = None,
-                            sim: Mapping[str, Any] | None = None) -> SimConfig:
-    """The SimConfig of in-process self-observation: the imitator alone, one short episode per attempt."""
+                            sim: Mapping[str, Any] | None = None,
+                            frame_delay: int = RunnerParams.frame_delay) -> SimConfig:
+    """The SimConfig of in-process self-observation: the imitator alone, one short episode per attempt (each
+    frame reaches the brain `frame_delay` frames after its capture, as the runner delivers it)."""
     prof = body_profile(body)
     base = SimConfig.from_dict({"robots": {robot: {"body": body, "hat": hat}}})
     dt = base.clock.dt
@@ -48,8 +50,9 @@ def self_observation_config(params: SelfObservationParams, *, body: str = "wheel
         "robots": {robot: {"body": body, "hat": hat, "adapter": "sim-ir" if ir else "sim-can"}},
         "cameras": {"main": dict(camera or {})},
         "sim": {"episode_robot": robot, **sim_table},
-        # the lead frames and the command's own frame, the motion, the settle, one frame to spare
-        "episodes": {"count": attempts, "time_limit": (params.lead_frames + 2) * dt + longest + params.settle,
+        # the lead frames and the command's own frame, the motion, the settle, the delay, one frame to spare
+        "episodes": {"count": attempts,
+                     "time_limit": (params.lead_frames + 2 + frame_delay) * dt + longest + params.settle,
                      "seed": params.seed * 7919 + 1},
     })
 
