@@ -96,8 +96,8 @@ class EpisodeResult:
     trajectory: dict[str, np.ndarray]  # playing robot(s) -> (n, 4) truth [t, x, y, theta], every n-th frame
     ball: np.ndarray  # (n, 3) truth [t, x, y] on the same frames
     commands: dict[str, list[LoggedCommand]]  # every robot's command log (primitive, t_start, duration)
-    seen: dict[str, np.ndarray]  # robot -> (m, 4) its vision poses [t_capture, x, y, theta]
-    ball_seen: np.ndarray  # (k, 3) the best ball vision saw in each frame [t_capture, x, y]
+    seen: dict[str, np.ndarray]  # robot -> (m, 4) its vision poses the agents were given [t_capture, x, y, theta]
+    ball_seen: np.ndarray  # (k, 3) the best ball of each frame the agents were given [t_capture, x, y]
     outputs: dict[str, list[Message]] = field(default_factory=dict)  # agent -> messages it output (Recognized ...)
 
 
@@ -217,14 +217,10 @@ class EpisodeRunner:
         in_flight: deque[tuple[DetectionFrame, list[RobotPose]] | None] = deque()
         self._deliver(self.referee.start(h.t))
         while not self.referee.done:
-            out = self.look()
-            self._record_frame(out)
-            if p.frame_delay:  # the frame reaches the agents frame_delay steps after its capture
-                in_flight.append(out)
-                out = in_flight.popleft() if len(in_flight) > p.frame_delay else None
-            if out is not None:
-                for agent in self.agents.values():
-                    agent.on_detections(out[0])
+            in_flight.append(self.look())
+            self._record_truth()
+            if not p.frame_delay:
+                self._hand_over(in_flight.popleft())
             now = h.t
             for rid, agent in self.agents.items():
                 for name in agent.control(now):
@@ -234,7 +230,12 @@ class EpisodeRunner:
                         self._ep["commands"][rid].append(LoggedCommand(name, ex.t_start, ex.t_end - ex.t_start))
             self._collect_outputs()
             world_events = h.step()
-            for done in self._deliver(self.referee.step(h.t, world_events)):
+            events = self.referee.step(h.t, world_events)
+            # a frame reaches the agents frame_delay steps after its capture, with that step's events and before
+            # them, as the launched team's tick k + 1 brings the detections of frame k (a goal's last frame too)
+            while p.frame_delay and len(in_flight) >= p.frame_delay:
+                self._hand_over(in_flight.popleft())
+            for done in self._deliver(events):
                 episodes.append(done)
                 if on_episode is not None and on_episode(done) is False:
                     stopped = "the per-episode callback stopped the run"
@@ -250,6 +251,13 @@ class EpisodeRunner:
         self._collect_outputs()
         return RunResult(episodes, self.frames, self.vision_seconds, time.perf_counter() - wall0, stopped,
                          self.unattributed)
+
+    def _hand_over(self, seen: tuple[DetectionFrame, list[RobotPose]] | None) -> None:
+        """A frame's detections to every agent (None: vision not calibrated)."""
+        self._record_seen(seen)
+        if seen is not None:
+            for agent in self.agents.values():
+                agent.on_detections(seen[0])
 
     # ------------------------------------------------------------ bookkeeping
     def _deliver(self, events: list[EpisodeEvent]) -> list[EpisodeResult]:
@@ -288,18 +296,23 @@ class EpisodeRunner:
             ball_seen=np.asarray(ep["ball_seen"], dtype=float).reshape(-1, 3),
             outputs=ep["outputs"])
 
-    def _record_frame(self, seen: tuple[DetectionFrame, list[RobotPose]] | None) -> None:
+    def _record_seen(self, seen: tuple[DetectionFrame, list[RobotPose]] | None) -> None:
+        """What the agents were given in this episode: a frame still in flight when the episode ended, or
+        captured before it started, is not theirs (a replay of their streams must see what they saw)."""
+        ep = self._ep
+        if ep is None or seen is None or seen[0].t_capture < ep["event"].t - 1e-9:
+            return
+        best = max(seen[0].balls, key=lambda b: b.confidence, default=None)
+        if best is not None:
+            ep["ball_seen"].append((seen[0].t_capture, best.x, best.y))
+        for pose in seen[1]:
+            if pose.robot in ep["seen"]:
+                ep["seen"][pose.robot].append((pose.t_capture, pose.x, pose.y, pose.theta))
+
+    def _record_truth(self) -> None:
         ep = self._ep
         if ep is None:
             return  # between episodes (the reset pause) or before the first
-        poses = seen[1] if seen is not None else []
-        if seen is not None:
-            best = max(seen[0].balls, key=lambda b: b.confidence, default=None)
-            if best is not None:
-                ep["ball_seen"].append((seen[0].t_capture, best.x, best.y))
-        for pose in poses:
-            if pose.robot in ep["seen"]:
-                ep["seen"][pose.robot].append((pose.t_capture, pose.x, pose.y, pose.theta))
         if ep["frame"] % self.params.trajectory_every == 0:
             truth = self.harness.truth()
             for r in truth.robots:

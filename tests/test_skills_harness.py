@@ -15,12 +15,14 @@ import pytest
 from support.skills import play
 
 
-@pytest.mark.parametrize("body", ["wheeled", "tank"])
-def test_expert_scores_from_random_starts(body):
+# measured within 60 s, placement seeds 0..49, each frame seen a frame late (the runner's default, as in a launched
+# team): wheeled 49/50, tank 33/50; with the frame of the instant it acts the tank scored 46/50 (docs/experiment.md)
+@pytest.mark.parametrize("body, at_least", [("wheeled", 4), ("tank", 3)])
+def test_expert_scores_from_random_starts(body, at_least):
     results = [play(body, "expert", seed) for seed in range(5)]
     kinds = [k for k, _, _ in results]
     assert kinds.count("own_goal") == 0
-    assert kinds.count("goal") >= 4, results  # measured: wheeled 50/50, tank 45/50 within 60 s (seeds 0..49)
+    assert kinds.count("goal") >= at_least, results
     assert all(t < 60.0 for k, t, _ in results if k == "goal")
 
 
