@@ -127,7 +127,7 @@ class ExperimentParams:
     def mode(self) -> str:
         """How every row of this run's table is played (the oracle's own row says truth)."""
         return (("in-process" if self.in_process else "launched") + (", truth" if self.truth else ", vision")
-                + delay_mark(self.runner.frame_delay if self.in_process else 0))
+                + (delay_mark(self.runner.frame_delay) if self.in_process else ""))
 
     def demo_seed(self, seed: int) -> int:
         """Placement seed of the first demonstration round of experiment seed `seed`."""

@@ -252,6 +252,17 @@ def test_seeds_have_roles_and_a_run_has_one():
         seed_role(5000)
 
 
+def test_the_in_process_runner_is_a_frame_late_unless_told_and_the_mode_says_so():
+    args = build_parser().parse_args([str(SMALL), "--in-process"])
+    params = params_from_args(args)
+    assert params.runner.frame_delay == 1 and params.mode == "in-process, vision"  # as the launched team sees
+    args = build_parser().parse_args([str(SMALL), "--in-process", "--truth", "--frame-delay", "0"])
+    params = params_from_args(args)
+    assert params.runner.frame_delay == 0 and params.mode == "in-process, truth, no frame delay"
+    launched = params_from_args(build_parser().parse_args([str(SMALL), "--frame-delay", "0"]))
+    assert launched.mode == "launched, vision"  # the launched team's delay is its own
+
+
 def test_one_table_has_one_mode():
     def rec(agent: str, mode: str) -> EpisodeRecord:
         return EpisodeRecord(agent, 1, Start((0, 0, 0), (0, 0)), "goal", 10.0, mode=mode)
