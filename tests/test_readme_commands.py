@@ -42,7 +42,7 @@ LAUNCH_EXTRAS = "--only sim,vision-main,clumsy --set clock.mode=sim --set clock.
 #: The command of the README's result table (docs/results.md).
 HEADLINE = ("protege experiment deploy/teams/soccer.toml --in-process --seeds 1,2,3,4,5 --demos 6 --evals 10 --jobs 2 "
             "--baselines pooled,awknn,primitives_only,no_behaviours,no_practice,no_conditioning,mimic_best,random,bc_best,"
-            "bc,oracle")
+            "bc,oracle --frame-delay 0")
 SKIP = {
     "make demo": "runs the whole experiment for minutes (tests/test_experiment.py covers it in-process)",
     "make test": "runs this test suite",
