@@ -163,8 +163,11 @@ def test_a_robot_survives_a_future_frame_absurd_poses_and_an_oversized_frame(zen
                           and robot.counters.get(reasons["too_many_records"]) == 1, 30), robot.counters.snapshot()
         sends = robot.adapter.sends
         run(20, 20)
-        status = robot.brain.status(robot.now(), "recording")
-        assert 0.0 <= status.pose_age < 0.2  # later poses are used: it sees itself now
+        # later poses are used: it sees itself now (waited for: on a busy host the express clock can overtake the
+        # last frames' detections, which are batched; a robot stuck on the future frame would never get there)
+        assert wait_until(lambda: robot.spin_once(0.01) >= 0
+                          and 0.0 <= robot.brain.status(robot.now(), "recording").pose_age < 0.2, 10), \
+            robot.brain.status(robot.now(), "recording")
         assert robot.adapter.sends > sends  # and goes on deciding
         mine = robot.brain.view.robots["twin"]
         assert abs(mine.x) < 1.0 and mine.t < 2.0
