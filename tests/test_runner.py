@@ -161,13 +161,17 @@ class _Watcher:
     def __init__(self) -> None:
         self.newest = math.nan
         self.seen: list[tuple[float, float]] = []  # (now, t_capture of the newest frame)
+        self.given: list[float] = []  # t_capture of every frame given
+        self.events: list[tuple[str, float, float]] = []  # (event, t, t_capture of the newest frame then)
 
     def on_detections(self, frame) -> None:
         self.newest = frame.t_capture
+        self.given.append(frame.t_capture)
 
     def on_pose(self, pose) -> None: ...
 
-    def on_episode(self, event) -> None: ...
+    def on_episode(self, event) -> None:
+        self.events.append((event.event, event.t, self.newest))
 
     def control(self, now: float) -> list[str]:
         self.seen.append((now, self.newest))
@@ -188,10 +192,16 @@ def test_the_agents_see_each_frame_frame_delay_frames_after_its_capture(delay):
     cfg = SimConfig.from_dict({"robots": {"me": {"body": "wheeled", "hat": 1, "adapter": "sim-can"}},
                                "episodes": {"count": 1, "seed": 2, "time_limit": 1.0}})
     watcher = _Watcher()
-    run_episodes(cfg, {"me": watcher}, RunnerParams(vision=False, frame_delay=delay))
+    (ep,) = run_episodes(cfg, {"me": watcher}, RunnerParams(vision=False, frame_delay=delay)).episodes
     dt = cfg.clock.dt
     lags = [round((now - t) / dt) for now, t in watcher.seen if not math.isnan(t)]
     assert len(lags) >= 25 and set(lags) == {delay}  # as a launched team's robot sees a frame a tick late (delay 1)
     assert sum(math.isnan(t) for _, t in watcher.seen) == delay  # nothing to see before the first frame arrives
+    # the episode's recorded vision is what the agent was given (what a replay of its stream must see) ...
+    start = next(t for event, t, _ in watcher.events if event == "start")
+    assert ep.seen["me"][:, 0].tolist() == [t for t in watcher.given if t >= start - 1e-9]
+    # ... and a frame late, the frame captured in the episode's last step still arrives before its end
+    (_, t_end, newest), = [e for e in watcher.events if e[0] == "timeout"]
+    assert round((t_end - newest) / dt) == (1 if delay <= 1 else delay)
     with pytest.raises(ValueError, match="frame_delay"):
         RunnerParams(frame_delay=-1)
