@@ -41,11 +41,13 @@ class ExperimentError(RuntimeError):
     """The experiment cannot run as asked (a bad team for it, a launch that failed)."""
 
 
-def delay_mark(frame_delay: int) -> str:
-    """What a mode says about the in-process runner's frame delay ("" for the default, as the launched team's)."""
+def in_process_mode(truth: bool, frame_delay: int) -> str:
+    """What an in-process row says of how it was played: truth or vision, and the runner's frame delay when it is
+    not the default (the launched team's)."""
+    mode = "in-process, truth" if truth else "in-process, vision"
     if frame_delay == RunnerParams.frame_delay:
-        return ""
-    return ", no frame delay" if frame_delay == 0 else f", {frame_delay} frames late"
+        return mode
+    return mode + (", no frame delay" if frame_delay == 0 else f", {frame_delay} frames late")
 
 
 @dataclass(frozen=True)
@@ -126,8 +128,9 @@ class ExperimentParams:
     @property
     def mode(self) -> str:
         """How every row of this run's table is played (the oracle's own row says truth)."""
-        return (("in-process" if self.in_process else "launched") + (", truth" if self.truth else ", vision")
-                + (delay_mark(self.runner.frame_delay) if self.in_process else ""))
+        if self.in_process:
+            return in_process_mode(self.truth, self.runner.frame_delay)
+        return "launched, truth" if self.truth else "launched, vision"
 
     def demo_seed(self, seed: int) -> int:
         """Placement seed of the first demonstration round of experiment seed `seed`."""

@@ -55,7 +55,7 @@ from .baselines import SKILL_TARGETS, Training, make_baseline, write_training
 from .checkpoints import Demonstrations, Watched
 from .learners import pooled_params, replay_learning
 from .metrics import OUTCOMES, EpisodeRecord, Start, TrajectoryPoint, failure_cause
-from .params import ExperimentError, ExperimentParams, delay_mark
+from .params import ExperimentError, ExperimentParams, in_process_mode
 from .plan import Plan, evaluation_starts, plan_team
 
 @dataclass(frozen=True)
@@ -338,7 +338,7 @@ def _play_in_process(ctx: _Context, agent: str, robot: str, brain: Brain, *, tru
     mode its rows say, e.g. the oracle's)."""
     plan, params, seed = ctx.plan, ctx.params, ctx.seed
     t0 = time.monotonic()
-    mode = ("in-process, truth" if truth else "in-process, vision") + delay_mark(ctx.params.runner.frame_delay) + mark
+    mode = in_process_mode(truth, params.runner.frame_delay) + mark
     starts = dict(evaluation_starts(plan, params, seed))
     cfg = plan.sim_config(robot=robot, count=params.eval_episodes, seed=params.eval_seed(seed))
     runner = EpisodeRunner(cfg, {robot: brain}, _runner_params(params, vision=not truth, seed=seed))

@@ -67,7 +67,9 @@ def observe_in_process(params: SelfObservationParams = SelfObservationParams(), 
     ``ir``: IRLinkParams fields for a lossy IR link (True = its defaults;
     None/False = a perfect wire); ``sim``: extra [sim] table fields.
     """
-    cfg = self_observation_config(params, body=body, robot=robot, hat=hat, camera=camera, ir=ir, sim=sim)
+    runner = RunnerParams(seed=params.seed)
+    cfg = self_observation_config(params, body=body, robot=robot, hat=hat, camera=camera, ir=ir, sim=sim,
+                                  frame_delay=runner.frame_delay)
     prof = body_profile(body)
     quiet = dataclasses.replace(params, progress_every=0)  # the progress lines are this function's (per episode)
     brain = ImitatorBrain(robot, prof, ImitatorParams(mode="self-observe", self_observation=quiet),
@@ -84,7 +86,7 @@ def observe_in_process(params: SelfObservationParams = SelfObservationParams(), 
             progress(f"self-observation: {n} episodes, {kept}/{wanted} usable, {time.monotonic() - t0:.1f} s")
         return not mode.observer.done()
 
-    run_episodes(cfg, {robot: brain}, RunnerParams(seed=params.seed), on_episode=after)
+    run_episodes(cfg, {robot: brain}, runner, on_episode=after)
     mode.finish()
     return mode.result
 
