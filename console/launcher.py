@@ -27,13 +27,16 @@ from typing import IO, Any, Callable, Iterable, Mapping
 
 from ..runtime.bounds import FIELD_ENV, field_env
 from ..runtime.modelfile import write_atomically
-from ..runtime.node import CONFIG_ERROR_EXIT, HEARTBEAT_DIR_ENV, PARENT_ENV, SIM_JOURNAL, STATE_DIR_ENV
+from ..runtime.node import (CONFIG_ERROR_EXIT, HEARTBEAT_DIR_ENV, PARENT_ENV, SIM_JOURNAL, STACK_DUMP_SIGNAL,
+                            STATE_DIR_ENV)
 from .team import NodeSpec, RestartPolicy, Team
 from ..runtime.zconfig import (CONFIG_ENV, ENDPOINT_FILE, LATEST_RUN, LOOPBACK, ROUTER_ENV, RUN_ENV, TEAM_ENV,
                                TEAM_FILE, free_port, tcp_endpoint, wait_for_port)
 
 #: Seconds a stopping node gets between SIGTERM and SIGKILL.
 GRACE_PERIOD = 3.0
+#: Seconds a node to be killed gets to write its threads' stacks to its log (STACK_DUMP_SIGNAL) first.
+STACK_DUMP_WAIT = 0.5
 #: Seconds to wait for the embedded router to accept connections.
 ROUTER_READY_TIMEOUT = 10.0
 #: First restart delay; doubles with each restart of the same node.
@@ -65,6 +68,7 @@ class _Child:
     reader: threading.Thread | None = None
     end_state: str = ""  # how it ended, for the summary: finished | failed | stopped | killed | exited
     exit_code: int | None = None
+    stop_s: float | None = None  # seconds from the launcher's SIGTERM to the process's end
 
 
 @dataclass
@@ -490,9 +494,10 @@ class Launcher:
             return
         assert child.process is not None
         self.say(f"{child.spec.name} is hung: no heartbeat for {silent:.1f} s while its process "
-                 f"(pid {child.process.pid}, {_process_state(child.process.pid)}) lives; killing it")
+                 f"(pid {child.process.pid}, {_process_state(child.process.pid)}) lives; killing it "
+                 f"(its threads' stacks: {child.log_path})")
         child.hung = True
-        _signal_group(child.process, signal.SIGKILL)  # SIGTERM would wait behind a stopped or stuck process
+        _kill_with_stacks(child.process)  # SIGTERM would wait behind a stopped or stuck process
 
     def _on_signal(self, signum: int, _frame: object) -> None:
         self._signal = self._signal or signal.Signals(signum).name
@@ -542,20 +547,29 @@ class Launcher:
             self._summarize(*(self._end or (None, reason or "stopped", "stopped")))
 
     def _reap(self, children: list[_Child], deadline: float, signalled: set[str]) -> None:
-        """Wait for the signalled `children` until `deadline`, SIGKILL the ones still there; record how each ended."""
+        """Wait for the signalled `children` until `deadline`, SIGKILL the ones still there; record how each
+        ended, and how long each signalled one took to stop (all are watched at once, so each time is its own)."""
+        signalled_at = deadline - self.grace_period
+        waiting = list(children)
+        while True:
+            for c in list(waiting):
+                if c.process.poll() is not None:
+                    waiting.remove(c)
+                    if c.spec.name in signalled:
+                        c.stop_s = round(time.monotonic() - signalled_at, 2)
+            if not waiting or time.monotonic() >= deadline:
+                break
+            time.sleep(0.02)
+        for c in waiting:
+            self.say(f"{c.spec.name} (pid {c.process.pid}) ignored SIGTERM for {self.grace_period:g} s; killing it "
+                     f"(its threads' stacks: {c.log_path})")
+            _kill_with_stacks(c.process)
+            c.end_state = "killed"
         for c in children:
-            p = c.process
-            try:
-                p.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                self.say(f"{c.spec.name} (pid {p.pid}) ignored SIGTERM; killing it")
-                _signal_group(p, signal.SIGKILL)
-                p.wait()
-                c.end_state = "killed"
             if not c.end_state:
                 c.end_state = "stopped" if c.spec.name in signalled else "failed" if c.next_start else "exited"
             if c.exit_code is None or c.spec.name in signalled:
-                c.exit_code = p.returncode
+                c.exit_code = c.process.returncode
 
     def summary(self, code: int | None, reason: str, result: str) -> dict[str, Any]:
         """What :func:`write_summary` writes for this launch, as it stands now."""
@@ -564,7 +578,8 @@ class Launcher:
         episodes = summarize_episodes(read_journal(journal), self.team.episodes.count)
         episodes["schedule"]["journal"] = str(journal.relative_to(self.run_dir)) if journal.is_file() else None
         nodes = {name: {"state": c.end_state, "exit_code": c.exit_code, "restarts": c.total_restarts,
-                        "log": str(c.log_path.relative_to(self.run_dir))} for name, c in self.children.items()}
+                        "stop_s": c.stop_s, "log": str(c.log_path.relative_to(self.run_dir))}
+                 for name, c in self.children.items()}
         return {"format": SUMMARY_FORMAT, "version": SUMMARY_VERSION, "team": self.team.name,
                 "team_file": str(Path(self.team.source).resolve()) if self.team.source else None,
                 "run_dir": str(self.run_dir.resolve()), "endpoint": self.endpoint, "result": result,
@@ -615,6 +630,17 @@ def _process_state(pid: int) -> str:
     except (OSError, IndexError):
         return "state unknown"
     return f"state {state}: {names.get(state, '?')}"
+
+
+def _kill_with_stacks(process: subprocess.Popen) -> None:
+    """SIGKILL a node's process group, after asking the node to write its threads' stacks to its log."""
+    try:
+        process.send_signal(STACK_DUMP_SIGNAL)  # the node only: its children are not ours to ask
+        process.wait(timeout=STACK_DUMP_WAIT)  # a node without the handler ends here (the signal's default)
+    except (ProcessLookupError, subprocess.TimeoutExpired):
+        pass
+    _signal_group(process, signal.SIGKILL)
+    process.wait()
 
 
 def _signal_group(process: subprocess.Popen, sig: int) -> None:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import faulthandler
 import itertools
 import logging
 import os
@@ -33,7 +34,7 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable, Generic, Iterable, Sequence, TypeVar
 
 import zenoh
@@ -76,6 +77,15 @@ CONFIG_ERROR_EXIT = 2
 STOP_GRACE = 1.0
 #: Exit status of a node whose handler had to be interrupted to stop it.
 STUCK_EXIT = 3
+#: Signal on which a launched node writes every thread's Python stack to stderr (its log), even when its main
+#: thread is stuck in C: what the launcher sends a node that outlived its grace period or stopped its heartbeat,
+#: just before it SIGKILLs it, so the log says where it was stuck.
+STACK_DUMP_SIGNAL = signal.SIGUSR1
+#: Seconds a process's node may spend undeclaring and closing its zenoh session once it stops: past it the
+#: node writes its threads' stacks to its log and exits without it. zenoh's teardown can deadlock (a callback
+#: in flight as the session closes); the node's own work is done by then, and a process that ends drops its
+#: links and tokens. Well under the launcher's grace period, so the launcher never has to SIGKILL for it.
+TEARDOWN_TIMEOUT = 1.5
 
 
 class Counters:
@@ -208,6 +218,7 @@ class Node:
         self._round = 0  # dispatch rounds begun (spin_once): tells a handler stuck in one round from a busy loop
         self._in_round = False
         self._interrupting = False  # the stop watchdog re-delivered the signal: the handler raises SystemExit
+        self._owns_process = False  # it installed the signal handlers: it may end the process (TEARDOWN_TIMEOUT)
         self._warned_keys: set[str] = set()
         self._warned_lock = threading.Lock()
         self._started = time.monotonic()
@@ -292,24 +303,47 @@ class Node:
         problems = problem_summary(counters, self.keys.prefix)
         if problems:  # what a person should know at the end: samples this node refused or lost
             self.log.info("stopped; %s", problems)
-        for sub in self._subs:
-            if sub.zsub is not None:
-                _undeclare(sub.zsub)
-        for obj in reversed(self._declared):
-            _undeclare(obj)
-        self._subs.clear()
-        self._declared.clear()
-        if self._owns_session and self._session is not None:
-            self._session.close()
-            self._session = None
+        done = self._guard_teardown(clean=exc[0] is None) if self._owns_process else None
+        try:
+            for sub in self._subs:
+                if sub.zsub is not None:
+                    _undeclare(sub.zsub)
+            for obj in reversed(self._declared):
+                _undeclare(obj)
+            self._subs.clear()
+            self._declared.clear()
+            if self._owns_session and self._session is not None:
+                self._session.close()
+                self._session = None
+        finally:
+            if done is not None:
+                done.set()
+
+    def _guard_teardown(self, clean: bool) -> threading.Event:
+        """Start the watch on the zenoh teardown (TEARDOWN_TIMEOUT); set the returned event when it is over."""
+        done = threading.Event()
+
+        def watch() -> None:
+            if done.wait(TEARDOWN_TIMEOUT):
+                return
+            self.log.error("zenoh teardown (undeclaring, closing the session) still busy after %.1f s: exiting "
+                           "without it; every thread's stack follows", TEARDOWN_TIMEOUT)
+            sys.stderr.flush()
+            faulthandler.dump_traceback(all_threads=True)
+            os._exit(0 if clean else 1)
+
+        threading.Thread(target=watch, name="teardown-watchdog", daemon=True).start()
+        return done
 
     def install_signal_handlers(self, grace: float = STOP_GRACE) -> None:
         """Make SIGINT and SIGTERM end :meth:`spin` (main thread only).
 
         The loop sees the stop between handlers; if a handler is still running `grace` s later (a loop over
         10^12 ticks, a bug), the signal is delivered again to the main thread and raises SystemExit there, so the
-        node leaves its ``with`` block (undeclaring everything) instead of ignoring the signal until SIGKILL."""
+        node leaves its ``with`` block (undeclaring everything) instead of ignoring the signal until SIGKILL.
+        The node then owns its process: a zenoh teardown stuck past TEARDOWN_TIMEOUT ends the process."""
         main = threading.main_thread().ident
+        self._owns_process = True
 
         def _handler(signum: int, frame: Any) -> None:
             if self._interrupting:
@@ -694,3 +728,7 @@ def configure_logging(name: str, level: str | int | None = None) -> None:
     """Plain one-line logs on stderr; the launcher adds the node prefix and files them."""
     level = level or os.environ.get("PROTEGE_LOG_LEVEL", "INFO")
     logging.basicConfig(level=level, format=f"%(asctime)s %(levelname)s {name}: %(message)s")
+    try:
+        faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True)
+    except (AttributeError, ValueError, OSError):  # no such signal here, or a stderr without a file descriptor
+        pass

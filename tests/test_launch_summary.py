@@ -198,7 +198,8 @@ def test_a_launch_stopped_by_ctrl_c_mid_episode_still_writes_its_summary(tmp_pat
     assert summary["episodes"] == [{"episode": 0, "robot": "tank", "seed": 1, "outcome": "unfinished", "time_s": None,
                                     "replays": 0}]
     assert summary["schedule"]["finished"] == 0 and not summary["schedule"]["complete"]
-    assert {v["state"] for v in summary["nodes"].values()} == {"stopped"}, (summary["nodes"], stop)
+    killed = {name: (run / v["log"]).read_text()[-4000:] for name, v in summary["nodes"].items() if v["state"] != "stopped"}
+    assert not killed, (summary["nodes"], stop, killed)  # a killed node's log ends with where it was stuck
     assert "[launcher] done: interrupted, SIGINT (exit 130)" in stop and "episode 1/2 tank: unfinished" in stop
 
 
@@ -213,7 +214,8 @@ def test_a_node_failing_for_good_ends_the_launch_with_a_summary_naming_it(tmp_pa
     assert result.exit_code == 1 and result.summary == tmp_path / "run" / "summary.json"
     summary = json.loads(result.summary.read_text())
     assert (summary["result"], summary["exit_code"]) == ("failed", 1)
-    assert summary["nodes"]["crashy"] == {"state": "failed", "exit_code": 3, "restarts": 1, "log": "logs/crashy.log"}
+    assert summary["nodes"]["crashy"] == {"state": "failed", "exit_code": 3, "restarts": 1, "stop_s": None,
+                                         "log": "logs/crashy.log"}  # it ended before the stop: no stop time
     assert summary["nodes"]["alpha"]["state"] == "stopped"
     assert summary["episodes"] == [] and summary["schedule"]["journal"] is None  # no sim in this team
     text = out.getvalue()

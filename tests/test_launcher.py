@@ -109,6 +109,34 @@ def test_the_router_is_stopped_only_after_the_nodes_have_closed(tmp_path):
     assert launcher.children["slow"].end_state == "stopped" and "ignored SIGTERM" not in out.getvalue()
 
 
+def test_a_node_that_outlives_its_grace_period_is_killed_with_its_stacks_in_its_log(tmp_path):
+    stuck = ticker_spec("stuck", stop_report=str(tmp_path / "never.json"), stop_delay=60)
+    launcher, out = make_launcher(tmp_path, [ticker_spec("alpha"), stuck])
+    result = launcher.run(install_signals=False,
+                          on_poll=lambda l: l.request_stop("test over") if out.getvalue().count("ticking") == 2 else None)
+    text = out.getvalue()
+    assert result.reason == "test over", text
+    assert "stuck (pid" in text and "ignored SIGTERM for 3 s; killing it (its threads' stacks:" in text, text
+    log = (tmp_path / "run" / "logs" / "stuck.log").read_text()
+    assert "most recent call first" in log and "ticker_node.py" in log, log  # where it was: the sleep after stop
+    nodes = json.loads(result.summary.read_text())["nodes"]
+    assert nodes["stuck"]["state"] == "killed" and nodes["stuck"]["stop_s"] is None, nodes
+    assert nodes["alpha"]["state"] == "stopped" and 0 < nodes["alpha"]["stop_s"] < 3, nodes
+
+
+def test_a_node_whose_zenoh_teardown_is_stuck_exits_by_itself_within_the_grace_period(tmp_path):
+    launcher, out = make_launcher(tmp_path, [ticker_spec("stuck", stuck_teardown=True)])
+    result = launcher.run(install_signals=False,
+                          on_poll=lambda l: l.request_stop("test over") if "ticking" in out.getvalue() else None)
+    text = out.getvalue()
+    assert result.reason == "test over" and "ignored SIGTERM" not in text, text
+    node = json.loads(result.summary.read_text())["nodes"]["stuck"]
+    assert (node["state"], node["exit_code"]) == ("stopped", 0) and node["stop_s"] < launcher.grace_period, node
+    log = (tmp_path / "run" / "logs" / "stuck.log").read_text()
+    assert "zenoh teardown (undeclaring, closing the session) still busy after 1.5 s" in log, log
+    assert "in undeclare" in log and "ticker_node.py" in log, log  # the stack says where it was stuck
+
+
 def test_a_node_rejecting_its_configuration_is_not_restarted(tmp_path):
     bad = ticker_spec("badconf", exit_after=0.1, exit_code=2, policy=RestartPolicy("on-failure", 3, True))
     launcher, out = make_launcher(tmp_path, [bad])

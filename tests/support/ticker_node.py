@@ -12,12 +12,22 @@ from protege.runtime.node import Node, configure_logging
 from protege.runtime.zconfig import ZenohSettings
 
 
+class _StuckDeclaration:
+    """Stands for a zenoh declaration whose undeclare never returns (a teardown deadlock)."""
+
+    def undeclare(self) -> None:
+        while True:
+            time.sleep(1.0)
+
+
 def main(config: dict) -> int:
     configure_logging(config["node"])
     exit_after = config.get("exit_after")  # seconds, then exit with `exit_code`
     with Node(config["node"], keys=Keys(config["team"]), zenoh_settings=ZenohSettings.from_env(),
               heartbeat_period=0.2) as node:
         node.install_signal_handlers()
+        if config.get("stuck_teardown"):
+            node._declared.append(_StuckDeclaration())  # undeclared first as the node leaves its with block
         node.log.info("ticking")
         t0 = time.monotonic()
         while not node.stopping:
