@@ -902,7 +902,10 @@ class Renderer:
             rings_seen = np.all(z[:, :2 * n] > 1e-9, axis=1)
             drawn = np.all(z[:, :2 * n] >= _NEAR, axis=1)  # a body touching the near plane is not drawn
             rings32 = uv[:, :2 * n].astype(np.float32)
-            depth = np.sqrt((x - cam_centre[0]) ** 2 + (y - cam_centre[1]) ** 2 + (hat_h / 2.0 - cam_centre[2]) ** 2)
+            # painter's order by the distance along the floor from the point under the camera: a ray from above
+            # meets upright bodies in that order, whatever their heights (by the distance in 3-D to the body's
+            # middle, a tall body just behind a short one came out nearer and was drawn over its hat)
+            depth = np.hypot(x - cam_centre[0], y - cam_centre[1])
             with np.errstate(invalid="ignore"):
                 boxes = _boxes(uv, width, height)
             for i, r in enumerate(robots):
@@ -914,7 +917,8 @@ class Renderer:
             centre = (scene.ball[0], scene.ball[1], br)
             sil = sphere_silhouette(model, centre, br, params.circle_segments)
             box = _boxes(sil[None], width, height)[0] if len(sil) >= 3 else None
-            items.append(_Drawable(float(np.linalg.norm(np.asarray(centre) - cam_centre)), "ball", None, sil, box))
+            items.append(_Drawable(float(np.hypot(centre[0] - cam_centre[0], centre[1] - cam_centre[1])), "ball", None,
+                                   sil, box))
         items.sort(key=lambda d: -d.depth)
         return items
 

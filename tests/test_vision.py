@@ -154,6 +154,25 @@ def test_touching_hats_partly_out_of_view_noise_and_lighting():
     assert robots == []
 
 
+def test_a_short_robot_in_front_of_a_tall_one_keeps_its_hat():
+    # drawn far to near by the distance along the floor: a tall body just behind a short one is drawn first
+    # (by the distance in 3-D to each body's middle it came out nearer and covered the short robot's hat)
+    cam = CameraSpec()
+    rng = np.random.default_rng(8)
+    detector = Detector(_calibrated(cam, rng), HATS)
+    centre = PinholeModel.from_spec(cam).centre
+    away = np.array([-centre[0], -centre[1]]) / math.hypot(centre[0], centre[1])  # along the floor, from the camera
+    tall, short = BODIES[4], BODIES[0]
+    behind = np.array([0.0, 0.3])
+    front = behind - away * (tall[3] + short[3] + 0.002)  # touching, on the camera's side
+    scene = Scene(robots=(SceneRobot(tall[0], *behind, 0.0, *tall[1:]), SceneRobot(short[0], *front, 0.7, *short[1:])))
+    assert visible_hats(cam, scene) == {tall[0]: True, short[0]: True}
+    robots, _ = detector.detect(render(cam, scene, rng))
+    got = {r.hat_id: r for r in robots}
+    assert set(got) == {tall[0], short[0]}
+    assert math.hypot(got[short[0]].x - front[0], got[short[0]].y - front[1]) < 0.01
+
+
 def test_bad_frames_are_refused_clearly():
     detector = Detector(PinholeModel.from_spec(CameraSpec()), HATS)
     for bad, message in [(np.zeros((480, 640, 3), np.uint8), "640x480"), (np.zeros((720, 1280, 3), np.float32), "dtype"),
