@@ -497,7 +497,8 @@ class Launcher:
                  f"(pid {child.process.pid}, {_process_state(child.process.pid)}) lives; killing it "
                  f"(its threads' stacks: {child.log_path})")
         child.hung = True
-        _kill_with_stacks(child.process)  # SIGTERM would wait behind a stopped or stuck process
+        _kill_with_stacks([child.process], reap=False)  # SIGTERM would wait behind a stopped or stuck process;
+        # poll() reaps it (a process in uninterruptible sleep dies only when its system call returns)
 
     def _on_signal(self, signum: int, _frame: object) -> None:
         self._signal = self._signal or signal.Signals(signum).name
@@ -563,8 +564,8 @@ class Launcher:
         for c in waiting:
             self.say(f"{c.spec.name} (pid {c.process.pid}) ignored SIGTERM for {self.grace_period:g} s; killing it "
                      f"(its threads' stacks: {c.log_path})")
-            _kill_with_stacks(c.process)
             c.end_state = "killed"
+        _kill_with_stacks([c.process for c in waiting])
         for c in children:
             if not c.end_state:
                 c.end_state = "stopped" if c.spec.name in signalled else "failed" if c.next_start else "exited"
@@ -632,15 +633,26 @@ def _process_state(pid: int) -> str:
     return f"state {state}: {names.get(state, '?')}"
 
 
-def _kill_with_stacks(process: subprocess.Popen) -> None:
-    """SIGKILL a node's process group, after asking the node to write its threads' stacks to its log."""
-    try:
-        process.send_signal(STACK_DUMP_SIGNAL)  # the node only: its children are not ours to ask
-        process.wait(timeout=STACK_DUMP_WAIT)  # a node without the handler ends here (the signal's default)
-    except (ProcessLookupError, subprocess.TimeoutExpired):
-        pass
-    _signal_group(process, signal.SIGKILL)
-    process.wait()
+def _kill_with_stacks(processes: list[subprocess.Popen], reap: bool = True) -> None:
+    """SIGKILL the nodes' process groups, after asking each node to write its threads' stacks to its log
+    (a stopped process writes them only if continued; one without the handler ends at the signal)."""
+    if not processes:
+        return
+    for p in processes:
+        try:
+            p.send_signal(STACK_DUMP_SIGNAL)  # the node only: its children are not ours to ask
+        except ProcessLookupError:
+            pass
+    deadline = time.monotonic() + STACK_DUMP_WAIT
+    for p in processes:
+        try:
+            p.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            pass
+    for p in processes:
+        _signal_group(p, signal.SIGKILL)
+        if reap:
+            p.wait()
 
 
 def _signal_group(process: subprocess.Popen, sig: int) -> None:

@@ -43,7 +43,7 @@ from .bounds import BoundsParams, InputBounds, Rejected, decode_bounded, field_f
 from .config import ConfigError
 from .keys import Keys
 from .messages import CameraFrame, DetectionFrame, Message, NodeStatus
-from .trace import tracer
+from .trace import flush_traces, tracer
 from .zconfig import ZenohSettings, open_session
 
 if TYPE_CHECKING:
@@ -82,9 +82,10 @@ STUCK_EXIT = 3
 #: just before it SIGKILLs it, so the log says where it was stuck.
 STACK_DUMP_SIGNAL = signal.SIGUSR1
 #: Seconds a process's node may spend undeclaring and closing its zenoh session once it stops: past it the
-#: node writes its threads' stacks to its log and exits without it. zenoh's teardown can deadlock (a callback
-#: in flight as the session closes); the node's own work is done by then, and a process that ends drops its
-#: links and tokens. Well under the launcher's grace period, so the launcher never has to SIGKILL for it.
+#: node writes its threads' stacks to its log and exits without it (with its exit code). zenoh's teardown can
+#: deadlock (a callback in flight as the session closes); the node's own work is done by then, and a process
+#: that ends drops its links and tokens. Shorter than the launcher's grace period, so a node whose only trouble
+#: is a stuck teardown ends on its own.
 TEARDOWN_TIMEOUT = 1.5
 
 
@@ -219,6 +220,8 @@ class Node:
         self._in_round = False
         self._interrupting = False  # the stop watchdog re-delivered the signal: the handler raises SystemExit
         self._owns_process = False  # it installed the signal handlers: it may end the process (TEARDOWN_TIMEOUT)
+        #: The process's exit status as the node's work ended (what a stuck teardown exits with).
+        self.exit_code = 0
         self._warned_keys: set[str] = set()
         self._warned_lock = threading.Lock()
         self._started = time.monotonic()
@@ -303,7 +306,7 @@ class Node:
         problems = problem_summary(counters, self.keys.prefix)
         if problems:  # what a person should know at the end: samples this node refused or lost
             self.log.info("stopped; %s", problems)
-        done = self._guard_teardown(clean=exc[0] is None) if self._owns_process else None
+        done = self._guard_teardown(_exit_status(exc[1], self.exit_code)) if self._owns_process else None
         try:
             for sub in self._subs:
                 if sub.zsub is not None:
@@ -319,18 +322,24 @@ class Node:
             if done is not None:
                 done.set()
 
-    def _guard_teardown(self, clean: bool) -> threading.Event:
+    def _guard_teardown(self, status: int) -> threading.Event:
         """Start the watch on the zenoh teardown (TEARDOWN_TIMEOUT); set the returned event when it is over."""
         done = threading.Event()
 
         def watch() -> None:
             if done.wait(TEARDOWN_TIMEOUT):
                 return
-            self.log.error("zenoh teardown (undeclaring, closing the session) still busy after %.1f s: exiting "
-                           "without it; every thread's stack follows", TEARDOWN_TIMEOUT)
-            sys.stderr.flush()
-            faulthandler.dump_traceback(all_threads=True)
-            os._exit(0 if clean else 1)
+            try:
+                self.log.error("zenoh teardown (undeclaring, closing the session) still busy after %.1f s: exiting "
+                               "without it (status %d); every thread's stack follows", TEARDOWN_TIMEOUT, status)
+                flush_traces()  # os._exit runs no atexit hook
+                sys.stdout.flush()
+                sys.stderr.flush()
+                faulthandler.dump_traceback(file=sys.__stderr__ or 2, all_threads=True)
+            except Exception:  # nothing may keep the process from ending
+                pass
+            finally:
+                os._exit(status)
 
         threading.Thread(target=watch, name="teardown-watchdog", daemon=True).start()
         return done
@@ -674,6 +683,16 @@ class Node:
             pass  # the launcher's run directory went away: nothing to tell it
 
 
+def _exit_status(exc: object, exit_code: int) -> int:
+    """The exit status of a process whose node's ``with`` block ended with `exc` (None: it ended normally)."""
+    if exc is None:
+        return exit_code
+    if isinstance(exc, SystemExit):
+        code = exc.code
+        return code if isinstance(code, int) else 0 if code is None else 1
+    return 1
+
+
 def _undeclare(obj: Any) -> None:
     try:
         obj.undeclare()
@@ -728,7 +747,12 @@ def configure_logging(name: str, level: str | int | None = None) -> None:
     """Plain one-line logs on stderr; the launcher adds the node prefix and files them."""
     level = level or os.environ.get("PROTEGE_LOG_LEVEL", "INFO")
     logging.basicConfig(level=level, format=f"%(asctime)s %(levelname)s {name}: %(message)s")
+    enable_stack_dumps()
+
+
+def enable_stack_dumps() -> None:
+    """Write every thread's stack to stderr on STACK_DUMP_SIGNAL (what the launcher sends before a SIGKILL)."""
     try:
         faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True)
-    except (AttributeError, ValueError, OSError):  # no such signal here, or a stderr without a file descriptor
+    except (ValueError, OSError, RuntimeError):  # a stderr that is None or has no file descriptor
         pass

@@ -14,7 +14,7 @@ import os
 import signal
 import threading
 
-from .node import PARENT_ENV
+from .node import PARENT_ENV, enable_stack_dumps
 from .zconfig import DEFAULT_PORT, ZenohSettings, open_session, tcp_endpoint
 
 log = logging.getLogger("protege.router")
@@ -61,6 +61,7 @@ def cli(argv: list[str] | None = None) -> int:
     parser.add_argument("--zenoh-config", help="a zenoh config file; replaces the defaults")
     args = parser.parse_args(argv)
     logging.basicConfig(level="INFO", format="%(asctime)s %(levelname)s router: %(message)s")
+    enable_stack_dumps()
     if args.listen:
         listen = args.listen
     elif args.zenoh_config and args.port is None:

@@ -70,6 +70,12 @@ def tracer(node: str) -> Trace | None:
     return _traces[node]
 
 
+def flush_traces() -> None:
+    """Write every open trace's buffered rows now (what a process about to ``os._exit`` does)."""
+    for trace in list(_traces.values()):
+        trace.flush()
+
+
 def read_trace(path: Path) -> list[tuple[str, int, int]]:
     """The rows of one trace file, (event, tick, ns); a torn last line (a killed node) is skipped."""
     rows = []

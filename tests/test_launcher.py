@@ -113,7 +113,8 @@ def test_a_node_that_outlives_its_grace_period_is_killed_with_its_stacks_in_its_
     stuck = ticker_spec("stuck", stop_report=str(tmp_path / "never.json"), stop_delay=60)
     launcher, out = make_launcher(tmp_path, [ticker_spec("alpha"), stuck])
     result = launcher.run(install_signals=False,
-                          on_poll=lambda l: l.request_stop("test over") if out.getvalue().count("ticking") == 2 else None)
+                          on_poll=lambda l: l.request_stop("test over") if out.getvalue().count("ticking") >= 2 else None,
+                          duration=120)
     text = out.getvalue()
     assert result.reason == "test over", text
     assert "stuck (pid" in text and "ignored SIGTERM for 3 s; killing it (its threads' stacks:" in text, text
@@ -126,7 +127,7 @@ def test_a_node_that_outlives_its_grace_period_is_killed_with_its_stacks_in_its_
 
 def test_a_node_whose_zenoh_teardown_is_stuck_exits_by_itself_within_the_grace_period(tmp_path):
     launcher, out = make_launcher(tmp_path, [ticker_spec("stuck", stuck_teardown=True)])
-    result = launcher.run(install_signals=False,
+    result = launcher.run(install_signals=False, duration=120,
                           on_poll=lambda l: l.request_stop("test over") if "ticking" in out.getvalue() else None)
     text = out.getvalue()
     assert result.reason == "test over" and "ignored SIGTERM" not in text, text

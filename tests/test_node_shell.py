@@ -95,3 +95,11 @@ def test_a_failing_open_closes_the_node_and_now_follows_the_participant(zenoh_cl
     assert abs(node.now() - time.time()) < 5.0  # wall time without a participant
     node.participant = _Participant()
     assert node.now() == 12.5
+
+
+def test_a_stuck_teardown_exits_with_the_status_the_nodes_work_ended_with():
+    from protege.runtime.node import _exit_status
+
+    assert _exit_status(None, 0) == 0 and _exit_status(None, 2) == 2  # the node's own exit_code
+    assert _exit_status(SystemExit(3), 0) == 3 and _exit_status(SystemExit(None), 1) == 0
+    assert _exit_status(SystemExit("bye"), 0) == 1 and _exit_status(ValueError("x"), 0) == 1

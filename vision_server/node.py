@@ -259,6 +259,8 @@ def run(config: VisionConfig, zenoh_settings: ZenohSettings | None = None, *, du
                 node.spin_once(timeout=0.0)
         finally:
             source.close()
+        if finite_end and pipeline.counters["published"] == 0:
+            node.exit_code = 1  # the VisionRunError below; what the process exits with should its teardown hang
         counters = node.counters.snapshot()
     counters.update({f"pipeline_{k}": n for k, n in pipeline.counters.items()})
     if finite_end and pipeline.counters["published"] == 0:
