@@ -41,8 +41,7 @@ LAUNCH_EXTRAS = "--only sim,vision-main,clumsy --set clock.mode=sim --set clock.
 #: Commands that cannot run inside a test, with the reason.
 #: The command of the README's result table (docs/results.md).
 HEADLINE = ("protege experiment deploy/teams/soccer.toml --in-process --seeds 1,2,3,4,5 --demos 6 --evals 10 --jobs 2 "
-            "--baselines pooled,awknn,primitives_only,no_behaviours,no_practice,no_conditioning,mimic_best,random,bc_best,"
-            "bc,oracle --frame-delay 0")
+            "--baselines pooled,awknn,primitives_only,no_behaviours,no_practice,no_conditioning,bc_best,oracle")
 SKIP = {
     "make demo": "runs the whole experiment for minutes (tests/test_experiment.py covers it in-process)",
     "make test": "runs this test suite",
