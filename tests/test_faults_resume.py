@@ -161,8 +161,10 @@ def test_a_robot_killed_while_it_plays_is_restarted_and_plays_its_episode(tmp_pa
         "clock": {"mode": "lockstep", "ack_timeout": 5.0, "real_time_factor": 4.0},
         "episodes": {"count": 1, "time_limit": 120.0},
         "camera": {"main": {"width": 160, "height": 90, "fps": 2}},
-        "sim": {"episode_robot": "tank", "ball_start": [0.3, 0.2]},
-        "robots": {"tank": {"body": "tank", "hat": 2, "adapter": "sim-ir", "start": [-0.9, -0.4, 0.0]}},
+        "sim": {"episode_robot": "striker", "ball_start": [0.3, 0.2]},
+        # the wheeled expert: the test is about the restart, and the tank's skill a frame late (as every launched
+        # robot plays) leaves the ball at the end wall in about a third of its starts on truth (docs/experiment.md)
+        "robots": {"striker": {"body": "wheeled", "hat": 2, "adapter": "sim-ir", "start": [-0.9, -0.4, 0.0]}},
     })
     specs = team.node_specs()
     for spec in specs:
@@ -172,10 +174,13 @@ def test_a_robot_killed_while_it_plays_is_restarted_and_plays_its_episode(tmp_pa
     out = io.StringIO()
     logs = tmp_path / "run" / "logs"
 
-    def said() -> str:  # what a failure shows: the launcher's output and the two logs that tell why
-        tails = [f"--- {name}\n" + (logs / name).read_text()[-2500:] for name in ("sim.log", "tank.log")
+    truth: dict = {}  # the last truth/world message
+
+    def said() -> str:  # what a failure shows: the launcher's output, the two logs and where things ended
+        tails = [f"--- {name}\n" + (logs / name).read_text()[-2500:] for name in ("sim.log", "striker.log")
                  if (logs / name).exists()]
-        return "\n".join([out.getvalue()[-2000:], *tails])
+        where = f"--- last truth: robots {truth.get('robots')}, ball ({truth.get('ball_x')}, {truth.get('ball_y')})"
+        return "\n".join([out.getvalue()[-2000:], *tails, where])
 
     launcher = Launcher(team, tmp_path / "run", echo=out, extra_env=env, specs=specs)
     launcher.start()
@@ -185,7 +190,9 @@ def test_a_robot_killed_while_it_plays_is_restarted_and_plays_its_episode(tmp_pa
     commands: list[bytes] = []
     try:
         with open_session(client_settings(launcher.endpoint)) as session:
-            session.declare_subscriber(f"protege/{team.name}/robot/tank/status",
+            session.declare_subscriber(f"protege/{team.name}/truth/world",
+                                       lambda s: truth.update(msgpack.unpackb(s.payload.to_bytes())))
+            session.declare_subscriber(f"protege/{team.name}/robot/striker/status",
                                        lambda s: statuses.append(msgpack.unpackb(s.payload.to_bytes())))
             session.declare_subscriber(f"protege/{team.name}/status/sim", lambda s: sim_status.update(
                 msgpack.unpackb(s.payload.to_bytes())["counters"]))
@@ -196,7 +203,7 @@ def test_a_robot_killed_while_it_plays_is_restarted_and_plays_its_episode(tmp_pa
             playing = lambda: [s for s in statuses if s["state"] == "playing" and s["episode"] == 0]  # noqa: E731
             assert wait_until(lambda: launcher.poll() is None and any(s["executed"] >= 5 for s in playing()), 90), \
                 said()
-            victim = launcher.children["tank"].process
+            victim = launcher.children["striker"].process
             victim.send_signal(signal.SIGKILL)
             commands_at_kill = len(commands)
             # restarted by the launcher, it asks the sim for the running episode and plays it to its end
@@ -204,13 +211,13 @@ def test_a_robot_killed_while_it_plays_is_restarted_and_plays_its_episode(tmp_pa
             while (result := launcher.poll()) is None and time.monotonic() < deadline:
                 time.sleep(0.1)
             assert result is not None and result.exit_code == 0, said()
-            assert launcher.children["tank"].total_restarts == 1
+            assert launcher.children["striker"].total_restarts == 1
             assert len(commands) > commands_at_kill, said()  # the new process drove
             outcome = [e for e in events if e.event in ("goal", "own_goal", "timeout")]
             assert [(e.episode, e.event) for e in outcome] == [(0, "goal")], said()  # not a timeout nobody played
             assert sim_status.get("clock/waits", 0) >= 1  # the clock waited for the restart
     finally:
         launcher.stop()
-    log = (tmp_path / "run" / "logs" / "tank.log").read_text()
+    log = (tmp_path / "run" / "logs" / "striker.log").read_text()
     assert "joined the running episode 1 (last event start): playing" in log and "episode 1 goal" in log
     assert "lockstep: the clock waits at tick" in (tmp_path / "run" / "logs" / "sim.log").read_text()
