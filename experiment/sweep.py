@@ -14,7 +14,11 @@ resumed run will find it. The same part gives the same payload whoever runs it (
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing
+import os
+import signal
+import threading
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from typing import Any, Callable, Iterable, Protocol
 
@@ -54,16 +58,41 @@ class Serial:
         self._jobs.clear()
 
 
+#: Seconds between a worker's looks at whether its driver is still there.
+DRIVER_CHECK = 0.5
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _end_with_driver(driver: int) -> None:
+    """A worker's initializer: the worker ends when the run that started it does, even by kill -9 (its part's
+    payload has nobody to go to, and a resumed run plays the part again): the kernel's parent-death signal
+    where there is one, and a watch on the parent pid everywhere (it also covers a driver dying before the
+    signal was set)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass  # not Linux: the watch below does it
+
+    def watch() -> None:
+        while os.getppid() == driver:
+            threading.Event().wait(DRIVER_CHECK)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="driver-watch", daemon=True).start()
+
+
 def _run_quietly_prefixed(job: PartJob) -> PartOutput:
     """A worker's part: its progress lines go to the worker's stdout (the terminal the run was started from)."""
     return run_part(job, lambda line: print(line, flush=True))
 
 
 class Jobs:
-    """N worker processes on this machine, spawned fresh (a process that opened zenoh is never forked)."""
+    """N worker processes on this machine, spawned fresh (a process that opened zenoh is never forked); they
+    end with the run, however it ends."""
 
     def __init__(self, workers: int) -> None:
-        self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+        self.pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                        initializer=_end_with_driver, initargs=(os.getpid(),))
 
     def submit(self, job: PartJob) -> Future:
         return self.pool.submit(_run_quietly_prefixed, job)
