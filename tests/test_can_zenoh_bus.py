@@ -300,3 +300,21 @@ def test_python_can_logger_writes_each_robot_on_its_own_asc_channel(own_router, 
     assert "robot left is CAN channel 1 (ASC/BLF channel 2)" in text, text
     assert text.count("is CAN channel") == 2, text  # once per robot
     assert _asc_channels(asc.read_text()) == {LEFT_ID: {2}, RIGHT_ID: {1}}
+
+
+def test_a_shutdown_whose_zenoh_teardown_hangs_still_returns(router, monkeypatch, caplog):
+    import protege.hardware.backends.zenoh_can as zenoh_can
+
+    release = threading.Event()
+    released = []
+    monkeypatch.setattr(zenoh_can, "TEARDOWN_TIMEOUT", 0.3)
+    monkeypatch.setattr(zenoh_can, "release_zenoh", lambda declared, session=None: (release.wait(30),
+                                                                                    released.append(session)))
+    bus = ZenohCanBus("zc/stuck", router=router)
+    t0 = time.monotonic()
+    bus.shutdown()  # python-can's logger calls this on Ctrl-C: it must come back
+    assert time.monotonic() - t0 < 5
+    assert "zenoh teardown still busy" in caplog.text
+    release.set()  # let the stand-in teardown end, then close the session for real
+    assert wait_until(lambda: released, 5)
+    released[0].close()

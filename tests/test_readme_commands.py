@@ -217,7 +217,7 @@ class _Shell:
         self.command = command
         self.proc = subprocess.Popen(["bash", "-c", f"{ACTIVATE} && exec {command}"], cwd=cwd,
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                     env=_clean_env(), start_new_session=True)
+                                     env={**_clean_env(), "PYTHONFAULTHANDLER": "1"}, start_new_session=True)
         self.out: list[str] = []
         self.err: list[str] = []
         self._threads = [threading.Thread(target=self._drain, args=(s, b), daemon=True)
@@ -234,11 +234,23 @@ class _Shell:
         return any(re.search(pattern, line) for line in list(self.err if err else self.out))
 
     def interrupt(self, timeout: float = 40.0) -> int:
-        """Ctrl-C, as a reader stops a watcher; the exit code."""
+        """Ctrl-C, as a reader stops a watcher; the exit code. A command still there after `timeout` is
+        aborted (SIGABRT: with PYTHONFAULTHANDLER set, Python writes every thread's stack to stderr first),
+        and the failure shows where it was stuck."""
         if self.proc.poll() is None:
             os.killpg(self.proc.pid, signal.SIGINT)
         try:
             return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGABRT)
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                pass
+            for t in self._threads:
+                t.join(timeout=5)
+            raise AssertionError(f"{self.command}: still running {timeout:g} s after Ctrl-C; its stacks:\n"
+                                 + "".join(self.err)[-6000:]) from None
         finally:
             if self.proc.poll() is None:
                 os.killpg(self.proc.pid, signal.SIGKILL)

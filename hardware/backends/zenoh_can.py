@@ -58,6 +58,10 @@ log = logging.getLogger("protege.hardware.zenoh_can")
 INTERFACE_NAME = "protege"
 #: Default receive queue depth; the oldest frame is dropped (and counted) beyond it.
 RX_QUEUE_SIZE = 4096
+#: Seconds shutdown() waits for zenoh to undeclare and close before it leaves that to the process's exit: a
+#: teardown that deadlocks (a callback in flight as the session closes) must not keep a program that is
+#: stopping, such as python-can's logger on Ctrl-C, from ending.
+TEARDOWN_TIMEOUT = 3.0
 
 
 def frame_from_can(msg: can.Message, sender: str, timestamp: float) -> CanFrame:
@@ -200,6 +204,8 @@ class ZenohCanBus(can.BusABC):
     # ---------------------------------------------------------- zenoh side
     def _on_sample(self, sample: zenoh.Sample) -> None:
         # zenoh thread: decode, filter, enqueue; never raise
+        if not self._open:
+            return  # shutting down: in-flight callbacks end at once
         try:
             frame = CanFrame.decode(sample.payload.to_bytes())
         except DecodeError as exc:
@@ -274,7 +280,13 @@ class ZenohCanBus(can.BusABC):
             super().shutdown()
             return
         self._open = False
-        release_zenoh([self._sub, self._pub], self._session if self._owns_session else None)
+        release = threading.Thread(target=release_zenoh, name="can-bus-teardown", daemon=True,
+                                   args=([self._sub, self._pub], self._session if self._owns_session else None))
+        release.start()
+        release.join(TEARDOWN_TIMEOUT)
+        if release.is_alive():
+            log.warning("%s: zenoh teardown still busy after %.0f s; leaving it to the process's exit",
+                        self.channel_info, TEARDOWN_TIMEOUT)
         super().shutdown()
 
     @staticmethod
