@@ -14,14 +14,13 @@ resumed run will find it. The same part gives the same payload whoever runs it (
 
 from __future__ import annotations
 
-import ctypes
 import multiprocessing
 import os
 import signal
-import threading
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from typing import Any, Callable, Iterable, Protocol
 
+from ..runtime.lifeline import end_with_parent
 from .parts import PartJob, PartOutput, run_part
 
 
@@ -58,27 +57,10 @@ class Serial:
         self._jobs.clear()
 
 
-#: Seconds between a worker's looks at whether its driver is still there.
-DRIVER_CHECK = 0.5
-_PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
 def _end_with_driver(driver: int) -> None:
     """A worker's initializer: the worker ends when the run that started it does, even by kill -9 (its part's
-    payload has nobody to go to, and a resumed run plays the part again): the kernel's parent-death signal
-    where there is one, and a watch on the parent pid everywhere (it also covers a driver dying before the
-    signal was set)."""
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-    except (OSError, AttributeError):
-        pass  # not Linux: the watch below does it
-
-    def watch() -> None:
-        while os.getppid() == driver:
-            threading.Event().wait(DRIVER_CHECK)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="driver-watch", daemon=True).start()
+    payload has nobody to go to, and a resumed run plays the part again)."""
+    end_with_parent(driver, signal.SIGKILL, lambda: os._exit(1))
 
 
 def _run_quietly_prefixed(job: PartJob) -> PartOutput:

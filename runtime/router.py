@@ -8,12 +8,12 @@ for a multi-host team: ``protege router --listen tcp/0.0.0.0:7447``.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import logging
 import os
 import signal
 import threading
 
+from .lifeline import end_with_parent
 from .node import PARENT_ENV, enable_stack_dumps
 from .zconfig import DEFAULT_PORT, ZenohSettings, open_session, tcp_endpoint
 
@@ -29,29 +29,6 @@ def main(settings: ZenohSettings, stop: threading.Event | None = None) -> None:
         print(f"ready {where}", flush=True)
         stop.wait()
     log.info("router closed")
-
-
-#: Seconds between checks that the launcher that started this router still lives.
-PARENT_CHECK = 0.5
-_PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
-def die_with_parent(parent: int, stop: threading.Event) -> None:
-    """End this router when its launcher dies, even by kill -9 (the launcher cannot clean up then): the
-    kernel's parent-death signal where there is one, and a watch on the parent pid everywhere (it also
-    covers the race of a parent dying before the signal was set)."""
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-    except (OSError, AttributeError):
-        pass  # not Linux: the watch below does it
-
-    def watch() -> None:
-        while not stop.wait(PARENT_CHECK):
-            if os.getppid() != parent:
-                log.warning("launcher (pid %d) is gone; closing the router", parent)
-                stop.set()
-
-    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
 def cli(argv: list[str] | None = None) -> int:
@@ -73,8 +50,13 @@ def cli(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     parent = os.environ.get(PARENT_ENV, "")
-    if parent.isdigit():  # started by a launcher: no orphan router keeping the port
-        die_with_parent(int(parent), stop)
+    if parent.isdigit():  # started by a launcher: no orphan router keeping the port, even after its kill -9
+
+        def gone() -> None:
+            log.warning("launcher (pid %s) is gone; closing the router", parent)
+            stop.set()
+
+        end_with_parent(int(parent), signal.SIGTERM, gone, stop=stop)
     main(settings, stop)
     return 0
 

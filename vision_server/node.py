@@ -259,11 +259,12 @@ def run(config: VisionConfig, zenoh_settings: ZenohSettings | None = None, *, du
                 node.spin_once(timeout=0.0)
         finally:
             source.close()
-        if finite_end and pipeline.counters["published"] == 0:
+        nothing_published = finite_end and pipeline.counters["published"] == 0
+        if nothing_published:
             node.exit_code = 1  # the VisionRunError below; what the process exits with should its teardown hang
         counters = node.counters.snapshot()
     counters.update({f"pipeline_{k}": n for k, n in pipeline.counters.items()})
-    if finite_end and pipeline.counters["published"] == 0:
+    if nothing_published:
         why = pipeline.reason if pipeline.counters["frames"] else "it held no readable frame"
         raise VisionRunError(f"source {v.source} ended after {pipeline.counters['frames']} frame(s) with none "
                              f"published: {why}")
