@@ -26,7 +26,7 @@ from ..sim.runner import LoggedCommand
 from .params import ExperimentError
 
 #: Version of the part files a run resumes from.
-PART_VERSION = 2
+PART_VERSION = 3
 
 
 @dataclass

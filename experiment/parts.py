@@ -270,7 +270,7 @@ def _demonstrations_in_process(plan: Plan, params: ExperimentParams, seed: int, 
     demos = plan.demonstrators
     if plan.together:
         cfg = plan.sim_config(count=params.demo_episodes, seed=params.demo_seed(seed),
-                              starts={plan.imitator: plan.parked()})
+                              bench=(plan.imitator,))
     else:
         cfg = plan.sim_config(rotation=demos, count=params.demo_episodes * len(demos), seed=params.demo_seed(seed))
     brain = _imitator_brain(plan, rec, cfg, learning=None)
@@ -546,7 +546,8 @@ class Evaluator:
 
 
 def _launch_team(plan: Plan, *, rotation: Sequence[str], count: int, seed: int, imitator: Mapping[str, Any],
-                 robot: Mapping[str, Any] | None = None, starts: Mapping[str, Sequence[float]] | None = None) -> Team:
+                 robot: Mapping[str, Any] | None = None, starts: Mapping[str, Sequence[float]] | None = None,
+                 bench: Sequence[str] = ()) -> Team:
     """The generated team of one launched part: the team file with the part's episodes, the imitator's
     settings (`imitator`: its [imitator] table's changes) and, for a cloner, the imitator robot's entry
     changed (`robot`)."""
@@ -560,6 +561,8 @@ def _launch_team(plan: Plan, *, rotation: Sequence[str], count: int, seed: int, 
     sim["episode_robots"] = list(rotation)
     sim.pop("episode_robot", None)
     sim["publish_truth"] = True
+    if bench:
+        sim["bench"] = list(bench)
     table = data.setdefault("imitator", {})
     for key, value in imitator.items():  # sub-tables ([imitator.acting]) are merged, not replaced
         if isinstance(value, Mapping) and isinstance(table.get(key), Mapping):
@@ -682,7 +685,7 @@ def _demonstrations_launched(plan: Plan, params: ExperimentParams, seed: int, mo
     if plan.together:
         n = params.demo_episodes
         team = _launch_team(plan, rotation=(), count=n, seed=params.demo_seed(seed), imitator=settings,
-                            starts={plan.imitator: plan.parked()})
+                            bench=(plan.imitator,))
     else:
         n = params.demo_episodes * len(plan.demonstrators)
         team = _launch_team(plan, rotation=plan.demonstrators, count=n, seed=params.demo_seed(seed),

@@ -12,7 +12,6 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,8 +28,8 @@ from ..sim.world import World
 from .metrics import Start
 from .params import ExperimentError, ExperimentParams
 
-#: Version of the self-model cache key (bump when what the key covers changes).
-SELF_MODEL_KEY_VERSION = 1
+#: Version of the self-model cache key (bump when what the key covers, or the world self-observation sees, changes).
+SELF_MODEL_KEY_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -53,21 +52,18 @@ class Plan:
         return self.team.field_spec
 
     def sim_config(self, *, rotation: Sequence[str] = (), robot: str = "", count: int, seed: int,
-                   starts: Mapping[str, Sequence[float]] | None = None) -> SimConfig:
-        """The sim config of one phase: its rotation (or the robot every episode is about), count, seeds."""
+                   starts: Mapping[str, Sequence[float]] | None = None, bench: Sequence[str] = ()) -> SimConfig:
+        """The sim config of one phase: its rotation (or the robot every episode is about), count, seeds, and
+        who sits out every episode (`bench`)."""
         cfg = copy.deepcopy(self.sim)
         cfg["sim"]["episode_robots"] = list(rotation)
+        cfg["sim"]["bench"] = list(bench)
         cfg["sim"]["episode_robot"] = robot
         cfg["sim"]["publish_truth"] = True
         cfg["episodes"] = {"count": count, "time_limit": self.time_limit, "seed": seed}
         for rid, pose in (starts or {}).items():
             cfg["robots"][rid]["start"] = list(pose)
         return SimConfig.from_dict(cfg)
-
-    def parked(self) -> tuple[float, float, float]:
-        """Where the imitator watches from when everyone plays: the far touchline's middle, facing the field."""
-        f = self.field
-        return (0.0, f.half_width - 0.09, -math.pi / 2)
 
 
 def plan_team(team: Team, params: ExperimentParams) -> Plan:

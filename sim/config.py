@@ -21,7 +21,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 from ..hardware.can_protocol import MotorControllerParams
 from ..hardware.ir_link import IRLinkParams
@@ -39,6 +39,8 @@ from .world import RobotSpec, Scenario, WorldParams
 SIM_ADAPTERS = ("sim-ir", "sim-can")
 #: Pixel formats the sim can publish camera frames in.
 FRAME_FORMATS = ("bgr8", "gray8", "jpeg", "png")
+BENCH_GAP = 0.02  # m between the far wall and the widest benched robot
+BENCH_MARKER_CLEARANCE = 0.3  # m: benched robots stand at 0.3 <= |x| <= half_length - 0.3, clear of the far markers
 
 
 @dataclass(frozen=True)
@@ -68,8 +70,8 @@ class SimSection:
     reset_pause: float = 0.0  # s of sim time between an episode's end and the next start (robots see the end)
     episode_robot: str = ""  # the robot every episode is about (EpisodeEvent.robot); "" = everyone plays
     episode_robots: tuple[str, ...] = ()  # rotation: episode i is about robot [i % n], all on the same starts
-    bench_others: bool = True  # in an episode about one robot, park the rest on the far touchline (no blocking,
-    #                            and nothing between the camera and the one playing)
+    bench_others: bool = True  # in an episode about one robot, the rest sit out on the bench
+    bench: tuple[str, ...] = ()  # robots that sit out every episode (the imitator watching everyone play)
     # last: the name `field` shadows dataclasses.field in the class body
     field: FieldSpec = DEFAULT_FIELD  # the field (the vision server must use the same)
 
@@ -140,6 +142,12 @@ class SimConfig:
         for i, rid in enumerate(sim.episode_robots):
             if rid not in robots:
                 raise ConfigError(f"sim.episode_robots[{i}]", f"{rid!r} is not a robot of the team", ", ".join(robots))
+        for i, rid in enumerate(sim.bench):
+            if rid not in robots:
+                raise ConfigError(f"sim.bench[{i}]", f"{rid!r} is not a robot of the team", ", ".join(robots))
+            if rid in (sim.episode_robot, *sim.episode_robots):
+                raise ConfigError(f"sim.bench[{i}]", f"{rid!r} plays episodes, so it cannot sit them all out",
+                                  "take it out of sim.bench or out of sim.episode_robot(s)")
         if sim.episode_robot and sim.episode_robots:
             raise ConfigError("sim.episode_robots", "set episode_robot or episode_robots, not both")
         lockstep = data.get("expect_lockstep", [])
@@ -179,25 +187,33 @@ class SimConfig:
 
     def scenario(self, robot: str = "") -> Scenario:
         """How episodes start; for an episode about `robot` with ``sim.bench_others``, the others sit out."""
-        starts = {rid: r.start for rid, r in self.robots.items() if r.start is not None}
-        if robot and self.sim.bench_others:
-            starts.update(self.bench(robot))
-        return Scenario(robot_starts=starts, ball_start=self.sim.ball_start, time_limit=self.episodes.time_limit)
+        sitting = [rid for rid in self.robots
+                   if rid in self.sim.bench or (robot and self.sim.bench_others and rid != robot)]
+        starts = {rid: r.start for rid, r in self.robots.items() if r.start is not None and rid not in sitting}
+        return Scenario(robot_starts=starts, benched=self.bench(sitting), ball_start=self.sim.ball_start,
+                        time_limit=self.episodes.time_limit)
 
-    def bench(self, playing: str) -> dict[str, Pose2D]:
-        """Parking poses for every robot but `playing`: spread along the far touchline, facing the field.
+    def bench(self, sitting: Sequence[str]) -> dict[str, Pose2D]:
+        """Where robots that sit out wait: off the pitch behind the far side wall, facing the field.
 
-        The camera looks from the near (-y) side, so robots parked on the far side hide nobody, and the
-        one playing has the pitch to itself.
+        Off the pitch they block neither ball nor robot (on the touchline they made corners the ball jammed
+        in); behind the far wall, seen from the near-side camera, they stand behind everything that plays.
+        They keep clear of the far side's calibration markers (its corners and middle) so as to hide none.
         """
-        others = [rid for rid in self.robots if rid != playing]
-        if not others:
+        if not sitting:
             return {}
         f = self.sim.field
-        span = f.length - 0.6  # keep clear of the goal mouths
-        y = f.half_width - 0.09
-        xs = [-span / 2 + span * (i + 0.5) / len(others) for i in range(len(others))]
-        return {rid: Pose2D(x, y, -math.pi / 2) for rid, x in zip(others, xs)}
+        w = 2.0 * self.sim.world.wall_thickness
+        widest = max(PROFILES[self.robots[rid].body].radius for rid in sitting)
+        y = f.half_width + w + widest + BENCH_GAP
+        outer, inner = f.half_length - BENCH_MARKER_CLEARANCE, BENCH_MARKER_CLEARANCE  # the x spans beside markers
+        run = outer - inner
+        places = {}
+        for i, rid in enumerate(sitting):
+            s = 2.0 * run * (i + 0.5) / len(sitting)  # along the two spans end to end
+            x = -outer + s if s < run else inner + (s - run)
+            places[rid] = Pose2D(x, y, -math.pi / 2)
+        return places
 
     def episode_plan(self, episode: int) -> tuple[int, str]:
         """(seed, robot) of episode `episode`: with a rotation of n robots, each round of n episodes

@@ -1,7 +1,7 @@
 """The episode schedule and the referee's decisions, as one pure class both the sim node and the runner use.
 
 Why apart from the node: which robot an episode is about, how it starts
-(seeded placement, the others parked), when it ends (goal, own goal,
+(seeded placement, the others benched), when it ends (goal, own goal,
 timeout: the world's referee sees those), the pause before the next one and
 the ``end`` of the schedule must be the same whether the episodes run in a
 launched team (sim/node.py publishes the events) or in one process

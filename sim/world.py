@@ -64,6 +64,7 @@ class Scenario:
     """How an episode starts and ends. Unset starts are drawn at random from the reset seed."""
 
     robot_starts: Mapping[str, Pose2D] = field(default_factory=dict)  # fixed starts by robot id
+    benched: Mapping[str, Pose2D] = field(default_factory=dict)  # robots sitting out, off the pitch (behind a wall)
     ball_start: tuple[float, float] | None = None  # fixed ball start; None = random
     time_limit: float = 30.0  # s of episode time before a timeout (0 = never)
     wall_clearance: float = 0.05  # m, random starts keep this far from the walls
@@ -222,15 +223,24 @@ class World:
         unknown = set(scenario.robot_starts) - set(self.bodies)
         if unknown:
             raise PlacementError(f"scenario starts name robots that are not in the world: {sorted(unknown)}")
+        unknown = set(scenario.benched) - set(self.bodies)
+        if unknown:
+            raise PlacementError(f"scenario benches robots that are not in the world: {sorted(unknown)}")
+        both = set(scenario.benched) & set(scenario.robot_starts)
+        if both:
+            raise PlacementError(f"robots {sorted(both)} are both benched and given a start on the pitch")
         for rid, pose in scenario.robot_starts.items():
             r = self.bodies[rid].radius
             if not f.inside(pose.x, pose.y, margin=r):
                 raise PlacementError(f"fixed start of {rid!r} at ({pose.x:.3f}, {pose.y:.3f}) is not inside the field")
-            for oid, other in robots.items():
-                if math.hypot(pose.x - other.x, pose.y - other.y) < r + self.bodies[oid].radius:
-                    raise PlacementError(f"fixed starts of {rid!r} and {oid!r} overlap")
+            self._refuse_overlap(rid, pose, robots)
             robots[rid] = pose
             taken.append((pose.x, pose.y, r))
+        for rid, pose in scenario.benched.items():  # off the pitch: nothing on it has to keep clear of them
+            if not self.off_pitch(pose.x, pose.y, self.bodies[rid].radius):
+                raise PlacementError(f"benched {rid!r} at ({pose.x:.3f}, {pose.y:.3f}) is not clear of the walls")
+            self._refuse_overlap(rid, pose, robots)
+            robots[rid] = pose
         if scenario.ball_start is not None:
             bx, by = scenario.ball_start
             if not f.inside(bx, by, margin=br):
@@ -251,6 +261,17 @@ class World:
             robots[rid] = Pose2D(x, y, float(rng.uniform(-math.pi, math.pi)))
             taken.append((x, y, r))
         return Placement(seed, robots, ball)
+
+    def _refuse_overlap(self, rid: str, pose: Pose2D, placed: Mapping[str, Pose2D]) -> None:
+        r = self.bodies[rid].radius
+        for oid, other in placed.items():
+            if math.hypot(pose.x - other.x, pose.y - other.y) < r + self.bodies[oid].radius:
+                raise PlacementError(f"fixed places of {rid!r} and {oid!r} overlap")
+
+    def off_pitch(self, x: float, y: float, radius: float) -> bool:
+        """Whether a body of `radius` at (x, y) is wholly outside the walls and nets (where a benched robot sits)."""
+        f, w = self.field, 2.0 * self.params.wall_thickness
+        return abs(y) - radius >= f.half_width + w or abs(x) - radius >= f.half_length + f.goal_depth + w
 
     @staticmethod
     def _sample(rng: np.random.Generator, mx: float, my: float, r: float, clear, tries: int,

@@ -35,7 +35,7 @@ def test_the_referee_schedules_episodes_reports_outcomes_pauses_and_ends():
     placed = []
 
     def place(seed, scenario):
-        placed.append((seed, dict(scenario.robot_starts)))
+        placed.append((seed, dict(scenario.benched)))
         return Placement(seed, {"me": Pose2D(0, 0, 0), "tank": Pose2D(1, 0, 0)}, (0.2, 0.1))
 
     ref = Referee(cfg, place, stamp=lambda t: t + 100.0)
@@ -44,7 +44,7 @@ def test_the_referee_schedules_episodes_reports_outcomes_pauses_and_ends():
     assert first[1].robot == "me" and first[1].seed == 5 and first[1].t == 100.0
     assert first[1].detail == {"time_limit": 3.0} and first[0].detail == {}  # the referee's word, no place
     assert ref.placement is not None and ref.placement.ball == (0.2, 0.1)  # the placement stays the evaluator's
-    assert "tank" in placed[0][1]  # the robot the episode is not about is parked
+    assert "tank" in placed[0][1]  # the robot the episode is not about sits out
     assert ref.step(1.0, []) == []
     goal = ref.step(2.0, [WorldEvent("goal", 2.0, 2.0, {"ball": [1.6, 0.0]})])
     assert [e.event for e in goal] == ["goal"] and goal[0].detail == {"episode_t": 2.0} and not ref.running

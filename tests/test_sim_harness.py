@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -196,15 +197,48 @@ def test_a_reset_mid_command_leaves_the_ir_link_consistent_with_the_bodies():
     assert h.world.robot_pose("me").x > -0.5 + 0.03
 
 
-def test_episodes_about_one_robot_park_the_others_on_the_far_touchline():
+def test_episodes_about_one_robot_bench_the_others_behind_the_far_wall():
     from protege.sim.world import World
 
     c = _config(sim={"episode_robots": ["me", "tank"]})
     scenario = c.scenario("tank")
-    assert set(scenario.robot_starts) == set(c.robots) - {"tank"}
+    assert set(scenario.benched) == set(c.robots) - {"tank"} and not scenario.robot_starts
     world = World(c.robot_specs(), c.sim.field, c.world_params)
     placement = world.reset(3, scenario)
-    far = c.sim.field.half_width - 0.2
-    assert all(placement.robots[r].y > far for r in scenario.robot_starts)
-    assert placement.robots["tank"].y < far  # the one playing starts on the pitch, at a seeded random pose
-    assert c.scenario("").robot_starts == {}  # an episode about everyone: nobody is parked
+    wall = c.sim.field.half_width + 2 * c.world_params.wall_thickness
+    for r in scenario.benched:
+        pose = placement.robots[r]
+        assert pose.y - world.bodies[r].radius >= wall and world.off_pitch(pose.x, pose.y, world.bodies[r].radius)
+    assert c.sim.field.inside(placement.robots["tank"].x, placement.robots["tank"].y)  # the one playing: on it
+    assert c.scenario("").benched == {} and c.scenario("").robot_starts == {}  # about everyone: nobody sits out
+
+
+def test_a_benched_robot_is_out_of_play_and_hides_no_calibration_marker():
+    from protege.runtime.geometry import default_field_markers
+    from protege.sim.config import BENCH_MARKER_CLEARANCE
+    from protege.sim.world import World
+
+    robots = {f"r{i}": {"body": body, "hat": i + 1} for i, body in enumerate(["wheeled", "tank", "humanoid"] * 2)}
+    c = SimConfig.from_dict({"robots": robots, "sim": {"bench": ["r0", "r2"]}})
+    scenario = c.scenario("r1")
+    assert set(scenario.benched) == set(robots) - {"r1"}
+    far = [m.x for m in default_field_markers(c.sim.field) if m.y > 0]
+    for pose in scenario.benched.values():
+        assert min(abs(pose.x - x) for x in far) >= BENCH_MARKER_CLEARANCE
+    assert set(c.scenario("").benched) == {"r0", "r2"}  # everyone plays but the bench
+    # the ball driven hard along the far wall passes every benched robot without touching one
+    world = World(c.robot_specs(), c.sim.field, c.world_params)
+    world.reset(1, dataclasses.replace(scenario, ball_start=(-1.2, c.sim.field.half_width - 0.03)))
+    before = {r: world.robot_pose(r) for r in scenario.benched}
+    world.ball_body.velocity = (2.0, 0.3)
+    for _ in range(60):
+        world.step()
+    assert world.ball_body.position.x > 0.5
+    assert all(abs(world.robot_pose(r).x - before[r].x) + abs(world.robot_pose(r).y - before[r].y) < 1e-6 for r in before)
+
+
+def test_the_bench_is_checked_by_name():
+    with pytest.raises(ConfigError, match=r"sim\.bench\[0\].*'nobody' is not a robot"):
+        _config(sim={"bench": ["nobody"]})
+    with pytest.raises(ConfigError, match=r"sim\.bench\[0\].*plays episodes"):
+        _config(sim={"bench": ["me"], "episode_robots": ["me", "tank"]})

@@ -183,3 +183,13 @@ def test_world_refuses_duplicate_ids_and_hats():
         World([RobotSpec("a", "wheeled", 1), RobotSpec("b", "tank", 1)])
     with pytest.raises(ValueError, match="unknown body"):
         World([RobotSpec("a", "hovercraft", 1)])
+
+
+def test_a_benched_robot_must_stand_clear_of_the_walls():
+    world = World([RobotSpec("a", "wheeled", 1), RobotSpec("b", "tank", 2)])
+    with pytest.raises(PlacementError, match="benched 'a'.*not clear of the walls"):
+        world.reset(1, Scenario(benched={"a": Pose2D(0.0, 0.70, 0.0)}))
+    with pytest.raises(PlacementError, match="both benched and given a start"):
+        world.reset(1, Scenario(robot_starts={"a": Pose2D(0.0, 0.0, 0.0)}, benched={"a": Pose2D(0.0, 0.9, 0.0)}))
+    placed = world.reset(1, Scenario(benched={"a": Pose2D(0.0, 0.9, 0.0)}))
+    assert placed.robots["a"] == Pose2D(0.0, 0.9, 0.0) and abs(placed.robots["b"].y) < 0.75
