@@ -308,6 +308,53 @@ def build_predictions(seen: Sequence[Seen], codes: np.ndarray, lp: Mapping[str, 
     return Predictions(tables, weights)
 
 
+@dataclass
+class BallPlaces:
+    """What a ball's place on the field was seen to lead to: per 5 cm cell, the trust-weighted mean return
+    (``Seen.ret``: the discounted usefulness of an item and of all that followed in its episode) of every item
+    seen to start with the ball near there, smoothed by a Gaussian of `spread` metres and shrunk toward the
+    mean of all by `prior` items' worth where little was seen.
+
+    The rollouts' usefulness counts the ball toward the goal by distance alone, so a ball pushed along a side
+    wall into the attacked end's corner looks like progress; what was watched says balls there lead nowhere.
+    Added to a rollout as the change of this value (a potential learned from play, `ball_place_weight`)."""
+
+    grid: np.ndarray  # (nx, ny) value per cell
+    cell: float
+    half_length: float
+    half_width: float
+
+    @classmethod
+    def fit(cls, seen: Sequence[Seen], lp: Mapping[str, float], self_weight: float, field: FieldSpec = DEFAULT_FIELD,
+            *, cell: float = 0.05, spread: float = 0.10, prior: float = 1.0) -> "BallPlaces | None":
+        rows = [(s.situation[3], s.situation[4], s.ret, self_weight if s.who == "self" else lp.get(s.who, 0.5))
+                for s in seen if len(s.situation) == 6 and math.isfinite(s.situation[3]) and math.isfinite(s.ret)]
+        rows = [r for r in rows if r[3] > 0]
+        if not rows:
+            return None
+        a = np.array(rows, dtype=float)
+        hl, hw = field.half_length + field.goal_depth, field.half_width
+        nx, ny = int(math.ceil(2 * hl / cell)), int(math.ceil(2 * hw / cell))
+        ix = np.clip(((a[:, 0] + hl) / cell).astype(int), 0, nx - 1)
+        iy = np.clip(((a[:, 1] + hw) / cell).astype(int), 0, ny - 1)
+        mass, total = np.zeros((nx, ny)), np.zeros((nx, ny))
+        np.add.at(mass, (ix, iy), a[:, 3])
+        np.add.at(total, (ix, iy), a[:, 3] * a[:, 2])
+        sigma = spread / cell
+        k = np.exp(-0.5 * (np.arange(-3 * int(math.ceil(sigma)), 3 * int(math.ceil(sigma)) + 1) / sigma) ** 2)
+        for axis in (0, 1):  # separable Gaussian, zero outside the field
+            mass = np.apply_along_axis(lambda v: np.convolve(v, k, mode="same"), axis, mass)
+            total = np.apply_along_axis(lambda v: np.convolve(v, k, mode="same"), axis, total)
+        mean = float(np.sum(a[:, 3] * a[:, 2]) / np.sum(a[:, 3]))
+        return cls((total + prior * mean) / (mass + prior), cell, hl, hw)
+
+    def value(self, bx: np.ndarray, by: np.ndarray) -> np.ndarray:
+        nx, ny = self.grid.shape
+        ix = np.clip(((np.nan_to_num(bx) + self.half_length) / self.cell).astype(int), 0, nx - 1)
+        iy = np.clip(((np.nan_to_num(by) + self.half_width) / self.cell).astype(int), 0, ny - 1)
+        return np.where(np.isfinite(bx) & np.isfinite(by), self.grid[ix, iy], 0.0)
+
+
 # ---------------------------------------------------------------- the policy
 
 
@@ -350,6 +397,7 @@ class PredictivePolicy:
                                            robot_weight=self.robot_w, params=approach_params(params))
         self.situations: SituationCodes | None = None
         self.predictions: Predictions | None = None
+        self.places = BallPlaces.fit(seen, lp, params.self_weight, field_spec) if params.ball_place_weight else None
         usable = [s for s in seen if len(s.situation) == 6]
         if usable:
             feats = situation_features(np.array([s.situation for s in usable], dtype=float),
@@ -391,7 +439,8 @@ class PredictivePolicy:
                 nbx, nby = walls(s[:, 3] + cth * push[:, 0] - sth * push[:, 1],
                                  s[:, 4] + sth * push[:, 0] + cth * push[:, 1], f.ball_radius, f)
                 scored, own = goals(nbx, nby, f)
-                scored, own = has_ball & scored, has_ball & own
+                was_in, was_own = goals(s[:, 3], s[:, 4], f)  # a goal is the ball crossing the line, not lying past
+                scored, own = has_ball & scored & ~was_in, has_ball & own & ~was_own  # it (vision a cm off the post)
                 u = np.where(has_ball,
                              -self.ball_w * (np.hypot(hl - nbx, nby) - np.hypot(hl - s[:, 3], s[:, 4]))
                              - self.robot_w * (np.hypot(nbx - nx, nby - ny) - np.hypot(s[:, 3] - s[:, 0],
@@ -401,6 +450,9 @@ class PredictivePolicy:
                 st[rows] = np.stack([nx, ny, _wrap(s[:, 2] + dth), nbx, nby], axis=1)
                 path[rows, k] = st[rows]
                 done[rows] |= scored | own
+        if self.places is not None:  # where the ball ends against where it was: what watching says each leads to
+            useful += self.params.ball_place_weight * (self.places.value(st[:, 3], st[:, 4])
+                                                       - self.places.value(np.array([ball[0]]), np.array([ball[1]])))
         return st, useful, path
 
     # ------------------------------------------------------------ the decision
