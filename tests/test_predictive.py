@@ -201,30 +201,3 @@ def test_a_decision_records_what_decided_it():
     assert choice.path == "prediction" and choice.scores and len(choice.features) == 8
     assert choice.candidates == len(EFFECTS) + 1  # one candidate per item, its best k
 
-
-def test_the_ball_places_learn_that_a_ball_in_the_corner_leads_nowhere():
-    """A ball pushed toward the attacked end's corner gets nearer the goal by distance; what was watched says
-    balls there never led to a goal. With `ball_place_weight`, the rollout that drives the ball into the corner
-    loses to the one that keeps it in the open."""
-    from protege.agents.acting.predictive import BallPlaces
-
-    f = DEFAULT_FIELD
-    rng = np.random.default_rng(1)
-    seen = []
-    for _ in range(400):
-        bx, by = rng.uniform(0.6, f.half_length), rng.uniform(-f.half_width, f.half_width)
-        ret = 0.0 if abs(by) > 0.5 else 1.0  # by the side walls: nothing followed; in the middle: goals
-        seen.append(Seen("demo", "forward", "", ("forward",), (bx - 0.1, by, 0.0, bx, by, 0.0), (), (0.0, 0.0, 0.0),
-                         0.3, ret))
-    places = BallPlaces.fit(seen, {"demo": 1.0}, 1.0, f)
-    corner, middle = places.value(np.array([1.25, 1.25]), np.array([-0.70, 0.0]))
-    assert corner < 0.2 < 0.8 < middle
-    assert places.value(np.array([np.nan]), np.array([0.0]))[0] == 0.0
-    assert BallPlaces.fit([], {}, 1.0, f) is None
-    # a rollout pushing the ball toward the corner: scored less with the places than without
-    view = Situation(1.0 - TOUCH * math.cos(1.0), -0.49 + TOUCH * math.sin(1.0), -1.0, (1.0, -0.49))
-    plain, placed = _policy(), _policy(ball_place_weight=1.0)
-    placed.places = places
-    names = [c.option.name for c in plain.candidates]
-    i = names.index("forward")
-    assert placed.rollout(view, placed.candidates)[1][i] < plain.rollout(view, plain.candidates)[1][i]

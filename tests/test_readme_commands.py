@@ -41,7 +41,7 @@ LAUNCH_EXTRAS = "--only sim,vision-main,clumsy --set clock.mode=sim --set clock.
 #: Commands that cannot run inside a test, with the reason.
 #: The command of the README's result table (docs/results.md).
 HEADLINE = ("protege experiment deploy/teams/soccer.toml --in-process --seeds 1,2,3,4,5 --demos 6 --evals 10 --jobs 2 "
-            "--baselines pooled,awknn,primitives_only,no_behaviours,no_practice,no_conditioning,bc_best,oracle")
+            "--baselines oracle")
 SKIP = {
     "make demo": "runs the whole experiment for minutes (tests/test_experiment.py covers it in-process)",
     "make test": "runs this test suite",
@@ -59,7 +59,7 @@ SKIP = {
                                                                                       "--jobs small)",
     "protege experiment deploy/teams/soccer.toml --cluster local": "the full protocol on a local Ray instance: "
                                                                   "hours (tests/test_sweep.py runs it small)",
-    HEADLINE: "the headline run: about 2 h on 2 cores (tests/test_experiment.py runs the same protocol small)",
+    HEADLINE: "the headline run: about 40 min on 2 cores (tests/test_experiment.py runs the same protocol small)",
     "protege experiment deploy/teams/soccer-crowd.toml --in-process --seeds 1,2 --demos 6 --evals 10 --baselines "
     '""': "two seeds of the crowd team under vision: over an hour (tests/test_weak_skills.py checks the team and "
           "its two newcomers)",

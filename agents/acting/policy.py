@@ -63,10 +63,6 @@ class ActingParams:
     # a habit the models predict, such as one more turn, can outweigh driving at the ball and spin the robot)
     behaviours: bool = True  # predictive: behaviours are candidates (False: the no-behaviours ablation)
     conditioned: bool = True  # predictive: predictions conditioned on the situation code (False: the bare n x n)
-    ball_place_weight: float = 0.0  # predictive: how much the change of the ball's learned place value counts
-    #                                  in a rollout's usefulness (BallPlaces; 0 = off)
-    playable_weight: float = 0.0  # predictive: how much the change of how playable the ball's place is (what
-    #                                the approach map offers from the places the body fits around it) counts
     value_half_life: float = 4.0  # predictive: s; the approach map's horizon (usefulness this far ahead counts half)
     approach_extent: float = 0.9  # predictive: m; the approach map covers places this far from the ball ...
     approach_cell: float = 0.03  # ... on a grid of this (m) ...

@@ -308,95 +308,6 @@ def build_predictions(seen: Sequence[Seen], codes: np.ndarray, lp: Mapping[str, 
     return Predictions(tables, weights)
 
 
-@dataclass
-class BallPlaces:
-    """What a ball's place on the field was seen to lead to: per 5 cm cell, the trust-weighted mean return
-    (``Seen.ret``: the discounted usefulness of an item and of all that followed in its episode) of every item
-    seen to start with the ball near there, smoothed by a Gaussian of `spread` metres and shrunk toward the
-    mean of all by `prior` items' worth where little was seen.
-
-    The rollouts' usefulness counts the ball toward the goal by distance alone, so a ball pushed along a side
-    wall into the attacked end's corner looks like progress; what was watched says balls there lead nowhere.
-    Added to a rollout as the change of this value (a potential learned from play, `ball_place_weight`)."""
-
-    grid: np.ndarray  # (nx, ny) value per cell
-    cell: float
-    half_length: float
-    half_width: float
-
-    @classmethod
-    def fit(cls, seen: Sequence[Seen], lp: Mapping[str, float], self_weight: float, field: FieldSpec = DEFAULT_FIELD,
-            *, cell: float = 0.05, spread: float = 0.10, prior: float = 1.0) -> "BallPlaces | None":
-        rows = [(s.situation[3], s.situation[4], s.ret, self_weight if s.who == "self" else lp.get(s.who, 0.5))
-                for s in seen if len(s.situation) == 6 and math.isfinite(s.situation[3]) and math.isfinite(s.ret)]
-        rows = [r for r in rows if r[3] > 0]
-        if not rows:
-            return None
-        a = np.array(rows, dtype=float)
-        hl, hw = field.half_length + field.goal_depth, field.half_width
-        nx, ny = int(math.ceil(2 * hl / cell)), int(math.ceil(2 * hw / cell))
-        ix = np.clip(((a[:, 0] + hl) / cell).astype(int), 0, nx - 1)
-        iy = np.clip(((a[:, 1] + hw) / cell).astype(int), 0, ny - 1)
-        mass, total = np.zeros((nx, ny)), np.zeros((nx, ny))
-        np.add.at(mass, (ix, iy), a[:, 3])
-        np.add.at(total, (ix, iy), a[:, 3] * a[:, 2])
-        sigma = spread / cell
-        k = np.exp(-0.5 * (np.arange(-3 * int(math.ceil(sigma)), 3 * int(math.ceil(sigma)) + 1) / sigma) ** 2)
-        for axis in (0, 1):  # separable Gaussian, zero outside the field
-            mass = np.apply_along_axis(lambda v: np.convolve(v, k, mode="same"), axis, mass)
-            total = np.apply_along_axis(lambda v: np.convolve(v, k, mode="same"), axis, total)
-        mean = float(np.sum(a[:, 3] * a[:, 2]) / np.sum(a[:, 3]))
-        return cls((total + prior * mean) / (mass + prior), cell, hl, hw)
-
-    def value(self, bx: np.ndarray, by: np.ndarray) -> np.ndarray:
-        nx, ny = self.grid.shape
-        ix = np.clip(((np.nan_to_num(bx) + self.half_length) / self.cell).astype(int), 0, nx - 1)
-        iy = np.clip(((np.nan_to_num(by) + self.half_width) / self.cell).astype(int), 0, ny - 1)
-        return np.where(np.isfinite(bx) & np.isfinite(by), self.grid[ix, iy], 0.0)
-
-
-@dataclass
-class PlayableBall:
-    """How well a ball can still be played from each place on the field: per 4 cm cell, the best value the
-    approach map gives any pose around the ball that the robot's body fits inside the walls.
-
-    The map is in the ball's frame and knows no walls, so it is the same everywhere on the field; a ball
-    against a side wall, or in a corner, has its best places behind it outside the field, and what is left
-    is worth less. Added to a rollout as the change of this value (`playable_weight`), a push that drives the
-    ball toward a wall costs what the lost places were worth: the imitator's own models' word, not a rule."""
-
-    grid: np.ndarray  # (nx, ny) value per cell
-    cell: float
-    half_length: float
-    half_width: float
-
-    @classmethod
-    def build(cls, approach: ApproachMap, radius: float, field: FieldSpec = DEFAULT_FIELD, *, cell: float = 0.04,
-              angles: int = 32, gaps: Sequence[float] = (0.005, 0.04, 0.1)) -> "PlayableBall":
-        hl, hw = field.half_length, field.half_width
-        xs = np.arange(-hl + cell / 2, hl, cell)
-        ys = np.arange(-hw + cell / 2, hw, cell)
-        bx, by = (a.ravel() for a in np.meshgrid(xs, ys, indexing="ij"))
-        goal = (hl, 0.0)
-        to_goal = np.arctan2(goal[1] - by, goal[0] - bx)
-        best = np.zeros(len(bx))
-        touch = radius + field.ball_radius
-        for a in np.linspace(-math.pi, math.pi, angles, endpoint=False):
-            for gap in gaps:
-                x, y = bx + (touch + gap) * np.cos(a), by + (touch + gap) * np.sin(a)
-                fits = (np.abs(x) <= hl - radius) & (np.abs(y) <= hw - radius)
-                for heading in (a + math.pi, to_goal):  # facing the ball, or the goal
-                    v = approach.value(np.stack([x, y, np.broadcast_to(heading, x.shape), bx, by], axis=1), goal)
-                    best = np.where(fits, np.maximum(best, v), best)
-        return cls(best.reshape(len(xs), len(ys)), cell, hl, hw)
-
-    def value(self, bx: np.ndarray, by: np.ndarray) -> np.ndarray:
-        nx, ny = self.grid.shape
-        ix = np.clip(((np.nan_to_num(bx) + self.half_length) / self.cell).astype(int), 0, nx - 1)
-        iy = np.clip(((np.nan_to_num(by) + self.half_width) / self.cell).astype(int), 0, ny - 1)
-        return np.where(np.isfinite(bx) & np.isfinite(by), self.grid[ix, iy], 0.0)
-
-
 # ---------------------------------------------------------------- the policy
 
 
@@ -439,8 +350,6 @@ class PredictivePolicy:
                                            robot_weight=self.robot_w, params=approach_params(params))
         self.situations: SituationCodes | None = None
         self.predictions: Predictions | None = None
-        self.places = BallPlaces.fit(seen, lp, params.self_weight, field_spec) if params.ball_place_weight else None
-        self.playable = PlayableBall.build(self.approach, radius, field_spec) if params.playable_weight else None
         usable = [s for s in seen if len(s.situation) == 6]
         if usable:
             feats = situation_features(np.array([s.situation for s in usable], dtype=float),
@@ -493,12 +402,6 @@ class PredictivePolicy:
                 st[rows] = np.stack([nx, ny, _wrap(s[:, 2] + dth), nbx, nby], axis=1)
                 path[rows, k] = st[rows]
                 done[rows] |= scored | own
-        if self.places is not None:  # where the ball ends against where it was: what watching says each leads to
-            useful += self.params.ball_place_weight * (self.places.value(st[:, 3], st[:, 4])
-                                                       - self.places.value(np.array([ball[0]]), np.array([ball[1]])))
-        if self.playable is not None:  # the ball's end place against its start: what the walls leave playable
-            useful += self.params.playable_weight * (self.playable.value(st[:, 3], st[:, 4])
-                                                     - self.playable.value(np.array([ball[0]]), np.array([ball[1]])))
         return st, useful, path
 
     # ------------------------------------------------------------ the decision
