@@ -52,6 +52,12 @@ class EpisodeSchedule:
     seed: int = 1  # seed of the first episode's start poses; episode i uses seed + i
 
 
+def bench_seats(field: FieldSpec, widest: float) -> int:
+    """How many robots as wide as `widest` the bench (:meth:`SimConfig.bench`) seats without touching."""
+    run = 2.0 * (field.half_length - 2.0 * BENCH_MARKER_CLEARANCE)
+    return int(run // (2.0 * widest + 0.01)) if widest > 0 else 0
+
+
 @dataclass(frozen=True)
 class SimSection:
     """The team file's [sim] table: everything only the simulator uses."""
@@ -150,6 +156,13 @@ class SimConfig:
                                   "take it out of sim.bench or out of sim.episode_robot(s)")
         if sim.episode_robot and sim.episode_robots:
             raise ConfigError("sim.episode_robots", "set episode_robot or episode_robots, not both")
+        one_plays = sim.bench_others and bool(sim.episode_robot or sim.episode_robots)
+        sitting = len(robots) - 1 if one_plays else len(sim.bench)
+        seats = bench_seats(sim.field, max((PROFILES[r.body].radius for r in robots.values()), default=0.0))
+        if sitting > seats:
+            raise ConfigError("sim.bench_others" if one_plays else "sim.bench",
+                              f"{sitting} robots would sit out, and the bench behind the far wall seats {seats}",
+                              "fewer robots, or sim.bench_others = false (the others then stay where they are)")
         lockstep = data.get("expect_lockstep", [])
         lockstep = tuple(coerce(lockstep, list[str], "expect_lockstep"))
         nodes = tuple(coerce(data.get("expect_nodes", []), list[str], "expect_nodes"))

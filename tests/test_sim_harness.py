@@ -242,3 +242,8 @@ def test_the_bench_is_checked_by_name():
         _config(sim={"bench": ["nobody"]})
     with pytest.raises(ConfigError, match=r"sim\.bench\[0\].*plays episodes"):
         _config(sim={"bench": ["me"], "episode_robots": ["me", "tank"]})
+    crowd = {f"r{i}": {"body": "wheeled", "hat": i + 1} for i in range(11)}
+    with pytest.raises(ConfigError, match=r"sim\.bench_others.*10 robots would sit out.*seats 9"):
+        SimConfig.from_dict({"robots": crowd, "sim": {"episode_robot": "r0"}})
+    SimConfig.from_dict({"robots": crowd})  # everyone plays: nobody sits out
+    SimConfig.from_dict({"robots": crowd, "sim": {"episode_robot": "r0", "bench_others": False}})
