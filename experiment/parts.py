@@ -546,8 +546,7 @@ class Evaluator:
 
 
 def _launch_team(plan: Plan, *, rotation: Sequence[str], count: int, seed: int, imitator: Mapping[str, Any],
-                 robot: Mapping[str, Any] | None = None, starts: Mapping[str, Sequence[float]] | None = None,
-                 bench: Sequence[str] = ()) -> Team:
+                 robot: Mapping[str, Any] | None = None, bench: Sequence[str] = ()) -> Team:
     """The generated team of one launched part: the team file with the part's episodes, the imitator's
     settings (`imitator`: its [imitator] table's changes) and, for a cloner, the imitator robot's entry
     changed (`robot`)."""
@@ -571,8 +570,6 @@ def _launch_team(plan: Plan, *, rotation: Sequence[str], count: int, seed: int, 
             table[key] = value
     if robot is not None:
         data["robots"][plan.imitator].update(robot)
-    for rid, pose in (starts or {}).items():
-        data["robots"][rid]["start"] = list(pose)
     nodes = data.setdefault("nodes", {})
     for name in ["sim", *plan.team.robots, *(f"vision-{c}" for c in plan.team.cameras)]:
         nodes.setdefault(name, {})["restart"] = "never"  # a restarted node would break the episode's lockstep

@@ -15,7 +15,7 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Sequence
 
 from ..agents.imitator.brain import ImitatorParams
 from ..agents.imitator.learn_self import SIM_LOOK_FIELDS, learn_self, save_self_model
@@ -52,7 +52,7 @@ class Plan:
         return self.team.field_spec
 
     def sim_config(self, *, rotation: Sequence[str] = (), robot: str = "", count: int, seed: int,
-                   starts: Mapping[str, Sequence[float]] | None = None, bench: Sequence[str] = ()) -> SimConfig:
+                   bench: Sequence[str] = ()) -> SimConfig:
         """The sim config of one phase: its rotation (or the robot every episode is about), count, seeds, and
         who sits out every episode (`bench`)."""
         cfg = copy.deepcopy(self.sim)
@@ -61,8 +61,6 @@ class Plan:
         cfg["sim"]["episode_robot"] = robot
         cfg["sim"]["publish_truth"] = True
         cfg["episodes"] = {"count": count, "time_limit": self.time_limit, "seed": seed}
-        for rid, pose in (starts or {}).items():
-            cfg["robots"][rid]["start"] = list(pose)
         return SimConfig.from_dict(cfg)
 
 

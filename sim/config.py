@@ -52,10 +52,19 @@ class EpisodeSchedule:
     seed: int = 1  # seed of the first episode's start poses; episode i uses seed + i
 
 
+def bench_xs(field: FieldSpec, n: int) -> list[float]:
+    """Where along x `n` benched robots stand: evenly over the two spans beside the far side's markers
+    (BENCH_MARKER_CLEARANCE <= |x| <= half_length - BENCH_MARKER_CLEARANCE), taken end to end."""
+    outer, inner = field.half_length - BENCH_MARKER_CLEARANCE, BENCH_MARKER_CLEARANCE
+    run = outer - inner
+    along = [2.0 * run * (i + 0.5) / n for i in range(n)]
+    return [-outer + s if s < run else inner + (s - run) for s in along]
+
+
 def bench_seats(field: FieldSpec, widest: float) -> int:
-    """How many robots as wide as `widest` the bench (:meth:`SimConfig.bench`) seats without touching."""
-    run = 2.0 * (field.half_length - 2.0 * BENCH_MARKER_CLEARANCE)
-    return int(run // (2.0 * widest + 0.01)) if widest > 0 else 0
+    """How many robots as wide as `widest` the bench seats with a centimetre between neighbours."""
+    length = 2.0 * (field.half_length - 2.0 * BENCH_MARKER_CLEARANCE)  # both spans of bench_xs
+    return int(length // (2.0 * widest + 0.01)) if widest > 0 else 0
 
 
 @dataclass(frozen=True)
@@ -219,14 +228,7 @@ class SimConfig:
         w = 2.0 * self.sim.world.wall_thickness
         widest = max(PROFILES[self.robots[rid].body].radius for rid in sitting)
         y = f.half_width + w + widest + BENCH_GAP
-        outer, inner = f.half_length - BENCH_MARKER_CLEARANCE, BENCH_MARKER_CLEARANCE  # the x spans beside markers
-        run = outer - inner
-        places = {}
-        for i, rid in enumerate(sitting):
-            s = 2.0 * run * (i + 0.5) / len(sitting)  # along the two spans end to end
-            x = -outer + s if s < run else inner + (s - run)
-            places[rid] = Pose2D(x, y, -math.pi / 2)
-        return places
+        return {rid: Pose2D(x, y, -math.pi / 2) for rid, x in zip(sitting, bench_xs(f, len(sitting)))}
 
     def episode_plan(self, episode: int) -> tuple[int, str]:
         """(seed, robot) of episode `episode`: with a rotation of n robots, each round of n episodes
